@@ -1,0 +1,1 @@
+"""rigctl: HIL runtime for SDRE PI torque control of a hydrostatic transmission over CAN."""

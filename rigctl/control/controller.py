@@ -1,0 +1,115 @@
+"""The control structure of Fig. 6 as one step per tick: measurements and references in,
+servo commands and the internals out. No block reads the plant's truth.
+
+Order within tick k, all from the observer's prediction x̂(k) of eq. (39):
+feedforward (13) -> SDRE PI feedback (24)-(25) -> compensation (31) -> u_P (32),
+then the integrator (17) and the observer update (39) with this tick's command and
+measurement.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from rigctl.control.disturbance import (
+    DisturbanceCompensator,
+    compensation_coefficients,
+    lumped_disturbance,
+)
+from rigctl.control.feedforward import BentAxisFeedforward
+from rigctl.control.observer import SdreObserver
+from rigctl.control.sdc import f_c
+from rigctl.control.sdre_pi import SdrePiFeedback, design_model
+
+if TYPE_CHECKING:
+    from rigctl.params import ControllerParams, RigParams
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    u_p_v: float  # eq. (32), clipped to the servo input range
+    u_m_v: float  # eq. (13), clipped likewise
+    u_fb_v: float  # eq. (25)
+    u_dc_v: float  # eq. (31)
+    x_hat: np.ndarray  # x̂(k) = [α_P, α_M, Δp, ω_M, q_U, τ_U], the estimate the laws used
+    torque_est_nm: float  # f_c(α̂_M) Δp̂, the output y of eq. (15)
+    w_nm_s: float  # the integral state of eq. (17) used in this tick's law
+    k_w: np.ndarray  # eq. (24)
+    k_v: tuple[float, float]  # (k_V1, k_V0) of eq. (31)
+    h: np.ndarray  # observer gain of eq. (42)
+    rho_control: float  # spectral radius of A_wd - b_wd k_w'
+    rho_observer: float  # spectral radius of A_ed - H C_m
+
+
+def initial_estimate(alpha_m_ref0: float) -> np.ndarray:
+    """The rig at rest: swashplate neutral, motor at its commanded angle, no disturbance."""
+    return np.array([0.0, alpha_m_ref0, 0.0, 0.0, 0.0, 0.0])
+
+
+class HstController:
+    def __init__(
+        self,
+        model: RigParams,
+        weights: ControllerParams,
+        t_s_s: float,
+        alpha_m_ref0: float,
+        x_hat0: np.ndarray | None = None,
+    ) -> None:
+        self._p = model
+        self._t_s = t_s_s
+        self._reference_state = weights.reference_state_feedforward
+        self.feedforward = BentAxisFeedforward(model, t_s_s, alpha_m_ref0)
+        self.feedback = SdrePiFeedback(weights, t_s_s)
+        self.compensator = DisturbanceCompensator()
+        x0 = initial_estimate(alpha_m_ref0) if x_hat0 is None else x_hat0
+        self.observer = SdreObserver(model, weights, t_s_s, x0)
+
+    def step(
+        self,
+        dp_pa: float,
+        omega_m_rad_per_s: float,
+        omega_p_rad_per_s: float,
+        torque_ref_nm: float,
+        alpha_m_ref: float,
+    ) -> ControlOutput:
+        p = self._p
+        x = self.observer.x_hat
+        alpha_p, alpha_m, dp, omega_m, q_u = x[0], x[1], x[2], x[3], x[4]
+
+        u_m = self.feedforward.step(alpha_m_ref)
+        m = design_model(alpha_p, alpha_m, omega_p_rad_per_s, self._t_s, p)
+        k_w = self.feedback.gain(m)
+        w = self.feedback.w_nm_s
+        torque_per_pa = f_c(alpha_m, p)
+        dp_ref = torque_ref_nm / torque_per_pa if self._reference_state else 0.0
+        u_fb = self.feedback.control(k_w, alpha_p, dp, dp_ref)
+        k_v1, k_v0 = compensation_coefficients(m.a_d, m.b_d, m.e_d, m.c, k_w[:2])
+        v = lumped_disturbance(alpha_m, omega_m, q_u, p)
+        u_dc = self.compensator.step(v, k_v1, k_v0)
+
+        u_p = min(max(u_fb + u_dc, -p.u_p_limit_v), p.u_p_limit_v)
+        u_m = min(max(u_m, -p.u_m_limit_v), p.u_m_limit_v)
+
+        torque = torque_per_pa * dp
+        self.feedback.integrate(torque_ref_nm, torque)
+        h, a_err = self.observer.update(
+            np.array([u_p, u_m]), np.array([dp_pa, omega_m_rad_per_s]), omega_p_rad_per_s
+        )
+        a_cl = m.a_wd - np.outer(m.b_wd, k_w)
+        return ControlOutput(
+            u_p_v=u_p,
+            u_m_v=u_m,
+            u_fb_v=u_fb,
+            u_dc_v=u_dc,
+            x_hat=x,
+            torque_est_nm=torque,
+            w_nm_s=w,
+            k_w=k_w,
+            k_v=(k_v1, k_v0),
+            h=h,
+            rho_control=float(np.abs(np.linalg.eigvals(a_cl)).max()),
+            rho_observer=float(np.abs(np.linalg.eigvals(a_err)).max()),
+        )

@@ -1,0 +1,95 @@
+"""SDRE state and disturbance observer, eq. (33)-(42).
+
+x_e = [α_P, α_M, Δp, ω_M, q_U, τ_U] (33), measured y_m = [Δp, ω_M] = C_m x_e (34). The SPD
+system matrix (36) with the coefficients (37) makes A_e(x_1) x_e the exact nonlinear
+vector field of eq. (9) for constant disturbances, so the observer propagates the
+nonlinear model (ERRATA 5). Discretised by explicit Euler (38), the observer is (39) in
+predictor form; its gain H solves the dual (filter) Riccati equation (41)-(42) per
+ERRATA 4:  P_e = A P_e A' - A P_e C'(R_e + C P_e C')^-1 C P_e A' + Q_e,
+H = A P_e C'(R_e + C P_e C')^-1, with A = A_ed, C = C_m.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from rigctl.control.dare import solve_dare
+from rigctl.control.sdc import f_2, f_3, f_pump
+
+if TYPE_CHECKING:
+    from rigctl.params import ControllerParams, RigParams
+
+C_M = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0, 0.0, 0.0]])  # eq. (34)
+
+
+def observer_model(
+    x_e: np.ndarray, omega_p: float, t_s: float, p: RigParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """A_ed = I + T_s A_e(x_1) and B_ed = T_s B_e of eq. (36)-(38)."""
+    alpha_p, alpha_m, _, omega_m = x_e[0], x_e[1], x_e[2], x_e[3]
+    a = np.eye(6)
+    a[0, 0] -= t_s / p.t_up_s
+    a[1, 1] -= t_s / p.t_um_s
+    a[2, 0] = t_s * f_pump(alpha_p, omega_p, p)
+    a[2, 1] = t_s * f_2(alpha_m, omega_m, p)
+    a[2, 4] = -t_s / p.c_h_m3_per_pa
+    a[3, 2] = t_s * f_3(alpha_m, p)
+    a[3, 3] -= t_s * p.d_v_nm_s_per_rad / p.j_v_kg_m2
+    a[3, 5] = -t_s / p.j_v_kg_m2
+    b = np.zeros((6, 2))
+    b[0, 0] = t_s * p.k_p_per_v / p.t_up_s
+    b[1, 1] = t_s * p.k_m_per_v / p.t_um_s
+    return a, b
+
+
+class SdreObserver:
+    """Eq. (39): x̂(k+1) = A_ed x̂(k) + B_ed u(k) + H (y_m(k) - C_m x̂(k)).
+
+    ``x_hat`` is the prediction of the current tick's state from the data up to the last
+    tick; ``update`` consumes this tick's command and measurement. The DARE is solved in
+    coordinates scaled by the process and measurement standard deviations (Q_e = I,
+    R_e = I there), which leaves H unchanged.
+    """
+
+    def __init__(
+        self, p: RigParams, weights: ControllerParams, t_s_s: float, x_hat0: np.ndarray
+    ) -> None:
+        self._p = p
+        self._t_s = t_s_s
+        self._scale = np.sqrt(weights.q_observer())
+        self._meas_scale = np.sqrt(weights.r_observer())
+        self._c_scaled = (C_M * self._scale[None, :] / self._meas_scale[:, None]).T
+        self._eye6 = np.eye(6)
+        self._eye2 = np.eye(2)
+        self._tol = weights.dare_tol
+        self._max_iter = weights.dare_max_iter
+        self._p_scaled: np.ndarray | None = None
+        self.x_hat = np.array(x_hat0, dtype=float)
+
+    def gain(self, a_ed: np.ndarray) -> np.ndarray:
+        """H of eq. (42) (predictor form, ERRATA 4), from the warm-started dual DARE (41)."""
+        s = self._scale
+        a_s = a_ed * (s[None, :] / s[:, None])
+        sol = solve_dare(
+            a_s.T,
+            self._c_scaled,
+            self._eye6,
+            self._eye2,
+            self._p_scaled,
+            tol=self._tol,
+            max_iter=self._max_iter,
+        )
+        self._p_scaled = sol.p
+        return sol.k.T * (s[:, None] / self._meas_scale[None, :])
+
+    def update(
+        self, u: np.ndarray, y_m: np.ndarray, omega_p: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Advance the estimate by eq. (39); returns (H, A_ed - H C_m) of this step."""
+        a_ed, b_ed = observer_model(self.x_hat, omega_p, self._t_s, self._p)
+        h = self.gain(a_ed)
+        x = self.x_hat
+        self.x_hat = a_ed @ x + b_ed @ u + h @ (y_m - x[2:4])
+        return h, a_ed - h @ C_M

@@ -1,0 +1,58 @@
+"""State-dependent coefficient (SDC) functions of the HST model, eq. (16) and (37).
+
+They factor the nonlinear terms of eq. (9) as coefficient × state, so that the SDRE
+designs see a linear structure at every operating point (ERRATA 5):
+f·α_P is the exact pump-flow term, f_2·α_M the exact motor-flow term, f_3·Δp the exact
+motor torque over J_V. f_1 of eq. (37) is f of eq. (16).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rigctl.params import RigParams
+
+
+def sinc(x: float) -> float:
+    """Unnormalised sinc, sin(x)/x with sinc(0) = 1 (ERRATA 2; not numpy's np.sinc)."""
+    return math.sin(x) / x if x != 0.0 else 1.0
+
+
+def f_pump(alpha_p: float, omega_p: float, p: RigParams) -> float:
+    """f of eq. (16), which is f_1 of eq. (37):
+
+    2 V_P ω_P sinc(α_Pmax α_P) α_Pmax / (C_H cos(α_Pmax α_P)).
+    """
+    x = p.alpha_p_max_rad * alpha_p
+    return (
+        2.0
+        * p.v_p_m3_per_rad
+        * omega_p
+        * sinc(x)
+        * p.alpha_p_max_rad
+        / (p.c_h_m3_per_pa * math.cos(x))
+    )
+
+
+def f_c(alpha_m: float, p: RigParams) -> float:
+    """f_c of eq. (16): V_M sin(α_Mmax α_M), the motor torque per unit Δp."""
+    return p.v_m_m3_per_rad * math.sin(p.alpha_m_max_rad * alpha_m)
+
+
+def f_2(alpha_m: float, omega_m: float, p: RigParams) -> float:
+    """f_2 of eq. (37): -2 V_M ω_M sinc(α_Mmax α_M) α_Mmax / C_H."""
+    return (
+        -2.0
+        * p.v_m_m3_per_rad
+        * omega_m
+        * sinc(p.alpha_m_max_rad * alpha_m)
+        * p.alpha_m_max_rad
+        / p.c_h_m3_per_pa
+    )
+
+
+def f_3(alpha_m: float, p: RigParams) -> float:
+    """f_3 of eq. (37): V_M sin(α_Mmax α_M) / J_V."""
+    return f_c(alpha_m, p) / p.j_v_kg_m2

@@ -1,0 +1,99 @@
+"""SDRE PI state feedback for the motor torque, eq. (14)-(25).
+
+Design model (15): x = [α_P, Δp], u = u_P, y = f_c(α_M) Δp = motor torque, extended by the
+integral of the tracking error w, eq. (17)-(19), and discretised by explicit Euler (21).
+At every tick the SPD matrices are evaluated at the current estimate and the DARE (23) is
+re-solved for the gain (24); the law is (25). The lumped disturbance v of eq. (14) is left
+to the disturbance compensation (disturbance.py).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+
+from rigctl.control.dare import solve_dare
+from rigctl.control.sdc import f_c, f_pump
+
+if TYPE_CHECKING:
+    from rigctl.params import ControllerParams, RigParams
+
+
+class DesignModel(NamedTuple):
+    """Euler-discretised design matrices at one operating point, eq. (15), (19), (21), (27)."""
+
+    a_d: np.ndarray  # I + T_s A                      (2, 2)
+    b_d: np.ndarray  # T_s b                          (2,)
+    e_d: np.ndarray  # T_s e                          (2,)
+    c: np.ndarray  # [0, f_c(α_M)]                    (2,)
+    a_wd: np.ndarray  # I + T_s A_w                    (3, 3)
+    b_wd: np.ndarray  # T_s b_w                        (3,)
+
+
+def design_model(
+    alpha_p: float, alpha_m: float, omega_p: float, t_s: float, p: RigParams
+) -> DesignModel:
+    """Eq. (15)/(16) for A, b, e, c; eq. (19) for the integral extension; eq. (21) Euler."""
+    a_d = np.array([[1.0 - t_s / p.t_up_s, 0.0], [t_s * f_pump(alpha_p, omega_p, p), 1.0]])
+    b_d = np.array([t_s * p.k_p_per_v / p.t_up_s, 0.0])
+    e_d = np.array([0.0, t_s / p.c_h_m3_per_pa])
+    c = np.array([0.0, f_c(alpha_m, p)])
+    a_wd = np.zeros((3, 3))
+    a_wd[:2, :2] = a_d
+    a_wd[2, :2] = -t_s * c
+    a_wd[2, 2] = 1.0
+    b_wd = np.array([b_d[0], b_d[1], 0.0])
+    return DesignModel(a_d, b_d, e_d, c, a_wd, b_wd)
+
+
+def controllability_matrix(a_w: np.ndarray, b_w: np.ndarray) -> np.ndarray:
+    """Kalman's controllability matrix [b_w, A_w b_w, A_w² b_w] of eq. (20).
+
+    (The printed eq. (20) mixes in c_w; its condition, full rank point-wise, is this one.)
+    """
+    return np.column_stack((b_w, a_w @ b_w, a_w @ a_w @ b_w))
+
+
+class SdrePiFeedback:
+    """Eq. (22)-(25) with the integral state w of eq. (17), updated by Euler as in (21).
+
+    The DARE is solved in coordinates scaled by the Bryson deviations (Q = I, R = 1 there),
+    which leaves the gain unchanged and keeps the Riccati matrix well conditioned.
+    """
+
+    def __init__(self, weights: ControllerParams, t_s_s: float) -> None:
+        self._t_s = t_s_s
+        self._scale = np.array([weights.dev_alpha_p, weights.dev_dp_pa, weights.dev_w_nm_s])
+        self._u_scale = weights.dev_u_fb_v
+        self._eye = np.eye(3)
+        self._one = np.eye(1)
+        self._tol = weights.dare_tol
+        self._max_iter = weights.dare_max_iter
+        self._p_scaled: np.ndarray | None = None
+        self.w_nm_s = 0.0
+
+    def gain(self, m: DesignModel) -> np.ndarray:
+        """k_w of eq. (24) for the design model at this tick (warm-started DARE (23))."""
+        s = self._scale
+        a_s = m.a_wd * (s[None, :] / s[:, None])
+        b_s = (m.b_wd * (self._u_scale / s))[:, None]
+        sol = solve_dare(
+            a_s, b_s, self._eye, self._one, self._p_scaled, tol=self._tol, max_iter=self._max_iter
+        )
+        self._p_scaled = sol.p
+        return sol.k[0] * (self._u_scale / s)
+
+    def control(self, k_w: np.ndarray, alpha_p: float, dp_pa: float, dp_ref_pa: float) -> float:
+        """Eq. (25), u_FB = -k_w' [α_P, Δp - Δp_r, w], with the reference state Δp_r.
+
+        Δp_r = 0 is the paper's law as printed. Δp_r = r / f_c(α_M), the pressure at which
+        y = r, lets the proportional part act on the reference at once instead of through
+        the integral only: the type-1 servo of eq. (25) alone lags a torque ramp by its
+        closed-loop time constant (see configs/controller.toml).
+        """
+        return -(k_w[0] * alpha_p + k_w[1] * (dp_pa - dp_ref_pa) + k_w[2] * self.w_nm_s)
+
+    def integrate(self, torque_ref_nm: float, torque_nm: float) -> None:
+        """Eq. (17) by Euler, the last row of (21): w(k+1) = w(k) + T_s (r(k) - y(k))."""
+        self.w_nm_s += self._t_s * (torque_ref_nm - torque_nm)

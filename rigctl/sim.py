@@ -1,0 +1,144 @@
+"""The closed loop of Fig. 6 around the virtual plant, in virtual time (no sleeping).
+
+Measurements and commands are quantised by the DBC's resolutions, exactly as a CAN round
+trip would quantise them, so a run over the bus in lockstep gives the same numbers.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.codec import (
+    DP_SIGNAL,
+    OMEGA_M_SIGNAL,
+    OMEGA_P_SIGNAL,
+    U_M_SIGNAL,
+    U_P_SIGNAL,
+    quantiser,
+)
+from rigctl.control.controller import HstController
+from rigctl.params import Scenario
+from virtual_rig.plant import HstPlant
+
+SETTLE_S = 2.0  # the start-up transient left out of the error metrics
+
+# Per-tick traces a run records, in this column order.
+TRACE_COLUMNS = (
+    "t_s",
+    "tau_ref_nm",
+    "tau_true_nm",
+    "tau_est_nm",
+    "alpha_m_ref",
+    "omega_p_rad_per_s",
+    "alpha_p_true",
+    "alpha_m_true",
+    "dp_true_pa",
+    "omega_m_true_rad_per_s",
+    "q_u_true_m3_per_s",
+    "tau_u_true_nm",
+    "alpha_p_est",
+    "alpha_m_est",
+    "dp_est_pa",
+    "omega_m_est_rad_per_s",
+    "q_u_est_m3_per_s",
+    "tau_u_est_nm",
+    "dp_meas_pa",
+    "omega_m_meas_rad_per_s",
+    "u_p_v",
+    "u_m_v",
+    "u_fb_v",
+    "u_dc_v",
+    "rho_control",
+    "rho_observer",
+)
+COL = {name: i for i, name in enumerate(TRACE_COLUMNS)}
+
+
+@dataclass(frozen=True)
+class SimResult:
+    scenario: Scenario
+    trace: np.ndarray  # (ticks, len(TRACE_COLUMNS))
+    wall_time_s: float
+
+    def column(self, name: str) -> np.ndarray:
+        return self.trace[:, COL[name]]
+
+
+def simulate(scenario: Scenario, progress: Callable[[int], None] | None = None) -> SimResult:
+    """Run the scenario's closed loop; ``progress(ticks_done)`` is called now and then."""
+    sc = scenario
+    t_s = sc.t_s_s
+    q_dp, q_om, q_op = quantiser(DP_SIGNAL), quantiser(OMEGA_M_SIGNAL), quantiser(OMEGA_P_SIGNAL)
+    q_up, q_um = quantiser(U_P_SIGNAL), quantiser(U_M_SIGNAL)
+
+    alpha_m0 = sc.alpha_m_ref(0.0)
+    plant = HstPlant(sc.plant, (0.0, alpha_m0, 0.0, 0.0), seed=sc.seed)
+    ctrl = HstController(sc.model, sc.controller, t_s, alpha_m0)
+    trace = np.empty((sc.ticks, len(TRACE_COLUMNS)))
+
+    start = time.perf_counter()
+    for k in range(sc.ticks):
+        t = k * t_s
+        omega_p = sc.omega_p_rad_per_s(t)
+        tau_ref, alpha_ref = sc.tau_m_ref_nm(t), sc.alpha_m_ref(t)
+        dp_meas, om_meas = plant.measure()
+        dp_meas, om_meas, omega_p_meas = q_dp(dp_meas), q_om(om_meas), q_op(omega_p)
+
+        out = ctrl.step(dp_meas, om_meas, omega_p_meas, tau_ref, alpha_ref)
+        u_p, u_m = q_up(out.u_p_v), q_um(out.u_m_v)
+
+        q_u, tau_u = plant.disturbances(u_p, u_m, omega_p)
+        trace[k] = (
+            t, tau_ref, plant.torque_nm(), out.torque_est_nm, alpha_ref, omega_p,
+            *plant.x, q_u, tau_u, *out.x_hat, dp_meas, om_meas,
+            u_p, u_m, out.u_fb_v, out.u_dc_v, out.rho_control, out.rho_observer,
+        )  # fmt: skip
+        plant.step(u_p, u_m, omega_p, t_s)
+        if progress is not None and (k + 1) % 200 == 0:
+            progress(k + 1)
+    return SimResult(sc, trace, time.perf_counter() - start)
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x))))
+
+
+def report(result: SimResult) -> dict[str, float | int | str]:
+    """The run's figures; every key but ``wall_time_s`` and ``realtime_factor`` is a pure
+    function of the scenario (same seed, same bytes)."""
+    r = result
+    settled = r.column("t_s") >= SETTLE_S
+    c = {name: r.column(name)[settled] for name in TRACE_COLUMNS}
+    torque_err = c["tau_true_nm"] - c["tau_ref_nm"]
+    tau_ref = r.column("tau_ref_nm")
+    duration = r.trace.shape[0] * r.scenario.t_s_s
+    return {
+        "scenario": r.scenario.name,
+        "ticks": int(r.trace.shape[0]),
+        "torque_rms_error_nm": _rms(torque_err),
+        "torque_max_error_nm": float(np.abs(torque_err).max()),
+        "torque_range_nm": float(tau_ref.max() - tau_ref.min()),
+        "torque_rms_error_percent_of_range": 100.0
+        * _rms(torque_err)
+        / float(tau_ref.max() - tau_ref.min()),
+        "alpha_m_rms_error": _rms(c["alpha_m_true"] - c["alpha_m_ref"]),
+        "alpha_p_rms_estimation_error": _rms(c["alpha_p_est"] - c["alpha_p_true"]),
+        "alpha_m_rms_estimation_error": _rms(c["alpha_m_est"] - c["alpha_m_true"]),
+        "q_u_rms_estimation_error_m3_per_s": _rms(c["q_u_est_m3_per_s"] - c["q_u_true_m3_per_s"]),
+        "tau_u_rms_estimation_error_nm": _rms(c["tau_u_est_nm"] - c["tau_u_true_nm"]),
+        "max_abs_alpha_p": float(np.abs(r.column("alpha_p_true")).max()),
+        "min_alpha_m": float(r.column("alpha_m_true").min()),
+        "max_abs_u_p_v": float(np.abs(r.column("u_p_v")).max()),
+        "max_closed_loop_spectral_radius": float(r.column("rho_control").max()),
+        "max_observer_spectral_radius": float(r.column("rho_observer").max()),
+        "wall_time_s": r.wall_time_s,
+        "realtime_factor": duration / r.wall_time_s if r.wall_time_s > 0 else math.inf,
+    }
+
+
+TIMING_KEYS = ("wall_time_s", "realtime_factor")

@@ -1,0 +1,1 @@
+"""The HST test rig, emulated: the nonlinear plant and its nodes on the bus."""

@@ -1,0 +1,126 @@
+"""The nonlinear HST plant: eq. (9) with the disturbance models of eq. (43).
+
+State order x = [α_P, α_M, Δp, ω_M], the order of the observer's eq. (33) (eq. 9 lists
+α_M first). Integration is classical Runge-Kutta 4 at a fixed step of at most
+``MAX_SUBSTEP_S`` between controller ticks, with the commands and the pump speed held.
+
+Why 10 ms: the fastest modes of the substitute rig (configs/rig.toml) are the Coulomb
+friction near zero speed, d/dω [7 tanh(ω/0.1)] / (1.1 J_V) ≈ 42 1/s, the actuator lags
+1/T_u = 10 1/s, and the hydraulic resonance ω_h ≤ 4 rad/s. At h = 10 ms, λh ≈ 0.42 for the
+stiffest mode, where RK4's amplification factor matches e^(λh) to 2e-4, and ω_h h ≈ 0.04.
+tests/test_plant.py checks a scenario against a ten times finer step.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from rigctl.params import RigParams
+
+MAX_SUBSTEP_S = 0.01
+
+State = tuple[float, float, float, float]
+
+
+def hst_vector_field(
+    x: State, u_p: float, u_m: float, omega_p: float, q_u: float, tau_u: float, p: RigParams
+) -> State:
+    """Eq. (9), with the lag gains as in eq. (7).
+
+    ERRATA 1: the pump lag uses k_P/T_uP with u_P, the motor lag k_M/T_uM with u_M.
+    """
+    alpha_p, alpha_m, dp, omega_m = x
+    sin_m = math.sin(p.alpha_m_max_rad * alpha_m)
+    return (
+        (p.k_p_per_v * u_p - alpha_p) / p.t_up_s,
+        (p.k_m_per_v * u_m - alpha_m) / p.t_um_s,
+        (
+            2.0 * p.v_p_m3_per_rad * math.tan(p.alpha_p_max_rad * alpha_p) * omega_p
+            - 2.0 * p.v_m_m3_per_rad * sin_m * omega_m
+            - q_u
+        )
+        / p.c_h_m3_per_pa,
+        (p.v_m_m3_per_rad * sin_m * dp - p.d_v_nm_s_per_rad * omega_m - tau_u) / p.j_v_kg_m2,
+    )
+
+
+def leakage_m3_per_s(dp: float, p: RigParams) -> float:
+    """q_U of eq. (43): 1e-12 Δp in the paper, the coefficient being leak_m3_per_s_pa."""
+    return p.leak_m3_per_s_pa * dp
+
+
+def friction_nm(omega_m: float, p: RigParams) -> float:
+    """The non-inertial part of τ_U in eq. (43): 7 tanh(ω_M / 0.1) N·m in the paper."""
+    return p.coulomb_nm * math.tanh(omega_m / p.coulomb_omega_rad_per_s)
+
+
+def plant_derivative(x: State, u_p: float, u_m: float, omega_p: float, p: RigParams) -> State:
+    """Eq. (9) closed with eq. (43).
+
+    τ_U = 0.1 J_V dω_M/dt + τ_f contains the acceleration itself, so it is solved
+    algebraically, not lagged: eq. (9)'s last row with τ_U = τ_f, divided by (1 + 0.1).
+    """
+    d = hst_vector_field(x, u_p, u_m, omega_p, leakage_m3_per_s(x[2], p), friction_nm(x[3], p), p)
+    return d[0], d[1], d[2], d[3] / (1.0 + p.tau_u_inertia_ratio)
+
+
+class HstPlant:
+    """The rig's hydraulics and mechanics, with its end stops and noisy sensors."""
+
+    def __init__(
+        self, p: RigParams, x0: State, seed: int, max_substep_s: float = MAX_SUBSTEP_S
+    ) -> None:
+        self.p = p
+        self.x: State = x0
+        self._max_substep_s = max_substep_s
+        self._rng = np.random.default_rng(seed)
+
+    def step(self, u_p: float, u_m: float, omega_p: float, dt: float) -> None:
+        """Advance by dt with the inputs held (zero-order hold), RK4 at fixed substeps."""
+        p = self.p
+        n = max(1, math.ceil(dt / self._max_substep_s - 1e-9))
+        h = dt / n
+        x = self.x
+        for _ in range(n):
+            k1 = plant_derivative(x, u_p, u_m, omega_p, p)
+            k2 = plant_derivative(_axpy(x, 0.5 * h, k1), u_p, u_m, omega_p, p)
+            k3 = plant_derivative(_axpy(x, 0.5 * h, k2), u_p, u_m, omega_p, p)
+            k4 = plant_derivative(_axpy(x, h, k3), u_p, u_m, omega_p, p)
+            g = h / 6.0
+            x = (
+                # the displacement units sit against their mechanical stops (below eq. 7)
+                min(max(x[0] + g * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]), -1.0), 1.0),
+                min(max(x[1] + g * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]), p.eps_m), 1.0),
+                x[2] + g * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2]),
+                x[3] + g * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3]),
+            )
+        self.x = x
+
+    def torque_nm(self) -> float:
+        """The motor's hydraulic torque V_M sin(α_Mmax α_M) Δp, the controlled output."""
+        return self.p.v_m_m3_per_rad * math.sin(self.p.alpha_m_max_rad * self.x[1]) * self.x[2]
+
+    def disturbances(self, u_p: float, u_m: float, omega_p: float) -> tuple[float, float]:
+        """The true (q_U, τ_U) of eq. (43) now, for comparison with the observer."""
+        x = self.x
+        omega_dot = plant_derivative(x, u_p, u_m, omega_p, self.p)[3]
+        tau_u = self.p.tau_u_inertia_ratio * self.p.j_v_kg_m2 * omega_dot + friction_nm(
+            x[3], self.p
+        )
+        return leakage_m3_per_s(x[2], self.p), tau_u
+
+    def measure(self) -> tuple[float, float]:
+        """Δp and ω_M with additive white sensor noise from the seeded generator."""
+        n_dp, n_om = self._rng.standard_normal(2)
+        return (
+            self.x[2] + self.p.dp_noise_pa * float(n_dp),
+            self.x[3] + self.p.omega_m_noise_rad_per_s * float(n_om),
+        )
+
+
+def _axpy(x: State, a: float, d: State) -> State:
+    return (x[0] + a * d[0], x[1] + a * d[1], x[2] + a * d[2], x[3] + a * d[3])
