@@ -7,6 +7,7 @@ key (``configs/rig.toml:hydraulics.c_h_m3_per_pa``).
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import itertools
 import math
@@ -148,7 +149,7 @@ class Reference:
             return values[0]
         if t >= knots[-1]:
             return values[-1]
-        i = int(np.searchsorted(knots, t, side="right")) - 1
+        i = bisect.bisect_right(knots, t) - 1
         s = (t - knots[i]) / (knots[i + 1] - knots[i])
         blend = s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
         return values[i] + (values[i + 1] - values[i]) * blend

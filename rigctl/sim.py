@@ -53,8 +53,6 @@ TRACE_COLUMNS = (
     "u_m_v",
     "u_fb_v",
     "u_dc_v",
-    "rho_control",
-    "rho_observer",
 )
 COL = {name: i for i, name in enumerate(TRACE_COLUMNS)}
 
@@ -63,6 +61,8 @@ COL = {name: i for i, name in enumerate(TRACE_COLUMNS)}
 class SimResult:
     scenario: Scenario
     trace: np.ndarray  # (ticks, len(TRACE_COLUMNS))
+    a_closed_loop: np.ndarray  # (ticks, 3, 3): A_wd - b_wd k_w' of every tick
+    a_observer_error: np.ndarray  # (ticks, 6, 6): A_ed - H C_m of every tick
     wall_time_s: float
 
     def column(self, name: str) -> np.ndarray:
@@ -80,6 +80,8 @@ def simulate(scenario: Scenario, progress: Callable[[int], None] | None = None) 
     plant = HstPlant(sc.plant, (0.0, alpha_m0, 0.0, 0.0), seed=sc.seed)
     ctrl = HstController(sc.model, sc.controller, t_s, alpha_m0)
     trace = np.empty((sc.ticks, len(TRACE_COLUMNS)))
+    a_cl = np.empty((sc.ticks, 3, 3))
+    a_err = np.empty((sc.ticks, 6, 6))
 
     start = time.perf_counter()
     for k in range(sc.ticks):
@@ -96,12 +98,18 @@ def simulate(scenario: Scenario, progress: Callable[[int], None] | None = None) 
         trace[k] = (
             t, tau_ref, plant.torque_nm(), out.torque_est_nm, alpha_ref, omega_p,
             *plant.x, q_u, tau_u, *out.x_hat, dp_meas, om_meas,
-            u_p, u_m, out.u_fb_v, out.u_dc_v, out.rho_control, out.rho_observer,
+            u_p, u_m, out.u_fb_v, out.u_dc_v,
         )  # fmt: skip
+        a_cl[k], a_err[k] = out.a_closed_loop, out.a_observer_error
         plant.step(u_p, u_m, omega_p, t_s)
         if progress is not None and (k + 1) % 200 == 0:
             progress(k + 1)
-    return SimResult(sc, trace, time.perf_counter() - start)
+    return SimResult(sc, trace, a_cl, a_err, time.perf_counter() - start)
+
+
+def spectral_radii(matrices: np.ndarray) -> np.ndarray:
+    """Spectral radius of each matrix of a stack (one batched LAPACK call)."""
+    return np.abs(np.linalg.eigvals(matrices)).max(axis=-1)
 
 
 def _rms(x: np.ndarray) -> float:
@@ -134,8 +142,8 @@ def report(result: SimResult) -> dict[str, float | int | str]:
         "max_abs_alpha_p": float(np.abs(r.column("alpha_p_true")).max()),
         "min_alpha_m": float(r.column("alpha_m_true").min()),
         "max_abs_u_p_v": float(np.abs(r.column("u_p_v")).max()),
-        "max_closed_loop_spectral_radius": float(r.column("rho_control").max()),
-        "max_observer_spectral_radius": float(r.column("rho_observer").max()),
+        "max_closed_loop_spectral_radius": float(spectral_radii(r.a_closed_loop).max()),
+        "max_observer_spectral_radius": float(spectral_radii(r.a_observer_error).max()),
         "wall_time_s": r.wall_time_s,
         "realtime_factor": duration / r.wall_time_s if r.wall_time_s > 0 else math.inf,
     }

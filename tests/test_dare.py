@@ -82,12 +82,19 @@ def test_warm_start_converges_in_few_newton_steps(rig, paper):
     assert residual(a2, b2, np.eye(3), np.eye(1), warm.p) <= 1e-9
 
 
-def test_bad_warm_start_falls_back_to_doubling():
-    a = np.array([[1.2, 1.0], [0.0, 0.9]])
+@pytest.mark.parametrize(
+    ("p0", "warm_allowed"),
+    [(np.zeros((2, 2)), True), (np.full((2, 2), np.nan), False)],
+    ids=["gain-not-stabilising", "not-finite"],
+)
+def test_bad_warm_start_still_gives_the_stabilising_solution(p0, warm_allowed):
+    a = np.array([[1.2, 1.0], [0.0, 0.9]])  # K = 0 (from P = 0) leaves the 1.2 mode unstable
     b = np.array([[0.0], [1.0]])
-    sol = solve_dare(a, b, np.eye(2), np.eye(1), p0=np.zeros((2, 2)))  # K = 0 does not stabilise
-    assert not sol.warm
+    sol = solve_dare(a, b, np.eye(2), np.eye(1), p0=p0)
+    assert sol.warm is False or warm_allowed
     assert residual(a, b, np.eye(2), np.eye(1), sol.p) <= 1e-9
+    assert np.abs(np.linalg.eigvals(a - b @ sol.k)).max() < 1.0
+    assert np.linalg.eigvalsh(sol.p)[0] > 0
 
 
 def test_unstabilisable_pair_raises():

@@ -40,8 +40,8 @@ class ControlOutput:
     k_w: np.ndarray  # eq. (24)
     k_v: tuple[float, float]  # (k_V1, k_V0) of eq. (31)
     h: np.ndarray  # observer gain of eq. (42)
-    rho_control: float  # spectral radius of A_wd - b_wd k_w'
-    rho_observer: float  # spectral radius of A_ed - H C_m
+    a_closed_loop: np.ndarray  # A_wd - b_wd k_w' (3, 3), for eq. (26) and Fig. 4
+    a_observer_error: np.ndarray  # A_ed - H C_m (6, 6), for Fig. 5
 
 
 def initial_estimate(alpha_m_ref0: float) -> np.ndarray:
@@ -98,7 +98,6 @@ class HstController:
         h, a_err = self.observer.update(
             np.array([u_p, u_m]), np.array([dp_pa, omega_m_rad_per_s]), omega_p_rad_per_s
         )
-        a_cl = m.a_wd - np.outer(m.b_wd, k_w)
         return ControlOutput(
             u_p_v=u_p,
             u_m_v=u_m,
@@ -110,6 +109,6 @@ class HstController:
             k_w=k_w,
             k_v=(k_v1, k_v0),
             h=h,
-            rho_control=float(np.abs(np.linalg.eigvals(a_cl)).max()),
-            rho_observer=float(np.abs(np.linalg.eigvals(a_err)).max()),
+            a_closed_loop=m.a_wd - np.outer(m.b_wd, k_w),
+            a_observer_error=a_err,
         )

@@ -38,7 +38,14 @@ class DareSolution:
 def gain(a: np.ndarray, b: np.ndarray, r: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Eq. (24) with the missing A restored (ERRATA 3): K = (R + B'PB)^-1 B'PA."""
     bt_p = b.T @ p
-    return np.linalg.solve(r + bt_p @ b, bt_p @ a)
+    rhs = bt_p @ a
+    if r.shape[0] == 1:  # scalar input: a division, not a LAPACK call
+        return rhs / (r[0, 0] + bt_p @ b[:, 0])
+    s = r + bt_p @ b
+    if r.shape[0] == 2:  # two inputs (the observer's two outputs): Cramer's rule on SPD S
+        det = s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0]
+        return np.array([[s[1, 1], -s[0, 1]], [-s[1, 0], s[0, 0]]]) @ rhs / det
+    return np.linalg.solve(s, rhs)
 
 
 def residual(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, p: np.ndarray) -> float:
@@ -75,9 +82,10 @@ def _newton(a, b, q, r, p, tol, max_iter) -> DareSolution | None:
 
     The step is the error of the previous iterate, and the error after a step is of the
     order of the step squared, so a step below sqrt(tol) leaves an error near tol.
+    Returns None when the start does not lead to the stabilising solution.
     """
     n = a.shape[0]
-    eye = np.eye(n * n)
+    diagonal = slice(None, None, n * n + 1)
     stop = np.sqrt(tol)
     for j in range(1, max_iter + 1):
         k = gain(a, b, r, p)
@@ -85,17 +93,24 @@ def _newton(a, b, q, r, p, tol, max_iter) -> DareSolution | None:
         q_k = q + k.T @ r @ k
         # Kronecker form of the Lyapunov equation: exact, and for n <= 6 cheaper in numpy
         # than Bartels-Stewart; a singular system means A_c has reciprocal eigenvalues.
+        at = a_c.T
+        lyap = (at[:, None, :, None] * -at[None, :, None, :]).reshape(n * n, n * n)
+        lyap.flat[diagonal] += 1.0  # I - A_c' ⊗ A_c'
         try:
-            p_new = np.linalg.solve(eye - np.kron(a_c.T, a_c.T), q_k.reshape(-1)).reshape(n, n)
+            p_new = np.linalg.solve(lyap, q_k.reshape(-1)).reshape(n, n)
         except np.linalg.LinAlgError:
             return None
         p_new = 0.5 * (p_new + p_new.T)
         step = np.abs(p_new - p).max()
-        scale = np.abs(p_new).max()
-        if not np.isfinite(step) or np.linalg.eigvalsh(p_new)[0] <= 0.0:
-            return None  # the start did not stabilise: P would not be positive definite
         p = p_new
-        if step <= stop * scale:
+        if not np.isfinite(step):
+            return None
+        if step <= stop * np.abs(p).max():
+            # a fixed point; it is the stabilising one only if P > 0 (Cholesky succeeds)
+            try:
+                np.linalg.cholesky(p)
+            except np.linalg.LinAlgError:
+                return None
             return DareSolution(p, gain(a, b, r, p), j, True)
     return None
 

@@ -32,7 +32,7 @@ def compensation_coefficients(
 ) -> tuple[float, float]:
     """(k_V1, k_V0) of eq. (30)-(31) for A_c = A_d - b_d k' of eq. (27)."""
     a_c = a_d - np.outer(b_d, k)
-    c_shift = c @ (a_c - np.trace(a_c) * np.eye(2))  # c'(A_c - tr(A_c) I)
+    c_shift = c @ a_c - (a_c[0, 0] + a_c[1, 1]) * c  # c'(A_c - tr(A_c) I)
     n_b = float(c_shift @ b_d)
     return -float(c @ e_d) / n_b, -float(c_shift @ e_d) / n_b
 

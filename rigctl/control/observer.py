@@ -58,9 +58,11 @@ class SdreObserver:
     ) -> None:
         self._p = p
         self._t_s = t_s_s
-        self._scale = np.sqrt(weights.q_observer())
-        self._meas_scale = np.sqrt(weights.r_observer())
-        self._c_scaled = (C_M * self._scale[None, :] / self._meas_scale[:, None]).T
+        s = np.sqrt(weights.q_observer())  # x = S x_s, S = diag(σ)
+        t = np.sqrt(weights.r_observer())  # y = T y_s, T = diag(σ_meas)
+        self._similarity = s[None, :] / s[:, None]  # S^-1 A S element-wise
+        self._c_scaled = (C_M * s[None, :] / t[:, None]).T  # (T^-1 C S)'
+        self._h_scale = s[:, None] / t[None, :]  # H = S H_s T^-1
         self._eye6 = np.eye(6)
         self._eye2 = np.eye(2)
         self._tol = weights.dare_tol
@@ -70,10 +72,8 @@ class SdreObserver:
 
     def gain(self, a_ed: np.ndarray) -> np.ndarray:
         """H of eq. (42) (predictor form, ERRATA 4), from the warm-started dual DARE (41)."""
-        s = self._scale
-        a_s = a_ed * (s[None, :] / s[:, None])
         sol = solve_dare(
-            a_s.T,
+            (a_ed * self._similarity).T,
             self._c_scaled,
             self._eye6,
             self._eye2,
@@ -82,7 +82,7 @@ class SdreObserver:
             max_iter=self._max_iter,
         )
         self._p_scaled = sol.p
-        return sol.k.T * (s[:, None] / self._meas_scale[None, :])
+        return sol.k.T * self._h_scale
 
     def update(
         self, u: np.ndarray, y_m: np.ndarray, omega_p: float

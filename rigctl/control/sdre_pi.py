@@ -64,8 +64,9 @@ class SdrePiFeedback:
 
     def __init__(self, weights: ControllerParams, t_s_s: float) -> None:
         self._t_s = t_s_s
-        self._scale = np.array([weights.dev_alpha_p, weights.dev_dp_pa, weights.dev_w_nm_s])
-        self._u_scale = weights.dev_u_fb_v
+        s = np.array([weights.dev_alpha_p, weights.dev_dp_pa, weights.dev_w_nm_s])
+        self._similarity = s[None, :] / s[:, None]  # S^-1 A S element-wise, S = diag(s)
+        self._b_scale = weights.dev_u_fb_v / s  # S^-1 b dev_u
         self._eye = np.eye(3)
         self._one = np.eye(1)
         self._tol = weights.dare_tol
@@ -75,14 +76,13 @@ class SdrePiFeedback:
 
     def gain(self, m: DesignModel) -> np.ndarray:
         """k_w of eq. (24) for the design model at this tick (warm-started DARE (23))."""
-        s = self._scale
-        a_s = m.a_wd * (s[None, :] / s[:, None])
-        b_s = (m.b_wd * (self._u_scale / s))[:, None]
+        a_s = m.a_wd * self._similarity
+        b_s = (m.b_wd * self._b_scale)[:, None]
         sol = solve_dare(
             a_s, b_s, self._eye, self._one, self._p_scaled, tol=self._tol, max_iter=self._max_iter
         )
         self._p_scaled = sol.p
-        return sol.k[0] * (self._u_scale / s)
+        return sol.k[0] * self._b_scale  # K = dev_u K_s S^-1
 
     def control(self, k_w: np.ndarray, alpha_p: float, dp_pa: float, dp_ref_pa: float) -> float:
         """Eq. (25), u_FB = -k_w' [α_P, Δp - Δp_r, w], with the reference state Δp_r.
