@@ -60,7 +60,7 @@ def test_bad_controller_file(tmp_configs):
         ("seed = 1", "seed = -1", r"paper\.toml:scenario\.seed"),
         ("t_s_s = 0.05", "", r"paper\.toml:scenario\.t_s_s: missing"),
         ("[reference.alpha_m]", "[reference.alpha_p]", r"paper\.toml:reference\.alpha_p: unknown reference"),
-        ("value = [1.0, 1.0, 0.7,", "value = [1.0, 0.7,", r"reference\.alpha_m: t_s and value"),
+        ("value = [0.95, 0.95, 0.7,", "value = [0.95, 0.7,", r"reference\.alpha_m: t_s and value"),
         ("t_s   = [0.0, 8.0, 12.0,", "t_s   = [0.0, 12.0, 8.0,", r"reference\.alpha_m\.t_s: knot times"),
     ],
 )  # fmt: skip

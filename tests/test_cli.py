@@ -1,0 +1,50 @@
+"""`rigctl sim` as a user runs it."""
+
+import json
+import subprocess
+import sys
+
+from .conftest import SCENARIOS
+
+REPORT_KEYS = {
+    "torque_rms_error_nm",
+    "torque_max_error_nm",
+    "torque_range_nm",
+    "alpha_m_rms_error",
+    "alpha_p_rms_estimation_error",
+    "q_u_rms_estimation_error_m3_per_s",
+    "tau_u_rms_estimation_error_nm",
+    "max_closed_loop_spectral_radius",
+    "ticks",
+    "wall_time_s",
+    "realtime_factor",
+}
+
+
+def rigctl(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "rigctl.cli", *args], capture_output=True, text=True, timeout=120
+    )
+
+
+def test_sim_writes_report_and_figures(tmp_path):
+    out = rigctl("sim", str(SCENARIOS / "paper.toml"), "--report", str(tmp_path / "r.json"),
+                 "--plot", str(tmp_path / "plots"))  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert "paper: 1600 ticks" in out.stdout
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert REPORT_KEYS <= rep.keys()
+    assert rep["ticks"] == 1600
+    pngs = sorted(p.name for p in (tmp_path / "plots").glob("*.png"))
+    for fig in ("fig07", "fig08", "fig09", "fig10", "fig11", "fig12", "fig13"):
+        assert any(name.startswith(fig) for name in pngs), pngs
+    assert all((tmp_path / "plots" / n).stat().st_size > 10_000 for n in pngs)
+
+
+def test_bad_scenario_is_a_clear_error(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[scenario]\nname = "x"\nduration_s = 10\nt_s_s = 0.05\nseed = 1\nspeed = 3\n')
+    out = rigctl("sim", str(bad))
+    assert out.returncode == 2
+    assert f"{bad}:scenario.speed: unknown key" in out.stderr
+    assert "Traceback" not in out.stderr

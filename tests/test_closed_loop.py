@@ -1,0 +1,106 @@
+"""The whole loop of Fig. 6 against the nonlinear plant, on the shipped scenarios."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+import rigctl.control.observer
+import rigctl.control.sdre_pi
+from rigctl.control.dare import residual, solve_dare
+from rigctl.params import load_scenario
+from rigctl.sim import TIMING_KEYS, report, simulate
+
+from .conftest import SCENARIOS
+
+
+@pytest.fixture(scope="module")
+def paper_run(paper):
+    return simulate(paper)
+
+
+def torque_error_bound_nm(sc) -> float:
+    """What the sampled loop cannot avoid: a measurement acts on the command one tick later
+    and the command on the swashplate through its lag, so the torque trails its reference
+    by about two sampling periods of its steepest slope; on top, the torque-equivalent of
+    3σ Δp sensor noise at full bent-axis angle."""
+    t = np.arange(0.0, sc.duration_s, 0.005)
+    slope = np.abs(np.gradient([sc.tau_m_ref_nm(x) for x in t], t)).max()
+    noise = 3 * sc.plant.dp_noise_pa * sc.model.v_m_m3_per_rad * np.sin(sc.model.alpha_m_max_rad)
+    return 2 * sc.t_s_s * slope + noise
+
+
+def test_paper_scenario_tracks_torque(paper, paper_run):
+    rep = report(paper_run)
+    assert rep["torque_max_error_nm"] <= torque_error_bound_nm(paper)
+    assert rep["torque_rms_error_nm"] <= 0.01 * rep["torque_range_nm"]  # the 1 % goal
+    assert rep["alpha_m_rms_error"] <= 0.005  # feedforward alone (Fig. 12)
+    assert rep["max_closed_loop_spectral_radius"] < 1.0
+    assert rep["max_observer_spectral_radius"] < 1.0
+
+
+def test_paper_scenario_observer_reconstructs_unmeasured_states(paper_run):
+    """Figs. 10-11: α_P and q_U, never measured, follow the plant's truth."""
+    rep = report(paper_run)
+    assert rep["alpha_p_rms_estimation_error"] <= 0.005
+    assert rep["q_u_rms_estimation_error_m3_per_s"] <= 0.1 * 1e-12 * 1.0e7  # 10 % at 10 MPa
+    assert rep["tau_u_rms_estimation_error_nm"] <= 1.0
+
+
+def test_paper_scenario_never_saturates(paper, paper_run):
+    """The paper's trajectories avoid saturating the displacement units (Sect. 4.1)."""
+    r = paper_run
+    assert np.abs(r.column("alpha_p_true")).max() <= 0.9
+    assert r.column("alpha_m_true").min() > paper.plant.eps_m
+    assert r.column("alpha_m_true").max() <= 1.0
+    assert np.abs(r.column("u_p_v")).max() < paper.model.u_p_limit_v
+    assert np.abs(r.column("u_m_v")).max() < paper.model.u_m_limit_v
+
+
+@pytest.mark.parametrize("name", ["mismatch", "mismatch_low"])
+def test_mismatch_stays_stable_and_bounded(name, paper_run):
+    """±20 % on C_H and leakage in the plant only: stable, and within the same bound."""
+    sc = load_scenario(SCENARIOS / f"{name}.toml")
+    assert sc.plant.c_h_m3_per_pa != sc.model.c_h_m3_per_pa
+    rep = report(simulate(sc))
+    assert rep["max_closed_loop_spectral_radius"] < 1.0
+    assert rep["torque_max_error_nm"] <= torque_error_bound_nm(sc)
+    assert rep["torque_rms_error_nm"] <= 2 * report(paper_run)["torque_rms_error_nm"]
+
+
+def test_paper_law_as_printed_is_stable_and_tracks(paper):
+    """Without the reference state feedforward the law is eq. (25) verbatim: still stable
+    and tracking, with the ramp lag of a type-1 servo."""
+    sc = dataclasses.replace(
+        paper, controller=dataclasses.replace(paper.controller, reference_state_feedforward=False)
+    )
+    rep = report(simulate(sc))
+    assert rep["max_closed_loop_spectral_radius"] < 1.0
+    assert rep["torque_rms_error_nm"] <= 0.05 * rep["torque_range_nm"]
+
+
+def test_same_seed_gives_byte_identical_report(paper, paper_run):
+    def text(result):
+        rep = report(result)
+        return json.dumps({k: v for k, v in rep.items() if k not in TIMING_KEYS}, sort_keys=True)
+
+    assert text(simulate(paper)) == text(paper_run)
+    other_seed = dataclasses.replace(paper, seed=paper.seed + 1)
+    assert text(simulate(other_seed)) != text(paper_run)
+
+
+def test_every_tick_solves_its_riccati_equations(paper, monkeypatch):
+    """The warm-started solves of a real run satisfy eq. (23)/(41) to 1e-9."""
+    worst = []
+
+    def checked(a, b, q, r, p0=None, **kw):
+        sol = solve_dare(a, b, q, r, p0, **kw)
+        worst.append(residual(a, b, q, r, sol.p))
+        return sol
+
+    monkeypatch.setattr(rigctl.control.sdre_pi, "solve_dare", checked)
+    monkeypatch.setattr(rigctl.control.observer, "solve_dare", checked)
+    simulate(dataclasses.replace(paper, duration_s=20.0))
+    assert len(worst) == 2 * 400
+    assert max(worst) <= 1e-9
