@@ -7,11 +7,15 @@ simulation is bit-for-bit the value that a CAN round trip would give.
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
+import can
 import cantools
-from cantools.database.can import Database, Signal
+from cantools.autosar.end_to_end import check_profile2_crc, compute_profile2_crc
+from cantools.database.can import Database, Message, Signal
 
 DEFAULT_DBC = Path(__file__).with_name("hst_rig.dbc")
 
@@ -59,3 +63,104 @@ class SignalQuantiser:
 
 def quantiser(message_and_signal: tuple[str, str], path: Path = DEFAULT_DBC) -> SignalQuantiser:
     return SignalQuantiser(signal(*message_and_signal, path=path))
+
+
+class FrameError(ValueError):
+    """A received frame failed a check; the message names the frame id and the reason."""
+
+    def __init__(self, frame_id: int, reason: str) -> None:
+        super().__init__(f"frame 0x{frame_id:03X}: {reason}")
+        self.frame_id = frame_id
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A checked frame: its DBC message name and physical signal values."""
+
+    name: str
+    values: dict[str, float]
+    counter: int
+    timestamp_s: float
+
+
+@dataclass(frozen=True)
+class _Layout:
+    message: Message
+    data_id: int
+    crc: str
+    counter: str
+    payload: tuple[Signal, ...]
+
+
+COUNTER_MODULUS = 15  # E2E profile 2: the alive counter runs 0..14
+SYNC_HELLO = 0xFFFFFFFF  # LOCKSTEP_SYNC tick meaning "send the samples of tick 0"
+
+
+class FrameCodec:
+    """Builds and checks the rig's frames: DBC scaling (cantools), AUTOSAR E2E profile 2
+    CRC-8 (cantools.autosar) and alive counters. Every frame of the project goes through
+    here; nothing else packs bytes.
+
+    Each instance keeps the alive counters of one node: the counter it sends per message,
+    and the last one it accepted per message.
+    """
+
+    def __init__(self, db: Database | None = None) -> None:
+        self.db = load_database() if db is None else db
+        self._layouts: dict[int, _Layout] = {}
+        for msg in self.db.messages:
+            crc, counter, *payload = msg.signals
+            self._layouts[msg.frame_id] = _Layout(
+                msg, int(msg.dbc.attributes["E2EDataId"].value), crc.name, counter.name,
+                tuple(payload),
+            )  # fmt: skip
+        self._by_name = {lay.message.name: lay for lay in self._layouts.values()}
+        self._tx_counter: dict[int, int] = {}
+        self._rx_counter: dict[int, int] = {}
+
+    def frame_id(self, name: str) -> int:
+        return self._by_name[name].message.frame_id
+
+    def encode(self, name: str, values: dict[str, float]) -> can.Message:
+        """A frame of message ``name``; physical values are clipped to their DBC range
+        (a transducer or amplifier saturates), then scaled and protected."""
+        lay = self._by_name[name]
+        fid = lay.message.frame_id
+        counter = self._tx_counter.get(fid, -1) + 1
+        self._tx_counter[fid] = counter % COUNTER_MODULUS
+        signals = {lay.crc: 0, lay.counter: counter % COUNTER_MODULUS}
+        for sig in lay.payload:
+            value = values[sig.name]
+            signals[sig.name] = min(max(value, sig.minimum), sig.maximum)
+        data = bytearray(lay.message.encode(signals, strict=True))
+        data[0] = compute_profile2_crc(bytes(data), lay.data_id)
+        return can.Message(arbitration_id=fid, data=data, is_extended_id=False)
+
+    def decode(self, frame: can.Message) -> Frame:
+        """Check and decode a received frame; raises :class:`FrameError`."""
+        fid = frame.arbitration_id
+        lay = self._layouts.get(fid)
+        if lay is None or frame.is_extended_id:
+            raise FrameError(fid, "unknown frame id")
+        if frame.dlc != lay.message.length or len(frame.data) != lay.message.length:
+            raise FrameError(fid, f"DLC {frame.dlc}, expected {lay.message.length}")
+        data = bytes(frame.data)
+        if not check_profile2_crc(data, lay.data_id):
+            raise FrameError(fid, "CRC mismatch")
+        decoded = lay.message.decode(data, decode_choices=False)
+        counter = int(decoded[lay.counter])
+        if counter >= COUNTER_MODULUS:
+            raise FrameError(fid, f"alive counter {counter} out of range")
+        if self._rx_counter.get(fid) == counter:
+            raise FrameError(fid, f"alive counter {counter} repeated")
+        values = {}
+        for sig in lay.payload:
+            value = float(decoded[sig.name])
+            if not (math.isfinite(value) and sig.minimum <= value <= sig.maximum):
+                raise FrameError(
+                    fid, f"{sig.name} = {value!r} outside [{sig.minimum}, {sig.maximum}]"
+                )
+            values[sig.name] = value
+        self._rx_counter[fid] = counter
+        return Frame(lay.message.name, values, counter, frame.timestamp)

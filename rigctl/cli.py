@@ -1,4 +1,4 @@
-"""Command line: ``rigctl sim``."""
+"""Command line: ``rigctl sim`` (virtual time) and ``rigctl run`` (over CAN)."""
 
 from __future__ import annotations
 
@@ -39,6 +39,50 @@ def _sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run(args: argparse.Namespace) -> int:
+    from drivers.bus import BusConfigError, open_bus, parse_bus_spec
+    from rigctl.params import load_scenario
+    from rigctl.runtime.loop import ControlLoop, realtime_setup
+    from rigctl.runtime.rig_io import RigInterface
+    from rigctl.runtime.signals import StopRequest
+
+    scenario = load_scenario(args.scenario)
+    try:
+        spec = parse_bus_spec(args.bus)
+        bus = open_bus(spec)
+    except BusConfigError as exc:
+        print(f"rigctl: {exc}", file=sys.stderr)
+        return 2
+    stop = StopRequest()
+    mode = "lockstep" if args.lockstep else "real time"
+    print(
+        f"rigctl: {scenario.name} on {spec}, {mode}, {scenario.ticks} ticks of {scenario.t_s_s} s"
+    )
+    if not args.lockstep:
+        print(f"rigctl: {realtime_setup(args.cpu)}")
+    loop = ControlLoop(RigInterface(bus), scenario, lockstep=args.lockstep,
+                       stale_ticks=args.stale_ticks, rig_timeout_s=args.rig_timeout)  # fmt: skip
+    try:
+        outcome = loop.run(stop=stop)
+    finally:
+        bus.shutdown()
+        if args.trace:
+            loop.save_trace(str(args.trace))
+    stats = loop.stats.summary()
+    print(f"rigctl: {outcome.message} after {outcome.ticks} ticks; " + ", ".join(
+        f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in stats.items()
+    ) + f", bad frames {loop.rig.frame_errors}")  # fmt: skip
+    if args.report:
+        report = {"scenario": scenario.name, "bus": str(spec), "mode": mode,
+                  "exit_code": outcome.exit_code, "message": outcome.message,
+                  "frame_errors": loop.rig.frame_errors, "scheduler": stats}  # fmt: skip
+        args.report.parent.mkdir(parents=True, exist_ok=True)
+        args.report.write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+    if outcome.exit_code:
+        print(f"rigctl: error: {outcome.message}", file=sys.stderr)
+    return outcome.exit_code
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rigctl", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -47,6 +91,17 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--report", type=Path, help="write the JSON report here")
     sim.add_argument("--plot", type=Path, metavar="DIR", help="write PNGs like Figs. 7-13 here")
     sim.set_defaults(func=_sim)
+
+    run = sub.add_parser("run", help="the controller on a CAN bus (real time or lockstep)")
+    run.add_argument("--scenario", type=Path, required=True, help="a scenario TOML")
+    run.add_argument("--bus", default="auto", help="socketcan:vcan0 | udp_multicast | auto")
+    run.add_argument("--lockstep", action="store_true", help="tick on the rig's samples")
+    run.add_argument("--stale-ticks", type=int, default=2, help="ticks without a sample = lost")
+    run.add_argument("--rig-timeout", type=float, default=10.0, help="s to wait for the rig")
+    run.add_argument("--cpu", type=int, help="pin the loop to this CPU")
+    run.add_argument("--trace", type=Path, help="write the controller's trace here (.npz)")
+    run.add_argument("--report", type=Path, help="write the run's statistics here (.json)")
+    run.set_defaults(func=_run)
     return parser
 
 

@@ -21,40 +21,59 @@ from drivers.codec import (
     U_P_SIGNAL,
     quantiser,
 )
-from rigctl.control.controller import HstController
+from rigctl.control.controller import ControlOutput, HstController
 from rigctl.params import Scenario
-from virtual_rig.plant import HstPlant
+from virtual_rig.plant import HstPlant, initial_plant_state
 
 SETTLE_S = 2.0  # the start-up transient left out of the error metrics
 
-# Per-tick traces a run records, in this column order.
-TRACE_COLUMNS = (
+# What the controller knows at tick k; the runtime logs the same columns.
+CONTROL_COLUMNS = (
     "t_s",
     "tau_ref_nm",
-    "tau_true_nm",
-    "tau_est_nm",
     "alpha_m_ref",
-    "omega_p_rad_per_s",
-    "alpha_p_true",
-    "alpha_m_true",
-    "dp_true_pa",
-    "omega_m_true_rad_per_s",
-    "q_u_true_m3_per_s",
-    "tau_u_true_nm",
+    "omega_p_meas_rad_per_s",
+    "dp_meas_pa",
+    "omega_m_meas_rad_per_s",
+    "tau_est_nm",
     "alpha_p_est",
     "alpha_m_est",
     "dp_est_pa",
     "omega_m_est_rad_per_s",
     "q_u_est_m3_per_s",
     "tau_u_est_nm",
-    "dp_meas_pa",
-    "omega_m_meas_rad_per_s",
     "u_p_v",
     "u_m_v",
     "u_fb_v",
     "u_dc_v",
 )
+# What only the plant knows at tick k; the virtual rig logs the same columns.
+PLANT_COLUMNS = (
+    "omega_p_rad_per_s",
+    "tau_true_nm",
+    "alpha_p_true",
+    "alpha_m_true",
+    "dp_true_pa",
+    "omega_m_true_rad_per_s",
+    "q_u_true_m3_per_s",
+    "tau_u_true_nm",
+)
+TRACE_COLUMNS = CONTROL_COLUMNS + PLANT_COLUMNS
 COL = {name: i for i, name in enumerate(TRACE_COLUMNS)}
+
+
+def control_row(
+    t: float, tau_ref: float, alpha_ref: float, measured: tuple[float, float, float],
+    out: ControlOutput, u_p: float, u_m: float,
+) -> tuple[float, ...]:  # fmt: skip
+    """CONTROL_COLUMNS of one tick; ``measured`` = (ω_P, Δp, ω_M) as the controller got them."""
+    return (t, tau_ref, alpha_ref, *measured, out.torque_est_nm, *out.x_hat,
+            u_p, u_m, out.u_fb_v, out.u_dc_v)  # fmt: skip
+
+
+def plant_row(plant: HstPlant, omega_p: float) -> tuple[float, ...]:
+    """PLANT_COLUMNS of the plant's present state."""
+    return (omega_p, plant.torque_nm(), *plant.x, *plant.disturbances(omega_p))
 
 
 @dataclass(frozen=True)
@@ -77,7 +96,7 @@ def simulate(scenario: Scenario, progress: Callable[[int], None] | None = None) 
     q_up, q_um = quantiser(U_P_SIGNAL), quantiser(U_M_SIGNAL)
 
     alpha_m0 = sc.alpha_m_ref(0.0)
-    plant = HstPlant(sc.plant, (0.0, alpha_m0, 0.0, 0.0), seed=sc.seed)
+    plant = HstPlant(sc.plant, initial_plant_state(alpha_m0), seed=sc.seed)
     ctrl = HstController(sc.model, sc.controller, t_s, alpha_m0)
     trace = np.empty((sc.ticks, len(TRACE_COLUMNS)))
     a_cl = np.empty((sc.ticks, 3, 3))
@@ -89,17 +108,14 @@ def simulate(scenario: Scenario, progress: Callable[[int], None] | None = None) 
         omega_p = sc.omega_p_rad_per_s(t)
         tau_ref, alpha_ref = sc.tau_m_ref_nm(t), sc.alpha_m_ref(t)
         dp_meas, om_meas = plant.measure()
-        dp_meas, om_meas, omega_p_meas = q_dp(dp_meas), q_om(om_meas), q_op(omega_p)
+        measured = (q_op(omega_p), q_dp(dp_meas), q_om(om_meas))
 
-        out = ctrl.step(dp_meas, om_meas, omega_p_meas, tau_ref, alpha_ref)
+        out = ctrl.step(measured[1], measured[2], measured[0], tau_ref, alpha_ref)
         u_p, u_m = q_up(out.u_p_v), q_um(out.u_m_v)
 
-        q_u, tau_u = plant.disturbances(u_p, u_m, omega_p)
-        trace[k] = (
-            t, tau_ref, plant.torque_nm(), out.torque_est_nm, alpha_ref, omega_p,
-            *plant.x, q_u, tau_u, *out.x_hat, dp_meas, om_meas,
-            u_p, u_m, out.u_fb_v, out.u_dc_v,
-        )  # fmt: skip
+        trace[k] = control_row(t, tau_ref, alpha_ref, measured, out, u_p, u_m) + plant_row(
+            plant, omega_p
+        )
         a_cl[k], a_err[k] = out.a_closed_loop, out.a_observer_error
         plant.step(u_p, u_m, omega_p, t_s)
         if progress is not None and (k + 1) % 200 == 0:

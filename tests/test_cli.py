@@ -33,7 +33,7 @@ def test_sim_writes_report_and_figures(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "paper: 1600 ticks" in out.stdout
     rep = json.loads((tmp_path / "r.json").read_text())
-    assert REPORT_KEYS <= rep.keys()
+    assert rep.keys() >= REPORT_KEYS
     assert rep["ticks"] == 1600
     pngs = sorted(p.name for p in (tmp_path / "plots").glob("*.png"))
     for fig in ("fig07", "fig08", "fig09", "fig10", "fig11", "fig12", "fig13"):

@@ -18,7 +18,7 @@ def test_converges_from_wrong_initial_state(paper):
     for k in range(300):  # 15 s, with slowly moving open-loop inputs
         u = np.array([3.5 + 0.5 * np.sin(0.3 * k * T_S), 8.0])
         dp, om = plant.measure()
-        q_u, tau_u = plant.disturbances(*u, 150.0)
+        q_u, tau_u = plant.disturbances(150.0)
         errors.append(obs.x_hat - np.array([*plant.x, q_u, tau_u]))
         obs.update(u, np.array([dp, om]), 150.0)
         plant.step(*u, 150.0, T_S)

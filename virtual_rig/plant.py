@@ -68,6 +68,11 @@ def plant_derivative(x: State, u_p: float, u_m: float, omega_p: float, p: RigPar
     return d[0], d[1], d[2], d[3] / (1.0 + p.tau_u_inertia_ratio)
 
 
+def initial_plant_state(alpha_m0: float) -> State:
+    """The rig at rest: no pressure, motor still, swashplate neutral, motor at its angle."""
+    return (0.0, alpha_m0, 0.0, 0.0)
+
+
 class HstPlant:
     """The rig's hydraulics and mechanics, with its end stops and noisy sensors."""
 
@@ -104,14 +109,13 @@ class HstPlant:
         """The motor's hydraulic torque V_M sin(α_Mmax α_M) Δp, the controlled output."""
         return self.p.v_m_m3_per_rad * math.sin(self.p.alpha_m_max_rad * self.x[1]) * self.x[2]
 
-    def disturbances(self, u_p: float, u_m: float, omega_p: float) -> tuple[float, float]:
+    def disturbances(self, omega_p: float) -> tuple[float, float]:
         """The true (q_U, τ_U) of eq. (43) now, for comparison with the observer."""
-        x = self.x
-        omega_dot = plant_derivative(x, u_p, u_m, omega_p, self.p)[3]
-        tau_u = self.p.tau_u_inertia_ratio * self.p.j_v_kg_m2 * omega_dot + friction_nm(
-            x[3], self.p
-        )
-        return leakage_m3_per_s(x[2], self.p), tau_u
+        x, p = self.x, self.p
+        # dω_M/dt does not depend on the servo inputs, so any held input will do
+        omega_dot = plant_derivative(x, 0.0, 0.0, omega_p, p)[3]
+        tau_u = p.tau_u_inertia_ratio * p.j_v_kg_m2 * omega_dot + friction_nm(x[3], p)
+        return leakage_m3_per_s(x[2], p), tau_u
 
     def measure(self) -> tuple[float, float]:
         """Δp and ω_M with additive white sensor noise from the seeded generator."""

@@ -1,0 +1,56 @@
+"""``virtual-rig``: the emulated HST rig as its own process on the bus."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from drivers.bus import BusConfigError, open_bus, parse_bus_spec
+from rigctl.params import ConfigError, load_scenario
+from rigctl.runtime.signals import StopRequest
+from virtual_rig.nodes import VirtualRig
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="virtual-rig", description=__doc__)
+    parser.add_argument("--bus", default="auto", help="socketcan:vcan0 | udp_multicast | auto")
+    parser.add_argument("--scenario", type=Path, required=True, help="scenario TOML")
+    parser.add_argument("--lockstep", action="store_true", help="advance on LOCKSTEP_SYNC")
+    parser.add_argument("--duration", type=float, help="real time: stop after this many s")
+    parser.add_argument("--trace", type=Path, help="write the plant's truth here (.npz)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="virtual-rig: %(message)s")
+    log = logging.getLogger("virtual_rig")
+    try:
+        scenario = load_scenario(args.scenario)
+        spec = parse_bus_spec(args.bus)
+        bus = open_bus(spec)
+    except (ConfigError, BusConfigError) as exc:
+        print(f"virtual-rig: {exc}", file=sys.stderr)
+        return 2
+    stop = StopRequest()
+    rig = VirtualRig(bus, scenario)
+    log.info("on %s, %s, scenario %s", spec, "lockstep" if args.lockstep else "real time",
+             scenario.name)  # fmt: skip
+    code = 0
+    try:
+        if args.lockstep:
+            rig.run_lockstep(stop=stop)
+        else:
+            rig.run_realtime(args.duration, stop=stop)
+    except TimeoutError as exc:
+        log.error("%s", exc)
+        code = 3
+    finally:
+        bus.shutdown()
+        if args.trace:
+            rig.log.save(str(args.trace))
+    log.info("stopped after %d logged ticks, %d bad command frames", len(rig.log.ticks),
+             rig.frame_errors)  # fmt: skip
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
