@@ -54,15 +54,26 @@ def network_interfaces() -> set[str]:
     return {name for _, name in socket.if_nameindex()}
 
 
+def in_private_netns() -> bool:
+    return network_interfaces() == {"lo"}
+
+
+def private_netns_argv(argv: list[str]) -> list[str]:
+    """``argv`` run in a new network namespace with loopback alone, multicast routed to it.
+    The namespace ends with the command; needs root (CAP_SYS_ADMIN)."""
+    script = 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec "$@"'
+    return ["unshare", "--net", "--", "sh", "-c", script, "rigctl-netns", *argv]
+
+
 def open_bus(spec: BusSpec) -> can.BusABC:
     try:
         if spec.interface == "udp_multicast":
-            outside = network_interfaces() - {"lo"}
-            if outside:
+            if not in_private_netns():
+                outside = sorted(network_interfaces() - {"lo"})
                 raise BusConfigError(
-                    f"bus {spec}: refusing UDP multicast with interfaces {sorted(outside)} "
-                    "beside loopback (group joins would leave the host); run it in a private "
-                    "network namespace: scripts/netns-run"
+                    f"bus {spec}: refusing UDP multicast with interfaces {outside} beside "
+                    "loopback (group joins would leave the host); run it in a private network "
+                    "namespace (rigctl demo makes one itself)"
                 )
             return can.Bus(interface="udp_multicast", channel=spec.channel, hop_limit=0)
         return can.Bus(interface=spec.interface, channel=spec.channel)

@@ -83,6 +83,68 @@ def _run(args: argparse.Namespace) -> int:
     return outcome.exit_code
 
 
+def _demo(args: argparse.Namespace) -> int:
+    """Virtual rig (a child process) and controller on the embedded default bus."""
+    import os
+    import signal
+    import subprocess
+
+    from drivers.bus import BusConfigError, in_private_netns, parse_bus_spec, private_netns_argv
+
+    try:
+        spec = parse_bus_spec(args.bus)
+    except BusConfigError as exc:
+        print(f"rigctl: {exc}", file=sys.stderr)
+        return 2
+    if spec.interface == "udp_multicast" and not in_private_netns():
+        if os.geteuid() != 0:
+            print(
+                "rigctl: no vcan0 here, and UDP multicast needs a private network namespace, "
+                "which needs root (or: sudo modprobe vcan and create vcan0)",
+                file=sys.stderr,
+            )
+            return 2
+        print("rigctl: no vcan0 here: UDP multicast in a private network namespace")
+        argv = [
+            sys.executable,
+            "-m",
+            "rigctl.cli",
+            "demo",
+            "--bus",
+            str(spec),
+            "--scenario",
+            str(args.scenario),
+            *(["--lockstep"] if args.lockstep else []),
+        ]
+        # Ctrl-C reaches the child too, which stops cleanly; here it must only not interrupt
+        # the wait (a handler, unlike SIG_IGN, is not inherited through exec)
+        signal.signal(signal.SIGINT, lambda *_: None)
+        return subprocess.call(private_netns_argv(argv))
+    rig_argv = [
+        sys.executable,
+        "-m",
+        "virtual_rig.cli",
+        "--bus",
+        str(spec),
+        "--scenario",
+        str(args.scenario),
+        *(["--lockstep"] if args.lockstep else []),
+    ]
+    # its own session: a terminal's Ctrl-C reaches the controller only, which commands the
+    # safe values first; the rig is stopped after
+    rig = subprocess.Popen(rig_argv, start_new_session=True)
+    try:
+        args.trace = args.report = None
+        args.stale_ticks, args.rig_timeout, args.cpu = 2, 30.0, None
+        return _run(args)
+    finally:
+        rig.terminate()
+        try:
+            rig.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            rig.kill()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rigctl", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -102,6 +164,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--trace", type=Path, help="write the controller's trace here (.npz)")
     run.add_argument("--report", type=Path, help="write the run's statistics here (.json)")
     run.set_defaults(func=_run)
+
+    demo = sub.add_parser("demo", help="virtual rig + controller on the default bus")
+    demo.add_argument("--scenario", type=Path, default=Path("configs/scenarios/paper.toml"))
+    demo.add_argument("--bus", default="auto", help="socketcan:vcan0 | udp_multicast | auto")
+    demo.add_argument("--lockstep", action="store_true", help="as fast as the CPU allows")
+    demo.set_defaults(func=_demo)
     return parser
 
 

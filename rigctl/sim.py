@@ -123,6 +123,21 @@ def simulate(scenario: Scenario, progress: Callable[[int], None] | None = None) 
     return SimResult(sc, trace, a_cl, a_err, time.perf_counter() - start)
 
 
+def assemble(
+    scenario: Scenario,
+    control: np.ndarray,
+    plant: np.ndarray,
+    a_closed_loop: np.ndarray,
+    a_observer_error: np.ndarray,
+    wall_time_s: float,
+) -> SimResult:
+    """The result of a run whose two halves were logged apart: the controller's
+    CONTROL_COLUMNS and the rig's PLANT_COLUMNS, tick by tick."""
+    ticks = min(len(control), len(plant))
+    trace = np.hstack((control[:ticks], plant[:ticks]))
+    return SimResult(scenario, trace, a_closed_loop[:ticks], a_observer_error[:ticks], wall_time_s)
+
+
 def spectral_radii(matrices: np.ndarray) -> np.ndarray:
     """Spectral radius of each matrix of a stack (one batched LAPACK call)."""
     return np.abs(np.linalg.eigvals(matrices)).max(axis=-1)

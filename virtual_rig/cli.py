@@ -47,8 +47,9 @@ def main(argv: list[str] | None = None) -> int:
         bus.shutdown()
         if args.trace:
             rig.log.save(str(args.trace))
-    log.info("stopped after %d logged ticks, %d bad command frames", len(rig.log.ticks),
-             rig.frame_errors)  # fmt: skip
+    log.info("stopped after %d logged ticks, %d bad command frames; true torque RMS error "
+             "%.3f N·m after 2 s", len(rig.log.ticks), rig.frame_errors,
+             rig.log.torque_rms_error_nm(scenario))  # fmt: skip
     return code
 
 

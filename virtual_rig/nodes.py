@@ -69,6 +69,16 @@ class RigLog:
         self.ticks.append(tick)
         self.rows.append(row)
 
+    def torque_rms_error_nm(self, scenario: Scenario, settle_s: float = 2.0) -> float:
+        """RMS of true minus reference torque over the logged ticks after ``settle_s``."""
+        ticks = np.array(self.ticks)
+        keep = ticks * scenario.t_s_s >= settle_s
+        if not keep.any():
+            return math.nan
+        torque = np.array(self.rows)[keep, PLANT_COLUMNS.index("tau_true_nm")]
+        ref = np.array([scenario.tau_m_ref_nm(k * scenario.t_s_s) for k in ticks[keep]])
+        return float(np.sqrt(np.mean((torque - ref) ** 2)))
+
     def save(self, path: str) -> None:
         rows = np.array(self.rows, dtype=float).reshape(-1, len(PLANT_COLUMNS))
         np.savez(path, ticks=np.array(self.ticks, dtype=np.int64), plant=rows,

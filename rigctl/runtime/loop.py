@@ -12,6 +12,7 @@ neutral; u_M holding the estimated bent-axis angle) and ends with exit code 3.
 
 from __future__ import annotations
 
+import copy
 import ctypes
 import ctypes.util
 import enum
@@ -130,6 +131,7 @@ class ControlLoop:
         k = 0
         try:
             self._await_first_samples()
+            self._warm_up()
             self.state = SafetyState.RUNNING
             t0 = self.clock()
             for k in range(sc.ticks):
@@ -162,6 +164,15 @@ class ControlLoop:
         )
 
     # ----------------------------------------------------------------- one tick
+
+    def _warm_up(self) -> None:
+        """One step of a throwaway copy on the first samples: the cold Riccati solves and
+        first-call costs (library loading, page faults under mlockall) happen before t_0."""
+        s = self.rig.samples
+        copy.deepcopy(self.controller).step(
+            s["DP_SENSOR"].value, s["OMEGA_M_SENSOR"].value, s["PUMP_DRIVE_SPEED"].value,
+            self.scenario.tau_m_ref_nm(0.0), self.scenario.alpha_m_ref(0.0),
+        )  # fmt: skip
 
     def _tick(self, k: int, now: float) -> None:
         sc = self.scenario

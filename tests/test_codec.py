@@ -1,0 +1,67 @@
+"""Frames: every check of the decoder rejects what it should and keeps what it should."""
+
+import can
+import pytest
+
+from drivers.codec import FrameCodec, FrameError
+
+
+@pytest.fixture
+def tx():
+    return FrameCodec()
+
+
+@pytest.fixture
+def rx():
+    return FrameCodec()
+
+
+def test_round_trip_and_counter(tx, rx):
+    for k in range(40):
+        frame = rx.decode(tx.encode("DP_SENSOR", {"DP_PA": 1.0e6 * k}))
+        assert frame.values == {"DP_PA": 1.0e6 * k}
+        assert frame.counter == k % 15
+
+
+def test_values_saturate_at_the_dbc_range(tx, rx):
+    assert rx.decode(tx.encode("SERVO_P_CMD", {"U_P_V": 12.0})).values["U_P_V"] == 10.0
+    assert rx.decode(tx.encode("SERVO_P_CMD", {"U_P_V": -12.0})).values["U_P_V"] == -10.0
+
+
+def corrupt(msg, **change):
+    fields = {"arbitration_id": msg.arbitration_id, "data": bytearray(msg.data),
+              "is_extended_id": False} | change  # fmt: skip
+    return can.Message(**fields)
+
+
+@pytest.mark.parametrize(
+    ("mutate", "reason"),
+    [
+        (lambda m: corrupt(m, data=m.data[:7]), "DLC 7, expected 8"),
+        (lambda m: corrupt(m, data=bytes([m.data[0] ^ 0x01]) + m.data[1:]), "CRC mismatch"),
+        (
+            lambda m: corrupt(m, data=m.data[:3] + bytes([m.data[3] ^ 0x40]) + m.data[4:]),
+            "CRC mismatch",
+        ),
+        (lambda m: corrupt(m, arbitration_id=0x123), "unknown frame id"),
+        (lambda m: corrupt(m, is_extended_id=True), "unknown frame id"),
+    ],
+)
+def test_invalid_frames_are_rejected(tx, rx, mutate, reason):
+    with pytest.raises(FrameError, match=reason) as err:
+        rx.decode(mutate(tx.encode("DP_SENSOR", {"DP_PA": 2.0e7})))
+    assert str(err.value).startswith("frame 0x")
+
+
+def test_repeated_counter_is_rejected(tx, rx):
+    msg = tx.encode("OMEGA_M_SENSOR", {"OMEGA_M_RAD_PER_S": 50.0})
+    rx.decode(msg)
+    with pytest.raises(FrameError, match="0x101: alive counter 0 repeated"):
+        rx.decode(msg)
+
+
+def test_frames_of_one_message_are_not_valid_as_another(tx, rx):
+    """The E2E data id differs per message: a payload under another id fails its CRC."""
+    msg = tx.encode("SERVO_P_CMD", {"U_P_V": 3.0})
+    with pytest.raises(FrameError, match="CRC mismatch"):
+        rx.decode(corrupt(msg, arbitration_id=rx.frame_id("SERVO_M_CMD")))

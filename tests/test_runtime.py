@@ -1,0 +1,109 @@
+"""The runtime over a bus, in one process (python-can's virtual bus, the rig in a thread):
+lockstep equals `rigctl sim` bit for bit; real time tracks; a lost rig is noticed."""
+
+import dataclasses
+import itertools
+import json
+import threading
+
+import can
+import numpy as np
+import pytest
+
+from drivers.codec import FrameCodec
+from rigctl.runtime.loop import EXIT_RIG_LOST, ControlLoop, SafetyState
+from rigctl.runtime.rig_io import RigInterface
+from rigctl.sim import CONTROL_COLUMNS, TIMING_KEYS, assemble, report, simulate
+from virtual_rig.nodes import VirtualRig
+
+_channels = itertools.count()
+
+
+def run_over_virtual_bus(scenario, *, lockstep, rig_stops_after_s=None):
+    channel = f"rigctl-test-{next(_channels)}"
+    rig_bus = can.Bus(interface="virtual", channel=channel)
+    ctl_bus = can.Bus(interface="virtual", channel=channel)
+    spy = can.Bus(interface="virtual", channel=channel)  # an independent listener
+    rig = VirtualRig(rig_bus, scenario)
+    stop = threading.Event()
+    if lockstep:
+        target, kwargs = rig.run_lockstep, {"stop": stop.is_set}
+    else:
+        target, kwargs = rig.run_realtime, {"duration_s": rig_stops_after_s, "stop": stop.is_set}
+    thread = threading.Thread(target=target, kwargs=kwargs, daemon=True)
+    thread.start()
+    loop = ControlLoop(RigInterface(ctl_bus), scenario, lockstep=lockstep)
+    outcome = loop.run()
+    stop.set()
+    thread.join(5)
+    frames = []
+    while (msg := spy.recv(timeout=0)) is not None:
+        frames.append(msg)
+    for bus in (rig_bus, ctl_bus, spy):
+        bus.shutdown()
+    return loop, rig, outcome, frames
+
+
+def merged(scenario, loop, rig):
+    return assemble(scenario, np.array(loop.rows), np.array(rig.log.rows),
+                    np.array(loop.a_closed_loop), np.array(loop.a_observer_error), 1.0)  # fmt: skip
+
+
+def test_lockstep_equals_simulation_bit_for_bit(paper):
+    loop, rig, outcome, _ = run_over_virtual_bus(paper, lockstep=True)
+    assert outcome.exit_code == 0 and outcome.ticks == paper.ticks
+    sim = simulate(paper)
+    n = len(CONTROL_COLUMNS)
+    np.testing.assert_array_equal(np.array(loop.rows), sim.trace[:, :n])
+    np.testing.assert_array_equal(np.array(rig.log.rows), sim.trace[:, n:])
+
+    def text(result):
+        return json.dumps({k: v for k, v in report(result).items() if k not in TIMING_KEYS})
+
+    assert text(merged(paper, loop, rig)) == text(sim)
+
+
+def test_realtime_tracks_like_the_simulation(paper):
+    """10 s in real time: the asynchronous sampling adds at most two 10 ms sensor cycles of
+    dead time, so the torque error may exceed the simulation's by the reference's RMS slope
+    times 20 ms, and no more than that plus the noise of a different realisation (20 %)."""
+    sc = dataclasses.replace(paper, duration_s=10.0)
+    loop, rig, outcome, _ = run_over_virtual_bus(sc, lockstep=False)
+    assert outcome.exit_code == 0, outcome.message
+    ticks, rows = np.array(rig.log.ticks), np.array(rig.log.rows)
+    ref = np.array([sc.tau_m_ref_nm(k * sc.t_s_s) for k in ticks])
+    settled = ticks * sc.t_s_s >= 2.0
+    rt_rms = np.sqrt(np.mean((rows[settled, 1] - ref[settled]) ** 2))
+    sim_rms = report(simulate(sc))["torque_rms_error_nm"]
+    t = np.arange(2.0, sc.duration_s, 0.01)
+    slope_rms = np.sqrt(np.mean(np.gradient([sc.tau_m_ref_nm(x) for x in t], t) ** 2))
+    assert rt_rms <= 1.2 * sim_rms + slope_rms * 0.020
+    stats = loop.stats.summary()
+    assert stats["ticks"] == sc.ticks
+    assert stats["lateness_p50_ms"] >= 0.0
+
+
+def test_lost_rig_is_noticed_within_two_ticks(paper):
+    sc = dataclasses.replace(paper, duration_s=10.0)
+    loop, _, outcome, frames = run_over_virtual_bus(sc, lockstep=False, rig_stops_after_s=3.0)
+    assert outcome.exit_code == EXIT_RIG_LOST
+    assert "without a new valid frame for 2 ticks" in outcome.message
+    # the rig's last sample reached the controller before tick 60 (3 s); it stopped at most
+    # two ticks after
+    codec = FrameCodec()
+    decoded = [(m, codec.decode(m)) for m in frames]
+    sensor_times = [m.timestamp for m, f in decoded if f.name == "DP_SENSOR"]
+    commands = [
+        (m.timestamp, f) for m, f in decoded if f.name in ("SERVO_P_CMD", "RIGCTL_HEARTBEAT")
+    ]
+    last_sample = sensor_times[-1]
+    hb = [(t, f) for t, f in commands if f.name == "RIGCTL_HEARTBEAT"]
+    # the first tick after the rig's last sample used it; the next two had none: stop
+    last_tick_with_sample = min(f.values["HB_TICK"] for t, f in hb if t > last_sample)
+    assert outcome.ticks - last_tick_with_sample == 2  # noticed within two ticks
+    assert hb[-1][1].values["HB_STATE"] == SafetyState.SAFE_STOP
+    assert hb[-1][1].values["HB_FAULT"] == EXIT_RIG_LOST
+    u_p_last = [f for _, f in commands if f.name == "SERVO_P_CMD"][-1]
+    assert u_p_last.values["U_P_V"] == 0.0  # safe: swashplate to neutral
+    u_m_hold = loop.safe_commands()[1]
+    assert u_m_hold == pytest.approx(loop.controller.observer.x_hat[1] / sc.model.k_m_per_v)
