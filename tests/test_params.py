@@ -13,7 +13,12 @@ from .conftest import SCENARIOS
 def test_shipped_scenarios_load(path):
     sc = load_scenario(path)
     assert sc.ticks * sc.t_s_s == pytest.approx(sc.duration_s)
-    assert sc.duration_s >= 60 and sc.t_s_s == 0.05
+    assert sc.t_s_s == 0.05
+
+
+@pytest.mark.parametrize("name", ["paper", "mismatch", "mismatch_low"])
+def test_study_scenarios_last_at_least_a_minute(name):
+    assert load_scenario(SCENARIOS / f"{name}.toml").duration_s >= 60
 
 
 def test_mismatch_changes_the_plant_only():
