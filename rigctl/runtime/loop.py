@@ -28,6 +28,7 @@ from rigctl.control.controller import HstController
 from rigctl.params import Scenario
 from rigctl.runtime.rig_io import SENSORS, RigInterface
 from rigctl.sim import CONTROL_COLUMNS, control_row
+from rigctl.telemetry.record import StateChange, TickRecord
 
 EXIT_OK, EXIT_RIG_LOST = 0, 3
 
@@ -132,24 +133,27 @@ class ControlLoop:
         try:
             self._await_first_samples()
             self._warm_up()
-            self.state = SafetyState.RUNNING
+            self._set_state(SafetyState.RUNNING, "samples from every sensor", 0)
             t0 = self.clock()
             for k in range(sc.ticks):
                 if stop():
                     return self._stop(EXIT_OK, "stopped on request", k)
                 if self.lockstep:
                     self._await_rig_tick(k)
-                    wake = self.clock()
+                    wake, lateness = self.clock(), 0.0
                 else:
                     deadline = t0 + k * sc.t_s_s
                     self.rig.poll(until_s=deadline)
                     wake = self.clock()
-                    self.stats.lateness_s.append(wake - deadline)
-                self._tick(k, wake)
+                    lateness = wake - deadline
+                    self.stats.lateness_s.append(lateness)
+                wall = time.time()
+                record = self._tick(k, wake)
                 done = self.clock()
                 self.stats.compute_s.append(done - wake)
                 if not self.lockstep and done > t0 + (k + 1) * sc.t_s_s:
                     self.stats.misses += 1
+                self.rig.sink.tick(record(wall, lateness, done - wake))
             return self._stop(EXIT_OK, "scenario complete", sc.ticks)
         except RigLost as exc:
             return self._stop(EXIT_RIG_LOST, f"rig lost at tick {k}: {exc}", k)
@@ -174,7 +178,8 @@ class ControlLoop:
             self.scenario.tau_m_ref_nm(0.0), self.scenario.alpha_m_ref(0.0),
         )  # fmt: skip
 
-    def _tick(self, k: int, now: float) -> None:
+    def _tick(self, k: int, now: float) -> Callable[[float, float, float], TickRecord]:
+        """Read -> update -> write; returns the tick's telemetry record, less its timing."""
         sc = self.scenario
         measured = self._read(now)  # (ω_P, Δp, ω_M)
         t = k * sc.t_s_s
@@ -189,6 +194,10 @@ class ControlLoop:
         self.rows.append(control_row(t, tau_ref, alpha_ref, measured, out, u_p, u_m))
         self.a_closed_loop.append(out.a_closed_loop)
         self.a_observer_error.append(out.a_observer_error)
+        return lambda wall, lateness, compute: TickRecord(
+            k, t, wall, tau_ref, alpha_ref, *measured, out, u_p, u_m, lateness, compute,
+            self.state,
+        )  # fmt: skip
 
     def _read(self, now: float) -> tuple[float, float, float]:
         """The newest valid sample of each sensor; a sensor without a new frame for
@@ -240,8 +249,12 @@ class ControlLoop:
         """u_P = 0 V (swashplate to neutral), u_M holding the estimated bent-axis angle."""
         return 0.0, float(self.controller.observer.x_hat[1]) / self.scenario.model.k_m_per_v
 
+    def _set_state(self, new: SafetyState, cause: str, tick: int) -> None:
+        self.rig.sink.state(StateChange(tick, time.time(), self.state, new, cause))
+        self.state = new
+
     def _stop(self, code: int, message: str, ticks: int) -> Outcome:
-        self.state = SafetyState.SAFE_STOP
+        self._set_state(SafetyState.SAFE_STOP, message, ticks)
         u_p, u_m = self.safe_commands()
         self.rig.write(u_p, u_m)
         self.rig.heartbeat(self.state, code, ticks)

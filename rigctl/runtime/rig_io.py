@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import can
 
 from drivers.codec import FrameCodec, FrameError
+from rigctl.telemetry.record import NullSink, Sink
 
 # sensor frame -> (its signal, the short name used in messages)
 SENSORS = {
@@ -28,9 +29,12 @@ class Sample:
 
 
 class RigInterface:
-    def __init__(self, bus: can.BusABC, codec: FrameCodec | None = None) -> None:
+    def __init__(
+        self, bus: can.BusABC, codec: FrameCodec | None = None, sink: Sink | None = None
+    ) -> None:
         self.bus = bus
         self.codec = FrameCodec() if codec is None else codec
+        self.sink: Sink = NullSink() if sink is None else sink
         self.samples: dict[str, Sample] = {}
         self.rig_tick: int | None = None  # the newest RIG_STATUS tick
         self.frame_errors = 0
@@ -49,6 +53,7 @@ class RigInterface:
                 return
 
     def _take(self, msg: can.Message) -> None:
+        self.sink.frame("rx", msg)
         if msg.arbitration_id not in self._inbound:
             return  # our own frames and other nodes' traffic are not ours to check
         try:
@@ -63,14 +68,17 @@ class RigInterface:
         elif frame.name == "RIG_STATUS":
             self.rig_tick = int(frame.values["RIG_TICK"])
 
+    def _send(self, name: str, values: dict[str, float]) -> None:
+        msg = self.codec.encode(name, values)
+        self.bus.send(msg)
+        self.sink.frame("tx", msg)
+
     def write(self, u_p_v: float, u_m_v: float) -> None:
-        self.bus.send(self.codec.encode("SERVO_P_CMD", {"U_P_V": u_p_v}))
-        self.bus.send(self.codec.encode("SERVO_M_CMD", {"U_M_V": u_m_v}))
+        self._send("SERVO_P_CMD", {"U_P_V": u_p_v})
+        self._send("SERVO_M_CMD", {"U_M_V": u_m_v})
 
     def heartbeat(self, state: int, fault: int, tick: int) -> None:
-        self.bus.send(self.codec.encode(
-            "RIGCTL_HEARTBEAT", {"HB_STATE": state, "HB_FAULT": fault, "HB_TICK": tick}
-        ))  # fmt: skip
+        self._send("RIGCTL_HEARTBEAT", {"HB_STATE": state, "HB_FAULT": fault, "HB_TICK": tick})
 
     def sync(self, tick: int) -> None:
-        self.bus.send(self.codec.encode("LOCKSTEP_SYNC", {"SYNC_TICK": tick}))
+        self._send("LOCKSTEP_SYNC", {"SYNC_TICK": tick})

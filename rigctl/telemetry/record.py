@@ -1,0 +1,71 @@
+"""The records the runtime emits, and the interface of the sinks that take them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import can
+
+from rigctl.control.controller import ControlOutput
+
+
+@dataclass(frozen=True)
+class TickRecord:
+    """One tick of the loop: its inputs, the controller's internals and its timing."""
+
+    tick: int
+    t_s: float  # tick time k·T_s (the scenario's clock)
+    wall_s: float  # time.time() at the tick's start
+    tau_ref_nm: float
+    alpha_m_ref: float
+    omega_p_rad_per_s: float  # as measured (quantised)
+    dp_pa: float
+    omega_m_rad_per_s: float
+    output: ControlOutput
+    u_p_sent_v: float  # the commands as they went on the bus (DBC-quantised)
+    u_m_sent_v: float
+    lateness_s: float  # real time: wake-up after the deadline; lockstep: 0
+    compute_s: float  # read -> write of this tick
+    state: int  # SafetyState
+
+
+@dataclass(frozen=True)
+class StateChange:
+    """A safety state transition with its cause."""
+
+    tick: int
+    wall_s: float
+    old: int
+    new: int
+    cause: str
+
+
+class NullSink:
+    """No telemetry."""
+
+    def frame(self, direction: str, msg: can.Message) -> None:
+        pass
+
+    def tick(self, record: TickRecord) -> None:
+        pass
+
+    def state(self, change: StateChange) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+class Sink(Protocol):
+    """Takes records without blocking the caller."""
+
+    def frame(self, direction: str, msg: can.Message) -> None:
+        """A frame that the runtime received ("rx") or sent ("tx")."""
+
+    def tick(self, record: TickRecord) -> None: ...
+
+    def state(self, change: StateChange) -> None: ...
+
+    def close(self) -> None:
+        """Flush and finish (the recording is complete after this)."""
