@@ -122,9 +122,10 @@ class FrameCodec:
     def frame_id(self, name: str) -> int:
         return self._by_name[name].message.frame_id
 
-    def encode(self, name: str, values: dict[str, float]) -> can.Message:
+    def encode(self, name: str, values: dict[str, float], *, clip: bool = True) -> can.Message:
         """A frame of message ``name``; physical values are clipped to their DBC range
-        (a transducer or amplifier saturates), then scaled and protected."""
+        (a transducer or amplifier saturates), then scaled and protected. ``clip=False``
+        (fault injection only) sends values beyond the range that the signal's bits hold."""
         lay = self._by_name[name]
         fid = lay.message.frame_id
         counter = self._tx_counter.get(fid, -1) + 1
@@ -132,8 +133,8 @@ class FrameCodec:
         signals = {lay.crc: 0, lay.counter: counter % COUNTER_MODULUS}
         for sig in lay.payload:
             value = values[sig.name]
-            signals[sig.name] = min(max(value, sig.minimum), sig.maximum)
-        data = bytearray(lay.message.encode(signals, strict=True))
+            signals[sig.name] = min(max(value, sig.minimum), sig.maximum) if clip else value
+        data = bytearray(lay.message.encode(signals, strict=clip))
         data[0] = compute_profile2_crc(bytes(data), lay.data_id)
         return can.Message(arbitration_id=fid, data=data, is_extended_id=False)
 

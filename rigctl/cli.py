@@ -40,11 +40,13 @@ def _sim(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    import os
+
     from drivers.bus import BusConfigError, open_bus, parse_bus_spec
     from rigctl.params import load_scenario
     from rigctl.runtime.loop import ControlLoop, realtime_setup
     from rigctl.runtime.rig_io import RigInterface
-    from rigctl.runtime.signals import StopRequest
+    from rigctl.runtime.signals import RearmRequest, StopRequest
 
     scenario = load_scenario(args.scenario)
     try:
@@ -61,9 +63,11 @@ def _run(args: argparse.Namespace) -> int:
     if not args.lockstep:
         print(f"rigctl: {realtime_setup(args.cpu)}")
     loop = ControlLoop(RigInterface(bus), scenario, lockstep=args.lockstep,
-                       stale_ticks=args.stale_ticks, rig_timeout_s=args.rig_timeout)  # fmt: skip
+                       wait_rearm=args.wait_rearm, rig_timeout_s=args.rig_timeout)  # fmt: skip
+    if args.wait_rearm:
+        print(f"rigctl: after a safe stop, re-arm with: kill -USR1 {os.getpid()}")
     try:
-        outcome = loop.run(stop=stop)
+        outcome = loop.run(stop=stop, rearm=RearmRequest())
     finally:
         bus.shutdown()
         if args.trace:
@@ -135,7 +139,7 @@ def _demo(args: argparse.Namespace) -> int:
     rig = subprocess.Popen(rig_argv, start_new_session=True)
     try:
         args.trace = args.report = None
-        args.stale_ticks, args.rig_timeout, args.cpu = 2, 30.0, None
+        args.wait_rearm, args.rig_timeout, args.cpu = False, 30.0, None
         return _run(args)
     finally:
         rig.terminate()
@@ -158,7 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--scenario", type=Path, required=True, help="a scenario TOML")
     run.add_argument("--bus", default="auto", help="socketcan:vcan0 | udp_multicast | auto")
     run.add_argument("--lockstep", action="store_true", help="tick on the rig's samples")
-    run.add_argument("--stale-ticks", type=int, default=2, help="ticks without a sample = lost")
+    run.add_argument("--wait-rearm", action="store_true",
+                     help="after a fault, hold the safe values and wait for SIGUSR1")  # fmt: skip
     run.add_argument("--rig-timeout", type=float, default=10.0, help="s to wait for the rig")
     run.add_argument("--cpu", type=int, help="pin the loop to this CPU")
     run.add_argument("--trace", type=Path, help="write the controller's trace here (.npz)")

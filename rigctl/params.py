@@ -105,6 +105,10 @@ class ControllerParams:
     # Riccati solver: relative residual at which an iteration has converged
     dare_tol: float = _bounds(0.0, 1e-3, open_lo=True)
     dare_max_iter: int = _bounds(1, 1000)
+    # runtime safety: when a sensor counts as lost or stuck, how u_P returns to neutral
+    stale_ticks: int = _bounds(1, 100)
+    stuck_frames: int = _bounds(2, 10_000)
+    safe_ramp_u_p_v_per_s: float = _bounds(0.0, 1e3)
 
     def q_feedback(self) -> np.ndarray:
         """Diagonal of Q in eq. (22)."""
@@ -155,6 +159,35 @@ class Reference:
         return values[i] + (values[i + 1] - values[i]) * blend
 
 
+FAULTS = (
+    "drop", "delay", "freeze", "corrupt_crc", "corrupt_payload", "out_of_range", "stuck",
+    "babble", "bus_loss",
+)  # fmt: skip
+FAULT_TARGETS = ("DP_SENSOR", "OMEGA_M_SENSOR", "PUMP_DRIVE_SPEED")
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A named fault the virtual rig injects on one sensor frame (see virtual_rig/faults.py)."""
+
+    name: str
+    target: str
+    start_s: float
+    duration_s: float
+    param: float | None = None
+
+    def active(self, now_s: float) -> bool:
+        return self.start_s <= now_s < self.start_s + self.duration_s
+
+    def __post_init__(self) -> None:
+        if self.name not in FAULTS:
+            raise ValueError(f"unknown fault '{self.name}' (one of {', '.join(FAULTS)})")
+        if self.name != "bus_loss" and self.target not in FAULT_TARGETS:
+            raise ValueError(f"fault {self.name}: target must be one of {', '.join(FAULT_TARGETS)}")
+        if self.start_s < 0 or self.duration_s <= 0:
+            raise ValueError(f"fault {self.name}: start must be >= 0 and duration > 0")
+
+
 @dataclass(frozen=True)
 class Scenario:
     """A run: references, pump speed, timing, noise seed, and the plant it runs against."""
@@ -170,6 +203,7 @@ class Scenario:
     model: RigParams  # what the controller is designed with
     plant: RigParams  # what the virtual rig simulates: model plus the scenario's overrides
     controller: ControllerParams
+    faults: tuple[Fault, ...] = ()  # injected by the virtual rig (virtual_rig/faults.py)
 
     @property
     def ticks(self) -> int:
@@ -297,7 +331,7 @@ def load_scenario(path: Path | str) -> Scenario:
     path = Path(path)
     data = _read_scenario_tables(path)
     for section in data:
-        if section not in {"scenario", "reference", "plant"}:
+        if section not in {"scenario", "reference", "plant", "fault"}:
             raise ConfigError(f"{path}:{section}: unknown section")
     head = data.get("scenario", {})
     for key in head:
@@ -331,6 +365,7 @@ def load_scenario(path: Path | str) -> Scenario:
             raise ConfigError(f"{path}:{dotted}: unknown plant parameter")
     plant = _check_rig(build_params(RigParams, base | overrides, path), path)
     controller = load_controller(path.parent / head.get("controller", "../controller.toml"))
+    faults = tuple(_fault(f, f"{path}:fault[{i}]") for i, f in enumerate(data.get("fault", [])))
     return Scenario(
         name=str(head["name"]),
         source=path,
@@ -343,4 +378,16 @@ def load_scenario(path: Path | str) -> Scenario:
         model=model,
         plant=plant,
         controller=controller,
+        faults=faults,
     )
+
+
+def _fault(table: Any, where: str) -> Fault:
+    keys = {"name", "target", "start_s", "duration_s", "param"}
+    if not isinstance(table, dict) or not {"name", "start_s", "duration_s"} <= table.keys() <= keys:
+        raise ConfigError(f"{where}: expected name, start_s, duration_s and optional target, param")
+    try:
+        return Fault(str(table["name"]), str(table.get("target", "")), float(table["start_s"]),
+                     float(table["duration_s"]), table.get("param"))  # fmt: skip
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from None

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from drivers.codec import FrameCodec
-from rigctl.runtime.loop import EXIT_RIG_LOST, ControlLoop, SafetyState
+from rigctl.runtime.loop import ControlLoop
 from rigctl.runtime.rig_io import RigInterface
+from rigctl.runtime.safety import Cause, SafetyState
 from rigctl.sim import CONTROL_COLUMNS, TIMING_KEYS, assemble, report, simulate
 from virtual_rig.nodes import VirtualRig
 
@@ -86,7 +87,7 @@ def test_realtime_tracks_like_the_simulation(paper):
 def test_lost_rig_is_noticed_within_two_ticks(paper):
     sc = dataclasses.replace(paper, duration_s=10.0)
     loop, _, outcome, frames = run_over_virtual_bus(sc, lockstep=False, rig_stops_after_s=3.0)
-    assert outcome.exit_code == EXIT_RIG_LOST
+    assert outcome.exit_code == Cause.RIG_LOST
     assert "without a new valid frame for 2 ticks" in outcome.message
     # the rig's last sample reached the controller before tick 60 (3 s); it stopped at most
     # two ticks after
@@ -102,7 +103,7 @@ def test_lost_rig_is_noticed_within_two_ticks(paper):
     last_tick_with_sample = min(f.values["HB_TICK"] for t, f in hb if t > last_sample)
     assert outcome.ticks - last_tick_with_sample == 2  # noticed within two ticks
     assert hb[-1][1].values["HB_STATE"] == SafetyState.SAFE_STOP
-    assert hb[-1][1].values["HB_FAULT"] == EXIT_RIG_LOST
+    assert hb[-1][1].values["HB_FAULT"] == Cause.RIG_LOST
     u_p_last = [f for _, f in commands if f.name == "SERVO_P_CMD"][-1]
     assert u_p_last.values["U_P_V"] == 0.0  # safe: swashplate to neutral
     u_m_hold = loop.safe_commands()[1]

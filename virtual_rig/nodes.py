@@ -16,14 +16,16 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
 import numpy as np
 
 from drivers.codec import SYNC_HELLO, Frame, FrameCodec, FrameError
-from rigctl.params import Scenario
+from rigctl.params import Fault, Scenario
 from rigctl.sim import PLANT_COLUMNS, plant_row
+from virtual_rig.faults import FaultInjector
 from virtual_rig.plant import HstPlant, initial_plant_state
 
 log = logging.getLogger("virtual_rig")
@@ -86,10 +88,18 @@ class RigLog:
 
 
 class VirtualRig:
-    def __init__(self, bus: can.BusABC, scenario: Scenario, codec: FrameCodec | None = None):
+    def __init__(
+        self,
+        bus: can.BusABC,
+        scenario: Scenario,
+        codec: FrameCodec | None = None,
+        faults: tuple[Fault, ...] = (),
+        set_link: Callable[[bool], None] | None = None,
+    ):
         self.bus = bus
         self.scenario = scenario
         self.codec = FrameCodec() if codec is None else codec
+        self.faults = FaultInjector(bus, self.codec, scenario.faults + faults, set_link)
         self.plant = HstPlant(
             scenario.plant, initial_plant_state(scenario.alpha_m_ref(0.0)), seed=scenario.seed
         )
@@ -108,8 +118,9 @@ class VirtualRig:
 
     # ----------------------------------------------------------------- frames
 
-    def _publish(self, omega_p: float, draw: bool = True) -> None:
-        """The three sensor frames; ``draw`` takes a new noisy sample, else resends."""
+    def _publish(self, omega_p: float, now_s: float, draw: bool = True) -> None:
+        """The three sensor frames (through the fault injector at the rig's time ``now_s``);
+        ``draw`` takes a new noisy sample, else resends the last one."""
         if draw or self._samples is None:
             dp, om = self.plant.measure()
             self._samples = (dp, om, omega_p)
@@ -119,7 +130,7 @@ class VirtualRig:
             ("OMEGA_M_SENSOR", "OMEGA_M_RAD_PER_S", om),
             ("PUMP_DRIVE_SPEED", "OMEGA_P_RAD_PER_S", op),
         ):
-            self.bus.send(self.codec.encode(name, {signal: value}))
+            self.faults.send_sample(name, {signal: value}, now_s)
 
     def _status(self, tick: int) -> None:
         neutral = self.servo_p.timed_out
@@ -153,7 +164,7 @@ class VirtualRig:
         t0 = time.monotonic()
         j = 0
         omega_p = sc.omega_p_rad_per_s(0.0)
-        self._publish(omega_p)
+        self._publish(omega_p, 0.0)
         while not stop() and (duration_s is None or j * PLANT_STEP_S < duration_s):
             deadline = t0 + (j + 1) * PLANT_STEP_S
             while (remaining := deadline - time.monotonic()) > 0:
@@ -169,7 +180,8 @@ class VirtualRig:
             self.plant.step(u_p, u_m, omega_p, PLANT_STEP_S)
             j += 1
             omega_p = sc.omega_p_rad_per_s(j * PLANT_STEP_S)
-            self._publish(omega_p)
+            self.faults.tick(j * PLANT_STEP_S)
+            self._publish(omega_p, j * PLANT_STEP_S)
             if j % 10 == 0:
                 self._status(j)
 
@@ -198,7 +210,7 @@ class VirtualRig:
                 continue
             tick = int(frame.values["SYNC_TICK"])
             if tick == SYNC_HELLO and k == 0:
-                self._publish(omega_p, draw=self._samples is None)
+                self._publish(omega_p, 0.0, draw=self._samples is None)
                 self._status(0)
             elif tick == k:
                 self.plant.step(self.servo_p.command_v, self.servo_m.command_v, omega_p,
@@ -207,5 +219,6 @@ class VirtualRig:
                 omega_p = sc.omega_p_rad_per_s(k * sc.t_s_s)
                 if k < sc.ticks:
                     self.log.record(k, plant_row(self.plant, omega_p))
-                    self._publish(omega_p)
+                    self.faults.tick(k * sc.t_s_s)
+                    self._publish(omega_p, k * sc.t_s_s)
                     self._status(k)

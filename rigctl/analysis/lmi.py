@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 SOLVERS = ("CLARABEL", "SCS")
+SOLVER_OPTIONS = {"SCS": {"max_iters": 10_000}}  # a fallback that returns rather than hangs
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,7 +135,6 @@ class _Lmi:
 
         self._z = cp.Variable(p_corner.shape[1])
         self._gamma_sq = cp.Parameter(nonneg=True)
-        bound = cp.Variable()
         lmi_count = count * 2**q
         decrease = self._gamma_sq * (p_node @ self._z) - apa.reshape(-1, apa.shape[-1]) @ self._z
         p_c = cp.reshape(p_corner @ self._z, (2**q, n, n), order="C")
@@ -142,9 +142,11 @@ class _Lmi:
         constraints = [
             cp.reshape(decrease, (lmi_count, n, n), order="C") >> 0,  # one cone per (i, c)
             p_c - eye >> 0,  # P(c) >= I: the LMIs are homogeneous in P, so fix its scale
-            bound * eye - p_c >> 0,
         ]
-        self._problem = cp.Problem(cp.Minimize(bound), constraints)  # best conditioned P
+        # A feasibility problem: the interior-point solver stops at a centred point within
+        # ~10 iterations; minimising P's condition number took 3x as many and ended
+        # "inaccurate" on the observer's 6x6 LMIs.
+        self._problem = cp.Problem(cp.Minimize(0), constraints)
         self._solvers = solvers
         self._shape = (q + 1, n, n)
         self._basis = basis
@@ -159,7 +161,9 @@ class _Lmi:
             try:
                 with warnings.catch_warnings():  # "may be inaccurate": numpy checks every P
                     warnings.simplefilter("ignore", UserWarning)
-                    self._problem.solve(solver=solver, canon_backend="SCIPY")
+                    self._problem.solve(
+                        solver=solver, canon_backend="SCIPY", **SOLVER_OPTIONS.get(solver, {})
+                    )
             except cp.error.SolverError:
                 continue
             status = self._problem.status

@@ -5,17 +5,23 @@ so lateness does not accumulate); until then the loop receives frames. Lockstep:
 starts when the rig's samples of tick k are complete (RIG_STATUS(k)); after its commands
 the loop sends LOCKSTEP_SYNC(k), which advances the virtual rig by T_s.
 
-Safety (this issue's part): a sensor without a new valid frame for ``stale_ticks`` ticks
-means the rig is lost: the loop commands the safe values (u_P = 0 V: swashplate to
-neutral; u_M holding the estimated bent-axis angle) and ends with exit code 3.
+Safety: INIT (waiting for every sensor) -> ARMED -> RUNNING -> SAFE_STOP. A fault in a
+tick (a sensor without a new valid frame for ``stale_ticks`` ticks, a transducer stuck on
+one value, a numerical failure of the observer or the SDRE solves, an estimate outside
+the physical envelope, a bus error) ends RUNNING: the loop commands the safe values
+(u_P to 0 V, swashplate neutral, ramped if configured; u_M holding the estimated
+bent-axis angle). Then it either ends with the fault's exit code, or, with
+``wait_rearm``, keeps ticking in SAFE_STOP (safe commands, heartbeat) until a re-arm
+request finds every sensor fresh again: ARMED, a new controller from the measurements,
+RUNNING from the scenario's present tick.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import ctypes
 import ctypes.util
-import enum
 import os
 import time
 from collections.abc import Callable
@@ -25,26 +31,12 @@ import numpy as np
 
 from drivers.codec import SYNC_HELLO, U_M_SIGNAL, U_P_SIGNAL, quantiser
 from rigctl.control.controller import HstController
+from rigctl.control.dare import DareError
 from rigctl.params import Scenario
-from rigctl.runtime.rig_io import SENSORS, RigInterface
+from rigctl.runtime.rig_io import NOISY, SENSORS, BusError, RigInterface
+from rigctl.runtime.safety import Cause, SafetyFault, SafetyState, plausibility_error
 from rigctl.sim import CONTROL_COLUMNS, control_row
 from rigctl.telemetry.record import StateChange, TickRecord
-
-EXIT_OK, EXIT_RIG_LOST = 0, 3
-
-
-class SafetyState(enum.IntEnum):
-    """As in the heartbeat frame's HB_STATE."""
-
-    INIT = 0
-    ARMED = 1
-    RUNNING = 2
-    SAFE_STOP = 3
-    FAULT = 4
-
-
-class RigLost(RuntimeError):
-    """The rig's samples stopped coming."""
 
 
 @dataclass
@@ -103,60 +95,74 @@ class ControlLoop:
         scenario: Scenario,
         *,
         lockstep: bool = False,
-        stale_ticks: int = 2,
+        wait_rearm: bool = False,
         rig_timeout_s: float = 10.0,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.rig = rig
         self.scenario = scenario
         self.lockstep = lockstep
-        self.stale_ticks = stale_ticks
+        self.wait_rearm = wait_rearm and not lockstep  # a lockstep rig waits for our sync
         self.rig_timeout_s = rig_timeout_s
         self.clock = clock
-        self.controller = HstController(
-            scenario.model, scenario.controller, scenario.t_s_s, scenario.alpha_m_ref(0.0)
-        )
+        self.safety = scenario.controller
+        self.controller = self._new_controller(scenario.alpha_m_ref(0.0))
         self._q_u_p, self._q_u_m = quantiser(U_P_SIGNAL), quantiser(U_M_SIGNAL)
         self.state = SafetyState.INIT
+        self.cause = Cause.NONE
         self.stats = TickStats()
         self.rows: list[tuple[float, ...]] = []
         self.a_closed_loop: list[np.ndarray] = []
         self.a_observer_error: list[np.ndarray] = []
+        self.transitions: list[StateChange] = []
         self._fresh: dict[str, float] = {}  # sensor -> reception time seen at the last tick
         self._missed: dict[str, int] = dict.fromkeys(SENSORS, 0)
+        self._u_p_safe = 0.0  # the ramping safe u_P
+        self._u_m_hold = 0.0
+
+    def _new_controller(self, alpha_m_ref: float, x_hat0: np.ndarray | None = None):
+        sc = self.scenario
+        return HstController(sc.model, sc.controller, sc.t_s_s, alpha_m_ref, x_hat0)
 
     # ----------------------------------------------------------------- public
 
-    def run(self, stop: Callable[[], bool] = lambda: False) -> Outcome:
+    def run(
+        self, stop: Callable[[], bool] = lambda: False, rearm: Callable[[], bool] = lambda: False
+    ) -> Outcome:
+        """Run the scenario. ``stop()`` ends it (safe values first); ``rearm()`` is asked in
+        SAFE_STOP whether an operator requested a re-arm (consumed when granted)."""
         sc = self.scenario
-        k = 0
         try:
             self._await_first_samples()
-            self._warm_up()
-            self._set_state(SafetyState.RUNNING, "samples from every sensor", 0)
-            t0 = self.clock()
-            for k in range(sc.ticks):
-                if stop():
-                    return self._stop(EXIT_OK, "stopped on request", k)
-                if self.lockstep:
-                    self._await_rig_tick(k)
-                    wake, lateness = self.clock(), 0.0
-                else:
-                    deadline = t0 + k * sc.t_s_s
-                    self.rig.poll(until_s=deadline)
-                    wake = self.clock()
-                    lateness = wake - deadline
-                    self.stats.lateness_s.append(lateness)
+        except SafetyFault as exc:
+            return self._finish(exc.cause, f"no start: {exc}", 0)
+        self._warm_up()
+        self._set_state(SafetyState.ARMED, "samples from every sensor", 0)
+        self._set_state(SafetyState.RUNNING, "scenario start", 0)
+        t0 = self.clock()
+        for k in range(sc.ticks):
+            if stop():
+                return self._finish(Cause.NONE, "stopped on request", k)
+            try:
+                wake, lateness = self._await_tick(k, t0)
                 wall = time.time()
-                record = self._tick(k, wake)
-                done = self.clock()
-                self.stats.compute_s.append(done - wake)
-                if not self.lockstep and done > t0 + (k + 1) * sc.t_s_s:
-                    self.stats.misses += 1
-                self.rig.sink.tick(record(wall, lateness, done - wake))
-            return self._stop(EXIT_OK, "scenario complete", sc.ticks)
-        except RigLost as exc:
-            return self._stop(EXIT_RIG_LOST, f"rig lost at tick {k}: {exc}", k)
+                if self.state == SafetyState.RUNNING:
+                    record = self._tick(k, wake)
+                else:
+                    record = self._safe_tick(k, wake, rearm)
+            except SafetyFault as exc:
+                self._enter_safe_stop(exc, k)
+                if self._leave_after_fault():
+                    return self._finish(exc.cause, f"{exc.cause.name} at tick {k}: {exc}", k)
+                continue
+            done = self.clock()
+            self.stats.compute_s.append(done - wake)
+            if not self.lockstep and done > t0 + (k + 1) * sc.t_s_s:
+                self.stats.misses += 1
+            self.rig.sink.tick(record(wall, lateness, done - wake))
+            if self.state == SafetyState.SAFE_STOP and self._leave_after_fault():
+                return self._finish(self.cause, f"{self.cause.name}: safe values reached", k)
+        return self._finish(self.cause, "scenario complete", sc.ticks)
 
     def save_trace(self, path: str) -> None:
         np.savez(
@@ -178,19 +184,42 @@ class ControlLoop:
             self.scenario.tau_m_ref_nm(0.0), self.scenario.alpha_m_ref(0.0),
         )  # fmt: skip
 
-    def _tick(self, k: int, now: float) -> Callable[[float, float, float], TickRecord]:
+    def _await_tick(self, k: int, t0: float) -> tuple[float, float]:
+        """Until tick k may start; returns (wake time, lateness)."""
+        if self.lockstep:
+            self._await_rig_tick(k)
+            return self.clock(), 0.0
+        deadline = t0 + k * self.scenario.t_s_s
+        self.rig.poll(until_s=deadline)
+        wake = self.clock()
+        self.stats.lateness_s.append(wake - deadline)
+        return wake, wake - deadline
+
+    def _tick(
+        self, k: int, now: float, measured: tuple[float, float, float] | None = None
+    ) -> Callable[[float, float, float], TickRecord]:
         """Read -> update -> write; returns the tick's telemetry record, less its timing."""
         sc = self.scenario
-        measured = self._read(now)  # (ω_P, Δp, ω_M)
+        if measured is None:
+            measured = self._read(now)  # (ω_P, Δp, ω_M)
         t = k * sc.t_s_s
         tau_ref, alpha_ref = sc.tau_m_ref_nm(t), sc.alpha_m_ref(t)
-        out = self.controller.step(measured[1], measured[2], measured[0], tau_ref, alpha_ref)
+        try:
+            out = self.controller.step(measured[1], measured[2], measured[0], tau_ref, alpha_ref)
+        except (DareError, np.linalg.LinAlgError, ArithmeticError) as exc:
+            raise SafetyFault(Cause.NUMERICAL, f"controller failed: {exc}") from exc
+        error = plausibility_error(out.x_hat, sc.model)
+        if error is None and not (np.isfinite(out.u_p_v) and np.isfinite(out.k_w).all()):
+            error = f"non-finite command or gain: u_P {out.u_p_v}, k_w {out.k_w}"
+        if error is not None:
+            raise SafetyFault(Cause.NUMERICAL, error)
         self.rig.write(out.u_p_v, out.u_m_v)
-        self.rig.heartbeat(self.state, 0, k)
+        self.rig.heartbeat(self.state, Cause.NONE, k)
         if self.lockstep:
             self.rig.sync(k)
         # what went on the bus: the commands as the DBC quantised them
         u_p, u_m = self._q_u_p(out.u_p_v), self._q_u_m(out.u_m_v)
+        self._u_p_safe, self._u_m_hold = u_p, u_m
         self.rows.append(control_row(t, tau_ref, alpha_ref, measured, out, u_p, u_m))
         self.a_closed_loop.append(out.a_closed_loop)
         self.a_observer_error.append(out.a_observer_error)
@@ -200,21 +229,80 @@ class ControlLoop:
         )  # fmt: skip
 
     def _read(self, now: float) -> tuple[float, float, float]:
-        """The newest valid sample of each sensor; a sensor without a new frame for
-        ``stale_ticks`` ticks raises RigLost."""
+        """The newest valid sample of each sensor; raises SafetyFault for a sensor without
+        a new frame for ``stale_ticks`` ticks, or a transducer stuck on one value."""
         samples = self.rig.samples
         for name in SENSORS:
-            received = samples[name].received_s
-            self._missed[name] = self._missed[name] + 1 if received == self._fresh.get(name) else 0
-            self._fresh[name] = received
-            if self._missed[name] >= self.stale_ticks:
-                raise RigLost(
-                    f"{name} (0x{self.rig.codec.frame_id(name):03X}) without a new valid "
-                    f"frame for {self._missed[name]} ticks, the last "
-                    f"{1e3 * (now - received):.0f} ms ago"
-                )
+            sample = samples[name]
+            fresh = sample.received_s != self._fresh.get(name)
+            self._missed[name] = 0 if fresh else self._missed[name] + 1
+            self._fresh[name] = sample.received_s
+            fid = f"{name} (0x{self.rig.codec.frame_id(name):03X})"
+            if self._missed[name] >= self.safety.stale_ticks:
+                raise SafetyFault(Cause.RIG_LOST,
+                    f"{fid} without a new valid frame for {self._missed[name]} ticks, "
+                    f"the last {1e3 * (now - sample.received_s):.0f} ms ago")  # fmt: skip
+            if name in NOISY and sample.repeats + 1 >= self.safety.stuck_frames:
+                raise SafetyFault(Cause.SENSOR_STUCK,
+                    f"{fid} stuck at {sample.value:g} for {sample.repeats + 1} frames")  # fmt: skip
         return (samples["PUMP_DRIVE_SPEED"].value, samples["DP_SENSOR"].value,
                 samples["OMEGA_M_SENSOR"].value)  # fmt: skip
+
+    # ----------------------------------------------------------------- safe stop
+
+    def safe_commands(self) -> tuple[float, float]:
+        """This tick's safe values: u_P toward 0 V at the configured ramp (at once if 0),
+        u_M holding the estimated bent-axis angle."""
+        step = self.safety.safe_ramp_u_p_v_per_s * self.scenario.t_s_s
+        u_p = self._u_p_safe
+        self._u_p_safe = 0.0 if step == 0.0 or abs(u_p) <= step else u_p - step * np.sign(u_p)
+        u_m = float(self.controller.observer.x_hat[1]) / self.scenario.model.k_m_per_v
+        return self._u_p_safe, u_m
+
+    def _leave_after_fault(self) -> bool:
+        """Without re-arm, the loop ends once u_P is at 0 V; in lockstep at once (the rig
+        advances only on our sync)."""
+        return not self.wait_rearm and (self._u_p_safe == 0.0 or self.lockstep)
+
+    def _enter_safe_stop(self, fault: SafetyFault, k: int) -> None:
+        if self.state != SafetyState.SAFE_STOP:
+            self.cause = fault.cause
+            self._set_state(SafetyState.SAFE_STOP, f"{fault.cause.name}: {fault}", k)
+        self._send_safe(k)
+
+    def _send_safe(self, k: int) -> None:
+        u_p, u_m = self.safe_commands()
+        # with the bus gone, the servo amplifiers fall back on their alive timeout
+        with contextlib.suppress(BusError):
+            self.rig.write(u_p, u_m)
+            self.rig.heartbeat(self.state, self.cause, k)
+
+    def _safe_tick(self, k: int, now: float, rearm: Callable[[], bool]):
+        """SAFE_STOP: safe values and heartbeat each tick; re-arm when asked and the
+        sensors are fresh again."""
+        if rearm():
+            try:
+                measured = self._read(now)
+            except SafetyFault as exc:
+                self._set_state(SafetyState.SAFE_STOP, f"re-arm refused: {exc}", k)
+            else:
+                self._rearm(k, measured)
+                return self._tick(k, now, measured)
+        else:
+            with contextlib.suppress(SafetyFault):  # keep the staleness bookkeeping current
+                self._read(now)
+        self._send_safe(k)
+        return lambda wall, lateness, compute: None
+
+    def _rearm(self, k: int, measured: tuple[float, float, float]) -> None:
+        """A new controller from the measurements, at the scenario's present reference."""
+        alpha_ref = self.scenario.alpha_m_ref(k * self.scenario.t_s_s)
+        x_hat0 = np.array([0.0, float(self.controller.observer.x_hat[1]), measured[1],
+                           measured[2], 0.0, 0.0])  # fmt: skip
+        self.controller = self._new_controller(alpha_ref, x_hat0)
+        self.cause = Cause.NONE
+        self._set_state(SafetyState.ARMED, "re-arm requested, sensors fresh", k)
+        self._set_state(SafetyState.RUNNING, "re-armed", k)
 
     # ----------------------------------------------------------------- waiting
 
@@ -234,28 +322,32 @@ class ControlLoop:
                 return
             if self.clock() >= give_up:
                 missing = sorted(set(SENSORS) - set(self.rig.samples)) or ["RIG_STATUS"]
-                raise RigLost(f"no frames from {', '.join(missing)} within {self.rig_timeout_s} s")
+                raise SafetyFault(
+                    Cause.RIG_LOST,
+                    f"no frames from {', '.join(missing)} within {self.rig_timeout_s} s",
+                )
 
     def _await_rig_tick(self, k: int) -> None:
         give_up = self.clock() + self.rig_timeout_s
         while self.rig.rig_tick != k:
             if self.clock() >= give_up:
-                raise RigLost(f"no samples of tick {k} within {self.rig_timeout_s} s")
+                raise SafetyFault(
+                    Cause.RIG_LOST, f"no samples of tick {k} within {self.rig_timeout_s} s"
+                )
             self.rig.poll(until_s=give_up, done=lambda: self.rig.rig_tick == k)
 
-    # ----------------------------------------------------------------- stopping
-
-    def safe_commands(self) -> tuple[float, float]:
-        """u_P = 0 V (swashplate to neutral), u_M holding the estimated bent-axis angle."""
-        return 0.0, float(self.controller.observer.x_hat[1]) / self.scenario.model.k_m_per_v
+    # ----------------------------------------------------------------- state
 
     def _set_state(self, new: SafetyState, cause: str, tick: int) -> None:
-        self.rig.sink.state(StateChange(tick, time.time(), self.state, new, cause))
+        change = StateChange(tick, time.time(), self.state, new, cause)
+        self.transitions.append(change)
+        self.rig.sink.state(change)
         self.state = new
 
-    def _stop(self, code: int, message: str, ticks: int) -> Outcome:
-        self._set_state(SafetyState.SAFE_STOP, message, ticks)
-        u_p, u_m = self.safe_commands()
-        self.rig.write(u_p, u_m)
-        self.rig.heartbeat(self.state, code, ticks)
-        return Outcome(code, message, ticks)
+    def _finish(self, cause: Cause, message: str, ticks: int) -> Outcome:
+        """Safe values on the bus, then the outcome; the exit code is the cause."""
+        if self.state != SafetyState.SAFE_STOP:
+            self._set_state(SafetyState.SAFE_STOP, message, ticks)
+        self._u_p_safe = 0.0  # leaving: the amplifier holds what we send last
+        self._send_safe(ticks)
+        return Outcome(int(cause), message, ticks)

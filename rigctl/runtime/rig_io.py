@@ -12,20 +12,31 @@ from dataclasses import dataclass
 import can
 
 from drivers.codec import FrameCodec, FrameError
+from rigctl.runtime.safety import Cause, SafetyFault
 from rigctl.telemetry.record import NullSink, Sink
 
-# sensor frame -> (its signal, the short name used in messages)
+# sensor frame -> its signal
 SENSORS = {
     "DP_SENSOR": "DP_PA",
     "OMEGA_M_SENSOR": "OMEGA_M_RAD_PER_S",
     "PUMP_DRIVE_SPEED": "OMEGA_P_RAD_PER_S",
 }
+# transducers whose noise makes a long run of equal values a fault (the drive speed is not)
+NOISY = ("DP_SENSOR", "OMEGA_M_SENSOR")
+
+
+class BusError(SafetyFault):
+    """The bus refused a frame or reported an error (interface down, bus-off)."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(Cause.BUS_ERROR, message)
 
 
 @dataclass(frozen=True)
 class Sample:
     value: float
     received_s: float  # time.monotonic() at reception
+    repeats: int = 0  # how many frames before this one carried the same value
 
 
 class RigInterface:
@@ -45,7 +56,11 @@ class RigInterface:
         """Receive and check frames until the monotonic time ``until_s``, or until ``done()``
         holds after a frame."""
         while True:
-            msg = self.bus.recv(timeout=max(0.0, until_s - time.monotonic()))
+            try:
+                msg = self.bus.recv(timeout=max(0.0, until_s - time.monotonic()))
+            except can.CanError as exc:
+                time.sleep(max(0.0, until_s - time.monotonic()))  # fail at the pace of ticks
+                raise BusError(f"receive failed: {exc}") from exc
             if msg is None:
                 return
             self._take(msg)
@@ -56,6 +71,8 @@ class RigInterface:
         self.sink.frame("rx", msg)
         if msg.arbitration_id not in self._inbound:
             return  # our own frames and other nodes' traffic are not ours to check
+        if msg.is_error_frame:
+            raise BusError(f"error frame on {self.bus.channel_info}")
         try:
             frame = self.codec.decode(msg)
         except FrameError as exc:
@@ -64,13 +81,19 @@ class RigInterface:
             return
         now = time.monotonic()
         if frame.name in SENSORS:
-            self.samples[frame.name] = Sample(frame.values[SENSORS[frame.name]], now)
+            value = frame.values[SENSORS[frame.name]]
+            old = self.samples.get(frame.name)
+            repeats = old.repeats + 1 if old is not None and old.value == value else 0
+            self.samples[frame.name] = Sample(value, now, repeats)
         elif frame.name == "RIG_STATUS":
             self.rig_tick = int(frame.values["RIG_TICK"])
 
     def _send(self, name: str, values: dict[str, float]) -> None:
         msg = self.codec.encode(name, values)
-        self.bus.send(msg)
+        try:
+            self.bus.send(msg)
+        except can.CanError as exc:
+            raise BusError(f"send of {name} failed: {exc}") from exc
         self.sink.frame("tx", msg)
 
     def write(self, u_p_v: float, u_m_v: float) -> None:

@@ -1,5 +1,5 @@
-"""SIGINT and SIGTERM become a stop request that the loop honours at its next tick, so
-the safe commands go out before the process ends."""
+"""Signals as requests the loop honours at its next tick: SIGINT and SIGTERM stop (the safe
+commands go out before the process ends), SIGUSR1 asks for a re-arm after a safe stop."""
 
 from __future__ import annotations
 
@@ -17,3 +17,18 @@ class StopRequest:
 
     def __call__(self) -> bool:
         return self.signal is not None
+
+
+class RearmRequest:
+    """True once after each SIGUSR1."""
+
+    def __init__(self) -> None:
+        self._pending = False
+        signal.signal(signal.SIGUSR1, self._handle)
+
+    def _handle(self, _signum: int, _frame: object) -> None:
+        self._pending = True
+
+    def __call__(self) -> bool:
+        pending, self._pending = self._pending, False
+        return pending

@@ -1,0 +1,111 @@
+"""Each named fault of the virtual rig against the runtime, in one process (virtual bus).
+The same faults run on a real vcan0 in tests/vcan/test_faults_vcan.py."""
+
+import dataclasses
+import itertools
+import threading
+
+import can
+import pytest
+
+import rigctl.control.sdre_pi
+from rigctl.control.dare import DareError
+from rigctl.params import Fault
+from rigctl.runtime.loop import ControlLoop
+from rigctl.runtime.rig_io import RigInterface
+from rigctl.runtime.safety import Cause, SafetyState
+from virtual_rig.faults import parse_fault
+from virtual_rig.nodes import VirtualRig
+
+_channels = itertools.count()
+FAULT_AT_S = 2.0
+
+
+def run_with_faults(scenario, faults, *, wait_rearm=False, rearm=lambda: False, duration_s=6.0):
+    sc = dataclasses.replace(scenario, duration_s=duration_s)
+    channel = f"rigctl-fault-{next(_channels)}"
+    rig_bus, ctl_bus = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
+    rig = VirtualRig(rig_bus, sc, faults=tuple(faults))
+    stop = threading.Event()
+    thread = threading.Thread(target=rig.run_realtime, kwargs={"stop": stop.is_set}, daemon=True)
+    thread.start()
+    rig_io = RigInterface(ctl_bus)
+    loop = ControlLoop(rig_io, sc, wait_rearm=wait_rearm)
+    outcome = loop.run(rearm=rearm)
+    stop.set()
+    thread.join(5)
+    rig_bus.shutdown()
+    ctl_bus.shutdown()
+    return loop, rig, outcome
+
+
+def ticks_to_safe_stop(loop, rig, name):
+    safe = next(c for c in loop.transitions if c.new == SafetyState.SAFE_STOP)
+    return (safe.wall_s - rig.faults.first_wall_s[name]) / loop.scenario.t_s_s
+
+
+@pytest.mark.parametrize(
+    ("spec", "cause", "max_ticks"),
+    [
+        ("drop:DP_SENSOR", Cause.RIG_LOST, 2),
+        ("delay:OMEGA_M_SENSOR", Cause.RIG_LOST, 2),  # 200 ms late: as if silent
+        ("freeze:DP_SENSOR", Cause.RIG_LOST, 2),  # repeated counter: rejected, then stale
+        ("corrupt_crc:PUMP_DRIVE_SPEED", Cause.RIG_LOST, 2),
+        ("corrupt_payload:DP_SENSOR", Cause.RIG_LOST, 2),
+        ("out_of_range:OMEGA_M_SENSOR", Cause.RIG_LOST, 2),
+        ("stuck:DP_SENSOR", Cause.SENSOR_STUCK, 6),  # 25 equal frames = 250 ms = 5 ticks
+    ],
+)
+def test_fault_leads_to_safe_stop(paper, spec, cause, max_ticks):
+    name = spec.split(":")[0]
+    loop, rig, outcome = run_with_faults(paper, [parse_fault(f"{spec}@{FAULT_AT_S}+2")])
+    assert outcome.exit_code == cause, outcome.message
+    assert rig.faults.injected[name] > 0
+    ticks = ticks_to_safe_stop(loop, rig, name)
+    assert 0 < ticks <= max_ticks + 0.5  # +0.5: the tick's phase against the fault's start
+    assert loop.rig.write  # safe values went out: checked on the bus in the vcan tests
+    assert loop.safe_commands()[0] == 0.0
+
+
+def test_babbling_node_is_survived(paper):
+    """A flood of junk frames on the Δp id: all rejected and counted, the loop runs on."""
+    loop, rig, outcome = run_with_faults(paper, [parse_fault(f"babble:DP_SENSOR@{FAULT_AT_S}+1")])
+    assert outcome.exit_code == 0, outcome.message
+    assert loop.rig.frame_errors >= 1000
+    assert rig.faults.injected["babble"] >= 90
+
+
+def test_numerical_failure_is_a_safe_stop_not_a_crash(paper, monkeypatch):
+    calls = itertools.count()
+    real = rigctl.control.sdre_pi.solve_dare
+
+    def failing(*args, **kwargs):
+        if next(calls) == 40:
+            raise DareError("injected: no stabilising solution")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(rigctl.control.sdre_pi, "solve_dare", failing)
+    loop, _, outcome = run_with_faults(paper, [], duration_s=4.0)
+    assert outcome.exit_code == Cause.NUMERICAL
+    assert "no stabilising solution" in outcome.message
+    safe = [c for c in loop.transitions if c.new == SafetyState.SAFE_STOP]
+    assert safe[0].cause.startswith("NUMERICAL") and safe[0].tick == 40
+
+
+def test_rearm_after_the_fault_is_gone(paper):
+    """With wait_rearm the loop holds the safe values through the fault, refuses to re-arm
+    while a sensor is silent, and runs again once the samples are back."""
+    asked = itertools.count()
+    loop, _, outcome = run_with_faults(
+        paper, [Fault("drop", "DP_SENSOR", FAULT_AT_S, 1.0)], wait_rearm=True,
+        rearm=lambda: next(asked) in (5, 40),  # once during the fault, once after it
+        duration_s=6.0,
+    )  # fmt: skip
+    assert outcome.exit_code == 0, outcome.message
+    states = [(c.new, c.cause) for c in loop.transitions]
+    assert [s for s, _ in states] == [
+        SafetyState.ARMED, SafetyState.RUNNING, SafetyState.SAFE_STOP,
+        SafetyState.SAFE_STOP, SafetyState.ARMED, SafetyState.RUNNING, SafetyState.SAFE_STOP,
+    ]  # fmt: skip
+    assert "re-arm refused" in states[3][1]
+    assert states[-1][1] == "scenario complete"
