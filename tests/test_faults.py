@@ -89,7 +89,8 @@ def test_numerical_failure_is_a_safe_stop_not_a_crash(paper, monkeypatch):
     assert outcome.exit_code == Cause.NUMERICAL
     assert "no stabilising solution" in outcome.message
     safe = [c for c in loop.transitions if c.new == SafetyState.SAFE_STOP]
-    assert safe[0].cause.startswith("NUMERICAL") and safe[0].tick == 40
+    # solve 40 is tick 39's: the warm-up step before t_0 took the first
+    assert safe[0].cause.startswith("NUMERICAL") and safe[0].tick == 39
 
 
 def test_rearm_after_the_fault_is_gone(paper):
