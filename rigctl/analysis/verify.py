@@ -11,8 +11,8 @@ values of (f, f_c) that the paper's eq. (26) takes as vertices. What is certifie
   grid node; a Lyapunov function for all of them proves exponential stability with decay
   rate γ for any sequence θ(k) of grid nodes, however fast the operating point moves.
   First as eq. (26) with one P_0, which also covers every convex combination of the grid
-  matrices; if that is infeasible, with P(θ) affine in θ (lmi.py), which lets θ(k+1) be
-  anywhere in the bounding box of θ, not only on the grid;
+  matrices; if that is infeasible, with V(x, θ) = x' P(θ) x, P affine in θ (lmi.py), which
+  asks less: the Lyapunov function may change with the operating point;
 * between the grid nodes, the same Lyapunov function is checked (numpy) at random
   operating points: evidence by density, not a proof;
 * the paper's own 2² vertices, the extreme (f, f_c) each with the gain at that vertex, are
@@ -57,8 +57,8 @@ COVERED = (
     "r = 0, v = 0) and the observer error x̃_e(k+1) = (A_ed - H C_m)(θ(k)) x̃_e(k) (eq. 39), "
     "each exponentially stable with the decay rate γ per step for every sequence of grid "
     "operating points θ(k), however fast it varies",
-    "common P_0 (eq. 26): also every convex combination of the grid matrices; "
-    "parameter-dependent P(θ): also any θ(k+1) in the bounding box of the SDC functions",
+    "with a common P_0 (eq. 26) also every convex combination of the grid matrices; with a "
+    "parameter-dependent P(θ) switching among the grid matrices only",
 )
 NOT_COVERED = (
     "operating points between grid nodes: only the grid's density and the check of the "
@@ -203,6 +203,10 @@ class LoopCertificate:
     eigenvalues_sample: np.ndarray
 
     @property
+    def margin(self) -> float:
+        return 1.0 - self.rate
+
+    @property
     def max_spectral_radius_grid(self) -> float:
         return float(np.abs(self.eigenvalues_grid).max())
 
@@ -305,6 +309,8 @@ def certify(
     certificate (but ``runtime_s``).
     """
     start = time.perf_counter()
+    if samples < 1:
+        raise ConfigError(f"samples = {samples}: the off-grid check needs at least one point")
     envelope = operating_range(model, alpha_p_range)
     box = envelope.box()
     rng_seeds = np.random.SeedSequence(seed).generate_state(2)
@@ -420,8 +426,13 @@ def summary(cert: Certificate) -> str:
                 f"certified by {c.method}, γ = {c.rate:.4f}/step "
                 f"(margin {1 - c.rate:.4f}, {-math.log(c.rate) / cert.t_s_s:.2f} 1/s)"
             )
+        elif c.method != "none":
+            verdict = (
+                f"NOT certified: {c.method} holds on the grid, not at every random point "
+                f"(γ there {c.sample_rate:.4f}): refine the grid"
+            )
         else:
-            verdict = "NOT certified"
+            verdict = "NOT certified: no Lyapunov function found"
         lines.append(f"{head} {verdict}")
         lines.append(
             f"  ρ_max {c.max_spectral_radius_grid:.4f} on the grid, "
@@ -521,7 +532,13 @@ def _verify(args: argparse.Namespace) -> int:
         raise ConfigError(f"--t-s-s {t_s}: must be in (0, 1] s")
     try:
         cert = certify(
-            model, weights, t_s, alpha_p_range=tuple(args.alpha_p_range), samples=args.samples
+            model,
+            weights,
+            t_s,
+            alpha_p_range=tuple(args.alpha_p_range),
+            controller_nodes=tuple(args.controller_nodes),
+            observer_nodes=tuple(args.observer_nodes),
+            samples=args.samples,
         )
     except DareError as exc:  # no stabilising gain somewhere: nothing to certify
         print(f"rigctl verify: NOT CERTIFIED, a Riccati equation has no solution: {exc}")
@@ -550,6 +567,15 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--alpha-p-range", type=float, nargs=2, default=(-1.0, 1.0), metavar=("LO", "HI"),
         help="the swashplate range to grid, within [-1, 1] (default -1 1)",
+    )  # fmt: skip
+    p.add_argument(
+        "--controller-nodes", type=int, nargs=3, default=CONTROLLER_NODES,
+        metavar=("N_ALPHA_P", "N_OMEGA_P", "N_ALPHA_M"), help="grid nodes (default 9 5 9)",
+    )  # fmt: skip
+    p.add_argument(
+        "--observer-nodes", type=int, nargs=4, default=OBSERVER_NODES,
+        metavar=("N_ALPHA_P", "N_OMEGA_P", "N_ALPHA_M", "N_OMEGA_M"),
+        help="grid nodes (default 7 3 7 5)",
     )  # fmt: skip
     p.add_argument("--samples", type=int, default=1000, help="random off-grid points per loop")
     p.add_argument("--report", type=Path, help="write the JSON report here")

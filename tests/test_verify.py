@@ -1,0 +1,249 @@
+"""Stability certificates (eq. 26, Figs. 4-5): the LMI core, the shipped configuration, a
+weight set that must be refused, and `rigctl verify`."""
+
+import argparse
+import dataclasses
+import itertools
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rigctl.analysis import lmi
+from rigctl.analysis.lmi import check_lyapunov, lyapunov_lmi
+from rigctl.analysis.verify import (
+    CONTROLLER_NODES,
+    OBSERVER_NODES,
+    certify,
+    closed_loop_matrices,
+    controller_vertices,
+    grid_points,
+    observer_error_matrices,
+    observer_vertices,
+    operating_range,
+    register,
+)
+from rigctl.params import CONFIG_DIR
+
+from .conftest import SCENARIOS
+
+
+def rotation(angle, radius):
+    c, s = np.cos(angle), np.sin(angle)
+    return radius * np.array([[c, -s], [s, c]])
+
+
+def congruent_eigs(m, d):
+    """Eigenvalues of D M D: the signs of M's (Sylvester), without the units' spread."""
+    return np.linalg.eigvalsh(d[:, None] * m * d[None, :])
+
+
+def assert_decreases(matrices, p_of, corners, gamma, theta=None):
+    """Plain numpy, written apart from lmi.check_lyapunov: P(c) > 0 at every corner c and
+    A_i' P(c) A_i - γ² P(θ_i) <= 0 for every matrix and corner."""
+    d = 1.0 / np.sqrt(np.diag(p_of(np.zeros(corners.shape[1]))))
+    for c in corners:
+        assert congruent_eigs(p_of(c), d).min() > 0.0
+    for i, a in enumerate(matrices):
+        p_i = p_of(np.zeros(corners.shape[1]) if theta is None else theta[i])
+        for c in corners:
+            assert congruent_eigs(a.T @ p_of(c) @ a - gamma**2 * p_i, d).max() <= 1e-9
+
+
+def vertex_loops(paper, weights):
+    """A_c at the controller's 2² paper vertices, each with its own SDRE gain."""
+    pts = grid_points(operating_range(paper.model).box(), CONTROLLER_NODES)
+    args = (paper.model, weights, paper.t_s_s)
+    return closed_loop_matrices(
+        controller_vertices(pts, closed_loop_matrices(pts, *args)[1]), *args
+    )[0]
+
+
+# --------------------------------------------------------------------------- the LMI core
+
+
+def test_common_lyapunov_function_of_contractions_is_found_and_checked():
+    mats = np.stack([rotation(0.3, 0.9), rotation(1.0, 0.9), np.diag([0.5, 0.9])])
+    r = lyapunov_lmi(mats)
+    assert r.certified and r.solver == "CLARABEL" and r.status.startswith("optimal")
+    assert 0.9 - 1e-9 <= r.rate <= 0.9 + 2e-3  # all normal: P = I gives exactly 0.9
+    p0 = r.p[0]
+    assert np.linalg.eigvalsh(p0).min() > 0.0
+    assert max(np.linalg.eigvalsh(a.T @ p0 @ a - p0).max() for a in mats) < 0.0
+    assert_decreases(mats, lambda c: p0, np.zeros((1, 0)), r.rate)
+    # a common P_0 covers every convex combination of the matrices
+    w = np.random.default_rng(0).dirichlet(np.ones(3), size=200)
+    assert check_lyapunov(np.einsum("kj,jab->kab", w, mats), p0).rate <= r.rate + 1e-12
+
+
+def test_stable_matrices_without_common_lyapunov_function_are_refused():
+    # each has ρ = 0.45, but alternating them grows 4-fold every two steps
+    a1, a2 = np.array([[0.0, 2.0], [0.1, 0.0]]), np.array([[0.0, 0.1], [2.0, 0.0]])
+    assert np.abs(np.linalg.eigvals([a1, a2])).max() < 0.5
+    assert np.abs(np.linalg.eigvals(a1 @ a2)).max() == pytest.approx(4.0)
+    r = lyapunov_lmi(np.stack([a1, a2]))
+    assert not r.certified and r.p is None and r.status == "infeasible"
+
+
+def test_an_unstable_matrix_is_refused_without_a_solve():
+    r = lyapunov_lmi(np.stack([np.diag([0.5, 0.6]), np.array([[1.01, 0.0], [0.3, 0.2]])]))
+    assert not r.certified and r.solves == 0 and r.max_spectral_radius == pytest.approx(1.01)
+
+
+def test_the_numpy_check_decides_not_the_solver(monkeypatch):
+    a = np.array([[[0.5, 10.0], [0.0, 0.5]]])  # ρ = 0.5, but ||A|| = 10
+    assert not check_lyapunov(a, np.eye(2)).proves(0.999)
+    assert check_lyapunov(a, -np.eye(2)).p_min_eig < 0.0
+    good = lyapunov_lmi(a)
+    assert good.certified and check_lyapunov(a, good.p).proves(good.rate)
+    # a solver that claims "optimal" certifies nothing unless numpy agrees: a P that is not
+    # positive definite, and one that weights x_1, which x_2 drives 10-fold, so V grows
+    for fake in (-np.eye(2), np.diag([1e6, 1.0])):
+        monkeypatch.setattr(
+            lmi._Lmi, "solve", lambda self, gamma, p=fake: ("FAKE", "optimal", p[None])
+        )
+        lying = lyapunov_lmi(a)
+        assert not lying.certified and lying.solver == "FAKE" and lying.rate > 1.0
+
+
+def test_parameter_dependent_lyapunov_function_where_no_common_one_exists():
+    # two stable matrices (ρ 0.90, 0.77) with no common P_0, but a P(θ) per vertex θ = ±1
+    # proves arbitrary switching at the rate of the slower one
+    mats = np.array([[[0.338, 0.121], [-0.793, -0.974]], [[0.673, -0.603], [-0.074, 0.327]]])
+    theta = np.array([[-1.0], [1.0]])
+    assert lyapunov_lmi(mats).status == "infeasible"
+    r = lyapunov_lmi(mats, theta)
+    assert r.certified and r.p.shape == (2, 2, 2) and r.lmis == 4
+    assert r.rate == pytest.approx(r.max_spectral_radius, abs=2e-3)
+    p = r.p
+    assert_decreases(mats, lambda c: p[0] + c[0] * p[1], theta, r.rate, theta)
+
+
+# --------------------------------------------------------------------------- the shipped rig
+
+
+@pytest.fixture(scope="module")
+def shipped(paper):
+    return certify(paper.model, paper.controller, paper.t_s_s)
+
+
+def test_shipped_configuration_is_certified(shipped):
+    assert shipped.certified
+    for loop in (shipped.controller, shipped.observer):
+        assert loop.certified and loop.rate <= 1.0 - shipped.min_margin
+        # no Lyapunov function can beat the spectral radius; the sample stays within it
+        assert loop.max_spectral_radius_grid <= loop.rate
+        assert loop.max_spectral_radius_sample <= loop.rate and loop.sample_rate <= loop.rate
+    assert shipped.controller.grid_points == 5 * 5 * 9  # ±α_P give equal f: merged
+    assert shipped.observer.grid_points == 4 * 3 * 7 * 5
+    assert shipped.runtime_s < 30.0
+
+
+def test_shipped_lyapunov_functions_hold_in_plain_numpy(paper, shipped):
+    box = operating_range(paper.model).box()
+    args = (paper.model, paper.controller, paper.t_s_s)
+    for loop, matrices, nodes in (
+        (shipped.controller, closed_loop_matrices, CONTROLLER_NODES),
+        (shipped.observer, observer_error_matrices, OBSERVER_NODES),
+    ):
+        a, theta = matrices(grid_points(box, nodes), *args)
+        lo, hi = loop.theta_bounds.T
+        result = loop.common if loop.common.certified else loop.parameter_dependent
+        p = result.p
+        q = p.shape[0] - 1
+        corners = np.array(list(itertools.product((-1.0, 1.0), repeat=q))).reshape(2**q, q)
+        theta_n = None if q == 0 else (theta - (lo + hi) / 2) / ((hi - lo) / 2)
+        assert_decreases(a, lambda c, p=p: p[0] + np.einsum("j,jab->ab", c, p[1:]), corners,
+                         result.rate, theta_n)  # fmt: skip
+        assert result.rate <= loop.rate <= 1.0 - shipped.min_margin
+
+
+def test_paper_vertices_sit_at_the_corners_of_the_sdc_bounds(paper, shipped):
+    box = operating_range(paper.model).box()
+    args = (paper.model, paper.controller, paper.t_s_s)
+    for loop, matrices, nodes, vertices in (
+        (shipped.controller, closed_loop_matrices, CONTROLLER_NODES, controller_vertices),
+        (shipped.observer, observer_error_matrices, OBSERVER_NODES,
+         lambda pts, th: observer_vertices(pts, th, paper.model)),
+    ):  # fmt: skip
+        pts = grid_points(box, nodes)
+        _, theta = matrices(pts, *args)
+        _, theta_v = matrices(vertices(pts, theta), *args)
+        corners = np.array(list(itertools.product(*loop.theta_bounds)))
+        np.testing.assert_allclose(theta_v, corners, rtol=1e-12, atol=1e-30)
+
+
+def test_certified_rate_bounds_switching_between_extreme_operating_points(paper, shipped):
+    # any product of loop matrices grows at most like γ^k; the worst periodic switching
+    # between the controller's vertices found by search is 0.952
+    a_v = vertex_loops(paper, paper.controller)
+    worst = max(
+        np.abs(np.linalg.eigvals(np.linalg.matrix_power(a_v[j], m) @ np.linalg.matrix_power(a_v[i], k))).max() ** (1 / (k + m))
+        for i, j in itertools.permutations(range(4), 2)
+        for k in range(1, 7)
+        for m in range(1, 7)
+    )  # fmt: skip
+    assert 0.9 < worst <= shipped.controller.rate
+
+
+# --------------------------------------------------------------------------- refused weights
+
+
+def test_weights_unstable_under_switching_are_not_certified(paper):
+    # ten times the feedback input excursion (R/100): every frozen loop is stable
+    # (ρ <= 0.75), but alternating two operating points grows the state every step
+    weights = dataclasses.replace(paper.controller, dev_u_fb_v=10.0)
+    cert = certify(paper.model, weights, paper.t_s_s, observer_nodes=(3, 2, 3, 2), samples=50)
+    c = cert.controller
+    assert not cert.certified and not c.certified and c.method == "none"
+    assert c.max_spectral_radius_grid < 0.8
+    assert c.common.status == "infeasible" and c.parameter_dependent.status == "infeasible"
+    a_v = vertex_loops(paper, weights)
+    # vertices are (f_min, f_c,min), (f_min, f_c,max), (f_max, f_c,min), (f_max, f_c,max)
+    assert np.abs(np.linalg.eigvals(a_v[1] @ a_v[2])).max() > 1.2  # no Lyapunov function exists
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def test_verify_exit_code_1_when_not_certified(tmp_path, capsys):
+    text = (CONFIG_DIR / "controller.toml").read_text()
+    assert "dev_u_fb_v = 1.0\n" in text
+    controller = tmp_path / "controller.toml"
+    controller.write_text(text.replace("dev_u_fb_v = 1.0\n", "dev_u_fb_v = 10.0\n"))
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["verify", "--controller", str(controller), "--samples", "50"])
+    assert args.func(args) == 1
+    assert "NOT CERTIFIED" in capsys.readouterr().out
+
+
+def rigctl(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "rigctl.cli", *args], capture_output=True, text=True, timeout=120
+    )
+
+
+def test_rigctl_verify_writes_report_and_figures(tmp_path):
+    out = rigctl("verify", "--scenario", str(SCENARIOS / "paper.toml"), "--samples", "200",
+                 "--report", str(tmp_path / "r.json"), "--plot", str(tmp_path / "plots"))  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert "CERTIFIED" in out.stdout
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["certified"] is True
+    assert {"controller", "observer", "operating_range", "covered", "not_covered"} <= rep.keys()
+    for loop in ("controller", "observer"):
+        assert {"certified", "method", "rate_per_step", "margin", "max_spectral_radius_grid",
+                "max_spectral_radius_sample", "sample_rate_per_step", "common_p0",
+                "parameter_dependent", "paper_vertices"} <= rep[loop].keys()  # fmt: skip
+        assert rep[loop]["rate_per_step"] < 1.0
+    for png in ("fig04_closed_loop_eigenvalues.png", "fig05_observer_error_eigenvalues.png"):
+        assert (tmp_path / "plots" / png).stat().st_size > 10_000
+
+
+def test_rigctl_verify_config_error_is_exit_code_2():
+    out = rigctl("verify", "--alpha-p-range", "0.5", "-0.5")
+    assert out.returncode == 2
+    assert "alpha_p range" in out.stderr and "Traceback" not in out.stderr
