@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import socket
 from dataclasses import dataclass
+from pathlib import Path
 
 import can
 
@@ -52,6 +53,11 @@ def default_bus_spec() -> BusSpec:
 def network_interfaces() -> set[str]:
     """The interfaces of this process's network namespace."""
     return {name for _, name in socket.if_nameindex()}
+
+
+def is_hardware(spec: BusSpec) -> bool:
+    """A SocketCAN interface backed by a device (a CAN adapter), not vcan or a software bus."""
+    return spec.interface == "socketcan" and Path(f"/sys/class/net/{spec.channel}/device").exists()
 
 
 def in_private_netns() -> bool:

@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from rigctl.analysis import verify
 from rigctl.params import ConfigError
 
 
@@ -42,7 +43,7 @@ def _sim(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     import os
 
-    from drivers.bus import BusConfigError, open_bus, parse_bus_spec
+    from drivers.bus import BusConfigError, is_hardware, open_bus, parse_bus_spec
     from rigctl.params import load_scenario
     from rigctl.runtime.loop import ControlLoop, realtime_setup
     from rigctl.runtime.rig_io import RigInterface
@@ -51,6 +52,19 @@ def _run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     try:
         spec = parse_bus_spec(args.bus)
+    except BusConfigError as exc:
+        print(f"rigctl: {exc}", file=sys.stderr)
+        return 2
+    # before anything goes on the bus: a real rig runs only a certified configuration
+    if (args.require_certificate or is_hardware(spec)) and not args.allow_uncertified:
+        cert = verify.certify(scenario.model, scenario.controller, scenario.t_s_s)
+        if not cert.certified:
+            print(f"rigctl: refusing to arm: the configuration is not certified (rigctl verify "
+                  f"--scenario {args.scenario}); --allow-uncertified overrides", file=sys.stderr)
+            return 2
+        print(f"rigctl: configuration certified (controller γ {cert.controller.rate:.4f}, "
+              f"observer γ {cert.observer.rate:.4f})")
+    try:
         bus = open_bus(spec)
     except BusConfigError as exc:
         print(f"rigctl: {exc}", file=sys.stderr)
@@ -63,7 +77,8 @@ def _run(args: argparse.Namespace) -> int:
     if not args.lockstep:
         print(f"rigctl: {realtime_setup(args.cpu)}")
     loop = ControlLoop(RigInterface(bus), scenario, lockstep=args.lockstep,
-                       wait_rearm=args.wait_rearm, rig_timeout_s=args.rig_timeout)  # fmt: skip
+                       wait_rearm=args.wait_rearm, keep_trace=args.trace is not None,
+                       rig_timeout_s=args.rig_timeout)  # fmt: skip
     if args.wait_rearm:
         print(f"rigctl: after a safe stop, re-arm with: kill -USR1 {os.getpid()}")
     try:
@@ -140,6 +155,7 @@ def _demo(args: argparse.Namespace) -> int:
     try:
         args.trace = args.report = None
         args.wait_rearm, args.rig_timeout, args.cpu = False, 30.0, None
+        args.require_certificate = args.allow_uncertified = False
         return _run(args)
     finally:
         rig.terminate()
@@ -157,6 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--report", type=Path, help="write the JSON report here")
     sim.add_argument("--plot", type=Path, metavar="DIR", help="write PNGs like Figs. 7-13 here")
     sim.set_defaults(func=_sim)
+    verify.register(sub)
 
     run = sub.add_parser("run", help="the controller on a CAN bus (real time or lockstep)")
     run.add_argument("--scenario", type=Path, required=True, help="a scenario TOML")
@@ -166,6 +183,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="after a fault, hold the safe values and wait for SIGUSR1")  # fmt: skip
     run.add_argument("--rig-timeout", type=float, default=10.0, help="s to wait for the rig")
     run.add_argument("--cpu", type=int, help="pin the loop to this CPU")
+    run.add_argument("--require-certificate", action="store_true",
+                     help="check the LMI certificate before arming (always on a CAN adapter)")
+    run.add_argument("--allow-uncertified", action="store_true",
+                     help="arm even if the configuration is not certified")  # fmt: skip
     run.add_argument("--trace", type=Path, help="write the controller's trace here (.npz)")
     run.add_argument("--report", type=Path, help="write the run's statistics here (.json)")
     run.set_defaults(func=_run)

@@ -48,3 +48,15 @@ def test_bad_scenario_is_a_clear_error(tmp_path):
     assert out.returncode == 2
     assert f"{bad}:scenario.speed: unknown key" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_run_refuses_an_uncertified_configuration(tmp_configs):
+    """dev_u_fb_v = 10: every frozen loop is stable, yet switching between two operating
+    points grows the state (rigctl verify says not certified). Nothing may reach the bus."""
+    ctl = tmp_configs / "controller.toml"
+    ctl.write_text(ctl.read_text().replace("dev_u_fb_v = 1.0", "dev_u_fb_v = 10.0"))
+    out = rigctl("run", "--scenario", str(tmp_configs / "scenarios" / "paper_30s.toml"),
+                 "--bus", "virtual:refused", "--require-certificate")  # fmt: skip
+    assert out.returncode == 2
+    assert "refusing to arm: the configuration is not certified" in out.stderr
+    assert "paper_30s on" not in out.stdout  # the bus was never opened

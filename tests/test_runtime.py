@@ -108,3 +108,16 @@ def test_lost_rig_is_noticed_within_two_ticks(paper):
     assert u_p_last.values["U_P_V"] == 0.0  # safe: swashplate to neutral
     u_m_hold = loop.safe_commands()[1]
     assert u_m_hold == pytest.approx(loop.controller.observer.x_hat[1] / sc.model.k_m_per_v)
+
+
+def test_histogram_percentiles_within_one_percent():
+    from rigctl.runtime.loop import Histogram
+
+    rng = np.random.default_rng(0)
+    samples = rng.lognormal(np.log(2e-3), 0.5, 20_000)
+    hist = Histogram()
+    for x in samples:
+        hist.add(float(x))
+    for q in (50, 99):
+        assert hist.percentile_s(q) == pytest.approx(np.percentile(samples, q), rel=0.011)
+    assert hist.max_s == samples.max()

@@ -39,22 +39,43 @@ from rigctl.sim import CONTROL_COLUMNS, control_row
 from rigctl.telemetry.record import StateChange, TickRecord
 
 
+class Histogram:
+    """Durations in log-spaced bins from 1 µs to 10 s at 1 % relative width: percentiles to
+    1 %, the maximum exactly, and memory that does not grow with the run."""
+
+    EDGES_S = np.geomspace(1e-6, 10.0, 1622)  # 1.01 ** 1621 ≈ 1e7
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(len(self.EDGES_S) + 1, dtype=np.int64)
+        self.n = 0
+        self.max_s = 0.0
+
+    def add(self, seconds: float) -> None:
+        self.counts[np.searchsorted(self.EDGES_S, seconds)] += 1
+        self.n += 1
+        self.max_s = max(self.max_s, seconds)
+
+    def percentile_s(self, q: float) -> float:
+        """The upper edge of the bin holding the q-th percentile (at most the maximum)."""
+        i = int(np.searchsorted(np.cumsum(self.counts), q / 100.0 * self.n))
+        return min(float(self.EDGES_S[min(i, len(self.EDGES_S) - 1)]), self.max_s)
+
+
 @dataclass
 class TickStats:
-    """Per-tick wake-up lateness and compute time (seconds), and deadline misses."""
+    """Per-tick wake-up lateness and compute time, and deadline misses."""
 
-    lateness_s: list[float] = field(default_factory=list)
-    compute_s: list[float] = field(default_factory=list)
+    lateness: Histogram = field(default_factory=Histogram)
+    compute: Histogram = field(default_factory=Histogram)
     misses: int = 0
 
     def summary(self) -> dict[str, float | int]:
-        out: dict[str, float | int] = {"ticks": len(self.compute_s), "deadline_misses": self.misses}
-        for name, values in (("lateness", self.lateness_s), ("compute", self.compute_s)):
-            if values:
-                ms = 1e3 * np.asarray(values)
-                out |= {f"{name}_p50_ms": float(np.percentile(ms, 50)),
-                        f"{name}_p99_ms": float(np.percentile(ms, 99)),
-                        f"{name}_max_ms": float(ms.max())}  # fmt: skip
+        out: dict[str, float | int] = {"ticks": self.compute.n, "deadline_misses": self.misses}
+        for name, hist in (("lateness", self.lateness), ("compute", self.compute)):
+            if hist.n:
+                out |= {f"{name}_p50_ms": 1e3 * hist.percentile_s(50),
+                        f"{name}_p99_ms": 1e3 * hist.percentile_s(99),
+                        f"{name}_max_ms": 1e3 * hist.max_s}  # fmt: skip
         return out
 
 
@@ -96,6 +117,7 @@ class ControlLoop:
         *,
         lockstep: bool = False,
         wait_rearm: bool = False,
+        keep_trace: bool = True,
         rig_timeout_s: float = 10.0,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
@@ -103,6 +125,7 @@ class ControlLoop:
         self.scenario = scenario
         self.lockstep = lockstep
         self.wait_rearm = wait_rearm and not lockstep  # a lockstep rig waits for our sync
+        self.keep_trace = keep_trace  # the per-tick trace in memory, for save_trace
         self.rig_timeout_s = rig_timeout_s
         self.clock = clock
         self.safety = scenario.controller
@@ -156,7 +179,7 @@ class ControlLoop:
                     return self._finish(exc.cause, f"{exc.cause.name} at tick {k}: {exc}", k)
                 continue
             done = self.clock()
-            self.stats.compute_s.append(done - wake)
+            self.stats.compute.add(done - wake)
             if not self.lockstep and done > t0 + (k + 1) * sc.t_s_s:
                 self.stats.misses += 1
             self.rig.sink.tick(record(wall, lateness, done - wake))
@@ -192,7 +215,7 @@ class ControlLoop:
         deadline = t0 + k * self.scenario.t_s_s
         self.rig.poll(until_s=deadline)
         wake = self.clock()
-        self.stats.lateness_s.append(wake - deadline)
+        self.stats.lateness.add(wake - deadline)
         return wake, wake - deadline
 
     def _tick(
@@ -220,9 +243,10 @@ class ControlLoop:
         # what went on the bus: the commands as the DBC quantised them
         u_p, u_m = self._q_u_p(out.u_p_v), self._q_u_m(out.u_m_v)
         self._u_p_safe, self._u_m_hold = u_p, u_m
-        self.rows.append(control_row(t, tau_ref, alpha_ref, measured, out, u_p, u_m))
-        self.a_closed_loop.append(out.a_closed_loop)
-        self.a_observer_error.append(out.a_observer_error)
+        if self.keep_trace:
+            self.rows.append(control_row(t, tau_ref, alpha_ref, measured, out, u_p, u_m))
+            self.a_closed_loop.append(out.a_closed_loop)
+            self.a_observer_error.append(out.a_observer_error)
         return lambda wall, lateness, compute: TickRecord(
             k, t, wall, tau_ref, alpha_ref, *measured, out, u_p, u_m, lateness, compute,
             self.state,

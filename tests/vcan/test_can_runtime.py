@@ -51,11 +51,15 @@ class Candump:
 
 def test_lockstep_over_vcan_equals_simulation(tmp_path):
     out = run(["sh", "-c", rig_and_controller_script(BUS, SCENARIO, tmp_path, lockstep=True)], 900)
-    assert out.returncode == 0, (tmp_path / "ctl.log").read_text() + (tmp_path / "rig.log").read_text()
+    assert out.returncode == 0, (tmp_path / "ctl.log").read_text() + (
+        tmp_path / "rig.log"
+    ).read_text()
     result, _ = merged_result(SCENARIO, tmp_path)
 
     def text(r):
-        return json.dumps({k: v for k, v in report(r).items() if k not in TIMING_KEYS}, sort_keys=True)
+        return json.dumps(
+            {k: v for k, v in report(r).items() if k not in TIMING_KEYS}, sort_keys=True
+        )
 
     assert text(result) == text(simulate(load_scenario(SCENARIO)))
 
@@ -64,7 +68,9 @@ def test_realtime_over_vcan_with_candump(tmp_path):
     """30 s at 20 Hz on vcan0, recorded by candump; then the log is checked against what the
     runtime said. The torque margin is that of the UDP test (tests/test_udp_netns.py)."""
     with Candump(tmp_path / "bus.log") as dump:
-        out = run(["sh", "-c", rig_and_controller_script(BUS, SCENARIO, tmp_path, lockstep=False)], 900)
+        out = run(
+            ["sh", "-c", rig_and_controller_script(BUS, SCENARIO, tmp_path, lockstep=False)], 900
+        )
     logs = (tmp_path / "ctl.log").read_text() + (tmp_path / "rig.log").read_text()
     assert out.returncode == 0, logs
     result, run_report = merged_result(SCENARIO, tmp_path)
@@ -92,7 +98,9 @@ def test_realtime_over_vcan_with_candump(tmp_path):
     u_p_log = list(result.column("u_p_v"))
     assert u_p_bus[: len(u_p_log)] == u_p_log
     # and one heartbeat per tick, with the tick index
-    assert [int(f.values["HB_TICK"]) for _, f in by_name["RIGCTL_HEARTBEAT"]][: sc.ticks] == list(range(sc.ticks))
+    assert [int(f.values["HB_TICK"]) for _, f in by_name["RIGCTL_HEARTBEAT"]][: sc.ticks] == list(
+        range(sc.ticks)
+    )
     # cycle times as in the DBC: commands 50 ms, sensors 10 ms (median, the loop is real time)
     db = FrameCodec().db
     for name in ("SERVO_P_CMD", "DP_SENSOR", "OMEGA_M_SENSOR", "PUMP_DRIVE_SPEED"):
