@@ -27,11 +27,44 @@ U_P_SIGNAL = ("SERVO_P_CMD", "U_P_V")
 U_M_SIGNAL = ("SERVO_M_CMD", "U_M_V")
 
 
+# What the project needs of a DBC: every message with its E2E header and its signals.
+REQUIRED = {
+    "LOCKSTEP_SYNC": ("SYNC_TICK",),
+    "DP_SENSOR": ("DP_PA",),
+    "OMEGA_M_SENSOR": ("OMEGA_M_RAD_PER_S",),
+    "PUMP_DRIVE_SPEED": ("OMEGA_P_RAD_PER_S",),
+    "SERVO_P_CMD": ("U_P_V",),
+    "SERVO_M_CMD": ("U_M_V",),
+    "RIGCTL_HEARTBEAT": ("HB_STATE", "HB_FAULT", "HB_TICK"),
+    "RIG_STATUS": ("RIG_VALVES_NEUTRAL", "RIG_FAULT_ACTIVE", "RIG_TICK"),
+}
+
+
+class DbcError(ValueError):
+    """The DBC file lacks what the project needs; the message names the file and key."""
+
+
 @cache
 def load_database(path: Path = DEFAULT_DBC) -> Database:
-    """The rig's frame layout (cached: the DBC is data and never changes at run time)."""
-    db = cantools.database.load_file(str(path))
+    """The rig's frame layout, checked against REQUIRED (cached: the DBC is data)."""
+    try:
+        db = cantools.database.load_file(str(path))
+    except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
+        raise DbcError(f"{path}: cannot read the DBC: {exc}") from None
     assert isinstance(db, Database)
+    names = {m.name: m for m in db.messages}
+    for message, signals in REQUIRED.items():
+        if message not in names:
+            raise DbcError(f"{path}:{message}: required message missing")
+        msg = names[message]
+        have = [s.name for s in msg.signals]
+        for name in (*signals,):
+            if name not in have:
+                raise DbcError(f"{path}:{message}.{name}: required signal missing")
+        if len(have) < 2 or not (have[0].endswith("_CRC") and have[1].endswith("_COUNTER")):
+            raise DbcError(f"{path}:{message}: must start with its _CRC and _COUNTER signals")
+        if "E2EDataId" not in msg.dbc.attributes:
+            raise DbcError(f"{path}:{message}.E2EDataId: attribute missing")
     return db
 
 
@@ -108,6 +141,7 @@ class FrameCodec:
 
     def __init__(self, db: Database | None = None) -> None:
         self.db = load_database() if db is None else db
+        self.owner_ids = frozenset(m.frame_id for m in self.db.messages if "RIGCTL" in m.senders)
         self._layouts: dict[int, _Layout] = {}
         for msg in self.db.messages:
             crc, counter, *payload = msg.signals

@@ -44,6 +44,7 @@ def _run(args: argparse.Namespace) -> int:
     import os
 
     from drivers.bus import BusConfigError, is_hardware, open_bus, parse_bus_spec
+    from drivers.codec import DEFAULT_DBC, DbcError, FrameCodec, load_database
     from rigctl.params import load_scenario
     from rigctl.runtime.loop import ControlLoop, realtime_setup
     from rigctl.runtime.rig_io import RigInterface
@@ -59,14 +60,20 @@ def _run(args: argparse.Namespace) -> int:
     if (args.require_certificate or is_hardware(spec)) and not args.allow_uncertified:
         cert = verify.certify(scenario.model, scenario.controller, scenario.t_s_s)
         if not cert.certified:
-            print(f"rigctl: refusing to arm: the configuration is not certified (rigctl verify "
-                  f"--scenario {args.scenario}); --allow-uncertified overrides", file=sys.stderr)
+            print(
+                f"rigctl: refusing to arm: the configuration is not certified (rigctl verify "
+                f"--scenario {args.scenario}); --allow-uncertified overrides",
+                file=sys.stderr,
+            )
             return 2
-        print(f"rigctl: configuration certified (controller γ {cert.controller.rate:.4f}, "
-              f"observer γ {cert.observer.rate:.4f})")
+        print(
+            f"rigctl: configuration certified (controller γ {cert.controller.rate:.4f}, "
+            f"observer γ {cert.observer.rate:.4f})"
+        )
     try:
+        codec = FrameCodec(load_database(args.dbc or DEFAULT_DBC))
         bus = open_bus(spec)
-    except BusConfigError as exc:
+    except (BusConfigError, DbcError) as exc:
         print(f"rigctl: {exc}", file=sys.stderr)
         return 2
     stop = StopRequest()
@@ -76,7 +83,7 @@ def _run(args: argparse.Namespace) -> int:
     )
     if not args.lockstep:
         print(f"rigctl: {realtime_setup(args.cpu)}")
-    loop = ControlLoop(RigInterface(bus), scenario, lockstep=args.lockstep,
+    loop = ControlLoop(RigInterface(bus, codec), scenario, lockstep=args.lockstep,
                        wait_rearm=args.wait_rearm, keep_trace=args.trace is not None,
                        rig_timeout_s=args.rig_timeout)  # fmt: skip
     if args.wait_rearm:
@@ -156,6 +163,7 @@ def _demo(args: argparse.Namespace) -> int:
         args.trace = args.report = None
         args.wait_rearm, args.rig_timeout, args.cpu = False, 30.0, None
         args.require_certificate = args.allow_uncertified = False
+        args.dbc = None
         return _run(args)
     finally:
         rig.terminate()
@@ -183,8 +191,14 @@ def build_parser() -> argparse.ArgumentParser:
                      help="after a fault, hold the safe values and wait for SIGUSR1")  # fmt: skip
     run.add_argument("--rig-timeout", type=float, default=10.0, help="s to wait for the rig")
     run.add_argument("--cpu", type=int, help="pin the loop to this CPU")
-    run.add_argument("--require-certificate", action="store_true",
-                     help="check the LMI certificate before arming (always on a CAN adapter)")
+    run.add_argument(
+        "--dbc", type=Path, help="the rig's frame layout (default: drivers/hst_rig.dbc)"
+    )
+    run.add_argument(
+        "--require-certificate",
+        action="store_true",
+        help="check the LMI certificate before arming (always on a CAN adapter)",
+    )
     run.add_argument("--allow-uncertified", action="store_true",
                      help="arm even if the configuration is not certified")  # fmt: skip
     run.add_argument("--trace", type=Path, help="write the controller's trace here (.npz)")

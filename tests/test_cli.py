@@ -60,3 +60,14 @@ def test_run_refuses_an_uncertified_configuration(tmp_configs):
     assert out.returncode == 2
     assert "refusing to arm: the configuration is not certified" in out.stderr
     assert "paper_30s on" not in out.stdout  # the bus was never opened
+
+
+def test_run_rejects_a_dbc_without_a_required_signal(tmp_path):
+    dbc = tmp_path / "broken.dbc"
+    text = (SCENARIOS.parent.parent / "drivers" / "hst_rig.dbc").read_text()
+    dbc.write_text(text.replace(' SG_ U_M_V : 16|16@1- (0.001,0) [-10|10] "V" SERVO_M\n', ""))
+    out = rigctl("run", "--scenario", str(SCENARIOS / "paper_30s.toml"), "--bus", "virtual:x",
+                 "--dbc", str(dbc))  # fmt: skip
+    assert out.returncode == 2
+    assert f"{dbc}:SERVO_M_CMD.U_M_V: required signal missing" in out.stderr
+    assert "paper_30s on" not in out.stdout

@@ -110,6 +110,20 @@ def test_lost_rig_is_noticed_within_two_ticks(paper):
     assert u_m_hold == pytest.approx(loop.controller.observer.x_hat[1] / sc.model.k_m_per_v)
 
 
+def test_runtime_sends_only_the_controllers_frames(paper):
+    """The loop's frames went out, and sending one the DBC does not give to RIGCTL fails."""
+    sc = dataclasses.replace(paper, duration_s=2.0)
+    _, _, outcome, frames = run_over_virtual_bus(sc, lockstep=True)
+    assert outcome.exit_code == 0
+    codec = FrameCodec()
+    sent = {m.arbitration_id for m in frames}
+    assert {codec.frame_id(n) for n in ("SERVO_P_CMD", "SERVO_M_CMD", "RIGCTL_HEARTBEAT")} <= sent
+    rig_io = RigInterface(can.Bus(interface="virtual", channel="owner-check"))
+    with pytest.raises(ValueError, match=r"0x100 \(DP_SENSOR\) is not the controller's"):
+        rig_io._send("DP_SENSOR", {"DP_PA": 1.0})
+    rig_io.bus.shutdown()
+
+
 def test_histogram_percentiles_within_one_percent():
     from rigctl.runtime.loop import Histogram
 

@@ -90,6 +90,8 @@ class RigInterface:
 
     def _send(self, name: str, values: dict[str, float]) -> None:
         msg = self.codec.encode(name, values)
+        if msg.arbitration_id not in self.codec.owner_ids:
+            raise ValueError(f"frame 0x{msg.arbitration_id:03X} ({name}) is not the controller's")
         try:
             self.bus.send(msg)
         except can.CanError as exc:
