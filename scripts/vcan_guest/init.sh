@@ -35,9 +35,9 @@ CTL_MOUNTED=1
 # guest.conf sets SHARE (the writable results folder, at its host path) and HOST_NAME.
 . /ctl/guest.conf
 
-# cache=loose: the host root is read-only for the guest's whole life, so caching
-# lookups and pages is safe and saves a host round trip per stat/open.
-mount -t 9p -o "$NINEP,ro,cache=loose" hostroot /lower || fail "cannot mount the host root"
+# No cache=loose: it made imports only ~10-20% faster here, and a host file edited during
+# the run then read as a stale mix of old and new (SyntaxError: ... null bytes).
+mount -t 9p -o "$NINEP,ro" hostroot /lower || fail "cannot mount the host root"
 mount -t tmpfs -o mode=0755 tmpfs /rw
 mkdir /rw/upper /rw/work
 mount -t overlay overlay -o lowerdir=/lower,upperdir=/rw/upper,workdir=/rw/work /root \
