@@ -1,0 +1,320 @@
+"""``rigctl replay FILE.mcap``: a recorded run's samples through the controller again.
+
+The scenario is rebuilt from the TOML texts in the recording's metadata; each recorded
+tick's measured samples go through a fresh :class:`HstController`, built as the loop
+builds it, with the references the scenario gives at k·T_s; the replayed tick message
+(:func:`~rigctl.telemetry.mcap_sink.tick_message`: references, x̂, w, k_w, k_V, u_FB,
+u_DC, u, the DBC-quantised commands, torque estimate, H) must equal the recorded one to
+the last bit, and so must the SERVO_P_CMD / SERVO_M_CMD frames sent in that tick.
+
+A run that left RUNNING and was re-armed continues with a new controller from the
+recorded x̂ of its first tick, as the loop builds one. Ticks missing from the recording
+(telemetry dropped under overload) end the replay there. A recording cut off by a kill is
+replayed as far as it goes.
+
+Exit codes: 0 every value equal; 1 a divergence (the first one is reported: tick,
+signal, both values); 2 a recording or configuration that cannot be replayed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import struct
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from drivers.codec import U_M_SIGNAL, U_P_SIGNAL, load_database, quantiser
+from rigctl.control.controller import HstController
+from rigctl.params import ConfigError, ControllerParams, Scenario, load_controller
+from rigctl.telemetry.mcap_sink import (
+    X_HAT,
+    Recording,
+    RecordingError,
+    git_revision,
+    read_recording,
+    recorded_scenario,
+    tick_message,
+)
+from rigctl.telemetry.record import TickRecord
+from rigctl.telemetry.sinks import state_name
+
+# the commands on the bus, against the replayed tick message's quantised commands
+COMMAND_FRAMES = (("SERVO_P_CMD", "U_P_V", "u_p_sent_v"), ("SERVO_M_CMD", "U_M_V", "u_m_sent_v"))
+
+
+def _show(value: Any) -> str:
+    return f"{value!r} ({value.hex()})" if isinstance(value, float) else repr(value)
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Equal to the last bit: floats by their IEEE 754 bytes (so -0.0 != 0.0, NaN == NaN)."""
+    if isinstance(a, float) and isinstance(b, float):
+        return struct.pack("<d", a) == struct.pack("<d", b)
+    return type(a) is type(b) and a == b
+
+
+def _leaves(value: Any, path: str = "") -> Iterator[tuple[str, Any]]:
+    """(signal, value) of a tick message in its order: ``x_hat.alpha_p``, ``h[2][1]``."""
+    if isinstance(value, dict):
+        for key, item in value.items():
+            yield from _leaves(item, f"{path}.{key}" if path else key)
+    elif isinstance(value, list):
+        for i, item in enumerate(value):
+            yield from _leaves(item, f"{path}[{i}]")
+    else:
+        yield path, value
+
+
+@dataclass(frozen=True)
+class Divergence:
+    tick: int
+    signal: str
+    recorded: Any
+    replayed: Any
+    more: int  # further values that differ in the same tick
+
+    def __str__(self) -> str:
+        more = f"; {self.more} more values differ in this tick" if self.more else ""
+        return (
+            f"tick {self.tick}, {self.signal}: recorded {_show(self.recorded)}, "
+            f"replayed {_show(self.replayed)}{more}"
+        )
+
+
+@dataclass
+class ReplayResult:
+    recording: Path
+    scenario: str
+    mode: str
+    ticks: int = 0  # replayed
+    values: int = 0  # compared, from the tick messages
+    frames: int = 0  # command frames compared
+    segments: int = 0  # controllers built (1 + re-arms)
+    divergence: Divergence | None = None
+    unusable: str = ""  # why the replay could not go on
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def exit_code(self) -> int:
+        return 1 if self.divergence else 2 if self.unusable else 0
+
+    def report(self) -> str:
+        head = f"replay of {self.recording} ({self.scenario}, {self.mode}): "
+        if self.divergence:
+            body = f"DIVERGED at {self.divergence} (after {self.ticks} equal ticks)"
+        else:
+            body = (
+                f"{self.ticks} ticks bit-exact: {self.values} values and {self.frames} "
+                f"command frames equal to the last bit"
+            )
+            if self.segments > 1:
+                body += f", {self.segments - 1} re-arm(s)"
+            if self.unusable:
+                body += f"; then {self.unusable}"
+        return "\n".join([head + body, *(f"  note: {n}" for n in self.notes)])
+
+
+def _command_frames(rec: Recording) -> dict[tuple[int, str], float]:
+    """The first SERVO_P_CMD / SERVO_M_CMD value sent in each tick, decoded by the DBC."""
+    db = load_database()
+    ids = {db.get_message_by_name(name).frame_id: (name, sig) for name, sig, _ in COMMAND_FRAMES}
+    values: dict[tuple[int, str], float] = {}
+    for f in rec.frames:
+        if f.direction == "tx" and f.message.arbitration_id in ids:
+            name, sig = ids[f.message.arbitration_id]
+            decoded = db.decode_message(f.message.arbitration_id, bytes(f.message.data))
+            values.setdefault((f.tick, name), float(decoded[sig]))
+    return values
+
+
+def _controller(sc: Scenario, recorded: dict[str, Any], restart: bool) -> HstController:
+    """As the loop builds it: at the start from the scenario; at a re-arm from x̂ then."""
+    k = recorded["tick"]
+    x_hat0 = np.array([recorded["x_hat"][n] for n in X_HAT]) if restart else None
+    return HstController(sc.model, sc.controller, sc.t_s_s, sc.alpha_m_ref(k * sc.t_s_s), x_hat0)
+
+
+def _step(ctl: HstController, sc: Scenario, recorded: dict[str, Any]) -> dict[str, Any]:
+    """One tick as the loop runs it, on the recorded samples; its tick message."""
+    k = recorded["tick"]
+    t = k * sc.t_s_s
+    tau_ref, alpha_ref = sc.tau_m_ref_nm(t), sc.alpha_m_ref(t)
+    dp, omega_m = recorded["dp_pa"], recorded["omega_m_rad_per_s"]
+    omega_p = recorded["omega_p_rad_per_s"]
+    out = ctl.step(dp, omega_m, omega_p, tau_ref, alpha_ref)
+    record = TickRecord(
+        tick=k,
+        t_s=t,
+        wall_s=0.0,
+        tau_ref_nm=tau_ref,
+        alpha_m_ref=alpha_ref,
+        omega_p_rad_per_s=omega_p,
+        dp_pa=dp,
+        omega_m_rad_per_s=omega_m,
+        output=out,
+        u_p_sent_v=quantiser(U_P_SIGNAL)(out.u_p_v),
+        u_m_sent_v=quantiser(U_M_SIGNAL)(out.u_m_v),
+        lateness_s=0.0,
+        compute_s=0.0,
+        state=0,
+    )
+    return tick_message(record)
+
+
+def _notes(rec: Recording, controller_file: Path | None) -> list[str]:
+    run = rec.meta("rigctl.run")
+    notes = []
+    if controller_file is not None:
+        notes.append(f"controller weights from {controller_file}, not the recorded ones")
+    if rec.cut_off:
+        notes.append(f"the recording is cut off ({rec.cut_off}): replayed what it holds")
+    if run.get("numpy") != np.__version__:
+        notes.append(f"recorded with numpy {run.get('numpy')}, replayed with {np.__version__}")
+    revision, dirty = git_revision()
+    recorded_dirty = json.loads(run.get("git_dirty", "null"))
+    if run.get("git_revision") != revision or recorded_dirty or dirty:
+        changes = " with local changes"
+        notes.append(
+            f"recorded at revision {run.get('git_revision')}"
+            f"{changes if recorded_dirty else ''}, replayed at {revision}"
+            f"{changes if dirty else ''}"
+        )
+    return notes
+
+
+def replay(
+    rec: Recording, controller: ControllerParams | None = None, controller_file: Path | None = None
+) -> ReplayResult:
+    """Replay ``rec`` (optionally with other controller weights); see the module's docstring."""
+    sc = recorded_scenario(rec)
+    if controller is not None:
+        sc = dataclasses.replace(sc, controller=controller)
+    run = rec.meta("rigctl.run")
+    mode = "lockstep" if json.loads(run.get("lockstep", "false")) else "real time"
+    result = ReplayResult(rec.path, sc.name, mode, notes=_notes(rec, controller_file))
+    commands = _command_frames(rec)
+    restarts = {s["tick"] for s in rec.states if state_name(s["new"]) == "RUNNING"}
+    ctl: HstController | None = None
+    previous: int | None = None
+    for recorded in rec.ticks:
+        k = recorded["tick"]
+        if previous is None or k != previous + 1:
+            if (previous is None and k != 0) or (previous is not None and k not in restarts):
+                first = 0 if previous is None else previous + 1
+                result.unusable = (
+                    f"ticks {first}..{k - 1} are missing from the recording "
+                    f"(telemetry dropped): cannot replay past tick {first}"
+                )
+                return result
+            ctl = _controller(sc, recorded, restart=previous is not None)
+            result.segments += 1
+        assert ctl is not None
+        previous = k
+        replayed = _step(ctl, sc, recorded)
+        mine, theirs = dict(_leaves(replayed)), dict(_leaves(recorded))
+        diffs = [(s, theirs.get(s), v) for s, v in mine.items() if not _same(theirs.get(s), v)]
+        diffs += [(s, v, None) for s, v in theirs.items() if s not in mine]
+        for name, sig, key in COMMAND_FRAMES:
+            sent = commands.get((k, name))
+            if sent is not None:
+                result.frames += 1
+                if not _same(sent, replayed[key]):
+                    diffs.append((f"{name}.{sig} (frame)", sent, replayed[key]))
+        result.values += len(mine)
+        if diffs:
+            signal, a, b = diffs[0]
+            result.divergence = Divergence(k, signal, a, b, len(diffs) - 1)
+            return result
+        result.ticks += 1
+    return result
+
+
+def export_frames(rec: Recording, path: Path) -> int:
+    """Every recorded frame into a python-can log (format by suffix: .asc, .log, .blf,
+    .csv, .trc, ...), stamped with its wall-clock hand-over time; returns the count."""
+    try:
+        writer = can.Logger(path)
+    except ValueError as exc:
+        raise RecordingError(f"--export {path}: {exc}") from None
+    with writer:
+        for f in rec.frames:
+            m = f.message
+            writer.on_message_received(
+                can.Message(
+                    timestamp=f.log_time_ns / 1e9,
+                    arbitration_id=m.arbitration_id,
+                    is_extended_id=m.is_extended_id,
+                    is_error_frame=m.is_error_frame,
+                    dlc=m.dlc,
+                    data=m.data,
+                    is_rx=f.direction == "rx",
+                )
+            )
+    return len(rec.frames)
+
+
+def run(args: argparse.Namespace) -> int:
+    """The ``replay`` subcommand."""
+    try:
+        rec = read_recording(args.recording)
+        if args.export:
+            n = export_frames(rec, args.export)
+            print(f"rigctl replay: wrote {n} frames to {args.export}")
+        weights = load_controller(args.controller) if args.controller else None
+        result = replay(rec, weights, args.controller)
+    except RecordingError as exc:
+        print(f"rigctl replay: {exc}", file=sys.stderr)
+        return 2
+    print(result.report())
+    if result.exit_code:
+        problem = result.divergence or result.unusable
+        print(f"rigctl replay: error: {problem}", file=sys.stderr)
+    return result.exit_code
+
+
+def register_replay(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``replay`` to a ``rigctl`` subparsers object (its func returns the exit code)."""
+    p = subparsers.add_parser(
+        "replay",
+        help="replay a recording through the controller, bit for bit",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("recording", type=Path, help="an MCAP file from --record")
+    p.add_argument(
+        "--controller",
+        type=Path,
+        metavar="TOML",
+        help="replay with these controller weights instead of the recorded ones",
+    )
+    p.add_argument(
+        "--export",
+        type=Path,
+        metavar="FILE",
+        help="also write the recorded frames as a python-can log (.asc, .log, ...)",
+    )
+    p.set_defaults(func=run)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m rigctl.replay FILE.mcap [...]`` (as ``rigctl replay``)."""
+    parser = argparse.ArgumentParser(prog="rigctl")
+    register_replay(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["replay", *(sys.argv[1:] if argv is None else argv)])
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"rigctl replay: configuration error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,376 @@
+"""Live traces in Rerun: the controller's sink, and the virtual rig's ground truth.
+
+Modes (``--rerun``), all on loopback only:
+
+- ``spawn[:PORT]``: a native viewer whose server listens on 127.0.0.1:PORT (default 9876;
+  an already running viewer there is reused), and the recording streamed to it;
+- ``serve[:PORT]``: Rerun's gRPC proxy hosted on 127.0.0.1:PORT; viewers connect with
+  ``rerun rerun+http://127.0.0.1:PORT/proxy`` (and see everything since the start);
+- ``save:FILE.rrd``: a file, complete once the sink is closed.
+
+The controller and the virtual rig (a separate process) log into one recording: the same
+application id (:data:`APPLICATION_ID`) and recording id. The rig's
+:class:`RigTruthLogger` takes the same mode text: with ``spawn`` and ``serve`` it connects
+to the controller's viewer or proxy, with ``save:FILE.rrd`` it writes ``FILE.rig.rrd``
+beside it (``rerun FILE.rrd FILE.rig.rrd`` shows both as one recording; ``rerun rrd merge``
+joins them).
+
+Rerun's usage analytics are switched off with its documented opt-out, ``rerun analytics
+disable``, before any recording stream, viewer or server exists.
+
+Logging is off the hot path: records go through a :class:`TelemetryQueue`, and the worker
+sends each entity's scalars gathered over up to ``flush_s`` with one ``send_columns`` call.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import socket
+import subprocess
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun_cli
+
+from rigctl.params import Scenario
+from rigctl.telemetry import blueprint as bp
+from rigctl.telemetry.queue import TelemetryQueue
+from rigctl.telemetry.record import StateChange, TickRecord
+from rigctl.telemetry.sinks import state_name
+
+APPLICATION_ID = "rigctl"
+DEFAULT_PORT = 9876
+LOOPBACK = "127.0.0.1"
+_WARNING_STATES = frozenset({"SAFE_STOP", "FAULT"})
+
+
+class RerunError(RuntimeError):
+    """Rerun could not be set up as asked; the message says why."""
+
+
+@dataclass(frozen=True)
+class RerunMode:
+    kind: str  # "spawn" | "serve" | "save"
+    port: int = DEFAULT_PORT
+    path: Path | None = None  # save only
+
+    @property
+    def url(self) -> str:
+        """Where viewers and other SDKs reach the viewer or proxy (spawn, serve)."""
+        return f"rerun+http://{LOOPBACK}:{self.port}/proxy"
+
+    def __str__(self) -> str:
+        return f"save:{self.path}" if self.kind == "save" else f"{self.kind}:{self.port}"
+
+
+def parse_rerun_mode(text: str) -> RerunMode:
+    """``spawn[:PORT]``, ``serve[:PORT]`` or ``save:FILE.rrd``; raises ValueError."""
+    kind, sep, arg = text.partition(":")
+    if kind == "save":
+        if not arg:
+            raise ValueError(f"--rerun '{text}': give the file, e.g. save:run.rrd")
+        return RerunMode("save", path=Path(arg))
+    if kind in ("spawn", "serve"):
+        if not sep:
+            return RerunMode(kind)
+        if not arg.isdigit() or not 0 < int(arg) < 65536:
+            raise ValueError(f"--rerun '{text}': the port must be a number in 1..65535")
+        return RerunMode(kind, port=int(arg))
+    raise ValueError(f"--rerun '{text}': expected spawn[:PORT], serve[:PORT] or save:FILE.rrd")
+
+
+def rerun_executable() -> Path:
+    """The ``rerun`` binary that comes with rerun-sdk (the same version as the SDK)."""
+    return Path(rerun_cli.__file__).with_name("rerun")
+
+
+@functools.cache
+def disable_analytics() -> None:
+    """``rerun analytics disable``: Rerun's documented opt-out, persisted in its config
+    (``rerun analytics config`` shows where). Called before any recording stream, viewer
+    or server starts; these machines have no network and the project sends nothing out."""
+    try:
+        subprocess.run(
+            [rerun_executable(), "analytics", "disable"],
+            check=True,
+            capture_output=True,
+            timeout=30,
+        )
+    except (OSError, subprocess.SubprocessError) as exc:
+        raise RerunError(f"could not switch off Rerun's analytics: {exc}") from exc
+
+
+def _listening(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex((LOOPBACK, port)) == 0
+
+
+def _spawn_viewer(port: int, timeout_s: float = 10.0) -> None:
+    """A native viewer with its server on loopback (``rerun.spawn`` binds every interface);
+    one already listening on ``port`` is reused."""
+    if _listening(port):
+        return
+    log = tempfile.TemporaryFile()  # noqa: SIM115 (the viewer's output, for the error below)
+    argv = [str(rerun_executable()), "--port", str(port), "--bind", LOOPBACK]
+    proc = subprocess.Popen(
+        argv,
+        stdout=log,
+        stderr=log,
+        start_new_session=True,
+        env={**os.environ, "RERUN_APP_ONLY": "true"},
+    )
+    give_up = time.monotonic() + timeout_s
+    while not _listening(port) and proc.poll() is None and time.monotonic() < give_up:
+        time.sleep(0.05)
+    try:
+        proc.wait(timeout=1.0)  # a viewer that cannot open a window exits right after binding
+    except subprocess.TimeoutExpired:
+        if _listening(port):
+            return
+        proc.kill()
+    log.seek(0)
+    tail = log.read().decode(errors="replace").strip().splitlines()[-1:]
+    raise RerunError(
+        f"the Rerun viewer did not start on {LOOPBACK}:{port} (exit code {proc.returncode}): "
+        f"{tail[0] if tail else 'no output'}; without a display use --rerun serve or save:FILE.rrd"
+    )
+
+
+def _style(rec: rr.RecordingStream, series: Sequence[bp.Series]) -> None:
+    for s in series:
+        rec.log(s.path, rr.SeriesLines(names=list(s.names), colors=list(s.colors)), static=True)
+
+
+class _Columns:
+    """Scalars per entity, gathered over ticks, sent with one ``send_columns`` per entity."""
+
+    def __init__(self) -> None:
+        self._data: dict[str, tuple[list[int], list[float], list[tuple[float, ...]]]] = {}
+        self.since: float | None = None  # monotonic time of the oldest unsent row
+
+    def add(self, path: str, tick: int, t_s: float, values: tuple[float, ...]) -> None:
+        ticks, times, rows = self._data.setdefault(path, ([], [], []))
+        ticks.append(tick)
+        times.append(t_s)
+        rows.append(values)
+        if self.since is None:
+            self.since = time.monotonic()
+
+    def send(self, rec: rr.RecordingStream) -> None:
+        for path, (ticks, times, rows) in self._data.items():
+            rec.send_columns(
+                path,
+                indexes=[
+                    rr.TimeColumn("tick", sequence=ticks),
+                    rr.TimeColumn("time", duration=times),
+                ],
+                columns=rr.Scalars.columns(scalars=np.array(rows, dtype=np.float64)),
+            )
+        self._data.clear()
+        self.since = None
+
+
+def _tick_rows(r: TickRecord, dropped: int) -> dict[str, tuple[float, ...]]:
+    """The controller's entities at one tick (the order of each Series' names)."""
+    o = r.output
+    x = o.x_hat  # [α_P, α_M, Δp, ω_M, q_U, τ_U]
+    return {
+        bp.TORQUE.path: (r.tau_ref_nm, o.torque_est_nm),
+        bp.DP.path: (r.dp_pa, float(x[2])),
+        bp.OMEGA_M.path: (r.omega_m_rad_per_s, float(x[3])),
+        bp.OMEGA_P.path: (r.omega_p_rad_per_s,),
+        bp.ALPHA_M.path: (r.alpha_m_ref, float(x[1])),
+        bp.ALPHA_P.path: (float(x[0]),),
+        bp.Q_U.path: (float(x[4]),),
+        bp.TAU_U.path: (float(x[5]),),
+        bp.U_P.path: (o.u_p_v, o.u_fb_v, o.u_dc_v, r.u_p_sent_v),
+        bp.U_M.path: (o.u_m_v, r.u_m_sent_v),
+        bp.TIMING.path: (1e3 * r.lateness_s, 1e3 * r.compute_s),
+        bp.DROPPED.path: (float(dropped),),
+        bp.STATE_CODE.path: (float(r.state),),
+    }
+
+
+Truth = tuple[int, float, Mapping[str, float]]
+
+
+class _RerunWriter:
+    """The worker side: tick records, state changes and truth samples to one stream.
+
+    With ``join``, the stream connects to that viewer or proxy once it listens: a gRPC
+    client that finds no server gives up and loses its data, and the virtual rig may start
+    before the controller; until then Rerun buffers what is logged."""
+
+    def __init__(
+        self,
+        rec: rr.RecordingStream,
+        t_s_s: float,
+        flush_s: float,
+        join: RerunMode | None = None,
+        join_timeout_s: float = 60.0,
+    ) -> None:
+        self.rec = rec
+        self.t_s_s = t_s_s
+        self.flush_s = flush_s
+        self._columns = _Columns()
+        self._join = join
+        self._give_up = time.monotonic() + join_timeout_s
+
+    def _try_join(self) -> None:
+        assert self._join is not None
+        if _listening(self._join.port):
+            self.rec.connect_grpc(self._join.url)
+            self._join = None
+        elif time.monotonic() > self._give_up:
+            raise RerunError(
+                f"no Rerun viewer or proxy at {self._join.url}: is the controller running "
+                "with the same --rerun mode?"
+            )
+
+    def write(self, batch: list[TickRecord | StateChange | Truth], dropped: Mapping[str, int]):
+        if self._join is not None:
+            self._try_join()
+        for item in batch:
+            if isinstance(item, TickRecord):
+                lost = sum(dropped.values())
+                for path, values in _tick_rows(item, lost).items():
+                    self._columns.add(path, item.tick, item.t_s, values)
+            elif isinstance(item, StateChange):
+                self._state(item)
+            else:
+                tick, t_s, values = item
+                for column, value in values.items():
+                    self._columns.add(f"{bp.TRUTH_ROOT}/{column}", tick, t_s, (float(value),))
+        since = self._columns.since
+        if since is not None and time.monotonic() - since >= self.flush_s:
+            self._columns.send(self.rec)
+
+    def _state(self, change: StateChange) -> None:
+        old, new = state_name(change.old), state_name(change.new)
+        self.rec.set_time("tick", sequence=change.tick)
+        self.rec.set_time("time", duration=change.tick * self.t_s_s)
+        self.rec.log(bp.STATE, rr.StateChange(state=new))
+        level = "WARN" if new in _WARNING_STATES else "INFO"
+        self.rec.log(bp.STATE_LOG, rr.TextLog(f"{old} → {new}: {change.cause}", level=level))
+
+    def close(self, dropped: Mapping[str, int]) -> None:
+        if self._join is not None:
+            self._give_up = time.monotonic()  # last chance, else the data never left
+            self._try_join()
+        self._columns.send(self.rec)
+        self.rec.flush(timeout_sec=10.0)
+        self.rec.disconnect()  # writes the .rrd footer; ends a served proxy
+
+
+class RerunSink:
+    """A :class:`~rigctl.telemetry.record.Sink` showing the controller's ticks live in Rerun
+    (the entities and layout of :mod:`rigctl.telemetry.blueprint`). CAN frames are not
+    plotted (the MCAP sink records them)."""
+
+    def __init__(
+        self,
+        mode: RerunMode,
+        recording_id: str,
+        scenario: Scenario,
+        *,
+        flush_s: float = 0.2,
+        capacity: int = 1 << 16,
+    ) -> None:
+        disable_analytics()
+        self.mode = mode
+        self.recording_id = recording_id
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
+        layout = bp.blueprint()
+        if mode.kind == "save":
+            assert mode.path is not None
+            mode.path.parent.mkdir(parents=True, exist_ok=True)
+            rec.save(mode.path, default_blueprint=layout)
+        elif mode.kind == "serve":
+            server = rr.GrpcServerSink(bind_ip=LOOPBACK, port=mode.port)
+            rec.set_sinks(server, default_blueprint=layout)
+        else:
+            _spawn_viewer(mode.port)
+            rec.connect_grpc(mode.url, default_blueprint=layout)
+        rec.send_recording_name(f"{scenario.name} ({recording_id})")
+        _style(rec, bp.CONTROLLER_SERIES)
+        self._queue = TelemetryQueue(
+            _RerunWriter(rec, scenario.t_s_s, flush_s), name=f"rerun {mode}", capacity=capacity
+        )
+
+    @property
+    def dropped(self) -> Mapping[str, int]:
+        return self._queue.dropped
+
+    def frame(self, direction: str, msg: object) -> None:
+        pass
+
+    def tick(self, record: TickRecord | None) -> None:
+        if record is not None:  # a tick that produced no record (a safe stop) shows nothing
+            self._queue.put("tick", record, wake=True)
+
+    def state(self, change: StateChange) -> None:
+        self._queue.put("state", change, wake=True, keep=True)
+
+    def truth(self, tick: int, t_s: float, values: Mapping[str, float]) -> None:
+        """The plant's truth in the same process (``rigctl sim``), as RigTruthLogger.log."""
+        self._queue.put("truth", (tick, t_s, dict(values)))
+
+    def close(self) -> None:
+        self._queue.close()
+
+
+class RigTruthLogger:
+    """The virtual rig's ground truth (``rig/truth/<column>``) into the controller's
+    recording: same application id, the controller's ``recording_id``, the controller's
+    ``--rerun`` mode text. Off the rig's hot path like the sinks.
+
+    With ``spawn`` / ``serve`` it joins the controller's viewer or proxy as soon as that
+    listens (within ``join_timeout_s``). :meth:`close` raises TelemetryError if the last
+    samples could not be flushed (e.g. a served proxy ended with the controller first)."""
+
+    def __init__(
+        self,
+        recording_id: str,
+        mode: RerunMode | str,
+        *,
+        flush_s: float = 0.2,
+        join_timeout_s: float = 60.0,
+    ) -> None:
+        mode = parse_rerun_mode(mode) if isinstance(mode, str) else mode
+        disable_analytics()
+        # the controller's stream carries the recording's properties and the blueprint
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id, send_properties=False)
+        if mode.kind == "save":
+            assert mode.path is not None
+            self.path: Path | None = truth_path(mode.path)
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            rec.save(self.path)
+        else:
+            self.path = None
+        _style(rec, tuple(bp.TRUTH_SERIES.values()))
+        join = None if mode.kind == "save" else mode
+        writer = _RerunWriter(rec, 0.0, flush_s, join, join_timeout_s)
+        self._queue: TelemetryQueue[Truth] = TelemetryQueue(writer, name=f"rerun truth {mode}")
+
+    @property
+    def dropped(self) -> Mapping[str, int]:
+        return self._queue.dropped
+
+    def log(self, tick: int, t_s: float, values: Mapping[str, float]) -> None:
+        """One sample per controller tick; ``values`` keyed by PLANT_COLUMNS names, ``t_s``
+        the controller's tick time k·T_s (so the time axes agree)."""
+        self._queue.put("truth", (tick, t_s, dict(values)), wake=True)
+
+    def close(self) -> None:
+        self._queue.close()
+
+
+def truth_path(path: Path) -> Path:
+    """Where the rig saves beside the controller's ``save:FILE.rrd``: ``FILE.rig.rrd``."""
+    return path.with_name(path.stem + ".rig" + (path.suffix or ".rrd"))

@@ -1,0 +1,135 @@
+"""The telemetry a run asks for on its command line, as one :class:`Sink`.
+
+``--rerun MODE`` (live traces, :mod:`rigctl.telemetry.rerun_sink`), ``--record FILE.mcap``
+(every frame and tick, :mod:`rigctl.telemetry.mcap_sink`) and ``--rerun-recording-id ID``,
+the Rerun recording that the controller and the virtual rig share. The id defaults to
+``$RIGCTL_RERUN_RECORDING_ID`` (so a launcher can hand one id to both processes it
+starts), else a new one; ``args.rerun_recording_id`` holds the id in use.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import uuid
+from collections.abc import Sequence
+from functools import cache
+from typing import TYPE_CHECKING
+
+import can
+
+from drivers.codec import signal
+from rigctl.telemetry.record import NullSink, Sink, StateChange, TickRecord
+
+if TYPE_CHECKING:
+    from rigctl.params import Scenario
+    from rigctl.telemetry.rerun_sink import RigTruthLogger
+
+RECORDING_ID_ENV = "RIGCTL_RERUN_RECORDING_ID"
+
+
+@cache
+def _state_names() -> dict[int, str]:
+    choices = signal("RIGCTL_HEARTBEAT", "HB_STATE").choices or {}
+    return {int(value): str(name) for value, name in choices.items()}
+
+
+def state_name(state: int) -> str:
+    """A safety state's name as the heartbeat's HB_STATE value table in the DBC gives it."""
+    return _state_names().get(int(state), f"state {int(state)}")
+
+
+class FanOut:
+    """Several sinks as one; each takes the records without blocking."""
+
+    def __init__(self, sinks: Sequence[Sink]) -> None:
+        self.sinks = tuple(sinks)
+
+    def frame(self, direction: str, msg: can.Message) -> None:
+        for s in self.sinks:
+            s.frame(direction, msg)
+
+    def tick(self, record: TickRecord) -> None:
+        for s in self.sinks:
+            s.tick(record)
+
+    def state(self, change: StateChange) -> None:
+        for s in self.sinks:
+            s.state(change)
+
+    def close(self) -> None:
+        """Close every sink, then raise the first failure (each sink's file is finished)."""
+        failure: Exception | None = None
+        for s in self.sinks:
+            try:
+                s.close()
+            except Exception as exc:
+                failure = failure or exc
+        if failure is not None:
+            raise failure
+
+
+def _recording_id_default() -> str:
+    return os.environ.get(RECORDING_ID_ENV) or uuid.uuid4().hex
+
+
+def add_rerun_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--rerun`` and ``--rerun-recording-id``: for the controller and the virtual rig."""
+    parser.add_argument(
+        "--rerun",
+        metavar="MODE",
+        help="live traces in Rerun: spawn[:PORT] | serve[:PORT] | save:FILE.rrd (loopback only)",
+    )
+    parser.add_argument(
+        "--rerun-recording-id",
+        metavar="ID",
+        default=_recording_id_default(),
+        help=f"the Rerun recording the controller and the rig share (default: ${RECORDING_ID_ENV}"
+        " or a new one)",
+    )
+
+
+def add_telemetry_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--rerun``, ``--rerun-recording-id`` and ``--record`` for ``rigctl run`` / ``sim``."""
+    add_rerun_arguments(parser)
+    parser.add_argument(
+        "--record",
+        metavar="FILE.mcap",
+        help="record every CAN frame, the decoded signals and the controller's internals",
+    )
+
+
+def open_sink(args: argparse.Namespace, scenario: Scenario) -> Sink:
+    """The sinks ``args`` ask for (NullSink if none); close it after the run. Raises
+    ValueError for a malformed ``--rerun``, RerunError/OSError if a sink cannot open."""
+    sinks: list[Sink] = []
+    if getattr(args, "record", None):
+        from rigctl.telemetry.mcap_sink import McapSink
+
+        lockstep = bool(getattr(args, "lockstep", False))
+        run_info = {"mode": "lockstep" if lockstep else "real time"}
+        if getattr(args, "bus", None):
+            run_info["bus"] = str(args.bus)
+        sinks.append(McapSink(args.record, scenario, lockstep=lockstep, run_info=run_info))
+    if getattr(args, "rerun", None):
+        from rigctl.telemetry.rerun_sink import RerunSink, parse_rerun_mode
+
+        mode = parse_rerun_mode(args.rerun)
+        try:
+            sinks.append(RerunSink(mode, args.rerun_recording_id, scenario))
+        except Exception:
+            FanOut(sinks).close()  # a started MCAP recording is still finished
+            raise
+    if not sinks:
+        return NullSink()
+    return sinks[0] if len(sinks) == 1 else FanOut(sinks)
+
+
+def open_rig_truth(args: argparse.Namespace) -> RigTruthLogger | None:
+    """The virtual rig's truth logger for ``--rerun`` / ``--rerun-recording-id`` (from
+    :func:`add_rerun_arguments`), or None without ``--rerun``."""
+    if not getattr(args, "rerun", None):
+        return None
+    from rigctl.telemetry.rerun_sink import RigTruthLogger, parse_rerun_mode
+
+    return RigTruthLogger(args.rerun_recording_id, parse_rerun_mode(args.rerun))

@@ -1,0 +1,148 @@
+"""``rigctl replay``: recorded lockstep, real-time and re-armed runs replay bit for bit; an
+altered weight is caught at its first divergence; the frames export to python-can logs
+that python-can and cantools read back."""
+
+import itertools
+import subprocess
+import sys
+
+import can
+import cantools
+import pytest
+
+from drivers.codec import DEFAULT_DBC
+from rigctl.params import load_scenario
+from rigctl.replay import main, replay
+from rigctl.telemetry.mcap_sink import McapSink, RecordingError, read_recording, recorded_scenario
+
+from .test_telemetry_mcap import ROOT, run_over_virtual_bus, short_scenario
+
+
+def record(tmp_path, *, lockstep, duration_s, extra_toml="", rearm=None):
+    path = short_scenario(tmp_path, duration_s)
+    if extra_toml:
+        path.write_text(path.read_text() + extra_toml)
+    scenario = load_scenario(path)
+    sink = McapSink(tmp_path / "run.mcap", scenario, lockstep=lockstep)
+    loop, _, outcome, _ = run_over_virtual_bus(scenario, sink, lockstep=lockstep, rearm=rearm)
+    sink.close()
+    assert outcome.exit_code == 0, outcome.message
+    return tmp_path / "run.mcap", loop
+
+
+def rigctl_replay(*args):
+    return subprocess.run([sys.executable, "-m", "rigctl.replay", *map(str, args)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def lockstep_run(tmp_path_factory):
+    return record(tmp_path_factory.mktemp("lockstep"), lockstep=True, duration_s=10.0)
+
+
+def test_lockstep_recording_replays_bit_exact(lockstep_run):
+    path, _ = lockstep_run
+    out = rigctl_replay(path)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert (
+        "(short, lockstep): 200 ticks bit-exact: 7600 values and 400 command frames" in out.stdout
+    )
+
+
+def test_realtime_recording_replays_bit_exact(tmp_path):
+    path, _ = record(tmp_path, lockstep=False, duration_s=4.0)
+    result = replay(read_recording(path))
+    assert result.exit_code == 0, result.report()
+    assert (result.ticks, result.frames, result.mode) == (80, 160, "real time")
+
+
+def test_a_rearmed_run_replays_bit_exact(tmp_path):
+    """Δp frames dropped for 0.5 s: SAFE_STOP; re-armed once the samples are back. The
+    ticks in between have no record; the replay continues with the loop's new controller."""
+    asked = iter(range(10_000))
+    path, loop = record(
+        tmp_path, lockstep=False, duration_s=5.0,
+        extra_toml='[[fault]]\nname = "drop"\ntarget = "DP_SENSOR"\nstart_s = 1.5\nduration_s = 0.5\n',
+        rearm=lambda: next(asked) == 20,
+    )  # fmt: skip
+    assert [c.new.name for c in loop.transitions][2:6] == ["SAFE_STOP", "ARMED", "RUNNING",
+                                                           "SAFE_STOP"]  # fmt: skip
+    rec = read_recording(path)
+    assert len(rec.ticks) < 100  # the safe-stop ticks have no record
+    result = replay(rec)
+    assert result.exit_code == 0, result.report()
+    assert (result.ticks, result.segments) == (len(rec.ticks), 2)
+
+
+def test_an_altered_weight_fails_at_its_first_divergence(lockstep_run, tmp_path):
+    path, _ = lockstep_run
+    scenario = recorded_scenario(read_recording(path))
+    controller = (path.parent / "configs" / "controller.toml").read_text()
+    old = f"dev_alpha_p = {scenario.controller.dev_alpha_p}"
+    assert old in controller
+    altered = tmp_path / "altered.toml"
+    altered.write_text(
+        controller.replace(old, f"dev_alpha_p = {scenario.controller.dev_alpha_p * 1.01}")
+    )
+    out = rigctl_replay(path, "--controller", altered)
+    assert out.returncode == 1
+    assert "DIVERGED at tick 0, k_w[0]: recorded " in out.stdout  # the gain, before any u
+    assert "rigctl replay: error: tick 0, k_w[0]" in out.stderr
+    assert f"controller weights from {altered}" in out.stdout
+    # the unaltered file replays: the override itself changes nothing
+    assert (
+        rigctl_replay(path, "--controller", path.parent / "configs" / "controller.toml").returncode
+        == 0
+    )
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".log"])
+def test_export_reads_back_with_python_can_and_cantools(lockstep_run, tmp_path, suffix):
+    path, _ = lockstep_run
+    rec = read_recording(path)
+    out = tmp_path / f"frames{suffix}"
+    assert main([str(path), "--export", str(out)]) == 0
+    frames = list(can.LogReader(out))
+    summary = rec.metadata["rigctl.summary"]
+    assert len(frames) == len(rec.frames) == int(summary["frames_rx"]) + int(summary["frames_tx"])
+    db = cantools.database.load_file(DEFAULT_DBC)  # the DBC read by cantools itself
+    assert [(m.arbitration_id, bytes(m.data)) for m in frames] == [
+        (f.message.arbitration_id, bytes(f.message.data)) for f in rec.frames
+    ]
+    assert [m.is_rx for m in frames] == [f.direction == "rx" for f in rec.frames]
+    servo_p = [db.decode_message(m.arbitration_id, m.data)["U_P_V"]
+               for m in frames if m.arbitration_id == db.get_message_by_name("SERVO_P_CMD").frame_id]  # fmt: skip
+    assert servo_p[:-1] == [t["u_p_sent_v"] for t in rec.ticks]  # then the safe stop's 0 V
+    assert all(b.timestamp >= a.timestamp for a, b in itertools.pairwise(frames))
+
+
+def test_missing_ticks_stop_the_replay_with_a_clear_error(lockstep_run):
+    path, _ = lockstep_run
+    rec = read_recording(path)
+    rec.ticks = [t for t in rec.ticks if t["tick"] not in (57, 58)]  # dropped under overload
+    result = replay(rec)
+    assert result.exit_code == 2 and result.ticks == 57
+    assert "ticks 57..58 are missing from the recording" in result.report()
+
+
+def test_unusable_files_are_clear_errors(lockstep_run, tmp_path):
+    path, _ = lockstep_run
+    (tmp_path / "text.mcap").write_text("not a recording")
+    for bad, message in (
+        (tmp_path / "none.mcap", "No such file or directory"),
+        (tmp_path / "text.mcap", "not an MCAP file"),
+    ):
+        out = rigctl_replay(bad)
+        assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
+    rec = read_recording(path)
+    rec.metadata["rigctl.config"] = {"../../escape.toml": ""}
+    with pytest.raises(
+        RecordingError, match=r"'\.\./\.\./escape\.toml' leaves the recording's tree"
+    ):
+        replay(rec)
+    rec = read_recording(path)
+    run = dict(rec.metadata["rigctl.run"])
+    rec.metadata["rigctl.run"] = run | {"resolved_config": run["resolved_config"].replace(
+        '"seed": 1', '"seed": 7')}  # fmt: skip
+    with pytest.raises(RecordingError, match=r"rebuild another scenario .*seed: recorded 7"):
+        replay(rec)

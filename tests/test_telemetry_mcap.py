@@ -1,0 +1,238 @@
+"""MCAP recordings read back by independent readers: the ``mcap`` library (summary and
+streaming paths), Rerun's MCAP import; a SIGKILL loses at most the last second; an
+overloaded sink drops and counts instead of blocking."""
+
+import itertools
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import can
+import jsonschema
+import pytest
+from mcap.exceptions import EndOfFile
+from mcap.reader import NonSeekingReader, make_reader
+
+from rigctl.params import CONFIG_DIR, load_scenario
+from rigctl.replay import replay
+from rigctl.runtime.loop import ControlLoop
+from rigctl.runtime.rig_io import RigInterface
+from rigctl.telemetry.mcap_sink import McapSink, read_recording
+from rigctl.telemetry.queue import TelemetryQueue
+from virtual_rig.nodes import VirtualRig
+
+ROOT = Path(__file__).resolve().parent.parent
+RERUN = ROOT / ".venv" / "bin" / "rerun"
+_channels = itertools.count()
+
+# controller frames on the bus, and the rig's
+TX_IDS = {0x080, 0x200, 0x201, 0x300}
+RX_IDS = {0x100, 0x101, 0x102, 0x301}
+
+
+def short_scenario(directory: Path, duration_s: float, name: str = "short") -> Path:
+    """A copy of configs/ with a scenario of ``duration_s`` on the paper's references."""
+    configs = directory / "configs"
+    if not configs.exists():
+        shutil.copytree(CONFIG_DIR, configs)
+    path = configs / "scenarios" / f"{name}.toml"
+    path.write_text(
+        f'[scenario]\nbase = "paper.toml"\nname = "{name}"\nduration_s = {duration_s}\n'
+    )
+    return path
+
+
+def run_over_virtual_bus(scenario, sink, *, lockstep, rig_hook=None, rearm=None):
+    """The runtime with ``sink`` against the virtual rig in a thread (as test_runtime);
+    ``rig_hook(rig)`` may wrap the rig before it starts; with ``rearm`` the loop waits in
+    a safe stop for it. Returns loop, rig, outcome and the
+    frames an independent listener saw; the caller closes the sink."""
+    channel = f"rigctl-telemetry-{next(_channels)}"
+    rig_bus, ctl_bus, spy = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
+    rig = VirtualRig(rig_bus, scenario)
+    if rig_hook is not None:
+        rig_hook(rig)
+    stop = threading.Event()
+    target = rig.run_lockstep if lockstep else rig.run_realtime
+    thread = threading.Thread(target=target, kwargs={"stop": stop.is_set}, daemon=True)
+    thread.start()
+    loop = ControlLoop(RigInterface(ctl_bus, sink=sink), scenario, lockstep=lockstep,
+                       wait_rearm=rearm is not None)  # fmt: skip
+    outcome = loop.run(rearm=rearm or (lambda: False))
+    stop.set()
+    thread.join(5)
+    frames = []
+    while (msg := spy.recv(timeout=0)) is not None:
+        frames.append(msg)
+    for bus in (rig_bus, ctl_bus, spy):
+        bus.shutdown()
+    return loop, rig, outcome, frames
+
+
+@pytest.fixture(scope="module")
+def lockstep_recording(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("mcap")
+    scenario = load_scenario(short_scenario(tmp, 10.0))
+    sink = McapSink(tmp / "run.mcap", scenario, lockstep=True)
+    loop, _, outcome, frames = run_over_virtual_bus(scenario, sink, lockstep=True)
+    sink.close()
+    assert outcome.exit_code == 0, outcome.message
+    return tmp / "run.mcap", scenario, loop, frames
+
+
+def test_channels_schemas_and_counts_by_the_mcap_reader(lockstep_recording):
+    path, scenario, loop, frames = lockstep_recording
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        topics = {c.id: c.topic for c in summary.channels.values()}
+        counts = {topics[i]: n for i, n in summary.statistics.channel_message_counts.items()}
+        assert counts["/control/tick"] == counts["/scheduler"] == scenario.ticks == 200
+        assert counts["/can/rx"] == sum(m.arbitration_id in RX_IDS for m in frames)
+        assert counts["/can/tx"] == sum(m.arbitration_id in TX_IDS for m in frames)
+        assert counts["/safety/state"] == 3  # INIT -> ARMED -> RUNNING -> SAFE_STOP
+        assert counts["/can/signals/DP_SENSOR"] == scenario.ticks
+        for channel in summary.channels.values():
+            schema = summary.schemas[channel.schema_id]
+            assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+            jsonschema.Draft202012Validator.check_schema(json.loads(schema.data))
+        # every message is valid against its channel's schema
+        validators = {
+            c.id: jsonschema.Draft202012Validator(json.loads(summary.schemas[c.schema_id].data))
+            for c in summary.channels.values()
+        }
+        seen = Counter()
+        ticks, dp_frames = [], []
+        for _, channel, message in reader.iter_messages(log_time_order=False):
+            payload = json.loads(message.data)
+            validators[channel.id].validate(payload)
+            seen[channel.topic] += 1
+            if channel.topic == "/control/tick":
+                ticks.append(payload)
+            elif channel.topic == "/can/signals/DP_SENSOR":
+                dp_frames.append(payload)
+        assert seen == Counter(counts)
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    # lockstep: one Δp frame before each tick, and that is the sample the tick used
+    assert [f["DP_PA"] for f in dp_frames] == [t["dp_pa"] for t in ticks]
+    assert [f["tick"] for f in dp_frames] == [t["tick"] for t in ticks] == list(range(200))
+    assert [t["u_p_sent_v"] for t in ticks] == [row[13] for row in loop.rows]
+
+    configs = path.parent / "configs"
+    assert metadata["rigctl.config"] == {
+        name: (configs / name).read_text()
+        for name in ("scenarios/short.toml", "scenarios/paper.toml", "rig.toml", "controller.toml")
+    }
+    run = metadata["rigctl.run"]
+    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True,
+                          text=True, check=True).stdout.strip()  # fmt: skip
+    assert run["git_revision"] == head and run["scenario_file"] == "scenarios/short.toml"
+    summary_meta = metadata["rigctl.summary"]
+    assert summary_meta["ticks"] == "200" and json.loads(summary_meta["dropped"]) == {}
+
+
+def test_rerun_imports_the_mcap(lockstep_recording, tmp_path):
+    from rerun.chunk import RrdReader
+
+    path, scenario, _, _ = lockstep_recording
+    out = subprocess.run([RERUN, "mcap", "convert", path, "-o", tmp_path / "from_mcap.rrd"],
+                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    rows = Counter()
+    metadata = set()
+    for chunk in RrdReader(tmp_path / "from_mcap.rrd").stream():
+        batch = chunk.to_record_batch()
+        if "McapMessage:data" in batch.schema.names:  # one row per MCAP message
+            rows[chunk.entity_path] += len(batch) - batch["McapMessage:data"].null_count
+        metadata.update(batch.schema.names)
+    assert rows["/control/tick"] == rows["/scheduler"] == scenario.ticks
+    assert rows["/can/signals/SERVO_P_CMD"] == scenario.ticks + 1  # and the safe stop's
+    assert {"rigctl.config", "rigctl.run", "rigctl.summary"} <= metadata
+
+
+KILLED_RUN = """
+import sys, threading, time, can
+from rigctl.params import load_scenario
+from rigctl.runtime.loop import ControlLoop
+from rigctl.runtime.rig_io import RigInterface
+from rigctl.telemetry.mcap_sink import McapSink
+from virtual_rig.nodes import VirtualRig
+
+scenario = load_scenario(sys.argv[1])
+rig_bus, ctl_bus = (can.Bus(interface="virtual", channel="killed") for _ in range(2))
+rig = VirtualRig(rig_bus, scenario)
+threading.Thread(target=rig.run_realtime, daemon=True).start()
+sink = McapSink(sys.argv[2], scenario)
+print("recording", flush=True)
+ControlLoop(RigInterface(ctl_bus, sink=sink), scenario).run()
+"""
+
+
+def test_sigkill_loses_at_most_the_last_second(tmp_path):
+    scenario_path = short_scenario(tmp_path, 10.0)
+    path = tmp_path / "killed.mcap"
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_RUN, scenario_path, path], cwd=ROOT,
+                            stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert proc.stdout.readline() == "recording\n"
+        time.sleep(3.0)
+    finally:
+        killed_at = time.time()
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    # the mcap library's streaming reader, up to where the file stops
+    last = {}
+    with open(path, "rb") as f, pytest.raises(EndOfFile):  # no footer: no summary written
+        for _, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
+            last[channel.topic] = message.log_time / 1e9
+    loss = {topic: killed_at - t for topic, t in last.items() if topic in ("/can/rx", "/scheduler")}
+    print(
+        f"SIGKILL: lost the last {loss['/scheduler']:.3f} s of ticks, {loss['/can/rx']:.3f} s of frames"
+    )
+    assert 0 < loss["/scheduler"] <= 1.0 and 0 < loss["/can/rx"] <= 1.0
+    # rigctl's own reader: every tick up to the cut, and they replay bit for bit
+    rec = read_recording(path)
+    assert not rec.complete and rec.cut_off
+    assert [t["tick"] for t in rec.ticks] == list(range(len(rec.ticks)))
+    assert len(rec.ticks) * 0.05 >= 2.0
+    result = replay(rec)
+    assert result.exit_code == 0 and result.ticks == len(rec.ticks), result.report()
+    assert any("cut off" in note for note in result.notes)
+
+
+class _Slow:
+    """A consumer stuck for ``stall_s`` on its first batch: the telemetry of an overload."""
+
+    def __init__(self, stall_s):
+        self.stall_s, self.items, self.closed_with = stall_s, [], None
+
+    def write(self, batch, dropped):
+        if batch and not self.items:
+            time.sleep(self.stall_s)
+        self.items += batch
+
+    def close(self, dropped):
+        self.closed_with = dict(dropped)
+
+
+def test_an_overloaded_sink_drops_and_counts_but_never_blocks():
+    consumer = _Slow(stall_s=0.5)
+    q = TelemetryQueue(consumer, name="test", capacity=100)
+    q.put("tick", -1, wake=True)  # the worker takes it and stalls
+    time.sleep(0.05)
+    started = time.perf_counter()
+    for i in range(1000):
+        q.put("tick", i, wake=True)
+    q.put("state", "kept", keep=True)
+    put_s = (time.perf_counter() - started) / 1001
+    q.close()
+    assert put_s < 50e-6  # never waits for the stalled worker
+    assert q.dropped == Counter({"tick": 900}) and consumer.closed_with == {"tick": 900}
+    assert consumer.items == [-1, *range(100), "kept"]

@@ -1,0 +1,238 @@
+"""Rerun recordings read back by Rerun itself (its CLI and its Python reader): every
+entity once per tick, the rig's truth in the same recording, the blueprint; ``serve`` on
+loopback only; analytics switched off before Rerun starts."""
+
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from collections import Counter
+from pathlib import Path
+
+import pytest
+from rerun.chunk import RrdReader
+
+from rigctl.params import load_scenario
+from rigctl.sim import PLANT_COLUMNS
+from rigctl.telemetry import blueprint as bp
+from rigctl.telemetry.rerun_sink import (
+    APPLICATION_ID,
+    RerunError,
+    RerunSink,
+    RigTruthLogger,
+    parse_rerun_mode,
+)
+
+from .test_telemetry_mcap import RERUN, ROOT, run_over_virtual_bus, short_scenario
+
+CONTROLLER_ENTITIES = {f"/{s.path}" for s in bp.CONTROLLER_SERIES}
+TRUTH_ENTITIES = {f"/{s.path}" for s in bp.TRUTH_SERIES.values()}
+
+
+class TruthTee:
+    """The rig's own log, and each row into Rerun: what the virtual rig does with --rerun."""
+
+    def __init__(self, log, truth, t_s_s):
+        self.log, self.truth, self.t_s_s = log, truth, t_s_s
+
+    def record(self, tick, row):
+        self.log.record(tick, row)
+        self.truth.log(tick, tick * self.t_s_s, dict(zip(PLANT_COLUMNS, row, strict=True)))
+
+    def __getattr__(self, name):
+        return getattr(self.log, name)
+
+
+def tee_truth(truth, scenario):
+    return lambda rig: setattr(rig, "log", TruthTee(rig.log, truth, scenario.t_s_s))
+
+
+def rows_by_entity(path, store=None):
+    """Non-static rows per entity of a recording, and the rows of some entities."""
+    reader = RrdReader(path)
+    counts, scalars = Counter(), {}
+    for chunk in reader.stream(store=store):
+        if chunk.is_static:
+            continue
+        counts[chunk.entity_path] += chunk.num_rows
+        batch = chunk.to_record_batch()
+        if "Scalars:scalars" in batch.schema.names:
+            ticks = batch["tick"].to_pylist()
+            values = batch["Scalars:scalars"].to_pylist()
+            scalars.setdefault(chunk.entity_path, {}).update(zip(ticks, values, strict=True))
+    return counts, scalars
+
+
+def rerun_cli(*args, timeout=60):
+    return subprocess.run([RERUN, *map(str, args)], capture_output=True, text=True, timeout=timeout)
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_saved_recordings_have_every_series_per_tick_and_the_truth(tmp_path):
+    scenario = load_scenario(short_scenario(tmp_path, 10.0))
+    recording_id = uuid.uuid4().hex
+    mode = f"save:{tmp_path / 'run.rrd'}"
+    sink = RerunSink(parse_rerun_mode(mode), recording_id, scenario)
+    truth = RigTruthLogger(recording_id, mode)  # the same --rerun text as the controller's
+    loop, rig, outcome, _ = run_over_virtual_bus(
+        scenario, sink, lockstep=True, rig_hook=tee_truth(truth, scenario)
+    )
+    sink.close()
+    truth.close()
+    assert outcome.exit_code == 0 and truth.path == tmp_path / "run.rig.rrd"
+    assert sink.dropped == {} and truth.dropped == {}
+
+    verify = rerun_cli("rrd", "verify", tmp_path / "run.rrd", truth.path)
+    assert verify.returncode == 0, verify.stderr
+    merge = rerun_cli("rrd", "merge", tmp_path / "run.rrd", truth.path, "-o", tmp_path / "m.rrd")
+    assert merge.returncode == 0, merge.stderr
+
+    reader = RrdReader(tmp_path / "m.rrd")
+    assert [(r.application_id, r.recording_id) for r in reader.recordings()] == [
+        (APPLICATION_ID, recording_id)
+    ]  # controller and rig in one recording
+    counts, scalars = rows_by_entity(tmp_path / "m.rrd")
+    for entity in CONTROLLER_ENTITIES | TRUTH_ENTITIES:
+        assert counts[entity] == scenario.ticks == 200, entity
+    assert counts["/safety/state"] == counts["/safety/log"] == 3  # ARMED, RUNNING, SAFE_STOP
+
+    # the values are the loop's and the rig's, tick by tick
+    ticks = range(scenario.ticks)
+    torque = scalars["/ctl/torque"]
+    assert [torque[k] for k in ticks] == [[r[1], r[6]] for r in loop.rows]  # reference, estimate
+    assert [scalars["/ctl/u_p"][k][3] for k in ticks] == [r[13] for r in loop.rows]  # sent
+    truth_torque = scalars["/rig/truth/tau_true_nm"]
+    column = PLANT_COLUMNS.index("tau_true_nm")
+    assert [truth_torque[k][0] for k in rig.log.ticks] == [r[column] for r in rig.log.rows]
+
+    # the blueprint: the controller's layout, for this application
+    (blueprint,) = reader.blueprints()
+    assert blueprint.application_id == APPLICATION_ID
+    names = set()
+    for chunk in reader.stream(store=blueprint):
+        batch = chunk.to_record_batch()
+        if "ViewBlueprint:display_name" in batch.schema.names:
+            for row in batch["ViewBlueprint:display_name"].to_pylist():
+                names.update(row or ())
+    assert {"torque tracking: τ_M reference, estimate, truth [N·m]", "Δp [Pa]", "α_P",
+            "u_P = u_FB + u_DC [V]", "scheduler [ms]", "safety state"} <= names  # fmt: skip
+
+
+def listening_addresses(port):
+    """The local addresses with a TCP socket listening on ``port`` (from /proc/net)."""
+    found = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            local, state = line.split()[1], line.split()[3]
+            address, _, hex_port = local.partition(":")
+            if state == "0A" and int(hex_port, 16) == port:  # LISTEN
+                found.add(address)
+    return found
+
+
+SERVING_RUN = """
+import sys, uuid
+from rigctl.params import load_scenario
+from rigctl.telemetry.rerun_sink import RerunSink, RigTruthLogger, parse_rerun_mode
+from tests.test_telemetry_mcap import run_over_virtual_bus
+from tests.test_telemetry_rerun import tee_truth
+
+scenario, mode, recording_id = load_scenario(sys.argv[1]), sys.argv[2], sys.argv[3]
+truth = RigTruthLogger(recording_id, mode)  # the rig starts first, on the same --rerun
+sink = RerunSink(parse_rerun_mode(mode), recording_id, scenario)
+run_over_virtual_bus(scenario, sink, lockstep=True, rig_hook=tee_truth(truth, scenario))
+truth.close()
+print("served", flush=True)
+sys.stdin.readline()  # until the viewer has it all
+sink.close()
+"""
+
+
+def connections(port, state):
+    """How many TCP sockets on ``port`` are in ``state`` (/proc/net/tcp: 01 ESTABLISHED)."""
+    n = 0
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        fields = line.split()
+        n += fields[3] == state and int(fields[1].partition(":")[2], 16) == port
+    return n
+
+
+def test_serve_listens_on_loopback_only_and_takes_the_rig_truth(tmp_path):
+    """A viewer (here Rerun's CLI saving what it receives) connected to the controller's
+    proxy sees the controller's and the rig's data as one recording, though the rig's
+    logger started before the proxy."""
+    scenario = short_scenario(tmp_path, 5.0)
+    recording_id, port = uuid.uuid4().hex, free_port()
+    controller = subprocess.Popen(
+        [sys.executable, "-c", SERVING_RUN, scenario, f"serve:{port}", recording_id],
+        cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    viewer = None
+    try:
+        assert controller.stdout.readline() == "served\n"
+        assert listening_addresses(port) == {"0100007F"}  # 127.0.0.1, nothing else
+        viewer = subprocess.Popen(
+            [RERUN, f"rerun+http://127.0.0.1:{port}/proxy", "--save", tmp_path / "seen.rrd",
+             "--bind", "127.0.0.1", "--port", str(free_port())],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        give_up = time.monotonic() + 20
+        while connections(port, "01") < 1 and time.monotonic() < give_up:
+            time.sleep(0.05)
+        time.sleep(1.0)  # the proxy replays what it buffered since the start
+    finally:
+        controller.communicate("\n", timeout=30)  # the proxy ends with the process
+    assert viewer.wait(30) == 0, viewer.stderr.read()
+    reader = RrdReader(tmp_path / "seen.rrd")
+    assert [r.recording_id for r in reader.recordings()] == [recording_id]
+    counts, _ = rows_by_entity(tmp_path / "seen.rrd")
+    for entity in CONTROLLER_ENTITIES | TRUTH_ENTITIES:
+        assert counts[entity] == 100, entity
+
+
+def test_analytics_are_off_before_rerun_starts(tmp_path):
+    """In a fresh Rerun configuration (its own XDG directories), opening a sink leaves
+    Rerun's analytics disabled, by its documented opt-out."""
+    env = {**os.environ, "XDG_CONFIG_HOME": str(tmp_path / "config"),
+           "XDG_DATA_HOME": str(tmp_path / "data")}  # fmt: skip
+    script = (
+        "import sys; from rigctl.params import load_scenario; "
+        "from rigctl.telemetry.rerun_sink import RerunSink, parse_rerun_mode; "
+        "RerunSink(parse_rerun_mode('save:' + sys.argv[2]), 'r', load_scenario(sys.argv[1])).close()"
+    )
+    scenario = short_scenario(tmp_path, 1.0)
+    out = subprocess.run([sys.executable, "-c", script, scenario, tmp_path / "x.rrd"], cwd=ROOT,
+                         env=env, capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    config = json.loads((tmp_path / "config" / "rerun" / "analytics.json").read_text())
+    assert config["analytics_enabled"] is False
+
+
+@pytest.mark.parametrize(
+    ("text", "error"),
+    [
+        ("save", "give the file"),
+        ("serve:http", "the port must be a number"),
+        ("serve:70000", "the port must be a number"),
+        ("show", "expected spawn[:PORT], serve[:PORT] or save:FILE.rrd"),
+    ],
+)
+def test_bad_modes_are_clear_errors(text, error):
+    with pytest.raises(ValueError, match=re.escape(error)):
+        parse_rerun_mode(text)
+
+
+@pytest.mark.skipif("DISPLAY" in os.environ or "WAYLAND_DISPLAY" in os.environ,
+                    reason="a display would open a viewer window")  # fmt: skip
+def test_spawn_without_a_display_is_a_clear_error(paper):
+    with pytest.raises(RerunError, match="without a display use --rerun serve or save"):
+        RerunSink(parse_rerun_mode(f"spawn:{free_port()}"), "r", paper)
