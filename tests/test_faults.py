@@ -4,6 +4,7 @@ The same faults run on a real vcan0 in tests/vcan/test_faults_vcan.py."""
 import dataclasses
 import itertools
 import threading
+import time
 
 import can
 import pytest
@@ -110,3 +111,61 @@ def test_rearm_after_the_fault_is_gone(paper):
     ]  # fmt: skip
     assert "re-arm refused" in states[3][1]
     assert states[-1][1] == "scenario complete"
+
+
+class LinkSwitch:
+    """The controller's side of a virtual bus whose link can be taken down, as
+    `ip link set vcan0 down` does on vcan (tests/vcan/test_faults_vcan.py does it for real)."""
+
+    def __init__(self, bus):
+        self.bus, self.down, self.recv_while_down = bus, False, 0
+        self.channel_info = bus.channel_info
+
+    def send(self, msg, timeout=None):
+        if self.down:
+            raise can.CanOperationError("Failed to transmit: Network is down [Error Code 100]")
+        self.bus.send(msg, timeout)
+
+    def recv(self, timeout=None):
+        if self.down:
+            self.recv_while_down += 1
+            raise can.CanOperationError("Error receiving: Network is down [Error Code 100]")
+        return self.bus.recv(timeout)
+
+    def shutdown(self):
+        self.bus.shutdown()
+
+
+def test_bus_loss_waits_for_rearm_without_spinning(paper):
+    sc = dataclasses.replace(paper, duration_s=6.0)
+    channel = f"rigctl-fault-{next(_channels)}"
+    rig_bus = can.Bus(interface="virtual", channel=channel)
+    link = LinkSwitch(can.Bus(interface="virtual", channel=channel))
+    rig = VirtualRig(rig_bus, sc, faults=(parse_fault(f"bus_loss@{FAULT_AT_S}+1"),),
+                     set_link=lambda up: setattr(link, "down", not up))  # fmt: skip
+    stop = threading.Event()
+    thread = threading.Thread(target=rig.run_realtime, kwargs={"stop": stop.is_set}, daemon=True)
+    thread.start()
+    loop = ControlLoop(RigInterface(link), sc, wait_rearm=True)
+    t_rearm = [None]
+
+    def rearm():  # the operator re-arms one second after the link came back
+        if t_rearm[0] is None and not link.down and loop.state == SafetyState.SAFE_STOP:
+            t_rearm[0] = time.monotonic() + 1.0
+        return t_rearm[0] is not None and time.monotonic() >= t_rearm[0]
+
+    outcome = loop.run(rearm=rearm)
+    stop.set()
+    thread.join(5)
+    rig_bus.shutdown()
+    link.shutdown()
+    assert outcome.exit_code == 0, outcome.message
+    states = [(c.new, c.cause) for c in loop.transitions]
+    assert states[2][0] == SafetyState.SAFE_STOP and states[2][1].startswith("BUS_ERROR")
+    assert [s for s, _ in states[3:]] == [
+        SafetyState.ARMED,
+        SafetyState.RUNNING,
+        SafetyState.SAFE_STOP,
+    ]
+    # one second down at 20 Hz: about 20 receive attempts, one a tick, not a spin
+    assert 10 <= link.recv_while_down <= 30

@@ -57,6 +57,7 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", exc)
         code = 3
     finally:
+        rig.faults.close()
         bus.shutdown()
         if args.trace:
             rig.log.save(str(args.trace))

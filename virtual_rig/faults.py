@@ -12,7 +12,8 @@ corrupt_payload a payload bit is flipped after the CRC was computed
 out_of_range    the signal is sent at ``param`` (default: its raw maximum, beyond the DBC range)
 stuck           valid frames, fresh counters, but the value frozen at its last reading
 babble          the target's id is flooded with ``param`` frames per ms (default 2)
-bus_loss        the bus interface goes down (``ip link set <if> down``), then up again
+bus_loss        the bus interface goes down (``ip link set <if> down``) for ``duration``
+                seconds of wall time (a lockstep rig's own clock stops with its link)
 ==============  =====================================================================
 
 Command line: ``--fault NAME:TARGET@START+DURATION[=PARAM]``, e.g.
@@ -59,7 +60,7 @@ class FaultInjector:
         bus: can.BusABC,
         codec: FrameCodec,
         faults: tuple[Fault, ...],
-        set_link: Callable[[bool], None] | None = None,
+        set_link: Callable[[bool], None] = lambda up: None,
     ) -> None:
         """``set_link(up)`` takes the bus interface down or up (for bus_loss)."""
         self.bus = bus
@@ -70,7 +71,7 @@ class FaultInjector:
         self._last: dict[int, can.Message] = {}  # the newest frame sent, per id
         self._stuck_value: dict[int, float] = {}
         self._delayed: deque[tuple[float, can.Message]] = deque()
-        self._link_down = False
+        self._link_up_at: float | None = None  # time.monotonic() at which bus_loss ends
         self.injected = dict.fromkeys(FAULTS, 0)
         self.first_wall_s: dict[str, float] = {}  # time.time() of each fault's first action
 
@@ -110,7 +111,7 @@ class FaultInjector:
             self._delayed.append((now_s + 1e-3 * (delay.param or 200.0), msg))
             return
         self._last[fid] = msg
-        self._send(msg)
+        self.send(msg)
 
     def _out_of_range(self, name: str, signal: str, fault: Fault) -> can.Message:
         sig = self.codec.db.get_message_by_name(name).get_signal_by_name(signal)
@@ -122,21 +123,34 @@ class FaultInjector:
     def tick(self, now_s: float) -> None:
         """Time-driven faults: delayed frames due, babbling, and the bus going down or up."""
         while self._delayed and self._delayed[0][0] <= now_s:
-            self._send(self._delayed.popleft()[1])
+            self.send(self._delayed.popleft()[1])
         for f in self._active(now_s):
             if f.name == "babble":
                 fid = self._ids[f.target]
                 junk = can.Message(arbitration_id=fid, data=bytes(8), is_extended_id=False)
                 for _ in range(round(10 * (f.param or 2.0))):  # per 10 ms plant step
-                    self._send(junk)
+                    self.send(junk)
                 self._count("babble")
-        down = any(f.name == "bus_loss" for f in self._active(now_s))
-        if down != self._link_down and self._set_link is not None:
-            self._link_down = down
-            self._set_link(not down)
-            if down:
-                self._count("bus_loss")
-            log.warning("fault bus_loss: interface %s", "down" if down else "up")
+        loss = next((f for f in self._active(now_s) if f.name == "bus_loss"), None)
+        if loss is not None and self._link_up_at is None and "bus_loss" not in self.first_wall_s:
+            self._set_link(False)
+            self._link_up_at = time.monotonic() + loss.duration_s
+            self._count("bus_loss")
+            log.warning("fault bus_loss: interface down for %.1f s", loss.duration_s)
+        self.restore_link()
+
+    def close(self) -> None:
+        """The link comes back whenever the rig stops, even in the middle of a bus loss."""
+        if self._link_up_at is not None:
+            self._link_up_at = 0.0
+            self.restore_link()
+
+    def restore_link(self) -> None:
+        """Bring the interface back once the bus loss has lasted its wall-clock duration."""
+        if self._link_up_at is not None and time.monotonic() >= self._link_up_at:
+            self._set_link(True)
+            self._link_up_at = None
+            log.warning("fault bus_loss: interface up")
 
     def _count(self, name: str) -> None:
         self.injected[name] += 1
@@ -144,11 +158,12 @@ class FaultInjector:
             self.first_wall_s[name] = time.time()
             log.warning("fault %s active from %.6f", name, self.first_wall_s[name])
 
-    def _send(self, msg: can.Message) -> None:
+    def send(self, msg: can.Message) -> None:
+        """Every frame of the rig goes out here, so a link taken down is no crash."""
         try:
             self.bus.send(msg)
         except can.CanError:
-            if not self._link_down:  # a full queue under babbling; a down link is expected
+            if self._link_up_at is None:  # only a link we took down may refuse frames
                 raise
 
 

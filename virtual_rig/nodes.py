@@ -99,7 +99,9 @@ class VirtualRig:
         self.bus = bus
         self.scenario = scenario
         self.codec = FrameCodec() if codec is None else codec
-        self.faults = FaultInjector(bus, self.codec, scenario.faults + faults, set_link)
+        self.faults = FaultInjector(
+            bus, self.codec, scenario.faults + faults, set_link or (lambda up: None)
+        )
         self.plant = HstPlant(
             scenario.plant, initial_plant_state(scenario.alpha_m_ref(0.0)), seed=scenario.seed
         )
@@ -134,7 +136,7 @@ class VirtualRig:
 
     def _status(self, tick: int) -> None:
         neutral = self.servo_p.timed_out
-        self.bus.send(self.codec.encode("RIG_STATUS", {
+        self.faults.send(self.codec.encode("RIG_STATUS", {
             "RIG_VALVES_NEUTRAL": float(neutral), "RIG_FAULT_ACTIVE": 0.0, "RIG_TICK": tick,
         }))  # fmt: skip
 
@@ -199,6 +201,7 @@ class VirtualRig:
         last_heard = time.monotonic()
         while k < sc.ticks and not stop():
             msg = self.bus.recv(timeout=0.5)
+            self.faults.restore_link()
             if msg is None:
                 if time.monotonic() - last_heard > timeout_s:
                     raise TimeoutError(f"lockstep: no sync for {timeout_s:.0f} s at tick {k}")

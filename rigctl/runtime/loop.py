@@ -352,13 +352,19 @@ class ControlLoop:
                 )
 
     def _await_rig_tick(self, k: int) -> None:
+        """Lockstep: until RIG_STATUS(k); a heartbeat each 0.5 s meanwhile shows we are alive
+        and finds a bus that has gone away."""
         give_up = self.clock() + self.rig_timeout_s
         while self.rig.rig_tick != k:
             if self.clock() >= give_up:
                 raise SafetyFault(
                     Cause.RIG_LOST, f"no samples of tick {k} within {self.rig_timeout_s} s"
                 )
-            self.rig.poll(until_s=give_up, done=lambda: self.rig.rig_tick == k)
+            self.rig.poll(
+                until_s=min(give_up, self.clock() + 0.5), done=lambda: self.rig.rig_tick == k
+            )
+            if self.rig.rig_tick != k:
+                self.rig.heartbeat(self.state, self.cause, k)
 
     # ----------------------------------------------------------------- state
 
