@@ -2,12 +2,16 @@
 private network namespace with loopback alone (nothing leaves the host)."""
 
 import json
+import sys
 
+import can
 import numpy as np
 import pytest
 
-from drivers.bus import private_netns_argv
+from drivers.bus import UDP_GROUP, private_netns_argv
+from drivers.codec import FrameCodec
 from rigctl.params import load_scenario
+from rigctl.runtime.safety import Cause, SafetyState
 from rigctl.sim import TIMING_KEYS, report, simulate
 
 from .conftest import SCENARIOS
@@ -59,3 +63,34 @@ def test_realtime_over_udp_tracks_within_margin_of_simulation(tmp_path):
     slope_rms = np.sqrt(np.mean(np.gradient([sc.tau_m_ref_nm(x) for x in t], t) ** 2))
     print(f"real time over UDP: torque RMS {rt_rms:.3f} N·m (sim {sim_rms:.3f}), {stats}")
     assert rt_rms <= 1.2 * sim_rms + slope_rms * 0.020
+
+
+def test_killed_rig_is_noticed_within_two_ticks_over_udp(tmp_path):
+    """Two processes and an independent observer (python-can's own Logger on the group):
+    SIGKILL of the virtual rig; the controller stops after two ticks without samples,
+    with the safe values on the bus, and exits non-zero with a clear line."""
+    py, scenario = sys.executable, SCENARIOS / "paper_30s.toml"
+    observer = (f"import can, time; bus = can.Bus(interface='udp_multicast', channel='{UDP_GROUP}', "
+                f"hop_limit=0); n = can.Notifier(bus, [can.Logger('{tmp_path}/bus.log')]); "
+                "time.sleep(25); n.stop(); bus.shutdown()")  # fmt: skip
+    script = (
+        f'{py} -c "{observer}" & obs=$!; sleep 1; '
+        f"{py} -m virtual_rig.cli --bus udp_multicast --scenario {scenario} > {tmp_path}/rig.log 2>&1 & rig=$!; "
+        f"{py} -m rigctl.cli run --bus udp_multicast --scenario {scenario} > {tmp_path}/ctl.log 2>&1 & ctl=$!; "
+        f"sleep 8; kill -KILL $rig; wait $ctl; code=$?; wait $obs; exit $code"
+    )
+    out = in_netns(script, 120)
+    ctl_text = (tmp_path / "ctl.log").read_text()
+    assert out.returncode == Cause.RIG_LOST, ctl_text
+    assert "rigctl: error: RIG_LOST at tick" in ctl_text
+    assert "without a new valid frame for 2 ticks" in ctl_text
+    codec = FrameCodec()
+    frames = [(m.timestamp, codec.decode(m)) for m in can.LogReader(str(tmp_path / "bus.log"))
+              if m.arbitration_id in codec.owner_ids | {codec.frame_id("DP_SENSOR")}]  # fmt: skip
+    last_sample = max(ts for ts, f in frames if f.name == "DP_SENSOR")
+    hb = [f for ts, f in frames if f.name == "RIGCTL_HEARTBEAT" and ts > last_sample]
+    first_tick_after = int(hb[0].values["HB_TICK"])
+    assert hb[-1].values["HB_STATE"] == SafetyState.SAFE_STOP
+    assert int(hb[-1].values["HB_TICK"]) - first_tick_after == 2
+    u_p = [f for ts, f in frames if f.name == "SERVO_P_CMD" and ts > last_sample]
+    assert u_p[-1].values["U_P_V"] == 0.0
