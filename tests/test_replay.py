@@ -71,7 +71,7 @@ def test_a_rearmed_run_replays_bit_exact(tmp_path):
     assert len(rec.ticks) < 100  # the safe-stop ticks have no record
     result = replay(rec)
     assert result.exit_code == 0, result.report()
-    assert (result.ticks, result.segments) == (len(rec.ticks), 2)
+    assert (result.ticks, result.segments, result.frames) == (len(rec.ticks), 2, 2 * len(rec.ticks))
 
 
 def test_an_altered_weight_fails_at_its_first_divergence(lockstep_run, tmp_path):

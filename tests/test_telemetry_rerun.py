@@ -2,6 +2,7 @@
 entity once per tick, the rig's truth in the same recording, the blueprint; ``serve`` on
 loopback only; analytics switched off before Rerun starts."""
 
+import argparse
 import json
 import os
 import re
@@ -19,6 +20,8 @@ from rerun.chunk import RrdReader
 from rigctl.params import load_scenario
 from rigctl.sim import PLANT_COLUMNS
 from rigctl.telemetry import blueprint as bp
+from rigctl.telemetry.mcap_sink import McapSink, read_recording
+from rigctl.telemetry.record import NullSink
 from rigctl.telemetry.rerun_sink import (
     APPLICATION_ID,
     RerunError,
@@ -26,6 +29,7 @@ from rigctl.telemetry.rerun_sink import (
     RigTruthLogger,
     parse_rerun_mode,
 )
+from rigctl.telemetry.sinks import RECORDING_ID_ENV, add_telemetry_arguments, open_sink
 
 from .test_telemetry_mcap import RERUN, ROOT, run_over_virtual_bus, short_scenario
 
@@ -236,3 +240,29 @@ def test_bad_modes_are_clear_errors(text, error):
 def test_spawn_without_a_display_is_a_clear_error(paper):
     with pytest.raises(RerunError, match="without a display use --rerun serve or save"):
         RerunSink(parse_rerun_mode(f"spawn:{free_port()}"), "r", paper)
+
+
+def test_serve_on_a_port_in_use_is_a_clear_error(paper):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(RerunError, match=f"127.0.0.1:{port} is in use"):
+            RerunSink(parse_rerun_mode(f"serve:{port}"), "r", paper)
+
+
+def test_open_sink_builds_what_the_arguments_ask(tmp_path, paper, monkeypatch):
+    monkeypatch.setenv(RECORDING_ID_ENV, "from-the-launcher")
+    parser = argparse.ArgumentParser()
+    add_telemetry_arguments(parser)
+    assert isinstance(open_sink(parser.parse_args([]), paper), NullSink)
+    args = parser.parse_args(["--record", str(tmp_path / "r.mcap"), "--rerun",
+                              f"save:{tmp_path / 'r.rrd'}"])  # fmt: skip
+    assert args.rerun_recording_id == "from-the-launcher"
+    sink = open_sink(args, paper)
+    assert [type(s) for s in sink.sinks] == [McapSink, RerunSink]
+    assert sink.sinks[1].recording_id == "from-the-launcher"
+    sink.close()
+    assert read_recording(tmp_path / "r.mcap").complete
+    with pytest.raises(ValueError, match="expected spawn"):
+        open_sink(parser.parse_args(["--rerun", "live"]), paper)

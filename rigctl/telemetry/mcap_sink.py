@@ -20,9 +20,10 @@ paths relative to one another), ``rigctl.run`` (git revision, versions, the reso
 configuration, the mode), and at close ``rigctl.summary`` (counts, drops). Every message's
 log time is the wall clock (ns) at which the runtime handed it over.
 
-A SIGKILL loses at most the last ``flush_s`` (0.25 s) and the tick in progress: the
-worker closes a chunk and flushes the file at least that often. :func:`read_recording`
-reads such a cut-off file up to its last complete chunk.
+A SIGKILL loses what followed the last closed chunk: the worker closes one and flushes the
+file at its first wake-up ``flush_s`` (0.25 s) after the previous one, a wake-up being the
+end of each tick (every 0.5 s without ticks). :func:`read_recording` reads such a cut-off
+file up to its last complete chunk.
 """
 
 from __future__ import annotations
@@ -319,6 +320,8 @@ class _McapWriter:
         self._sched_channel = channel(SCHEDULER_TOPIC, "rigctl.SchedulerTick", SCHEDULER_SCHEMA)
         self._state_channel = channel(STATE_TOPIC, "rigctl.StateChange", STATE_SCHEMA)
         self._next_tick = 0  # the tick the frames now arriving belong to
+        self._heartbeat_id = self._db.get_message_by_name("RIGCTL_HEARTBEAT").frame_id
+        self._sync_id = self._db.get_message_by_name("LOCKSTEP_SYNC").frame_id
         self.counts: Counter[str] = Counter()
         self._flushed = time.monotonic()
         self._pending = False
@@ -341,37 +344,52 @@ class _McapWriter:
         publish_ns = wall_ns if publish_ns is None else publish_ns
         self._writer.add_message(channel, wall_ns, _dumps(message), publish_ns)
 
+    def _decode(self, msg: can.Message) -> dict[str, Any] | None:
+        if msg.arbitration_id not in self._signals or msg.is_extended_id or msg.is_error_frame:
+            self.counts["frames_unknown"] += 1
+            return None
+        try:
+            signals = self._db.decode_message(msg.arbitration_id, bytes(msg.data), False)
+        except (DecodeError, ValueError):
+            self.counts["frames_undecodable"] += 1
+            return None
+        return signals  # type: ignore[return-value]  # a plain message: signal -> number
+
+    def _tick_of(self, direction: str, msg: can.Message, signals: dict[str, Any] | None) -> int:
+        """The loop tick a frame belongs to, from the controller's heartbeat, which every tick
+        sends (RUNNING or not) after its commands: frames after heartbeat k-1 were received
+        before tick k or sent in it; a lockstep sync follows its tick's heartbeat."""
+        if direction == "tx" and signals is not None:
+            if msg.arbitration_id == self._heartbeat_id:
+                self._next_tick = int(signals["HB_TICK"]) + 1
+                return self._next_tick - 1
+            if msg.arbitration_id == self._sync_id and signals["SYNC_TICK"] == self._next_tick - 1:
+                return self._next_tick - 1
+        return self._next_tick
+
     def _frame(self, direction: str, msg: can.Message, wall_ns: int) -> None:
-        data = bytes(msg.data)
+        signals = self._decode(msg)
+        tick = self._tick_of(direction, msg, signals)
         bus_ns = round(msg.timestamp * 1e9) if msg.timestamp else wall_ns
         self._add(
             self._frames[direction],
             wall_ns,
             {
                 "direction": direction,
-                "tick": self._next_tick,
+                "tick": tick,
                 "bus_timestamp_s": msg.timestamp,
                 "arbitration_id": msg.arbitration_id,
                 "is_extended_id": msg.is_extended_id,
                 "is_error_frame": msg.is_error_frame,
                 "dlc": msg.dlc,
-                "data": base64.b64encode(data).decode(),
+                "data": base64.b64encode(bytes(msg.data)).decode(),
             },
             bus_ns,
         )
         self.counts[f"frames_{direction}"] += 1
-        channel = self._signals.get(msg.arbitration_id)
-        if channel is None or msg.is_extended_id or msg.is_error_frame:
-            self.counts["frames_unknown"] += 1
-            return
-        try:
-            signals = self._db.decode_message(msg.arbitration_id, data, decode_choices=False)
-        except (DecodeError, ValueError):
-            self.counts["frames_undecodable"] += 1
-            return
-        self._add(
-            channel, wall_ns, {"direction": direction, "tick": self._next_tick, **signals}, bus_ns
-        )
+        if signals is not None:
+            message = {"direction": direction, "tick": tick, **signals}
+            self._add(self._signals[msg.arbitration_id], wall_ns, message, bus_ns)
 
     def _tick(self, r: TickRecord, dropped: int) -> None:
         wall_ns = round(r.wall_s * 1e9)
@@ -392,7 +410,6 @@ class _McapWriter:
             },
         )
         self.counts["ticks"] += 1
-        self._next_tick = r.tick + 1
 
     def _state(self, c: StateChange) -> None:
         self._add(
@@ -459,7 +476,9 @@ class McapSink:
         self._queue.put("frame", (direction, msg, time.time_ns()))
 
     def tick(self, record: TickRecord | None) -> None:
-        if record is not None:  # a tick that produced no record (a safe stop) has none
+        if record is None:  # a tick without a record (a safe stop): its frames still go
+            self._queue.wake()
+        else:
             self._queue.put("tick", record, wake=True)
 
     def state(self, change: StateChange) -> None:

@@ -2,10 +2,10 @@
 
 The loop never waits on telemetry: :meth:`TelemetryQueue.put` appends to a deque (atomic
 under the GIL) or, when ``capacity`` items are already waiting, drops the item and counts
-it by kind. The worker wakes when the producer marks the end of a tick (or every
-``wake_s``), takes everything queued and hands it to its consumer in one call. It so runs
-right after a tick, while the loop sleeps until its next deadline, and its work does not
-contend with the tick's.
+it by kind. The worker wakes when the producer marks the end of a tick, takes everything
+queued and hands it to its consumer in one call. It so runs right after a tick, while the
+loop waits for its next deadline, and does not contend for the GIL with the next tick's
+computation. Without ticks (before the first, in a safe stop) it wakes every ``wake_s``.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ class TelemetryQueue(Generic[T]):
     """A bounded queue from one producer thread to one worker thread and its consumer."""
 
     def __init__(
-        self, consumer: Consumer[T], *, name: str, capacity: int = 1 << 16, wake_s: float = 0.1
+        self, consumer: Consumer[T], *, name: str, capacity: int = 1 << 16, wake_s: float = 0.5
     ) -> None:
         self.name = name
         self.capacity = capacity
@@ -62,6 +62,10 @@ class TelemetryQueue(Generic[T]):
             self._items.append(item)
         if wake:
             self._wake.set()
+
+    def wake(self) -> None:
+        """Let the worker take what is queued (the end of a tick without a record)."""
+        self._wake.set()
 
     def _run(self) -> None:
         while True:

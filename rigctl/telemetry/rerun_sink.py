@@ -30,12 +30,13 @@ import socket
 import subprocess
 import tempfile
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
+import rerun.blueprint as rrb
 import rerun_cli
 
 from rigctl.params import Scenario
@@ -111,35 +112,44 @@ def _listening(port: int) -> bool:
         return s.connect_ex((LOOPBACK, port)) == 0
 
 
+def _await_listening(port: int, timeout_s: float, alive: Callable[[], bool]) -> bool:
+    give_up = time.monotonic() + timeout_s
+    while not _listening(port) and alive() and time.monotonic() < give_up:
+        time.sleep(0.05)
+    return _listening(port)
+
+
 def _spawn_viewer(port: int, timeout_s: float = 10.0) -> None:
     """A native viewer with its server on loopback (``rerun.spawn`` binds every interface);
     one already listening on ``port`` is reused."""
     if _listening(port):
         return
-    log = tempfile.TemporaryFile()  # noqa: SIM115 (the viewer's output, for the error below)
     argv = [str(rerun_executable()), "--port", str(port), "--bind", LOOPBACK]
-    proc = subprocess.Popen(
-        argv,
-        stdout=log,
-        stderr=log,
-        start_new_session=True,
-        env={**os.environ, "RERUN_APP_ONLY": "true"},
-    )
-    give_up = time.monotonic() + timeout_s
-    while not _listening(port) and proc.poll() is None and time.monotonic() < give_up:
-        time.sleep(0.05)
-    try:
-        proc.wait(timeout=1.0)  # a viewer that cannot open a window exits right after binding
-    except subprocess.TimeoutExpired:
-        if _listening(port):
-            return
-        proc.kill()
-    log.seek(0)
-    tail = log.read().decode(errors="replace").strip().splitlines()[-1:]
+    with tempfile.TemporaryFile() as log:  # the viewer's output, for the error below
+        env = {**os.environ, "RERUN_APP_ONLY": "true"}
+        proc = subprocess.Popen(argv, stdout=log, stderr=log, start_new_session=True, env=env)
+        _await_listening(port, timeout_s, lambda: proc.poll() is None)
+        try:
+            proc.wait(timeout=1.0)  # a viewer that cannot open a window exits after binding
+        except subprocess.TimeoutExpired:
+            if _listening(port):
+                return
+            proc.kill()
+        log.seek(0)
+        tail = log.read().decode(errors="replace").strip().splitlines()[-1:]
     raise RerunError(
         f"the Rerun viewer did not start on {LOOPBACK}:{port} (exit code {proc.returncode}): "
         f"{tail[0] if tail else 'no output'}; without a display use --rerun serve or save:FILE.rrd"
     )
+
+
+def _serve(rec: rr.RecordingStream, port: int, layout: rrb.Blueprint) -> None:
+    """Rerun's gRPC proxy on loopback (its own default binds every interface)."""
+    if _listening(port):  # Rerun would only log its bind failure
+        raise RerunError(f"{LOOPBACK}:{port} is in use (another viewer or proxy?): serve:PORT")
+    rec.set_sinks(rr.GrpcServerSink(bind_ip=LOOPBACK, port=port), default_blueprint=layout)
+    if not _await_listening(port, 5.0, lambda: True):
+        raise RerunError(f"Rerun's gRPC proxy did not start listening on {LOOPBACK}:{port}")
 
 
 def _style(rec: rr.RecordingStream, series: Sequence[bp.Series]) -> None:
@@ -164,16 +174,17 @@ class _Columns:
 
     def send(self, rec: rr.RecordingStream) -> None:
         for path, (ticks, times, rows) in self._data.items():
-            rec.send_columns(
-                path,
-                indexes=[
-                    rr.TimeColumn("tick", sequence=ticks),
-                    rr.TimeColumn("time", duration=times),
-                ],
-                columns=rr.Scalars.columns(scalars=np.array(rows, dtype=np.float64)),
-            )
+            rec.send_columns(path, *_arrow(ticks, times, rows))
         self._data.clear()
         self.since = None
+
+
+def _arrow(
+    ticks: list[int], times: list[float], rows: list[tuple[float, ...]]
+) -> tuple[list[rr.TimeColumn], rr.ComponentColumnList]:
+    """The tick and time indexes and the Scalars column of one entity's rows."""
+    indexes = [rr.TimeColumn("tick", sequence=ticks), rr.TimeColumn("time", duration=times)]
+    return indexes, rr.Scalars.columns(scalars=np.array(rows, dtype=np.float64))
 
 
 def _tick_rows(r: TickRecord, dropped: int) -> dict[str, tuple[float, ...]]:
@@ -221,6 +232,7 @@ class _RerunWriter:
         self._columns = _Columns()
         self._join = join
         self._give_up = time.monotonic() + join_timeout_s
+        _arrow([0], [0.0], [(0.0,)])  # the first build costs ~50 ms (pyarrow): not mid-run
 
     def _try_join(self) -> None:
         assert self._join is not None
@@ -292,8 +304,7 @@ class RerunSink:
             mode.path.parent.mkdir(parents=True, exist_ok=True)
             rec.save(mode.path, default_blueprint=layout)
         elif mode.kind == "serve":
-            server = rr.GrpcServerSink(bind_ip=LOOPBACK, port=mode.port)
-            rec.set_sinks(server, default_blueprint=layout)
+            _serve(rec, mode.port, layout)
         else:
             _spawn_viewer(mode.port)
             rec.connect_grpc(mode.url, default_blueprint=layout)
@@ -311,7 +322,7 @@ class RerunSink:
         pass
 
     def tick(self, record: TickRecord | None) -> None:
-        if record is not None:  # a tick that produced no record (a safe stop) shows nothing
+        if record is not None:  # a tick without a record (a safe stop) shows nothing
             self._queue.put("tick", record, wake=True)
 
     def state(self, change: StateChange) -> None:
