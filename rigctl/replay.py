@@ -198,7 +198,7 @@ def replay(
     if controller is not None:
         sc = dataclasses.replace(sc, controller=controller)
     run = rec.meta("rigctl.run")
-    mode = "lockstep" if json.loads(run.get("lockstep", "false")) else "real time"
+    mode = run.get("mode", "?")
     result = ReplayResult(rec.path, sc.name, mode, notes=_notes(rec, controller_file))
     commands = _command_frames(rec)
     restarts = {s["tick"] for s in rec.states if state_name(s["new"]) == "RUNNING"}

@@ -259,6 +259,7 @@ def run_metadata(
         "t_s_s": repr(scenario.t_s_s),
         "ticks": str(scenario.ticks),
         "lockstep": json.dumps(lockstep),
+        "mode": "lockstep" if lockstep else "real time",
         "resolved_config": resolved_config(scenario),
         "git_revision": revision,
         "git_dirty": json.dumps(dirty),

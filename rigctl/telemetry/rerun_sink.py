@@ -5,15 +5,16 @@ Modes (``--rerun``), all on loopback only:
 - ``spawn[:PORT]``: a native viewer whose server listens on 127.0.0.1:PORT (default 9876;
   an already running viewer there is reused), and the recording streamed to it;
 - ``serve[:PORT]``: Rerun's gRPC proxy hosted on 127.0.0.1:PORT; viewers connect with
-  ``rerun rerun+http://127.0.0.1:PORT/proxy`` (and see everything since the start);
+  ``rerun rerun+http://127.0.0.1:PORT/proxy`` and get everything since the start (the
+  proxy lives until the process ends while a viewer is connected);
 - ``save:FILE.rrd``: a file, complete once the sink is closed.
 
 The controller and the virtual rig (a separate process) log into one recording: the same
 application id (:data:`APPLICATION_ID`) and recording id. The rig's
 :class:`RigTruthLogger` takes the same mode text: with ``spawn`` and ``serve`` it connects
 to the controller's viewer or proxy, with ``save:FILE.rrd`` it writes ``FILE.rig.rrd``
-beside it (``rerun FILE.rrd FILE.rig.rrd`` shows both as one recording; ``rerun rrd merge``
-joins them).
+beside it (open both in one viewer, ``rerun FILE.rrd FILE.rig.rrd``, or join them with
+``rerun rrd merge``).
 
 Rerun's usage analytics are switched off with its documented opt-out, ``rerun analytics
 disable``, before any recording stream, viewer or server exists.
@@ -34,6 +35,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import can
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
@@ -318,7 +320,7 @@ class RerunSink:
     def dropped(self) -> Mapping[str, int]:
         return self._queue.dropped
 
-    def frame(self, direction: str, msg: object) -> None:
+    def frame(self, direction: str, msg: can.Message) -> None:
         pass
 
     def tick(self, record: TickRecord | None) -> None:

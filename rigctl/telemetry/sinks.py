@@ -103,20 +103,24 @@ def open_sink(args: argparse.Namespace, scenario: Scenario) -> Sink:
     """The sinks ``args`` ask for (NullSink if none); close it after the run. Raises
     ValueError for a malformed ``--rerun``, RerunError/OSError if a sink cannot open."""
     sinks: list[Sink] = []
-    if getattr(args, "record", None):
-        from rigctl.telemetry.mcap_sink import McapSink
-
-        lockstep = bool(getattr(args, "lockstep", False))
-        run_info = {"mode": "lockstep" if lockstep else "real time"}
-        if getattr(args, "bus", None):
-            run_info["bus"] = str(args.bus)
-        sinks.append(McapSink(args.record, scenario, lockstep=lockstep, run_info=run_info))
+    rerun_mode = None
     if getattr(args, "rerun", None):
         from rigctl.telemetry.rerun_sink import RerunSink, parse_rerun_mode
 
-        mode = parse_rerun_mode(args.rerun)
+        rerun_mode = parse_rerun_mode(args.rerun)  # before anything opens
+    if getattr(args, "record", None):
+        from rigctl.telemetry.mcap_sink import McapSink
+
+        # rigctl sim runs in virtual time: no deadlines, as in lockstep
+        simulated = getattr(args, "command", None) == "sim"
+        lockstep = simulated or bool(getattr(args, "lockstep", False))
+        run_info = {"mode": "simulation"} if simulated else {}
+        if getattr(args, "bus", None):
+            run_info["bus"] = str(args.bus)
+        sinks.append(McapSink(args.record, scenario, lockstep=lockstep, run_info=run_info))
+    if rerun_mode is not None:
         try:
-            sinks.append(RerunSink(mode, args.rerun_recording_id, scenario))
+            sinks.append(RerunSink(rerun_mode, args.rerun_recording_id, scenario))
         except Exception:
             FanOut(sinks).close()  # a started MCAP recording is still finished
             raise
