@@ -330,10 +330,6 @@ class RerunSink:
     def state(self, change: StateChange) -> None:
         self._queue.put("state", change, wake=True, keep=True)
 
-    def truth(self, tick: int, t_s: float, values: Mapping[str, float]) -> None:
-        """The plant's truth in the same process (``rigctl sim``), as RigTruthLogger.log."""
-        self._queue.put("truth", (tick, t_s, dict(values)))
-
     def close(self) -> None:
         self._queue.close()
 
@@ -341,7 +337,8 @@ class RerunSink:
 class RigTruthLogger:
     """The virtual rig's ground truth (``rig/truth/<column>``) into the controller's
     recording: same application id, the controller's ``recording_id``, the controller's
-    ``--rerun`` mode text. Off the rig's hot path like the sinks.
+    ``--rerun`` mode text; from the rig's process, or beside the RerunSink in one process
+    (``rigctl sim``). Off the rig's hot path like the sinks.
 
     With ``spawn`` / ``serve`` it joins the controller's viewer or proxy as soon as that
     listens (within ``join_timeout_s``). :meth:`close` raises TelemetryError if the last
