@@ -15,7 +15,7 @@ from pathlib import Path
 import can
 import pytest
 
-from drivers.codec import FrameCodec
+from drivers.codec import FrameCodec, FrameError
 from rigctl.params import load_scenario
 from rigctl.sim import TIMING_KEYS, report, simulate
 
@@ -46,9 +46,15 @@ class Candump:
         self.out.close()
 
     def frames(self):
-        """(timestamp, checked frame) of every frame candump logged, via python-can."""
-        codec = FrameCodec()
-        return [(m.timestamp, codec.decode(m)) for m in can.LogReader(str(self.path))]
+        """(timestamp, checked frame) of every valid frame candump logged, via python-can;
+        the frames that fail the checks (injected faults) are counted in ``self.invalid``."""
+        codec, valid, self.invalid = FrameCodec(), [], 0
+        for m in can.LogReader(str(self.path)):
+            try:
+                valid.append((m.timestamp, codec.decode(m)))
+            except FrameError:
+                self.invalid += 1
+        return valid
 
 
 def test_lockstep_over_vcan_equals_simulation_and_candump_agrees(tmp_path):

@@ -44,8 +44,9 @@ def run_fault(tmp_path, spec):
         ctl = subprocess.run([sys.executable, "-m", "rigctl.cli", "run", *common, "--rig-timeout",
                               "60"], cwd=ROOT, stdout=logs["ctl"], stderr=subprocess.STDOUT,
                              timeout=600)  # fmt: skip
-        rig.send_signal(signal.SIGTERM)
-        rig.wait(60)
+        if ctl.returncode != 0:  # the controller stopped early: the rig waits for its sync
+            rig.send_signal(signal.SIGTERM)
+        rig.wait(60)  # after a complete scenario the lockstep rig ends by itself
     for f in logs.values():
         f.close()
     texts = {name: (tmp_path / f"{name}.log").read_text() for name in logs}
