@@ -9,6 +9,8 @@ from pathlib import Path
 
 from rigctl.analysis import verify
 from rigctl.params import ConfigError
+from rigctl.replay import register_replay
+from rigctl.telemetry.sinks import add_telemetry_arguments
 
 
 def _sim(args: argparse.Namespace) -> int:
@@ -16,10 +18,21 @@ def _sim(args: argparse.Namespace) -> int:
 
     from rigctl.params import load_scenario
     from rigctl.sim import report, simulate
+    from rigctl.telemetry.sinks import open_rig_truth, open_sink
 
     scenario = load_scenario(args.scenario)
-    with tqdm(total=scenario.ticks, unit="tick", disable=None, leave=False) as bar:
-        result = simulate(scenario, progress=lambda done: bar.update(done - bar.n))
+    try:
+        sink, truth = open_sink(args, scenario), open_rig_truth(args)
+    except (ValueError, OSError, RuntimeError) as exc:
+        print(f"rigctl: telemetry: {exc}", file=sys.stderr)
+        return 2
+    try:
+        with tqdm(total=scenario.ticks, unit="tick", disable=None, leave=False) as bar:
+            result = simulate(scenario, lambda done: bar.update(done - bar.n), sink, truth)
+    finally:
+        _close_sink(sink)
+        if truth is not None:
+            _close_sink(truth)
     rep = report(result)
     print(
         f"{rep['scenario']}: {rep['ticks']} ticks, torque RMS error "
@@ -49,6 +62,7 @@ def _run(args: argparse.Namespace) -> int:
     from rigctl.runtime.loop import ControlLoop, realtime_setup
     from rigctl.runtime.rig_io import RigInterface
     from rigctl.runtime.signals import RearmRequest, StopRequest
+    from rigctl.telemetry.sinks import open_sink
 
     scenario = load_scenario(args.scenario)
     try:
@@ -83,7 +97,15 @@ def _run(args: argparse.Namespace) -> int:
     )
     if not args.lockstep:
         print(f"rigctl: {realtime_setup(args.cpu)}")
-    loop = ControlLoop(RigInterface(bus, codec), scenario, lockstep=args.lockstep,
+    try:  # after the real-time setup: the telemetry workers inherit it
+        sink = open_sink(args, scenario)
+    except (ValueError, OSError, RuntimeError) as exc:
+        bus.shutdown()
+        print(f"rigctl: telemetry: {exc}", file=sys.stderr)
+        return 2
+    if args.rerun:
+        print(f"rigctl: Rerun recording {args.rerun_recording_id} ({args.rerun})")
+    loop = ControlLoop(RigInterface(bus, codec, sink), scenario, lockstep=args.lockstep,
                        wait_rearm=args.wait_rearm, keep_trace=args.trace is not None,
                        rig_timeout_s=args.rig_timeout)  # fmt: skip
     if args.wait_rearm:
@@ -92,6 +114,7 @@ def _run(args: argparse.Namespace) -> int:
         outcome = loop.run(stop=stop, rearm=RearmRequest())
     finally:
         bus.shutdown()
+        _close_sink(sink)
         if args.trace:
             loop.save_trace(str(args.trace))
     stats = loop.stats.summary()
@@ -109,61 +132,59 @@ def _run(args: argparse.Namespace) -> int:
     return outcome.exit_code
 
 
+def _close_sink(sink) -> None:
+    """Finish the recordings; a sink that failed during the run says so in one line."""
+    from rigctl.telemetry.queue import TelemetryError
+
+    try:
+        sink.close()
+    except TelemetryError as exc:
+        print(f"rigctl: telemetry: {exc}", file=sys.stderr)
+
+
 def _demo(args: argparse.Namespace) -> int:
-    """Virtual rig (a child process) and controller on the embedded default bus."""
+    """Virtual rig (a child process) and controller on the embedded default bus, with the
+    live view: a Rerun viewer where there is a screen, else Rerun served on loopback."""
     import os
     import signal
     import subprocess
 
     from drivers.bus import BusConfigError, in_private_netns, parse_bus_spec, private_netns_argv
+    from rigctl.telemetry.sinks import RECORDING_ID_ENV
 
     try:
         spec = parse_bus_spec(args.bus)
     except BusConfigError as exc:
         print(f"rigctl: {exc}", file=sys.stderr)
         return 2
+    if args.rerun == "auto":
+        screen = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+        args.rerun = "spawn" if screen else "serve"
+    common = ["--bus", str(spec), "--scenario", str(args.scenario), "--rerun", args.rerun,
+              "--rerun-recording-id", args.rerun_recording_id,
+              *(["--lockstep"] if args.lockstep else [])]  # fmt: skip
     if spec.interface == "udp_multicast" and not in_private_netns():
         if os.geteuid() != 0:
-            print(
-                "rigctl: no vcan0 here, and UDP multicast needs a private network namespace, "
-                "which needs root (or: sudo modprobe vcan and create vcan0)",
-                file=sys.stderr,
-            )
+            print("rigctl: no vcan0 here, and UDP multicast needs a private network namespace,"
+                  " which needs root (or: sudo modprobe vcan and create vcan0)",
+                  file=sys.stderr)  # fmt: skip
             return 2
         print("rigctl: no vcan0 here: UDP multicast in a private network namespace")
-        argv = [
-            sys.executable,
-            "-m",
-            "rigctl.cli",
-            "demo",
-            "--bus",
-            str(spec),
-            "--scenario",
-            str(args.scenario),
-            *(["--lockstep"] if args.lockstep else []),
-        ]
+        record = ["--record", args.record] if args.record else []
+        argv = [sys.executable, "-m", "rigctl.cli", "demo", *common, *record]
         # Ctrl-C reaches the child too, which stops cleanly; here it must only not interrupt
         # the wait (a handler, unlike SIG_IGN, is not inherited through exec)
         signal.signal(signal.SIGINT, lambda *_: None)
         return subprocess.call(private_netns_argv(argv))
-    rig_argv = [
-        sys.executable,
-        "-m",
-        "virtual_rig.cli",
-        "--bus",
-        str(spec),
-        "--scenario",
-        str(args.scenario),
-        *(["--lockstep"] if args.lockstep else []),
-    ]
+    os.environ[RECORDING_ID_ENV] = args.rerun_recording_id
     # its own session: a terminal's Ctrl-C reaches the controller only, which commands the
     # safe values first; the rig is stopped after
-    rig = subprocess.Popen(rig_argv, start_new_session=True)
+    rig = subprocess.Popen([sys.executable, "-m", "virtual_rig.cli", *common],
+                           start_new_session=True)  # fmt: skip
     try:
-        args.trace = args.report = None
+        args.trace = args.report = args.dbc = None
         args.wait_rearm, args.rig_timeout, args.cpu = False, 30.0, None
         args.require_certificate = args.allow_uncertified = False
-        args.dbc = None
         return _run(args)
     finally:
         rig.terminate()
@@ -180,6 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("scenario", type=Path, help="a scenario TOML (configs/scenarios/*.toml)")
     sim.add_argument("--report", type=Path, help="write the JSON report here")
     sim.add_argument("--plot", type=Path, metavar="DIR", help="write PNGs like Figs. 7-13 here")
+    add_telemetry_arguments(sim)
     sim.set_defaults(func=_sim)
     verify.register(sub)
 
@@ -203,13 +225,16 @@ def build_parser() -> argparse.ArgumentParser:
                      help="arm even if the configuration is not certified")  # fmt: skip
     run.add_argument("--trace", type=Path, help="write the controller's trace here (.npz)")
     run.add_argument("--report", type=Path, help="write the run's statistics here (.json)")
+    add_telemetry_arguments(run)
     run.set_defaults(func=_run)
 
     demo = sub.add_parser("demo", help="virtual rig + controller on the default bus")
     demo.add_argument("--scenario", type=Path, default=Path("configs/scenarios/paper.toml"))
     demo.add_argument("--bus", default="auto", help="socketcan:vcan0 | udp_multicast | auto")
     demo.add_argument("--lockstep", action="store_true", help="as fast as the CPU allows")
-    demo.set_defaults(func=_demo)
+    add_telemetry_arguments(demo)
+    demo.set_defaults(func=_demo, rerun="auto")
+    register_replay(sub)
     return parser
 
 

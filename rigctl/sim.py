@@ -10,6 +10,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,7 +24,12 @@ from drivers.codec import (
 )
 from rigctl.control.controller import ControlOutput, HstController
 from rigctl.params import Scenario
+from rigctl.runtime.safety import SafetyState
+from rigctl.telemetry.record import Sink, TickRecord
 from virtual_rig.plant import HstPlant, initial_plant_state
+
+if TYPE_CHECKING:
+    from rigctl.telemetry.rerun_sink import RigTruthLogger
 
 SETTLE_S = 2.0  # the start-up transient left out of the error metrics
 
@@ -88,8 +94,14 @@ class SimResult:
         return self.trace[:, COL[name]]
 
 
-def simulate(scenario: Scenario, progress: Callable[[int], None] | None = None) -> SimResult:
-    """Run the scenario's closed loop; ``progress(ticks_done)`` is called now and then."""
+def simulate(
+    scenario: Scenario,
+    progress: Callable[[int], None] | None = None,
+    sink: Sink | None = None,
+    truth: RigTruthLogger | None = None,
+) -> SimResult:
+    """Run the scenario's closed loop; ``progress(ticks_done)`` is called now and then.
+    A telemetry ``sink`` gets every tick as the runtime's would, ``truth`` the plant's."""
     sc = scenario
     t_s = sc.t_s_s
     q_dp, q_om, q_op = quantiser(DP_SIGNAL), quantiser(OMEGA_M_SIGNAL), quantiser(OMEGA_P_SIGNAL)
@@ -113,9 +125,13 @@ def simulate(scenario: Scenario, progress: Callable[[int], None] | None = None) 
         out = ctrl.step(measured[1], measured[2], measured[0], tau_ref, alpha_ref)
         u_p, u_m = q_up(out.u_p_v), q_um(out.u_m_v)
 
-        trace[k] = control_row(t, tau_ref, alpha_ref, measured, out, u_p, u_m) + plant_row(
-            plant, omega_p
-        )
+        truth_row = plant_row(plant, omega_p)
+        trace[k] = control_row(t, tau_ref, alpha_ref, measured, out, u_p, u_m) + truth_row
+        if sink is not None:
+            sink.tick(TickRecord(k, t, time.time(), tau_ref, alpha_ref, *measured, out, u_p, u_m,
+                                 0.0, 0.0, SafetyState.RUNNING))  # fmt: skip
+        if truth is not None:
+            truth.log(k, t, dict(zip(PLANT_COLUMNS, truth_row, strict=True)))
         a_cl[k], a_err[k] = out.a_closed_loop, out.a_observer_error
         plant.step(u_p, u_m, omega_p, t_s)
         if progress is not None and (k + 1) % 200 == 0:

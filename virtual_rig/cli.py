@@ -11,6 +11,8 @@ from pathlib import Path
 from drivers.bus import BusConfigError, open_bus, parse_bus_spec
 from rigctl.params import ConfigError, load_scenario
 from rigctl.runtime.signals import StopRequest
+from rigctl.telemetry.queue import TelemetryError
+from rigctl.telemetry.sinks import add_rerun_arguments, open_rig_truth
 from virtual_rig.faults import parse_fault
 from virtual_rig.nodes import VirtualRig
 
@@ -26,6 +28,7 @@ def main(argv: list[str] | None = None) -> int:
         "--fault", action="append", default=[], metavar="SPEC",
         help="NAME:TARGET@START+DURATION[=PARAM], e.g. drop:DP_SENSOR@5+1",
     )  # fmt: skip
+    add_rerun_arguments(parser)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="virtual-rig: %(message)s")
     log = logging.getLogger("virtual_rig")
@@ -43,7 +46,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"virtual-rig: {exc}", file=sys.stderr)
         return 2
     stop = StopRequest()
-    rig = VirtualRig(bus, scenario, faults=faults,
+    truth = None
+    if args.rerun:  # Rerun is imported only when asked for (seconds in the vcan guest)
+        from rigctl.telemetry.rerun_sink import RerunError
+
+        try:
+            truth = open_rig_truth(args)
+        except (ValueError, RerunError) as exc:
+            print(f"virtual-rig: --rerun: {exc}", file=sys.stderr)
+            bus.shutdown()
+            return 2
+    rig = VirtualRig(bus, scenario, faults=faults, truth=truth,
                      set_link=lambda up: _ip_link(spec.channel, up))  # fmt: skip
     log.info("on %s, %s, scenario %s", spec, "lockstep" if args.lockstep else "real time",
              scenario.name)  # fmt: skip
@@ -59,6 +72,11 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         rig.faults.close()
         bus.shutdown()
+        if truth is not None:
+            try:
+                truth.close()
+            except TelemetryError as exc:  # in serve mode the controller's proxy may be gone
+                log.warning("rerun: %s", exc)
         if args.trace:
             rig.log.save(str(args.trace))
     injected = {name: n for name, n in rig.faults.injected.items() if n}

@@ -18,6 +18,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import can
 import numpy as np
@@ -27,6 +28,9 @@ from rigctl.params import Fault, Scenario
 from rigctl.sim import PLANT_COLUMNS, plant_row
 from virtual_rig.faults import FaultInjector
 from virtual_rig.plant import HstPlant, initial_plant_state
+
+if TYPE_CHECKING:
+    from rigctl.telemetry.rerun_sink import RigTruthLogger
 
 log = logging.getLogger("virtual_rig")
 
@@ -62,12 +66,17 @@ class ServoAmplifier:
 
 @dataclass
 class RigLog:
-    """PLANT_COLUMNS per controller tick (from the heartbeat or the sync), for reports."""
+    """PLANT_COLUMNS per controller tick (from the heartbeat or the sync), for reports, and
+    once per tick to the Rerun truth logger if there is one."""
 
+    t_s_s: float
+    truth: RigTruthLogger | None = None
     ticks: list[int] = field(default_factory=list)
     rows: list[tuple[float, ...]] = field(default_factory=list)
 
     def record(self, tick: int, row: tuple[float, ...]) -> None:
+        if self.truth is not None and (not self.ticks or self.ticks[-1] != tick):
+            self.truth.log(tick, tick * self.t_s_s, dict(zip(PLANT_COLUMNS, row, strict=True)))
         self.ticks.append(tick)
         self.rows.append(row)
 
@@ -95,6 +104,7 @@ class VirtualRig:
         codec: FrameCodec | None = None,
         faults: tuple[Fault, ...] = (),
         set_link: Callable[[bool], None] | None = None,
+        truth: RigTruthLogger | None = None,
     ):
         self.bus = bus
         self.scenario = scenario
@@ -110,7 +120,7 @@ class VirtualRig:
         self.servo_m = ServoAmplifier("U_M_V", self._alive_timeout_s("SERVO_M_CMD"), True)
         # The motor amplifier starts at the command that holds the initial angle.
         self.servo_m.command_v = scenario.alpha_m_ref(0.0) / scenario.plant.k_m_per_v
-        self.log = RigLog()
+        self.log = RigLog(scenario.t_s_s, truth)
         self.frame_errors = 0
         self._samples: tuple[float, float, float] | None = None
 

@@ -182,7 +182,8 @@ class ControlLoop:
             self.stats.compute.add(done - wake)
             if not self.lockstep and done > t0 + (k + 1) * sc.t_s_s:
                 self.stats.misses += 1
-            self.rig.sink.tick(record(wall, lateness, done - wake))
+            if record is not None:  # SAFE_STOP ticks compute nothing to record
+                self.rig.sink.tick(record(wall, lateness, done - wake))
             if self.state == SafetyState.SAFE_STOP and self._leave_after_fault():
                 return self._finish(self.cause, f"{self.cause.name}: safe values reached", k)
         return self._finish(self.cause, "scenario complete", sc.ticks)
@@ -301,7 +302,9 @@ class ControlLoop:
             self.rig.write(u_p, u_m)
             self.rig.heartbeat(self.state, self.cause, k)
 
-    def _safe_tick(self, k: int, now: float, rearm: Callable[[], bool]):
+    def _safe_tick(
+        self, k: int, now: float, rearm: Callable[[], bool]
+    ) -> Callable[[float, float, float], TickRecord] | None:
         """SAFE_STOP: safe values and heartbeat each tick; re-arm when asked and the
         sensors are fresh again."""
         if rearm():
@@ -316,7 +319,7 @@ class ControlLoop:
             with contextlib.suppress(SafetyFault):  # keep the staleness bookkeeping current
                 self._read(now)
         self._send_safe(k)
-        return lambda wall, lateness, compute: None
+        return None
 
     def _rearm(self, k: int, measured: tuple[float, float, float]) -> None:
         """A new controller from the measurements, at the scenario's present reference."""
