@@ -18,25 +18,16 @@ from rigctl.runtime.safety import Cause, SafetyState
 from virtual_rig.faults import parse_fault
 from virtual_rig.nodes import VirtualRig
 
+from .virtual_bus import run_over_virtual_bus
+
 _channels = itertools.count()
 FAULT_AT_S = 2.0
 
 
-def run_with_faults(scenario, faults, *, wait_rearm=False, rearm=lambda: False, duration_s=6.0):
+def run_with_faults(scenario, faults, *, wait_rearm=False, rearm=None, duration_s=6.0):
     sc = dataclasses.replace(scenario, duration_s=duration_s)
-    channel = f"rigctl-fault-{next(_channels)}"
-    rig_bus, ctl_bus = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
-    rig = VirtualRig(rig_bus, sc, faults=tuple(faults))
-    stop = threading.Event()
-    thread = threading.Thread(target=rig.run_realtime, kwargs={"stop": stop.is_set}, daemon=True)
-    thread.start()
-    rig_io = RigInterface(ctl_bus)
-    loop = ControlLoop(rig_io, sc, wait_rearm=wait_rearm)
-    outcome = loop.run(rearm=rearm)
-    stop.set()
-    thread.join(5)
-    rig_bus.shutdown()
-    ctl_bus.shutdown()
+    loop, rig, outcome, _ = run_over_virtual_bus(sc, lockstep=False, faults=faults,
+                                                 wait_rearm=wait_rearm, rearm=rearm)  # fmt: skip
     return loop, rig, outcome
 
 

@@ -15,7 +15,8 @@ from rigctl.params import load_scenario
 from rigctl.replay import main, replay
 from rigctl.telemetry.mcap_sink import McapSink, RecordingError, read_recording, recorded_scenario
 
-from .test_telemetry_mcap import ROOT, run_over_virtual_bus, short_scenario
+from .test_telemetry_mcap import ROOT, short_scenario
+from .virtual_bus import run_over_virtual_bus
 
 
 def record(tmp_path, *, lockstep, duration_s, extra_toml="", rearm=None):

@@ -2,47 +2,18 @@
 lockstep equals `rigctl sim` bit for bit; real time tracks; a lost rig is noticed."""
 
 import dataclasses
-import itertools
 import json
-import threading
 
 import can
 import numpy as np
 import pytest
 
 from drivers.codec import FrameCodec
-from rigctl.runtime.loop import ControlLoop
 from rigctl.runtime.rig_io import RigInterface
 from rigctl.runtime.safety import Cause, SafetyState
 from rigctl.sim import CONTROL_COLUMNS, TIMING_KEYS, assemble, report, simulate
-from virtual_rig.nodes import VirtualRig
 
-_channels = itertools.count()
-
-
-def run_over_virtual_bus(scenario, *, lockstep, rig_stops_after_s=None):
-    channel = f"rigctl-test-{next(_channels)}"
-    rig_bus = can.Bus(interface="virtual", channel=channel)
-    ctl_bus = can.Bus(interface="virtual", channel=channel)
-    spy = can.Bus(interface="virtual", channel=channel)  # an independent listener
-    rig = VirtualRig(rig_bus, scenario)
-    stop = threading.Event()
-    if lockstep:
-        target, kwargs = rig.run_lockstep, {"stop": stop.is_set}
-    else:
-        target, kwargs = rig.run_realtime, {"duration_s": rig_stops_after_s, "stop": stop.is_set}
-    thread = threading.Thread(target=target, kwargs=kwargs, daemon=True)
-    thread.start()
-    loop = ControlLoop(RigInterface(ctl_bus), scenario, lockstep=lockstep)
-    outcome = loop.run()
-    stop.set()
-    thread.join(5)
-    frames = []
-    while (msg := spy.recv(timeout=0)) is not None:
-        frames.append(msg)
-    for bus in (rig_bus, ctl_bus, spy):
-        bus.shutdown()
-    return loop, rig, outcome, frames
+from .virtual_bus import run_over_virtual_bus
 
 
 def merged(scenario, loop, rig):

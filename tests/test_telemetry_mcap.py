@@ -2,19 +2,16 @@
 streaming paths), Rerun's MCAP import; a SIGKILL loses at most the last second; an
 overloaded sink drops and counts instead of blocking."""
 
-import itertools
 import json
 import os
 import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections import Counter
 from pathlib import Path
 
-import can
 import jsonschema
 import pytest
 from mcap.exceptions import EndOfFile
@@ -22,15 +19,13 @@ from mcap.reader import NonSeekingReader, make_reader
 
 from rigctl.params import CONFIG_DIR, load_scenario
 from rigctl.replay import replay
-from rigctl.runtime.loop import ControlLoop
-from rigctl.runtime.rig_io import RigInterface
 from rigctl.telemetry.mcap_sink import McapSink, read_recording
 from rigctl.telemetry.queue import TelemetryQueue
-from virtual_rig.nodes import VirtualRig
+
+from .virtual_bus import run_over_virtual_bus
 
 ROOT = Path(__file__).resolve().parent.parent
 RERUN = ROOT / ".venv" / "bin" / "rerun"
-_channels = itertools.count()
 
 # controller frames on the bus, and the rig's
 TX_IDS = {0x080, 0x200, 0x201, 0x300}
@@ -47,33 +42,6 @@ def short_scenario(directory: Path, duration_s: float, name: str = "short") -> P
         f'[scenario]\nbase = "paper.toml"\nname = "{name}"\nduration_s = {duration_s}\n'
     )
     return path
-
-
-def run_over_virtual_bus(scenario, sink, *, lockstep, rig_hook=None, rearm=None):
-    """The runtime with ``sink`` against the virtual rig in a thread (as test_runtime);
-    ``rig_hook(rig)`` may wrap the rig before it starts; with ``rearm`` the loop waits in
-    a safe stop for it. Returns loop, rig, outcome and the
-    frames an independent listener saw; the caller closes the sink."""
-    channel = f"rigctl-telemetry-{next(_channels)}"
-    rig_bus, ctl_bus, spy = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
-    rig = VirtualRig(rig_bus, scenario)
-    if rig_hook is not None:
-        rig_hook(rig)
-    stop = threading.Event()
-    target = rig.run_lockstep if lockstep else rig.run_realtime
-    thread = threading.Thread(target=target, kwargs={"stop": stop.is_set}, daemon=True)
-    thread.start()
-    loop = ControlLoop(RigInterface(ctl_bus, sink=sink), scenario, lockstep=lockstep,
-                       wait_rearm=rearm is not None)  # fmt: skip
-    outcome = loop.run(rearm=rearm or (lambda: False))
-    stop.set()
-    thread.join(5)
-    frames = []
-    while (msg := spy.recv(timeout=0)) is not None:
-        frames.append(msg)
-    for bus in (rig_bus, ctl_bus, spy):
-        bus.shutdown()
-    return loop, rig, outcome, frames
 
 
 @pytest.fixture(scope="module")

@@ -31,7 +31,8 @@ from rigctl.telemetry.rerun_sink import (
 )
 from rigctl.telemetry.sinks import RECORDING_ID_ENV, add_telemetry_arguments, open_sink
 
-from .test_telemetry_mcap import RERUN, ROOT, run_over_virtual_bus, short_scenario
+from .test_telemetry_mcap import RERUN, ROOT, short_scenario
+from .virtual_bus import run_over_virtual_bus
 
 CONTROLLER_ENTITIES = {f"/{s.path}" for s in bp.CONTROLLER_SERIES}
 TRUTH_ENTITIES = {f"/{s.path}" for s in bp.TRUTH_SERIES.values()}
@@ -147,7 +148,7 @@ SERVING_RUN = """
 import sys, uuid
 from rigctl.params import load_scenario
 from rigctl.telemetry.rerun_sink import RerunSink, RigTruthLogger, parse_rerun_mode
-from tests.test_telemetry_mcap import run_over_virtual_bus
+from tests.virtual_bus import run_over_virtual_bus
 from tests.test_telemetry_rerun import tee_truth
 
 scenario, mode, recording_id = load_scenario(sys.argv[1]), sys.argv[2], sys.argv[3]
