@@ -105,6 +105,10 @@ def _run(args: argparse.Namespace) -> int:
         return 2
     if args.rerun:
         print(f"rigctl: Rerun recording {args.rerun_recording_id} ({args.rerun})")
+        if args.rerun.startswith("serve"):
+            from rigctl.telemetry.rerun_sink import parse_rerun_mode
+
+            print(f"rigctl: connect a viewer: .venv/bin/rerun {parse_rerun_mode(args.rerun).url}")
     loop = ControlLoop(RigInterface(bus, codec, sink), scenario, lockstep=args.lockstep,
                        wait_rearm=args.wait_rearm, keep_trace=args.trace is not None,
                        rig_timeout_s=args.rig_timeout)  # fmt: skip
@@ -157,13 +161,23 @@ def _demo(args: argparse.Namespace) -> int:
     except BusConfigError as exc:
         print(f"rigctl: {exc}", file=sys.stderr)
         return 2
+    private_netns = spec.interface == "udp_multicast" and not in_private_netns()
     if args.rerun == "auto":
+        # a viewer where there is a screen, else served on loopback; from inside a private
+        # network namespace no viewer outside can connect: record to a file instead
         screen = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
-        args.rerun = "spawn" if screen else "serve"
+        args.rerun = "save:out/demo/demo.rrd" if private_netns else "spawn" if screen else "serve"
+    if args.rerun.startswith("save:") and not in_private_netns():  # said once, outside
+        from rigctl.telemetry.rerun_sink import truth_path
+
+        rrd = Path(args.rerun.partition(":")[2])
+        rrd.parent.mkdir(parents=True, exist_ok=True)
+        print(f"rigctl: live traces to {rrd} and {truth_path(rrd)}; view them with: "
+              f".venv/bin/rerun {rrd} {truth_path(rrd)}")  # fmt: skip
     common = ["--bus", str(spec), "--scenario", str(args.scenario), "--rerun", args.rerun,
               "--rerun-recording-id", args.rerun_recording_id,
               *(["--lockstep"] if args.lockstep else [])]  # fmt: skip
-    if spec.interface == "udp_multicast" and not in_private_netns():
+    if private_netns:
         if os.geteuid() != 0:
             print("rigctl: no vcan0 here, and UDP multicast needs a private network namespace,"
                   " which needs root (or: sudo modprobe vcan and create vcan0)",

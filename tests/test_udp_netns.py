@@ -16,6 +16,7 @@ from rigctl.sim import TIMING_KEYS, report, simulate
 
 from .conftest import SCENARIOS
 from .processes import merged_result, rig_and_controller_script, run
+from .test_telemetry_mcap import RERUN
 
 pytestmark = pytest.mark.slow
 
@@ -94,3 +95,16 @@ def test_killed_rig_is_noticed_within_two_ticks_over_udp(tmp_path):
     assert int(hb[-1].values["HB_TICK"]) - first_tick_after == 2
     u_p = [f for ts, f in frames if f.name == "SERVO_P_CMD" and ts > last_sample]
     assert u_p[-1].values["U_P_V"] == 0.0
+
+
+def test_demo_runs_rig_and_controller_and_records_the_live_view(tmp_path):
+    """`rigctl demo` as the README's main command runs it (lockstep here, for time): the rig
+    and the controller on the default bus, the Rerun traces of both written where it says."""
+    rrd = tmp_path / "demo.rrd"
+    out = run([sys.executable, "-m", "rigctl.cli", "demo", "--lockstep", "--scenario",
+               str(SCENARIOS / "paper_30s.toml"), "--rerun", f"save:{rrd}"], 300)  # fmt: skip
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "scenario complete after 600 ticks" in out.stdout
+    assert "true torque RMS error" in out.stderr  # the rig's own summary
+    verify = run([str(RERUN), "rrd", "verify", str(rrd), str(rrd.with_name("demo.rig.rrd"))], 120)
+    assert verify.returncode == 0, verify.stderr
