@@ -33,7 +33,7 @@ import numpy as np
 
 from drivers.codec import U_M_SIGNAL, U_P_SIGNAL, load_database, quantiser
 from rigctl.control.controller import HstController
-from rigctl.params import ConfigError, ControllerParams, Scenario, load_controller
+from rigctl.params import ControllerParams, Scenario, load_controller
 from rigctl.telemetry.mcap_sink import (
     X_HAT,
     Recording,
@@ -302,19 +302,3 @@ def register_replay(subparsers: argparse._SubParsersAction) -> None:
         help="also write the recorded frames as a python-can log (.asc, .log, ...)",
     )
     p.set_defaults(func=run)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m rigctl.replay FILE.mcap [...]`` (as ``rigctl replay``)."""
-    parser = argparse.ArgumentParser(prog="rigctl")
-    register_replay(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["replay", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return args.func(args)
-    except ConfigError as exc:
-        print(f"rigctl replay: configuration error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

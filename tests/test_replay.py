@@ -11,8 +11,9 @@ import cantools
 import pytest
 
 from drivers.codec import DEFAULT_DBC
+from rigctl.cli import main
 from rigctl.params import load_scenario
-from rigctl.replay import main, replay
+from rigctl.replay import replay
 from rigctl.telemetry.mcap_sink import McapSink, RecordingError, read_recording, recorded_scenario
 
 from .test_telemetry_mcap import ROOT, short_scenario
@@ -32,7 +33,7 @@ def record(tmp_path, *, lockstep, duration_s, extra_toml="", rearm=None):
 
 
 def rigctl_replay(*args):
-    return subprocess.run([sys.executable, "-m", "rigctl.replay", *map(str, args)], cwd=ROOT,
+    return subprocess.run([sys.executable, "-m", "rigctl.cli", "replay", *map(str, args)], cwd=ROOT,
                           capture_output=True, text=True, timeout=120)  # fmt: skip
 
 
@@ -102,7 +103,7 @@ def test_export_reads_back_with_python_can_and_cantools(lockstep_run, tmp_path, 
     path, _ = lockstep_run
     rec = read_recording(path)
     out = tmp_path / f"frames{suffix}"
-    assert main([str(path), "--export", str(out)]) == 0
+    assert main(["replay", str(path), "--export", str(out)]) == 0
     frames = list(can.LogReader(out))
     summary = rec.metadata["rigctl.summary"]
     assert len(frames) == len(rec.frames) == int(summary["frames_rx"]) + int(summary["frames_tx"])
