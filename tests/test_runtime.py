@@ -106,3 +106,22 @@ def test_histogram_percentiles_within_one_percent():
     for q in (50, 99):
         assert hist.percentile_s(q) == pytest.approx(np.percentile(samples, q), rel=0.011)
     assert hist.max_s == samples.max()
+
+
+def test_catching_up_after_a_stall_is_not_a_lost_rig(paper):
+    """After a stall the real-time loop runs the overdue ticks back to back: no new frame
+    can arrive between them, yet the samples are only milliseconds old. Staleness is age."""
+    from rigctl.runtime.loop import ControlLoop
+    from rigctl.runtime.rig_io import SENSORS, Sample
+    from rigctl.runtime.safety import SafetyFault
+
+    rig_io = RigInterface(can.Bus(interface="virtual", channel="stall-check"))
+    now = 100.0
+    rig_io.samples = {name: Sample(1.0 + i, now - 0.007) for i, name in enumerate(SENSORS)}
+    loop = ControlLoop(rig_io, paper)
+    for _ in range(3):  # three overdue ticks within a millisecond
+        loop._read(now)
+    later = now + 2 * paper.t_s_s  # and two periods later without a frame: lost
+    with pytest.raises(SafetyFault, match=r"DP_SENSOR .* for 2 ticks, the last 107 ms ago"):
+        loop._read(later)
+    rig_io.bus.shutdown()

@@ -255,19 +255,27 @@ class ControlLoop:
 
     def _read(self, now: float) -> tuple[float, float, float]:
         """The newest valid sample of each sensor; raises SafetyFault for a sensor without
-        a new frame for ``stale_ticks`` ticks, or a transducer stuck on one value."""
+        a new valid frame for ``stale_ticks`` ticks, or a transducer stuck on one value.
+
+        Real time counts ticks by the sample's age (a loop catching up after a stall runs
+        ticks back to back, with no time for new frames); lockstep, where every tick must
+        bring its own samples, counts the ticks that brought none.
+        """
         samples = self.rig.samples
         for name in SENSORS:
             sample = samples[name]
             fresh = sample.received_s != self._fresh.get(name)
             self._missed[name] = 0 if fresh else self._missed[name] + 1
             self._fresh[name] = sample.received_s
-            fid = f"{name} (0x{self.rig.codec.frame_id(name):03X})"
-            if self._missed[name] >= self.safety.stale_ticks:
+            age_s = now - sample.received_s
+            missed = self._missed[name] if self.lockstep else int(age_s / self.scenario.t_s_s)
+            if missed >= self.safety.stale_ticks:
+                fid = f"{name} (0x{self.rig.codec.frame_id(name):03X})"
                 raise SafetyFault(Cause.RIG_LOST,
-                    f"{fid} without a new valid frame for {self._missed[name]} ticks, "
-                    f"the last {1e3 * (now - sample.received_s):.0f} ms ago")  # fmt: skip
+                    f"{fid} without a new valid frame for {missed} ticks, "
+                    f"the last {1e3 * age_s:.0f} ms ago")  # fmt: skip
             if name in NOISY and sample.repeats + 1 >= self.safety.stuck_frames:
+                fid = f"{name} (0x{self.rig.codec.frame_id(name):03X})"
                 raise SafetyFault(Cause.SENSOR_STUCK,
                     f"{fid} stuck at {sample.value:g} for {sample.repeats + 1} frames")  # fmt: skip
         return (samples["PUMP_DRIVE_SPEED"].value, samples["DP_SENSOR"].value,
