@@ -6,6 +6,7 @@ trip would quantise them, so a run over the bus in lockstep gives the same numbe
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Callable
@@ -197,3 +198,10 @@ def report(result: SimResult) -> dict[str, float | int | str]:
 
 
 TIMING_KEYS = ("wall_time_s", "realtime_factor")
+
+
+def report_text(result: SimResult) -> str:
+    """The report without its timing keys, as JSON: a pure function of the scenario, so two
+    runs of one scenario (in process, over a bus) compare byte for byte."""
+    rep = report(result)
+    return json.dumps({k: v for k, v in rep.items() if k not in TIMING_KEYS}, sort_keys=True)

@@ -1,7 +1,6 @@
 """The whole loop of Fig. 6 against the nonlinear plant, on the shipped scenarios."""
 
 import dataclasses
-import json
 
 import numpy as np
 import pytest
@@ -10,7 +9,7 @@ import rigctl.control.observer
 import rigctl.control.sdre_pi
 from rigctl.control.dare import residual, solve_dare
 from rigctl.params import load_scenario
-from rigctl.sim import TIMING_KEYS, report, simulate
+from rigctl.sim import report, report_text, simulate
 
 from .conftest import SCENARIOS
 
@@ -81,13 +80,9 @@ def test_paper_law_as_printed_is_stable_and_tracks(paper):
 
 
 def test_same_seed_gives_byte_identical_report(paper, paper_run):
-    def text(result):
-        rep = report(result)
-        return json.dumps({k: v for k, v in rep.items() if k not in TIMING_KEYS}, sort_keys=True)
-
-    assert text(simulate(paper)) == text(paper_run)
+    assert report_text(simulate(paper)) == report_text(paper_run)
     other_seed = dataclasses.replace(paper, seed=paper.seed + 1)
-    assert text(simulate(other_seed)) != text(paper_run)
+    assert report_text(simulate(other_seed)) != report_text(paper_run)
 
 
 def test_every_tick_solves_its_riccati_equations(paper, monkeypatch):

@@ -2,7 +2,6 @@
 lockstep equals `rigctl sim` bit for bit; real time tracks; a lost rig is noticed."""
 
 import dataclasses
-import json
 
 import can
 import numpy as np
@@ -11,7 +10,7 @@ import pytest
 from drivers.codec import FrameCodec
 from rigctl.runtime.rig_io import RigInterface
 from rigctl.runtime.safety import Cause, SafetyState
-from rigctl.sim import CONTROL_COLUMNS, TIMING_KEYS, assemble, report, simulate
+from rigctl.sim import CONTROL_COLUMNS, assemble, report, report_text, simulate
 
 from .virtual_bus import run_over_virtual_bus
 
@@ -28,11 +27,7 @@ def test_lockstep_equals_simulation_bit_for_bit(paper):
     n = len(CONTROL_COLUMNS)
     np.testing.assert_array_equal(np.array(loop.rows), sim.trace[:, :n])
     np.testing.assert_array_equal(np.array(rig.log.rows), sim.trace[:, n:])
-
-    def text(result):
-        return json.dumps({k: v for k, v in report(result).items() if k not in TIMING_KEYS})
-
-    assert text(merged(paper, loop, rig)) == text(sim)
+    assert report_text(merged(paper, loop, rig)) == report_text(sim)
 
 
 def test_realtime_tracks_like_the_simulation(paper):

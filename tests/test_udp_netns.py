@@ -1,7 +1,6 @@
 """Virtual rig and controller as two processes over python-can's UDP multicast, in a
 private network namespace with loopback alone (nothing leaves the host)."""
 
-import json
 import sys
 
 import can
@@ -12,7 +11,7 @@ from drivers.bus import UDP_GROUP, private_netns_argv
 from drivers.codec import FrameCodec
 from rigctl.params import load_scenario
 from rigctl.runtime.safety import Cause, SafetyState
-from rigctl.sim import TIMING_KEYS, report, simulate
+from rigctl.sim import report, report_text, simulate
 
 from .conftest import SCENARIOS
 from .processes import merged_result, rig_and_controller_script, run
@@ -32,11 +31,7 @@ def test_lockstep_over_udp_equals_simulation(tmp_path):
         tmp_path / "rig.log"
     ).read_text()
     result, _ = merged_result(path, tmp_path)
-
-    def text(r):
-        return json.dumps({k: v for k, v in report(r).items() if k not in TIMING_KEYS})
-
-    assert text(result) == text(simulate(load_scenario(path)))
+    assert report_text(result) == report_text(simulate(load_scenario(path)))
 
 
 def test_realtime_over_udp_tracks_within_margin_of_simulation(tmp_path):

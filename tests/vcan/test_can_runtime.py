@@ -17,7 +17,7 @@ import pytest
 
 from drivers.codec import FrameCodec, FrameError
 from rigctl.params import load_scenario
-from rigctl.sim import TIMING_KEYS, report, simulate
+from rigctl.sim import report_text, simulate
 
 from ..conftest import SCENARIOS
 from ..processes import ROOT, merged_result, rig_and_controller_script, run
@@ -68,13 +68,7 @@ def test_lockstep_over_vcan_equals_simulation_and_candump_agrees(tmp_path):
         tmp_path / "rig.log"
     ).read_text()
     result, run_report = merged_result(SCENARIO, tmp_path)
-
-    def text(r):
-        return json.dumps(
-            {k: v for k, v in report(r).items() if k not in TIMING_KEYS}, sort_keys=True
-        )
-
-    assert text(result) == text(simulate(load_scenario(SCENARIO)))
+    assert report_text(result) == report_text(simulate(load_scenario(SCENARIO)))
     stats = run_report["scheduler"]
     results = Path(os.environ.get("VCAN_RESULTS", ROOT / ".vcan-out"))
     results.mkdir(parents=True, exist_ok=True)
