@@ -1,8 +1,14 @@
 """Typed, validated parameters from ``configs/*.toml``.
 
-Every parameter carries its unit in its name. TOML tables only group keys for the reader:
-a parameter's name is unique within its file, and an error names the file and the dotted
-key (``configs/rig.toml:hydraulics.c_h_m3_per_pa``).
+Every parameter carries its unit in its name, and beside its declaration the range it may
+take (its unit, and why that range): a plausible physical range for a lab HST, narrowed
+where the DBC (drivers/hst_rig.dbc) carries the quantity to what its signal can hold.
+A parameter belongs to one TOML table (``[pump]``, ``[feedback]``, ...).
+
+Loading checks everything it reads (types, finiteness, ranges, the scenario's references
+against the rig's envelope, the fault parameters) and raises one :class:`ConfigError`
+listing every problem, each naming ``file:table.key`` and what is allowed
+(``configs/rig.toml:hydraulics.c_h_m3_per_pa: 1e-06 is outside [1e-14, 1e-10] m³/Pa``).
 """
 
 from __future__ import annotations
@@ -13,10 +19,14 @@ import itertools
 import math
 import tomllib
 from dataclasses import dataclass, field
+from functools import cache
 from pathlib import Path
 from typing import Any, TypeVar, get_type_hints
 
 import numpy as np
+
+from drivers.codec import DP_SIGNAL, OMEGA_M_SIGNAL, OMEGA_P_SIGNAL, U_M_SIGNAL, U_P_SIGNAL
+from drivers.codec import signal as dbc_signal
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
@@ -24,15 +34,46 @@ T = TypeVar("T")
 
 
 class ConfigError(ValueError):
-    """A configuration file is malformed; the message names the file and key."""
+    """Configuration files or options are malformed: one problem a line, each naming the
+    file and key (or the option) and what is allowed."""
+
+    def __init__(self, *problems: str) -> None:
+        super().__init__("\n".join(problems))
+        self.problems = problems
 
 
-def _bounds(lo: float, hi: float, *, open_lo: bool = False) -> Any:
-    return field(metadata={"lo": lo, "hi": hi, "open_lo": open_lo})
+class _Problems(list[str]):
+    """The problems found in one pass, raised together."""
+
+    def add(self, where: str, text: str) -> None:
+        self.append(f"{where}: {text}")
+
+    def take(self, exc: ConfigError) -> None:
+        self.extend(exc.problems)
+
+    def raise_any(self) -> None:
+        if self:
+            raise ConfigError(*self)
 
 
-def _positive(hi: float = math.inf) -> Any:
-    return _bounds(0.0, hi, open_lo=True)
+def _bounds(
+    lo: float, hi: float, unit: str, table: str, *, open_lo: bool = False,
+    or_zero: bool = False, dbc: tuple[str, str] | None = None, symmetric: bool = False,
+) -> Any:  # fmt: skip
+    """A parameter in ``[lo, hi]`` (``(lo, hi]`` if ``open_lo``; also exactly 0 if
+    ``or_zero``) of TOML table ``table``. With ``dbc``, also within that DBC signal's
+    range; ``symmetric``: ±value within it (a limit or magnitude)."""
+    return field(metadata={"lo": lo, "hi": hi, "unit": unit, "table": table,
+                           "open_lo": open_lo, "or_zero": or_zero, "dbc": dbc,
+                           "symmetric": symmetric})  # fmt: skip
+
+
+def _positive(hi: float, unit: str, table: str, **kw: Any) -> Any:
+    return _bounds(0.0, hi, unit, table, open_lo=True, **kw)
+
+
+def _flag(table: str) -> Any:
+    return field(metadata={"table": table})
 
 
 @dataclass(frozen=True)
@@ -43,37 +84,51 @@ class RigParams:
     noise and the load are known to the virtual plant only.
     """
 
-    # pump and motor displacement units, eq. (3) and (5)
-    v_p_m3_per_rad: float = _positive(1e-3)
-    alpha_p_max_rad: float = _bounds(0.0, math.pi / 2, open_lo=True)
-    v_m_m3_per_rad: float = _positive(1e-3)
-    alpha_m_max_rad: float = _bounds(0.0, math.pi / 2, open_lo=True)
-    # actuator lags, eq. (7), and the angle bounds below eq. (7)
-    t_up_s: float = _positive(10.0)
-    t_um_s: float = _positive(10.0)
-    k_p_per_v: float = _positive(10.0)
-    k_m_per_v: float = _positive(10.0)
-    eps_m: float = _bounds(0.0, 1.0, open_lo=True)
-    u_p_limit_v: float = _positive(100.0)
-    u_m_limit_v: float = _positive(100.0)
-    # pressure dynamics, eq. (6), and motor mechanics, eq. (8)
-    c_h_m3_per_pa: float = _positive(1e-9)
-    j_v_kg_m2: float = _positive(1e3)
-    d_v_nm_s_per_rad: float = _bounds(0.0, 100.0)
-    # disturbance models of the virtual plant, eq. (43)
-    leak_m3_per_s_pa: float = _bounds(0.0, 1e-9)
-    tau_u_inertia_ratio: float = _bounds(0.0, 10.0)
-    coulomb_nm: float = _bounds(0.0, 1e3)
-    coulomb_omega_rad_per_s: float = _positive(100.0)
-    # sensor noise of the virtual plant (standard deviations)
-    dp_noise_pa: float = _bounds(0.0, 1e7)
-    omega_m_noise_rad_per_s: float = _bounds(0.0, 100.0)
-    # operating envelope: the gridded range for analysis and the plausibility limits
-    omega_p_min_rad_per_s: float = _positive(1e4)
-    omega_p_max_rad_per_s: float = _positive(1e4)
-    omega_m_min_rad_per_s: float = _bounds(-1e4, 1e4)
-    omega_m_max_rad_per_s: float = _bounds(-1e4, 1e4)
-    dp_max_pa: float = _positive(1e9)
+    # pump and motor displacement units, eq. (3) and (5). V~ from 1e-7 to 1e-3 m³/rad is
+    # 0.2 to 2000 cm³/rev at ~20°: the smallest axial piston units to large industrial ones
+    v_p_m3_per_rad: float = _bounds(1e-7, 1e-3, "m³/rad", "pump")
+    # swashplate pumps reach 15-21°; 6-34° leaves margin either side
+    alpha_p_max_rad: float = _bounds(0.1, 0.6, "rad", "pump")
+    v_m_m3_per_rad: float = _bounds(1e-7, 1e-3, "m³/rad", "motor")
+    # bent-axis motors reach 25-45°
+    alpha_m_max_rad: float = _bounds(0.1, 0.8, "rad", "motor")
+    # actuator lags, eq. (7): servo-valve-driven displacement units take 5 ms to 2 s
+    t_up_s: float = _bounds(0.005, 2.0, "s", "pump")
+    t_um_s: float = _bounds(0.005, 2.0, "s", "motor")
+    # the full normalised angle at 1 to 100 V of servo input
+    k_p_per_v: float = _bounds(0.01, 1.0, "1/V", "pump")
+    k_m_per_v: float = _bounds(0.01, 1.0, "1/V", "motor")
+    # ε_M, the angle bound below eq. (7): a bent-axis motor keeps 0.05-1 of its displacement
+    # (ε_M = 0 would leave no torque to control, f_c of eq. 16 vanishing)
+    eps_m: float = _bounds(0.05, 1.0, "", "motor")
+    # the servo amplifiers' input range, at most what the DBC's command signals carry
+    u_p_limit_v: float = _positive(10.0, "V", "pump", dbc=U_P_SIGNAL, symmetric=True)
+    u_m_limit_v: float = _positive(10.0, "V", "motor", dbc=U_M_SIGNAL, symmetric=True)
+    # pressure dynamics, eq. (6): 0.05-50 L of line per side at a bulk modulus of 0.5-2 GPa
+    c_h_m3_per_pa: float = _bounds(1e-14, 1e-10, "m³/Pa", "hydraulics")
+    # motor mechanics, eq. (8): a bare small motor (1e-4) up to a load machine with flywheel
+    j_v_kg_m2: float = _bounds(1e-4, 20.0, "kg·m²", "mechanics")
+    # viscous friction plus a speed-proportional load machine: 10 brakes 100 N·m at 10 rad/s
+    d_v_nm_s_per_rad: float = _bounds(0.0, 10.0, "N·m·s/rad", "mechanics")
+    # disturbance models of the virtual plant, eq. (43) (which takes 1e-12, 0.1, 7, 0.1):
+    # 1e-11 leaks 21 L/min at 35 MPa, about a whole pump's flow; an unmodelled inertia up to
+    # the modelled one; Coulomb friction up to the motor's torque; the tanh's speed scale
+    leak_m3_per_s_pa: float = _bounds(0.0, 1e-11, "m³/(s·Pa)", "disturbance")
+    tau_u_inertia_ratio: float = _bounds(0.0, 1.0, "", "disturbance")
+    coulomb_nm: float = _bounds(0.0, 100.0, "N·m", "disturbance")
+    coulomb_omega_rad_per_s: float = _positive(10.0, "rad/s", "disturbance")
+    # sensor noise of the virtual plant (standard deviations): up to 2.5 % of a 40 MPa
+    # transducer's span, and 10 rad/s for a coarse speed estimate
+    dp_noise_pa: float = _bounds(0.0, 1e6, "Pa", "sensors")
+    omega_m_noise_rad_per_s: float = _bounds(0.0, 10.0, "rad/s", "sensors")
+    # operating envelope: the gridded range for analysis and the plausibility limits, within
+    # what the DBC's sensor signals carry (an electric pump drive turns forward only)
+    omega_p_min_rad_per_s: float = _positive(400.0, "rad/s", "envelope", dbc=OMEGA_P_SIGNAL)
+    omega_p_max_rad_per_s: float = _positive(400.0, "rad/s", "envelope", dbc=OMEGA_P_SIGNAL)
+    omega_m_min_rad_per_s: float = _bounds(-600.0, 600.0, "rad/s", "envelope", dbc=OMEGA_M_SIGNAL)
+    omega_m_max_rad_per_s: float = _bounds(-600.0, 600.0, "rad/s", "envelope", dbc=OMEGA_M_SIGNAL)
+    # relief settings of HST circuits stay below 45 MPa
+    dp_max_pa: float = _positive(4.5e7, "Pa", "envelope", dbc=DP_SIGNAL, symmetric=True)
 
 
 @dataclass(frozen=True)
@@ -84,31 +139,36 @@ class ControllerParams:
     standard deviation per sampling step (observer) of each quantity, in its own unit:
     Q = diag(1/dev²), R = 1/dev_u², Q_e = diag(σ²), R_e = diag(σ_meas²). The same numbers
     scale the Riccati equations, so they stay well conditioned across the Pa-to-rad range.
+    The upper bounds are about twice the range each quantity can take on the rig (the
+    normalised angles ±1, Δp ±45 MPa, u ±10 V): a larger weight says "ignore it".
     """
 
     # eq. (22): x_w = [alpha_P, dp, w]
-    dev_alpha_p: float = _positive(10.0)
-    dev_dp_pa: float = _positive(1e9)
-    dev_w_nm_s: float = _positive(1e6)
-    dev_u_fb_v: float = _positive(100.0)
+    dev_alpha_p: float = _positive(2.0, "", "feedback")
+    dev_dp_pa: float = _positive(1e8, "Pa", "feedback")
+    dev_w_nm_s: float = _positive(1e4, "N·m·s", "feedback")
+    dev_u_fb_v: float = _positive(20.0, "V", "feedback")
     # the proportional part of eq. (25) on x - x_r, x_r = [0, r/f_c]: not in the paper
-    reference_state_feedforward: bool
+    reference_state_feedforward: bool = _flag("feedback")
     # eq. (40): x_e = [alpha_P, alpha_M, dp, omega_M, q_U, tau_U], y_m = [dp, omega_M]
-    sigma_alpha_p: float = _positive(10.0)
-    sigma_alpha_m: float = _positive(10.0)
-    sigma_dp_pa: float = _positive(1e9)
-    sigma_omega_m_rad_per_s: float = _positive(1e4)
-    sigma_q_u_m3_per_s: float = _positive(1.0)
-    sigma_tau_u_nm: float = _positive(1e4)
-    sigma_meas_dp_pa: float = _positive(1e9)
-    sigma_meas_omega_m_rad_per_s: float = _positive(1e4)
+    sigma_alpha_p: float = _positive(1.0, "", "observer")
+    sigma_alpha_m: float = _positive(1.0, "", "observer")
+    sigma_dp_pa: float = _positive(1e7, "Pa", "observer")
+    sigma_omega_m_rad_per_s: float = _positive(100.0, "rad/s", "observer")
+    sigma_q_u_m3_per_s: float = _positive(1e-3, "m³/s", "observer")
+    sigma_tau_u_nm: float = _positive(100.0, "N·m", "observer")
+    sigma_meas_dp_pa: float = _positive(1e7, "Pa", "observer")
+    sigma_meas_omega_m_rad_per_s: float = _positive(100.0, "rad/s", "observer")
     # Riccati solver: relative residual at which an iteration has converged
-    dare_tol: float = _bounds(0.0, 1e-3, open_lo=True)
-    dare_max_iter: int = _bounds(1, 1000)
-    # runtime safety: when a sensor counts as lost or stuck, how u_P returns to neutral
-    stale_ticks: int = _bounds(1, 100)
-    stuck_frames: int = _bounds(2, 10_000)
-    safe_ramp_u_p_v_per_s: float = _bounds(0.0, 1e3)
+    dare_tol: float = _positive(1e-3, "", "riccati")
+    dare_max_iter: int = _bounds(1, 1000, "iterations", "riccati")
+    # runtime safety: a sensor counts as lost after stale_ticks (and at most
+    # MAX_BLIND_S, checked with the scenario's T_s); stuck after stuck_frames equal frames
+    # (500 is 5 s at the sensors' 10 ms cycle); u_P returns to neutral at once (0) or
+    # ramped, from the full ±10 V within 2 s
+    stale_ticks: int = _bounds(1, 10, "ticks", "safety")
+    stuck_frames: int = _bounds(2, 500, "frames", "safety")
+    safe_ramp_u_p_v_per_s: float = _bounds(5.0, 1e3, "V/s", "safety", or_zero=True)
 
     def q_feedback(self) -> np.ndarray:
         """Diagonal of Q in eq. (22)."""
@@ -139,10 +199,16 @@ class ControllerParams:
         return np.array([self.sigma_meas_dp_pa, self.sigma_meas_omega_m_rad_per_s]) ** 2
 
 
+# A controller blind for longer than this is not watching the rig: five times the servo
+# amplifiers' own alive timeout (AliveTimeoutMs 100 in the DBC).
+MAX_BLIND_S = 0.5
+
+
 @dataclass(frozen=True)
 class Reference:
     """A trajectory through knots, held between equal values and blended by a quintic
-    smoothstep (continuous up to the second derivative) between different ones."""
+    smoothstep (continuous up to the second derivative) between different ones. The
+    smoothstep is monotone, so between two knots the trajectory stays between their values."""
 
     t_s: tuple[float, ...]
     value: tuple[float, ...]
@@ -163,12 +229,103 @@ FAULTS = (
     "drop", "delay", "freeze", "corrupt_crc", "corrupt_payload", "out_of_range", "stuck",
     "babble", "bus_loss",
 )  # fmt: skip
-FAULT_TARGETS = ("DP_SENSOR", "OMEGA_M_SENSOR", "PUMP_DRIVE_SPEED")
+# the sensor frames a fault may act on, with the signal each carries
+FAULT_TARGETS = {"DP_SENSOR": DP_SIGNAL, "OMEGA_M_SENSOR": OMEGA_M_SIGNAL,
+                 "PUMP_DRIVE_SPEED": OMEGA_P_SIGNAL}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class FaultParam:
+    """The ``param`` of a fault: its unit, its allowed range and its default."""
+
+    unit: str
+    lo: float
+    hi: float
+    default: float
+    open_lo: bool = False
+
+    def allows(self, value: float) -> bool:
+        return (self.lo < value if self.open_lo else self.lo <= value) and value <= self.hi
+
+    def text(self) -> str:
+        return _interval(self.lo, self.hi, self.unit, self.open_lo)
+
+
+# delay: up to 10 s, beyond which a held frame is as good as dropped (and the frames held
+# stay bounded, 1000 per sensor at its 10 ms cycle). babble: a 1 Mbit/s CAN bus carries
+# at most ~9 eight-byte frames per ms; at least one frame per 10 ms plant step.
+FAULT_PARAMS = {
+    "delay": FaultParam("ms", 0.0, 10_000.0, 200.0, open_lo=True),
+    "babble": FaultParam("frames/ms", 0.1, 10.0, 2.0),
+}
+# bus_loss takes the interface down in wall time, outside the rig's clock: at most a minute
+MAX_BUS_LOSS_S = 60.0
+
+
+def out_of_range_values(target: str) -> tuple[tuple[float, float], tuple[float, float], str]:
+    """For ``out_of_range`` on ``target``: the DBC's physical range of its signal, what the
+    signal's bits hold (the fault sends a value beyond the first, within the second), and
+    the unit."""
+    sig = dbc_signal(*FAULT_TARGETS[target])
+    raw_lo = -(2 ** (sig.length - 1)) if sig.is_signed else 0
+    raw_hi = 2 ** (sig.length - 1 if sig.is_signed else sig.length) - 1
+    held = (raw_lo * sig.scale + sig.offset, raw_hi * sig.scale + sig.offset)
+    return (float(sig.minimum), float(sig.maximum)), held, sig.unit or ""
+
+
+def _number(value: Any) -> float | None:
+    """``value`` as a finite float, None if it is not a finite number (booleans are not)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    return float(value) if math.isfinite(value) else None
+
+
+def fault_problems(
+    name: Any, target: Any, start_s: Any, duration_s: Any, param: Any
+) -> list[tuple[str, str]]:
+    """What is wrong with a fault's fields, as (field, problem) pairs; none if it is valid.
+    ``target`` may be empty for bus_loss; ``param`` None takes the fault's default."""
+    if name not in FAULTS:
+        return [("name", f"unknown fault {_show(name)} (one of {', '.join(FAULTS)})")]
+    out: list[tuple[str, str]] = []
+    targets = ", ".join(FAULT_TARGETS)
+    if not isinstance(target, str):
+        out.append(("target", f"expected a frame name ({targets}), got {_show(target)}"))
+    elif target not in FAULT_TARGETS and not (name == "bus_loss" and target == ""):
+        out.append(("target", f"{target!r} is not one of {targets}"))
+    start = _number(start_s)
+    if start is None or start < 0:
+        out.append(("start_s", f"expected a number of seconds in [0, ∞), got {_show(start_s)}"))
+    duration = _number(duration_s)
+    longest = MAX_BUS_LOSS_S if name == "bus_loss" else math.inf
+    if duration is None or not 0 < duration <= longest:
+        allowed = _interval(0, longest, "s", open_lo=True)
+        out.append(("duration_s", f"expected a number of seconds in {allowed}, "
+                                  f"got {_show(duration_s)}"))  # fmt: skip
+    if param is None:
+        return out
+    value = _number(param)
+    if name in FAULT_PARAMS:
+        spec = FAULT_PARAMS[name]
+        if value is None or not spec.allows(value):
+            out.append(("param", f"{name} takes a number in {spec.text()}, got {_show(param)}"))
+    elif name != "out_of_range":
+        out.append(("param", f"{name} takes no param, got {_show(param)}"))
+    elif isinstance(target, str) and target in FAULT_TARGETS:
+        (lo, hi), (held_lo, held_hi), unit = out_of_range_values(target)
+        if value is None or lo <= value <= hi or not held_lo <= value <= held_hi:
+            out.append(("param", f"out_of_range on {target} takes a value outside the DBC's "
+                        f"[{lo:g}, {hi:g}] {unit} that its bits hold, within [{held_lo:g}, "
+                        f"{held_hi:g}] {unit}; got {_show(param)}"))  # fmt: skip
+    return out
 
 
 @dataclass(frozen=True)
 class Fault:
-    """A named fault the virtual rig injects on one sensor frame (see virtual_rig/faults.py)."""
+    """A named fault the virtual rig injects on one sensor frame (see virtual_rig/faults.py).
+
+    ``param`` is the fault's parameter in its unit (FAULT_PARAMS; out_of_range: the value
+    sent), its default if not given; None for faults without one."""
 
     name: str
     target: str
@@ -180,12 +337,17 @@ class Fault:
         return self.start_s <= now_s < self.start_s + self.duration_s
 
     def __post_init__(self) -> None:
-        if self.name not in FAULTS:
-            raise ValueError(f"unknown fault '{self.name}' (one of {', '.join(FAULTS)})")
-        if self.name != "bus_loss" and self.target not in FAULT_TARGETS:
-            raise ValueError(f"fault {self.name}: target must be one of {', '.join(FAULT_TARGETS)}")
-        if self.start_s < 0 or self.duration_s <= 0:
-            raise ValueError(f"fault {self.name}: start must be >= 0 and duration > 0")
+        problems = fault_problems(self.name, self.target, self.start_s, self.duration_s,
+                                  self.param)  # fmt: skip
+        if problems:
+            raise ValueError("; ".join(f"{key}: {text}" for key, text in problems))
+        if self.param is None and self.name in FAULT_PARAMS:
+            object.__setattr__(self, "param", FAULT_PARAMS[self.name].default)
+        elif self.param is None and self.name == "out_of_range":
+            # default: the largest value the signal's bits hold, beyond its physical range
+            object.__setattr__(self, "param", out_of_range_values(self.target)[1][1])
+        elif self.param is not None:
+            object.__setattr__(self, "param", float(self.param))
 
 
 @dataclass(frozen=True)
@@ -210,99 +372,260 @@ class Scenario:
         return round(self.duration_s / self.t_s_s)
 
 
+# The scenario's own numbers: T_s from the sensors' 10 ms DBC cycle (GenMsgCycleTime) to
+# MAX_BLIND_S (a longer tick leaves the rig unwatched); a run of at most a day.
+T_S_RANGE_S = (0.01, MAX_BLIND_S)
+MAX_DURATION_S = 86_400.0
+
+
 # --------------------------------------------------------------------------- loading
 
 
+def _interval(lo: float, hi: float, unit: str = "", open_lo: bool = False) -> str:
+    right = "∞)" if hi == math.inf else f"{hi:g}]"
+    return f"{'(' if open_lo else '['}{lo:g}, {right}" + (f" {unit}" if unit else "")
+
+
+def _show(value: Any) -> str:
+    """A value for a message, cut short if long."""
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def read_toml(path: Path) -> dict[str, Any]:
+    """A TOML file's tables; ConfigError if it cannot be read, is not UTF-8 or not TOML."""
     try:
-        with open(path, "rb") as f:
-            return tomllib.load(f)
+        data = path.read_bytes()
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such configuration file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: a directory, not a configuration file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte 0x{data[exc.start]:02x} at offset "
+                          f"{exc.start})") from None  # fmt: skip
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    except RecursionError:  # arrays nested thousands deep
+        raise ConfigError(f"{path}: not valid TOML: nested too deeply") from None
 
 
-def _flatten(table: dict[str, Any], where: str, prefix: str = "") -> dict[str, tuple[str, Any]]:
-    """Parameter name -> (dotted key, value), tables being only groups."""
-    flat: dict[str, tuple[str, Any]] = {}
+def _flatten(table: dict[str, Any], prefix: str = "") -> list[tuple[str, str, Any]]:
+    """(parameter name, dotted key, value) of every key, in tables or not."""
+    items: list[tuple[str, str, Any]] = []
     for key, value in table.items():
-        dotted = prefix + key
-        items = (
-            _flatten(value, where, dotted + ".")
-            if isinstance(value, dict)
-            else {key: (dotted, value)}
-        )
-        for name, item in items.items():
-            if name in flat:
-                raise ConfigError(f"{where}:{item[0]}: '{name}' already given as {flat[name][0]}")
-            flat[name] = item
-    return flat
+        if isinstance(value, dict):
+            items.extend(_flatten(value, f"{prefix}{key}."))
+        else:
+            items.append((key, prefix + key, value))
+    return items
 
 
-def _check_value(cls: type, name: str, value: Any, where: str) -> Any:
-    spec = {f.name: f for f in dataclasses.fields(cls)}[name]
-    kind = get_type_hints(cls)[name]
+@cache
+def _field(cls: type, name: str) -> tuple[type, Any]:
+    """A parameter's type and metadata."""
+    return get_type_hints(cls)[name], {f.name: f for f in dataclasses.fields(cls)}[name].metadata
+
+
+@cache
+def _field_range(cls: type, name: str) -> tuple[float, float, bool, str] | None:
+    """(lo, hi, open_lo, text) of a parameter with a range: its own, narrowed to its DBC
+    signal's; the text says both."""
+    meta = _field(cls, name)[1]
+    if meta.get("lo") is None:
+        return None
+    lo, hi, open_lo = meta["lo"], meta["hi"], meta["open_lo"]
+    dbc_note = ""
+    if meta["dbc"] is not None:
+        sig = dbc_signal(*meta["dbc"])
+        smin, smax = float(sig.minimum), float(sig.maximum)
+        if meta["symmetric"]:
+            hi = min(hi, -smin, smax)
+        else:
+            open_lo = open_lo and lo >= smin
+            lo, hi = max(lo, smin), min(hi, smax)
+        dbc_note = f" (the DBC's {'.'.join(meta['dbc'])} carries [{smin:g}, {smax:g}])"
+    text = _interval(lo, hi, meta["unit"], open_lo) + dbc_note
+    return lo, hi, open_lo, ("0 or " if meta["or_zero"] else "") + text
+
+
+def _check_value(cls: type, name: str, value: Any, where: str, problems: _Problems) -> Any:
+    """The value, converted to the parameter's type; None (and a problem) if invalid."""
+    kind, meta = _field(cls, name)
+    bounds = _field_range(cls, name)
+    allowed = f" in {bounds[3]}" if bounds else ""
+    if kind is bool:
+        if not isinstance(value, bool):
+            problems.add(where, f"expected true or false, got {_show(value)}")
+            return None
+        return value
+    if kind is int and (isinstance(value, bool) or not isinstance(value, int)):
+        problems.add(where, f"expected an integer{allowed}, got {_show(value)}")
+        return None
     if kind is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
+            problems.add(where, f"expected a number{allowed}, got {_show(value)}")
+            return None
         value = float(value)
         if not math.isfinite(value):
-            raise ConfigError(f"{where}: must be finite, got {value!r}")
-    elif kind is bool and not isinstance(value, bool):
-        raise ConfigError(f"{where}: expected true or false, got {value!r}")
-    elif kind is int and (isinstance(value, bool) or not isinstance(value, int)):
-        raise ConfigError(f"{where}: expected an integer, got {value!r}")
-    lo, hi = spec.metadata.get("lo"), spec.metadata.get("hi")
-    if lo is not None and (value < lo or (spec.metadata["open_lo"] and value == lo) or value > hi):
-        bracket = "(" if spec.metadata["open_lo"] else "["
-        raise ConfigError(f"{where}: {value!r} is outside the allowed range {bracket}{lo}, {hi}]")
+            problems.add(where, f"expected a finite number{allowed}, got {value!r}")
+            return None
+    if bounds is not None:
+        lo, hi, open_lo, text = bounds
+        inside = (lo < value if open_lo else lo <= value) and value <= hi
+        if not inside and not (meta["or_zero"] and value == 0):
+            problems.add(where, f"{value!r} is outside the allowed range {text}")
+            return None
     return value
 
 
-def build_params(cls: type[T], flat: dict[str, tuple[str, Any]], path: Path) -> T:
-    """Instantiate a parameter dataclass, rejecting unknown, missing and invalid keys."""
-    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    for name, (dotted, _) in flat.items():
-        if name not in names:
-            raise ConfigError(f"{path}:{dotted}: unknown key for {cls.__name__}")
-    missing = sorted(names - flat.keys())
-    if missing:
-        raise ConfigError(f"{path}: missing key(s) {', '.join(missing)}")
-    values = {n: _check_value(cls, n, v, f"{path}:{k}") for n, (k, v) in flat.items()}
-    return cls(**values)
+def _build(cls: type[T], items: list[tuple[str, str, Any]], path: Path,
+           problems: _Problems) -> T | None:  # fmt: skip
+    """A parameter dataclass from (name, dotted key, value) items: every unknown, misplaced,
+    repeated, missing and invalid key is a problem; None if there is any."""
+    fields = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
+    values: dict[str, Any] = {}
+    given: dict[str, str] = {}
+    for name, dotted, value in items:
+        where = f"{path}:{dotted}"
+        if name not in fields:
+            problems.add(where, f"unknown key for {cls.__name__}")
+            continue
+        table = _field(cls, name)[1].get("table")
+        if table is not None and dotted != f"{table}.{name}":
+            problems.add(where, f"unknown key ({name} belongs in [{table}])")
+        elif name in given:
+            problems.add(where, f"'{name}' already given as {given[name]}")
+        else:
+            given[name] = dotted
+            checked = _check_value(cls, name, value, where, problems)
+            if checked is not None:
+                values[name] = checked
+    for name in fields:
+        if name not in given:
+            kind, meta = _field(cls, name)
+            key = f"{meta['table']}.{name}" if meta.get("table") else name
+            bounds = _field_range(cls, name)
+            what = (
+                "true or false" if kind is bool else "a number" if kind is float else "an integer"
+            )
+            problems.add(f"{path}:{key}", f"missing ({what}{f' in {bounds[3]}' if bounds else ''})")
+    return cls(**values) if len(values) == len(fields) else None
 
 
-def _check_rig(rig: RigParams, path: Path) -> RigParams:
-    if rig.omega_p_min_rad_per_s >= rig.omega_p_max_rad_per_s:
-        raise ConfigError(f"{path}: omega_p_min_rad_per_s must be below omega_p_max_rad_per_s")
-    if rig.omega_m_min_rad_per_s >= rig.omega_m_max_rad_per_s:
-        raise ConfigError(f"{path}: omega_m_min_rad_per_s must be below omega_m_max_rad_per_s")
-    return rig
+def _rig_consistent(rig: RigParams, where: str, problems: _Problems) -> bool:
+    """The envelope's minimum below its maximum (``where`` is file:table.)."""
+    ok = True
+    for lo, hi in (("omega_p_min_rad_per_s", "omega_p_max_rad_per_s"),
+                   ("omega_m_min_rad_per_s", "omega_m_max_rad_per_s")):  # fmt: skip
+        if getattr(rig, lo) >= getattr(rig, hi):
+            problems.add(f"{where}{lo}", f"{getattr(rig, lo)!r} must be below {hi} "
+                                         f"({getattr(rig, hi)!r})")  # fmt: skip
+            ok = False
+    return ok
+
+
+def _load(cls: type[T], path: Path, problems: _Problems) -> T | None:
+    try:
+        data = read_toml(path)
+    except ConfigError as exc:
+        problems.take(exc)
+        return None
+    params = _build(cls, _flatten(data), path, problems)
+    if isinstance(params, RigParams) and not _rig_consistent(params, f"{path}:envelope.",
+                                                              problems):  # fmt: skip
+        return None
+    return params
 
 
 def load_rig(path: Path) -> RigParams:
-    return _check_rig(build_params(RigParams, _flatten(read_toml(path), str(path)), path), path)
+    problems = _Problems()
+    rig = _load(RigParams, path, problems)
+    problems.raise_any()
+    assert rig is not None
+    return rig
 
 
 def load_controller(path: Path) -> ControllerParams:
-    return build_params(ControllerParams, _flatten(read_toml(path), str(path)), path)
+    problems = _Problems()
+    controller = _load(ControllerParams, path, problems)
+    problems.raise_any()
+    assert controller is not None
+    return controller
 
 
-def _reference(table: Any, where: str) -> Reference:
-    if not isinstance(table, dict) or set(table) != {"t_s", "value"}:
-        raise ConfigError(f"{where}: expected a table with exactly the keys t_s and value")
-    t, v = table["t_s"], table["value"]
-    ok = all(isinstance(x, int | float) and not isinstance(x, bool) for x in (*t, *v))
-    if not (isinstance(t, list) and isinstance(v, list) and ok and len(t) == len(v) >= 1):
-        raise ConfigError(f"{where}: t_s and value must be number lists of equal length")
-    if any(b <= a for a, b in itertools.pairwise(t)):
-        raise ConfigError(f"{where}.t_s: knot times must increase strictly")
-    return Reference(tuple(map(float, t)), tuple(map(float, v)))
+def _number_list(value: Any, where: str, what: str, problems: _Problems) -> list[float] | None:
+    if not isinstance(value, list) or not value:
+        problems.add(where, f"expected a non-empty list of {what}, got {_show(value)}")
+        return None
+    bad = [i for i, x in enumerate(value) if _number(x) is None]
+    if bad:
+        problems.add(f"{where}[{bad[0]}]", f"expected a finite number ({what}), got "
+                                           f"{_show(value[bad[0]])}")  # fmt: skip
+        return None
+    return [float(x) for x in value]
+
+
+def _reference(table: Any, where: str, unit: str, problems: _Problems) -> Reference | None:
+    if not isinstance(table, dict):
+        problems.add(where, f"expected a table with the lists t_s and value, got {_show(table)}")
+        return None
+    for key in table.keys() - {"t_s", "value"}:
+        problems.add(f"{where}.{key}", "unknown key (a reference has t_s and value)")
+    for key in ("t_s", "value"):
+        if key not in table:
+            problems.add(f"{where}.{key}", "missing (a list of numbers)")
+    if not {"t_s", "value"} <= table.keys():
+        return None
+    t = _number_list(table["t_s"], f"{where}.t_s", "knot times in s", problems)
+    v = _number_list(table["value"], f"{where}.value", f"values in {unit}", problems)
+    if t is None or v is None:
+        return None
+    if len(t) != len(v):
+        problems.add(f"{where}.value", f"{len(v)} values for {len(t)} knot times in t_s")
+        return None
+    bad = next((i for i, (a, b) in enumerate(itertools.pairwise(t)) if b <= a), None)
+    if bad is not None:
+        problems.add(f"{where}.t_s[{bad + 1}]", "knot times must increase strictly")
+        return None
+    return Reference(tuple(t), tuple(v))
+
+
+def _check_knots(ref: Reference, where: str, lo: float, hi: float, text: str,
+                 problems: _Problems) -> bool:  # fmt: skip
+    """Every knot value in [lo, hi]: the smoothstep between knots stays between them."""
+    bad = next((i for i, x in enumerate(ref.value) if not lo <= x <= hi), None)
+    if bad is not None:
+        problems.add(f"{where}.value[{bad}]", f"{ref.value[bad]!r} is outside {text}")
+    return bad is None
+
+
+def _check_torque(alpha: Reference, tau: Reference, model: RigParams, end_s: float,
+                  where: str, problems: _Problems) -> None:  # fmt: skip
+    """|τ_M,d(t)| <= f_c(α_M,d(t)) Δp_max over the whole reference (f_c of eq. 16): no
+    higher torque exists at that angle. Sampled at every knot of both and 32 points between."""
+    edges = np.unique(np.concatenate([alpha.t_s, tau.t_s, [0.0, end_s]]))
+    t = np.unique(np.concatenate([np.linspace(a, b, 33) for a, b in itertools.pairwise(edges)]
+                                 or [edges]))  # fmt: skip
+    a = np.array([alpha(x) for x in t])
+    tau_max = model.v_m_m3_per_rad * np.sin(model.alpha_m_max_rad * a) * model.dp_max_pa
+    torque = np.array([tau(x) for x in t])
+    over = np.flatnonzero(np.abs(torque) > tau_max * (1 + 1e-9))
+    if over.size:
+        i = over[0]
+        problems.add(where, f"{torque[i]:g} N·m at t = {t[i]:g} s is beyond the motor's "
+                     f"±{tau_max[i]:.4g} N·m there (V_M sin(α_Mmax α_M) Δp_max at α_M = "
+                     f"{a[i]:g}, eq. 16)")  # fmt: skip
 
 
 _SCENARIO_KEYS = {"name", "duration_s", "t_s_s", "seed", "rig", "controller", "base"}
-_REFERENCES = ("alpha_m", "tau_m_nm", "omega_p_rad_per_s")
+_SECTIONS = {"scenario": dict, "reference": dict, "plant": dict, "fault": list}
+_REFERENCES = {"alpha_m": "", "tau_m_nm": "N·m", "omega_p_rad_per_s": "rad/s"}
 
 
 def _read_scenario_tables(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
@@ -311,11 +634,12 @@ def _read_scenario_tables(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, 
     if path.resolve() in seen:
         raise ConfigError(f"{path}:scenario.base: circular base")
     data = read_toml(path)
-    base = data.get("scenario", {}).get("base")
+    head = data.get("scenario")
+    base = head.get("base") if isinstance(head, dict) else None
     if base is None:
         return data
-    if not isinstance(base, str):
-        raise ConfigError(f"{path}:scenario.base: expected a file name")
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"{path}:scenario.base: expected a file name, got {_show(base)}")
     merged = _read_scenario_tables(path.parent / base, (*seen, path.resolve()))
     for section, table in data.items():
         if isinstance(table, dict) and isinstance(merged.get(section), dict):
@@ -326,55 +650,115 @@ def _read_scenario_tables(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, 
     return merged
 
 
+def _file_name(head: dict[str, Any], key: str, default: str, where: str,
+               problems: _Problems) -> str | None:  # fmt: skip
+    name = head.get(key, default)
+    if not isinstance(name, str) or not name:
+        problems.add(f"{where}.{key}", f"expected a file name, got {_show(name)}")
+        return None
+    return name
+
+
+def _head(head: dict[str, Any], where: str, problems: _Problems,
+          present: bool) -> tuple[Any, float | None, float | None, Any]:  # fmt: skip
+    """name, T_s, duration and seed of ``[scenario]``; a malformed section (not
+    ``present``) has its own problem, not one for every key it lacks."""
+    for key in head.keys() - _SCENARIO_KEYS:
+        problems.add(f"{where}.{key}", "unknown key")
+    if not present:
+        return None, None, None, None
+    name = head.get("name")
+    if not isinstance(name, str) or not name:
+        problems.add(f"{where}.name", f"expected a non-empty string, got {_show(name)}"
+                     if "name" in head else "missing (a non-empty string)")  # fmt: skip
+    t_s = _scenario_number(head, "t_s_s", *T_S_RANGE_S, where, problems)
+    duration = _scenario_number(head, "duration_s", t_s or T_S_RANGE_S[0], MAX_DURATION_S,
+                                where, problems, low="one tick")  # fmt: skip
+    seed = head.get("seed")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        problems.add(f"{where}.seed", "missing (an integer >= 0)" if "seed" not in head
+                     else f"expected an integer >= 0, got {_show(seed)}")  # fmt: skip
+    return name, t_s, duration, seed
+
+
+def _references(refs: dict[str, Any] | None, path: Path,
+                problems: _Problems) -> list[Reference | None]:  # fmt: skip
+    """α_M, τ_M and ω_P references of ``[reference]`` (None: malformed or missing)."""
+    if refs is None:
+        return [None] * len(_REFERENCES)
+    for key in refs.keys() - _REFERENCES.keys():
+        problems.add(f"{path}:reference.{key}", f"unknown reference ({', '.join(_REFERENCES)})")
+    out: list[Reference | None] = []
+    for key, unit in _REFERENCES.items():
+        if key not in refs:
+            problems.add(f"{path}:reference.{key}", "missing (a table with t_s and value)")
+        out.append(_reference(refs[key], f"{path}:reference.{key}", unit, problems)
+                   if key in refs else None)  # fmt: skip
+    return out
+
+
 def load_scenario(path: Path | str) -> Scenario:
-    """Read a scenario file; ``rig``, ``controller`` and ``base`` are relative to it."""
+    """Read a scenario file; ``rig``, ``controller`` and ``base`` are relative to it. Every
+    problem of the scenario, its rig and its controller file is reported at once."""
     path = Path(path)
     data = _read_scenario_tables(path)
-    for section in data:
-        if section not in {"scenario", "reference", "plant", "fault"}:
-            raise ConfigError(f"{path}:{section}: unknown section")
-    head = data.get("scenario", {})
-    for key in head:
-        if key not in _SCENARIO_KEYS:
-            raise ConfigError(f"{path}:scenario.{key}: unknown key")
-    for key in ("name", "duration_s", "t_s_s", "seed"):
-        if key not in head:
-            raise ConfigError(f"{path}:scenario.{key}: missing")
-    duration, t_s, seed = head["duration_s"], head["t_s_s"], head["seed"]
-    if not isinstance(duration, int | float) or duration <= 0:
-        raise ConfigError(f"{path}:scenario.duration_s: must be a positive number")
-    if not isinstance(t_s, int | float) or not 0 < t_s <= 1:
-        raise ConfigError(f"{path}:scenario.t_s_s: must be in (0, 1] s")
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise ConfigError(f"{path}:scenario.seed: must be a non-negative integer")
+    problems = _Problems()
+    for section, value in data.items():
+        if section not in _SECTIONS:
+            problems.add(f"{path}:{section}", "unknown section (scenario, reference, plant, fault)")
+        elif not isinstance(value, _SECTIONS[section]):
+            shape = "[[fault]] tables" if section == "fault" else f"a [{section}] table"
+            problems.add(f"{path}:{section}", f"expected {shape}, got {_show(value)}")
+    section = {s: data.get(s) if isinstance(data.get(s), kind) else None
+               for s, kind in _SECTIONS.items()}  # fmt: skip
+    head, where = section["scenario"] or {}, f"{path}:scenario"
+    name, t_s, duration, seed = _head(head, where, problems, section["scenario"] is not None)
+    rig_name = _file_name(head, "rig", "../rig.toml", where, problems)
+    ctl_name = _file_name(head, "controller", "../controller.toml", where, problems)
+    model = _load(RigParams, path.parent / rig_name, problems) if rig_name else None
+    controller = _load(ControllerParams, path.parent / ctl_name, problems) if ctl_name else None
 
-    refs = data.get("reference", {})
-    for key in refs:
-        if key not in _REFERENCES:
-            raise ConfigError(f"{path}:reference.{key}: unknown reference")
-    for key in _REFERENCES:
-        if key not in refs:
-            raise ConfigError(f"{path}:reference.{key}: missing")
+    ref = _references(section["reference"], path, problems)
+    plant = _plant(section["plant"] or {}, model, path, problems)
+    faults = tuple(_fault(f, f"{path}:fault[{i}]", duration, problems)
+                   for i, f in enumerate(section["fault"] or []))  # fmt: skip
 
-    rig_path = path.parent / head.get("rig", "../rig.toml")
-    model = load_rig(rig_path)
-    overrides = _flatten(data.get("plant", {}), str(path), "plant.")
-    base = {f.name: (f.name, getattr(model, f.name)) for f in dataclasses.fields(RigParams)}
-    for name, (dotted, _) in overrides.items():
-        if name not in base:
-            raise ConfigError(f"{path}:{dotted}: unknown plant parameter")
-    plant = _check_rig(build_params(RigParams, base | overrides, path), path)
-    controller = load_controller(path.parent / head.get("controller", "../controller.toml"))
-    faults = tuple(_fault(f, f"{path}:fault[{i}]") for i, f in enumerate(data.get("fault", [])))
+    if model is not None and t_s is not None:
+        _check_sampling(model, t_s, where, problems)
+    if controller is not None and t_s is not None:
+        blind = controller.stale_ticks * t_s
+        if blind > MAX_BLIND_S + 1e-12:
+            problems.add(f"{path.parent / ctl_name}:safety.stale_ticks",  # type: ignore[operator]
+                         f"{controller.stale_ticks} ticks of {t_s:g} s leave the rig unwatched "
+                         f"for {blind:g} s; at most {MAX_BLIND_S:g} s "
+                         f"(stale_ticks <= {math.floor(MAX_BLIND_S / t_s + 1e-9)})")  # fmt: skip
+    alpha, tau, omega_p = ref
+    if model is not None:
+        reach = min(1.0, model.k_m_per_v * model.u_m_limit_v)
+        alpha_ok = alpha is not None and _check_knots(
+            alpha, f"{path}:reference.alpha_m", model.eps_m, reach,
+            f"[ε_M, min(1, k_M u_M,limit)] = {_interval(model.eps_m, reach)} (the motor's "
+            "angle range, eq. 7)", problems,
+        )  # fmt: skip
+        if omega_p is not None:
+            lo, hi = model.omega_p_min_rad_per_s, model.omega_p_max_rad_per_s
+            _check_knots(omega_p, f"{path}:reference.omega_p_rad_per_s", lo, hi,
+                         f"the rig's envelope {_interval(lo, hi, 'rad/s')}", problems)  # fmt: skip
+        if alpha_ok and alpha is not None and tau is not None:
+            _check_torque(alpha, tau, model, duration or 0.0, f"{path}:reference.tau_m_nm",
+                          problems)  # fmt: skip
+    problems.raise_any()
+    assert model and plant and controller and alpha and tau and omega_p and isinstance(seed, int)
+    assert duration is not None and t_s is not None
     return Scenario(
-        name=str(head["name"]),
+        name=str(name),
         source=path,
-        duration_s=float(duration),
-        t_s_s=float(t_s),
+        duration_s=duration,
+        t_s_s=t_s,
         seed=seed,
-        alpha_m_ref=_reference(refs["alpha_m"], f"{path}:reference.alpha_m"),
-        tau_m_ref_nm=_reference(refs["tau_m_nm"], f"{path}:reference.tau_m_nm"),
-        omega_p_rad_per_s=_reference(refs["omega_p_rad_per_s"], f"{path}:reference.omega_p"),
+        alpha_m_ref=alpha,
+        tau_m_ref_nm=tau,
+        omega_p_rad_per_s=omega_p,
         model=model,
         plant=plant,
         controller=controller,
@@ -382,12 +766,66 @@ def load_scenario(path: Path | str) -> Scenario:
     )
 
 
-def _fault(table: Any, where: str) -> Fault:
-    keys = {"name", "target", "start_s", "duration_s", "param"}
-    if not isinstance(table, dict) or not {"name", "start_s", "duration_s"} <= table.keys() <= keys:
-        raise ConfigError(f"{where}: expected name, start_s, duration_s and optional target, param")
-    try:
-        return Fault(str(table["name"]), str(table.get("target", "")), float(table["start_s"]),
-                     float(table["duration_s"]), table.get("param"))  # fmt: skip
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{where}: {exc}") from None
+def _scenario_number(head: dict[str, Any], key: str, lo: float, hi: float, where: str,
+                     problems: _Problems, low: str = "") -> float | None:  # fmt: skip
+    allowed = _interval(lo, hi, "s") + (f" (at least {low})" if low else "")
+    if key not in head:
+        problems.add(f"{where}.{key}", f"missing (a number in {allowed})")
+        return None
+    value = _number(head[key])
+    if value is None or not lo <= value <= hi:
+        problems.add(f"{where}.{key}", f"expected a number in {allowed}, got {_show(head[key])}")
+        return None
+    return value
+
+
+def _check_sampling(model: RigParams, t_s: float, where: str, problems: _Problems) -> None:
+    """T_s below 2 min(T_uP, T_uM): beyond, the explicit Euler step of the servo lags,
+    eq. (7), has its pole 1 - T_s/T_u outside the unit circle and the design diverges."""
+    limit = 2.0 * min(model.t_up_s, model.t_um_s)
+    if t_s >= limit:
+        problems.add(f"{where}.t_s_s", f"{t_s:g} s: must be below 2 min(T_uP, T_uM) = "
+                     f"{limit:g} s (beyond, Euler's servo pole is unstable)")  # fmt: skip
+
+
+def _plant(table: dict[str, Any], model: RigParams | None, path: Path,
+           problems: _Problems) -> RigParams | None:  # fmt: skip
+    """The model with the scenario's ``[plant]`` overrides (flat keys of RigParams)."""
+    names = {f.name for f in dataclasses.fields(RigParams)}
+    overrides: dict[str, Any] = {}
+    for key, value in table.items():
+        where = f"{path}:plant.{key}"
+        if key not in names:
+            problems.add(where, "unknown plant parameter")
+        elif (checked := _check_value(RigParams, key, value, where, problems)) is not None:
+            overrides[key] = checked
+    if model is None or len(overrides) != len(table):
+        return None
+    plant = dataclasses.replace(model, **overrides)
+    return plant if _rig_consistent(plant, f"{path}:plant.", problems) else None
+
+
+_FAULT_KEYS = {"name", "target", "start_s", "duration_s", "param"}
+
+
+def _fault(table: Any, where: str, end_s: float | None, problems: _Problems) -> Fault | None:
+    if not isinstance(table, dict):
+        problems.add(where, f"expected a [[fault]] table, got {_show(table)}")
+        return None
+    bad = [(f"{where}.{k}", "unknown key") for k in sorted(table.keys() - _FAULT_KEYS)]
+    bad += [(f"{where}.{k}", "missing") for k in ("name", "start_s", "duration_s")
+            if k not in table]  # fmt: skip
+    if not bad:
+        bad = [(f"{where}.{key}", text) for key, text in fault_problems(
+            table["name"], table.get("target", ""), table["start_s"], table["duration_s"],
+            table.get("param"))]  # fmt: skip
+    for key, text in bad:
+        problems.add(key, text)
+    if bad:
+        return None
+    fault = Fault(table["name"], table.get("target", ""), float(table["start_s"]),
+                  float(table["duration_s"]), table.get("param"))  # fmt: skip
+    if end_s is not None and fault.start_s >= end_s:
+        problems.add(f"{where}.start_s", f"{fault.start_s:g} s is not before the scenario's "
+                     f"end at {end_s:g} s: the fault would never act")  # fmt: skip
+    return fault

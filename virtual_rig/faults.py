@@ -5,16 +5,23 @@ A fault acts on one sensor frame (its DBC message name) between ``start_s`` and
 
 ==============  =====================================================================
 drop            the frames are not sent
-delay           each frame is sent ``param`` ms late (default 200)
+delay           each frame is sent ``param`` ms late (default 200, in (0, 10000] ms)
 freeze          the last frame before the fault is repeated unchanged (same counter)
 corrupt_crc     the CRC byte is flipped
 corrupt_payload a payload bit is flipped after the CRC was computed
-out_of_range    the signal is sent at ``param`` (default: its raw maximum, beyond the DBC range)
+out_of_range    the signal is sent at ``param``: beyond its DBC range, within what its bits
+                hold (default: its raw maximum)
 stuck           valid frames, fresh counters, but the value frozen at its last reading
-babble          the target's id is flooded with ``param`` frames per ms (default 2)
+babble          the target's id is flooded with ``param`` frames per ms (default 2, in
+                [0.1, 10]: a 1 Mbit/s bus carries at most ~9)
 bus_loss        the bus interface goes down (``ip link set <if> down``) for ``duration``
-                seconds of wall time (a lockstep rig's own clock stops with its link)
+                seconds of wall time, at most 60 (a lockstep rig's own clock stops with
+                its link)
 ==============  =====================================================================
+
+Only delay, out_of_range and babble take a ``param``; start and duration are finite
+seconds (start >= 0, duration > 0). Every field is checked when the fault is parsed
+(rigctl.params.fault_problems), so nothing is refused when the fault fires.
 
 Command line: ``--fault NAME:TARGET@START+DURATION[=PARAM]``, e.g.
 ``--fault drop:DP_SENSOR@5+1``; in a scenario, ``[[fault]]`` tables with the same fields.
@@ -32,24 +39,36 @@ import can
 
 from drivers.codec import FrameCodec
 from rigctl.params import FAULT_TARGETS as TARGETS
-from rigctl.params import FAULTS, Fault
+from rigctl.params import FAULTS, Fault, fault_problems
 
 log = logging.getLogger("virtual_rig")
 
 
 _SPEC = re.compile(
-    r"^(?P<name>\w+)(:(?P<target>\w+))?@(?P<start>[\d.]+)\+(?P<dur>[\d.]+)(=(?P<param>[-\d.e+]+))?$"
+    r"^(?P<name>\w+)(:(?P<target>\w+))?@(?P<start>[^+=]+)\+(?P<dur>[^=]+)(=(?P<param>.+))?$"
 )
 
 
+def _float(text: str | None) -> float | str | None:
+    """A number as a float; anything else as given, for fault_problems to refuse."""
+    try:
+        return None if text is None else float(text)
+    except ValueError:
+        return text
+
+
 def parse_fault(text: str) -> Fault:
-    """``NAME:TARGET@START+DURATION[=PARAM]`` (TARGET may be left out for bus_loss)."""
+    """``NAME:TARGET@START+DURATION[=PARAM]`` (TARGET may be left out for bus_loss); a
+    ValueError names the spec, the field and the allowed range."""
     m = _SPEC.match(text)
     if m is None:
-        raise ValueError(f"fault '{text}': expected NAME:TARGET@START+DURATION[=PARAM]")
-    param = m["param"]
-    return Fault(m["name"], m["target"] or "", float(m["start"]), float(m["dur"]),
-                 None if param is None else float(param))  # fmt: skip
+        raise ValueError(f"--fault '{text}': expected NAME:TARGET@START+DURATION[=PARAM]")
+    fields = (m["name"], m["target"] or "", _float(m["start"]), _float(m["dur"]),
+              _float(m["param"]))  # fmt: skip
+    problems = fault_problems(*fields)
+    if problems:
+        raise ValueError("; ".join(f"--fault '{text}': {key}: {why}" for key, why in problems))
+    return Fault(*fields)  # type: ignore[arg-type]
 
 
 class FaultInjector:
@@ -61,9 +80,12 @@ class FaultInjector:
         codec: FrameCodec,
         faults: tuple[Fault, ...],
         set_link: Callable[[bool], None] = lambda up: None,
+        stop: Callable[[], bool] = lambda: False,
     ) -> None:
-        """``set_link(up)`` takes the bus interface down or up (for bus_loss)."""
+        """``set_link(up)`` takes the bus interface down or up (for bus_loss); ``stop()``
+        is the rig's stop request, which ends any burst of frames in the middle."""
         self.bus = bus
+        self.stop = stop
         self.codec = codec
         self.faults = faults
         self._set_link = set_link
@@ -108,27 +130,30 @@ class FaultInjector:
             return
         delay = next((f for f in faults if f.name == "delay"), None)
         if delay is not None:
-            self._delayed.append((now_s + 1e-3 * (delay.param or 200.0), msg))
+            assert delay.param is not None  # Fault fills in the default
+            self._delayed.append((now_s + 1e-3 * delay.param, msg))
             return
         self._last[fid] = msg
         self.send(msg)
 
     def _out_of_range(self, name: str, signal: str, fault: Fault) -> can.Message:
-        sig = self.codec.db.get_message_by_name(name).get_signal_by_name(signal)
-        # default: the largest value the signal's bits hold, beyond its physical range
-        raw_max = 2 ** (sig.length - 1 if sig.is_signed else sig.length) - 1
-        value = fault.param if fault.param is not None else raw_max * sig.scale + sig.offset
-        return self.codec.encode(name, {signal: value}, clip=False)
+        assert fault.param is not None  # Fault fills in the default: the raw maximum
+        return self.codec.encode(name, {signal: fault.param}, clip=False)
 
     def tick(self, now_s: float) -> None:
-        """Time-driven faults: delayed frames due, babbling, and the bus going down or up."""
-        while self._delayed and self._delayed[0][0] <= now_s:
+        """Time-driven faults: delayed frames due, babbling, and the bus going down or up.
+        Each burst is bounded (the frames held by delay; babble's at most 100 per 10 ms
+        step) and ends at once on the stop request."""
+        while self._delayed and self._delayed[0][0] <= now_s and not self.stop():
             self.send(self._delayed.popleft()[1])
         for f in self._active(now_s):
             if f.name == "babble":
+                assert f.param is not None  # Fault fills in the default
                 fid = self._ids[f.target]
                 junk = can.Message(arbitration_id=fid, data=bytes(8), is_extended_id=False)
-                for _ in range(round(10 * (f.param or 2.0))):  # per 10 ms plant step
+                for _ in range(round(10 * f.param)):  # per 10 ms plant step
+                    if self.stop():
+                        return
                     self.send(junk)
                 self._count("babble")
         loss = next((f for f in self._active(now_s) if f.name == "bus_loss"), None)
