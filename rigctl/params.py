@@ -299,7 +299,7 @@ def fault_problems(
     duration = _number(duration_s)
     longest = MAX_BUS_LOSS_S if name == "bus_loss" else math.inf
     if duration is None or not 0 < duration <= longest:
-        allowed = _interval(0, longest, "s", open_lo=True)
+        allowed = _interval(0, longest, open_lo=True)
         out.append(("duration_s", f"expected a number of seconds in {allowed}, "
                                   f"got {_show(duration_s)}"))  # fmt: skip
     if param is None:

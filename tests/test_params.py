@@ -81,7 +81,10 @@ def test_bad_rig_file_names_file_and_key(tmp_configs, old, new, message):
 def test_bad_controller_file(tmp_configs):
     edit(tmp_configs / "controller.toml", "dare_max_iter = 60", "dare_max_iter = 6.5")
     line = only(refusal(tmp_configs / "controller.toml", load_controller))
-    assert re.search(r"controller\.toml:riccati\.dare_max_iter: expected an integer in \[1, 1000\] iterations", line)
+    assert re.search(
+        r"controller\.toml:riccati\.dare_max_iter: expected an integer in \[1, 1000\] iterations",
+        line,
+    )
 
 
 # -------------------------------------------------------------- the issue's cases, by name
@@ -107,13 +110,18 @@ def test_duration_true_is_refused_not_taken_as_one_second(tmp_configs):
 
 def test_t_s_s_true_is_refused(tmp_configs):
     path = scenario_case(tmp_configs, "t_s_s = 0.05", "t_s_s = true")
-    assert only(refusal(path)).startswith(f"{path}:scenario.t_s_s: expected a number in [0.01, 0.5] s")
+    assert only(refusal(path)).startswith(
+        f"{path}:scenario.t_s_s: expected a number in [0.01, 0.5] s"
+    )
 
 
 def test_t_s_that_is_not_a_list_is_refused(tmp_configs):
     path = scenario_case(tmp_configs, "t_s   = [0.0, 4.0,  10.0", "t_s   = 4.0\nx = [10.0")
     lines = refusal(path)
-    assert any(line.startswith(f"{path}:reference.tau_m_nm.t_s: expected a non-empty list") for line in lines)
+    assert any(
+        line.startswith(f"{path}:reference.tau_m_nm.t_s: expected a non-empty list")
+        for line in lines
+    )
 
 
 def test_rig_5_is_refused(tmp_configs):
@@ -165,7 +173,10 @@ def test_torque_envelope_is_checked_between_knots(tmp_configs):
 
 def test_scenario_that_is_a_directory_is_refused(tmp_path):
     (tmp_path / "dir.toml").mkdir()
-    assert only(refusal(tmp_path / "dir.toml")) == f"{tmp_path / 'dir.toml'}: a directory, not a configuration file"
+    assert (
+        only(refusal(tmp_path / "dir.toml"))
+        == f"{tmp_path / 'dir.toml'}: a directory, not a configuration file"
+    )
 
 
 def test_scenario_that_is_not_utf8_is_refused(tmp_path):
@@ -176,15 +187,19 @@ def test_scenario_that_is_not_utf8_is_refused(tmp_path):
 
 def test_duration_shorter_than_one_tick_is_refused(tmp_configs):
     path = scenario_case(tmp_configs, "duration_s = 80.0", "duration_s = 0.02")
-    assert only(refusal(path)).startswith(f"{path}:scenario.duration_s: expected a number in [0.05, 86400] s (at least one tick), got 0.02")
+    assert only(refusal(path)).startswith(
+        f"{path}:scenario.duration_s: expected a number in [0.05, 86400] s (at least one tick), got 0.02"
+    )
 
 
 def test_u_p_limit_99_is_refused_with_the_dbc_range(tmp_configs):
     edit(tmp_configs / "rig.toml", "u_p_limit_v = 10.0", "u_p_limit_v = 99")
     sig = signal(*U_P_SIGNAL)
     line = only(refusal(tmp_configs / "rig.toml", load_rig))
-    assert line == (f"{tmp_configs / 'rig.toml'}:pump.u_p_limit_v: 99.0 is outside the allowed range "
-                    f"(0, 10] V (the DBC's SERVO_P_CMD.U_P_V carries [{sig.minimum:g}, {sig.maximum:g}])")
+    assert line == (
+        f"{tmp_configs / 'rig.toml'}:pump.u_p_limit_v: 99.0 is outside the allowed range "
+        f"(0, 10] V (the DBC's SERVO_P_CMD.U_P_V carries [{sig.minimum:g}, {sig.maximum:g}])"
+    )
 
 
 def test_stale_ticks_100_is_refused(tmp_configs):
@@ -205,27 +220,38 @@ def test_stale_ticks_longer_than_the_blind_limit_is_refused(tmp_configs):
 
 
 def test_safe_ramp_0_001_is_refused(tmp_configs):
-    edit(tmp_configs / "controller.toml", "safe_ramp_u_p_v_per_s = 0.0", "safe_ramp_u_p_v_per_s = 0.001")
+    edit(
+        tmp_configs / "controller.toml",
+        "safe_ramp_u_p_v_per_s = 0.0",
+        "safe_ramp_u_p_v_per_s = 0.001",
+    )
     line = only(refusal(tmp_configs / "controller.toml", load_controller))
-    assert line.endswith("safety.safe_ramp_u_p_v_per_s: 0.001 is outside the allowed range 0 or [5, 1000] V/s")
+    assert line.endswith(
+        "safety.safe_ramp_u_p_v_per_s: 0.001 is outside the allowed range 0 or [5, 1000] V/s"
+    )
 
 
 def test_j_v_900_is_refused(tmp_configs):
     edit(tmp_configs / "rig.toml", "j_v_kg_m2 = 1.5", "j_v_kg_m2 = 900")
     line = only(refusal(tmp_configs / "rig.toml", load_rig))
-    assert line.endswith("mechanics.j_v_kg_m2: 900.0 is outside the allowed range [0.0001, 20] kg·m²")
+    assert line.endswith(
+        "mechanics.j_v_kg_m2: 900.0 is outside the allowed range [0.0001, 20] kg·m²"
+    )
 
 
 def test_t_s_of_1_s_is_refused_before_the_design_diverges(tmp_configs):
     """T_s = 1 s made the warm-up's Riccati solve fail: Euler's servo pole 1 - T_s/T_uP."""
     path = scenario_case(tmp_configs, "t_s_s = 0.05", "t_s_s = 0.3")
-    assert f"{path}:scenario.t_s_s: 0.3 s: must be below 2 min(T_uP, T_uM) = 0.2 s" in refusal(path)[0]
+    assert (
+        f"{path}:scenario.t_s_s: 0.3 s: must be below 2 min(T_uP, T_uM) = 0.2 s" in refusal(path)[0]
+    )
 
 
 def test_missing_key_names_its_table(tmp_configs):
     edit(tmp_configs / "controller.toml", "sigma_tau_u_nm = 0.5\n", "")
     assert only(refusal(tmp_configs / "controller.toml", load_controller)).endswith(
-        "controller.toml:observer.sigma_tau_u_nm: missing (a number in (0, 100] N·m)")
+        "controller.toml:observer.sigma_tau_u_nm: missing (a number in (0, 100] N·m)"
+    )
 
 
 def test_every_problem_is_reported_in_one_pass(tmp_configs):
@@ -234,17 +260,29 @@ def test_every_problem_is_reported_in_one_pass(tmp_configs):
     edit(tmp_configs / "rig.toml", "eps_m = 0.25\n", "")
     edit(tmp_configs / "controller.toml", "stale_ticks = 2", "stale_ticks = true")
     path = tmp_configs / "scenarios" / "paper.toml"
-    for old, new in [("seed = 1", "seed = -1\nspeed = 3"), ("duration_s = 80.0", "duration_s = nan"),
-                     ("value = [150.0, 150.0,", 'value = ["fast", 150.0,'),
-                     ("[reference.alpha_m]", "[[fault]]\nname = 'babble'\ntarget = 'DP_SENSOR'\nstart_s = 1\nduration_s = 1\nparam = 1e9\n[reference.alpha_m]")]:
+    for old, new in [
+        ("seed = 1", "seed = -1\nspeed = 3"),
+        ("duration_s = 80.0", "duration_s = nan"),
+        ("value = [150.0, 150.0,", 'value = ["fast", 150.0,'),
+        (
+            "[reference.alpha_m]",
+            "[[fault]]\nname = 'babble'\ntarget = 'DP_SENSOR'\nstart_s = 1\nduration_s = 1\nparam = 1e9\n[reference.alpha_m]",
+        ),
+    ]:
         edit(path, old, new)
     keys = [re.match(r"(.*?\.toml):(\S+): ", line).groups() for line in refusal(path)]
-    assert sorted(keys) == sorted([
-        (str(path), "scenario.seed"), (str(path), "scenario.speed"), (str(path), "scenario.duration_s"),
-        (str(path), "reference.omega_p_rad_per_s.value[0]"), (str(path), "fault[0].param"),
-        (str(path.parent / "../rig.toml"), "mechanics.j_v_kg_m2"), (str(path.parent / "../rig.toml"), "motor.eps_m"),
-        (str(path.parent / "../controller.toml"), "safety.stale_ticks"),
-    ])
+    assert sorted(keys) == sorted(
+        [
+            (str(path), "scenario.seed"),
+            (str(path), "scenario.speed"),
+            (str(path), "scenario.duration_s"),
+            (str(path), "reference.omega_p_rad_per_s.value[0]"),
+            (str(path), "fault[0].param"),
+            (str(path.parent / "../rig.toml"), "mechanics.j_v_kg_m2"),
+            (str(path.parent / "../rig.toml"), "motor.eps_m"),
+            (str(path.parent / "../controller.toml"), "safety.stale_ticks"),
+        ]
+    )
 
 
 @pytest.mark.parametrize(
@@ -279,8 +317,13 @@ def test_unknown_plant_override(tmp_configs):
 
 
 def test_plant_override_out_of_range(tmp_configs):
-    path = scenario_case(tmp_configs, "c_h_m3_per_pa = 2.4e-12", "c_h_m3_per_pa = 2.4e-6", "mismatch.toml")
-    assert only(refusal(path)) == f"{path}:plant.c_h_m3_per_pa: 2.4e-06 is outside the allowed range [1e-14, 1e-10] m³/Pa"
+    path = scenario_case(
+        tmp_configs, "c_h_m3_per_pa = 2.4e-12", "c_h_m3_per_pa = 2.4e-6", "mismatch.toml"
+    )
+    assert (
+        only(refusal(path))
+        == f"{path}:plant.c_h_m3_per_pa: 2.4e-06 is outside the allowed range [1e-14, 1e-10] m³/Pa"
+    )
 
 
 # -------------------------------------------------------------- every declared range
@@ -306,15 +349,23 @@ def cases(cls):
             yield f.name, meta["table"], [lo - 1, hi + 1], [lo, hi]
             continue
         first = math.nextafter(lo, math.inf) if meta["open_lo"] else lo
-        outside = [lo if meta["open_lo"] else math.nextafter(lo, -math.inf), math.nextafter(hi, math.inf)]
+        outside = [
+            lo if meta["open_lo"] else math.nextafter(lo, -math.inf),
+            math.nextafter(hi, math.inf),
+        ]
         yield f.name, meta["table"], outside, [first, hi]
 
 
 FILES = {RigParams: ("rig.toml", load_rig), ControllerParams: ("controller.toml", load_controller)}
-CROSS = {"omega_p_min_rad_per_s", "omega_p_max_rad_per_s", "omega_m_min_rad_per_s", "omega_m_max_rad_per_s"}
+CROSS = {
+    "omega_p_min_rad_per_s",
+    "omega_p_max_rad_per_s",
+    "omega_m_min_rad_per_s",
+    "omega_m_max_rad_per_s",
+}
 
 
-def set_value(path, table, name, value):
+def set_value(path, name, value):
     lines = path.read_text().splitlines()
     i = next(i for i, line in enumerate(lines) if line.startswith(f"{name} ="))
     lines[i] = f"{name} = {value}"
@@ -330,7 +381,7 @@ def test_every_range_is_enforced_and_named_with_its_unit(tmp_configs, cls):
     shipped = path.read_text()
     for name, table, outside, inside in cases(cls):
         for value in outside:
-            set_value(path, table, name, toml_number(value))
+            set_value(path, name, toml_number(value))
             line = only(refusal(path, load))
             assert line.startswith(f"{path}:{table}.{name}: ") and "allowed range" in line, line
             unit = {f.name: f.metadata.get("unit") for f in dataclasses.fields(cls)}[name]
@@ -339,7 +390,7 @@ def test_every_range_is_enforced_and_named_with_its_unit(tmp_configs, cls):
         if name in CROSS:
             continue
         for value in inside:
-            set_value(path, table, name, toml_number(value))
+            set_value(path, name, toml_number(value))
             assert getattr(load(path), name) == pytest.approx(value)
             path.write_text(shipped)
 
@@ -348,7 +399,11 @@ def test_every_range_is_enforced_and_named_with_its_unit(tmp_configs, cls):
 def test_shipped_values_lie_inside_their_ranges(cls):
     """No shipped value had to change for the ranges: each is inside its range (or the
     documented 0 of an or_zero range)."""
-    params = load_rig(SCENARIOS.parent / "rig.toml") if cls is RigParams else load_controller(SCENARIOS.parent / "controller.toml")
+    params = (
+        load_rig(SCENARIOS.parent / "rig.toml")
+        if cls is RigParams
+        else load_controller(SCENARIOS.parent / "controller.toml")
+    )
     for name, _, _, inside in cases(cls):
         value = getattr(params, name)
         meta = {f.name: f.metadata for f in dataclasses.fields(cls)}[name]
