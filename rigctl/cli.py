@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from rigctl import preflight
 from rigctl.analysis import verify
 from rigctl.params import ConfigError
 from rigctl.replay import register_replay
@@ -16,11 +17,13 @@ from rigctl.telemetry.sinks import add_telemetry_arguments
 def _sim(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from rigctl.params import load_scenario
     from rigctl.sim import report, simulate
     from rigctl.telemetry.sinks import open_rig_truth, open_sink
 
-    scenario = load_scenario(args.scenario)
+    problems = preflight.outputs(args)
+    scenario = preflight.scenario(args.scenario, problems)
+    if scenario is None or problems:
+        return preflight.refuse("rigctl", problems)
     try:
         sink, truth = open_sink(args, scenario), open_rig_truth(args)
     except (ValueError, OSError, RuntimeError) as exc:
@@ -43,7 +46,6 @@ def _sim(args: argparse.Namespace) -> int:
         f"{rep['realtime_factor']:.0f}× real time"
     )
     if args.report:
-        args.report.parent.mkdir(parents=True, exist_ok=True)
         args.report.write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
     if args.plot:
         from rigctl.plots import write_figures
@@ -56,20 +58,19 @@ def _sim(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     import os
 
-    from drivers.bus import BusConfigError, is_hardware, open_bus, parse_bus_spec
-    from drivers.codec import DEFAULT_DBC, DbcError, FrameCodec, load_database
-    from rigctl.params import load_scenario
+    from drivers.bus import BusConfigError, is_hardware, open_bus
+    from drivers.codec import FrameCodec
     from rigctl.runtime.loop import ControlLoop, realtime_setup
     from rigctl.runtime.rig_io import RigInterface
     from rigctl.runtime.signals import RearmRequest, StopRequest
     from rigctl.telemetry.sinks import open_sink
 
-    scenario = load_scenario(args.scenario)
-    try:
-        spec = parse_bus_spec(args.bus)
-    except BusConfigError as exc:
-        print(f"rigctl: {exc}", file=sys.stderr)
-        return 2
+    problems = preflight.outputs(args)
+    spec = preflight.bus(args.bus, problems)
+    db = preflight.dbc(args.dbc, problems)
+    scenario = preflight.scenario(args.scenario, problems)
+    if scenario is None or spec is None or db is None or problems:
+        return preflight.refuse("rigctl", problems)
     # before anything goes on the bus: a real rig runs only a certified configuration
     if (args.require_certificate or is_hardware(spec)) and not args.allow_uncertified:
         cert = verify.certify(scenario.model, scenario.controller, scenario.t_s_s)
@@ -84,10 +85,10 @@ def _run(args: argparse.Namespace) -> int:
             f"rigctl: configuration certified (controller γ {cert.controller.rate:.4f}, "
             f"observer γ {cert.observer.rate:.4f})"
         )
+    codec = FrameCodec(db)
     try:
-        codec = FrameCodec(load_database(args.dbc or DEFAULT_DBC))
         bus = open_bus(spec)
-    except (BusConfigError, DbcError) as exc:
+    except BusConfigError as exc:
         print(f"rigctl: {exc}", file=sys.stderr)
         return 2
     stop = StopRequest()
@@ -120,7 +121,10 @@ def _run(args: argparse.Namespace) -> int:
         bus.shutdown()
         _close_sink(sink)
         if args.trace:
-            loop.save_trace(str(args.trace))
+            try:
+                loop.save_trace(str(args.trace))
+            except OSError as exc:  # checked before the run; the disk may still fill up
+                print(f"rigctl: --trace {args.trace}: {exc}", file=sys.stderr)
     stats = loop.stats.summary()
     print(f"rigctl: {outcome.message} after {outcome.ticks} ticks; " + ", ".join(
         f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in stats.items()
@@ -129,7 +133,6 @@ def _run(args: argparse.Namespace) -> int:
         report = {"scenario": scenario.name, "bus": str(spec), "mode": mode,
                   "exit_code": outcome.exit_code, "message": outcome.message,
                   "frame_errors": loop.rig.frame_errors, "scheduler": stats}  # fmt: skip
-        args.report.parent.mkdir(parents=True, exist_ok=True)
         args.report.write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
     if outcome.exit_code:
         print(f"rigctl: error: {outcome.message}", file=sys.stderr)
@@ -146,6 +149,9 @@ def _close_sink(sink) -> None:
         print(f"rigctl: telemetry: {exc}", file=sys.stderr)
 
 
+DEMO_RRD = Path("out/demo/demo.rrd")
+
+
 def _demo(args: argparse.Namespace) -> int:
     """Virtual rig (a child process) and controller on the embedded default bus, with the
     live view: a Rerun viewer where there is a screen, else Rerun served on loopback."""
@@ -153,25 +159,31 @@ def _demo(args: argparse.Namespace) -> int:
     import signal
     import subprocess
 
-    from drivers.bus import BusConfigError, in_private_netns, parse_bus_spec, private_netns_argv
+    from drivers.bus import in_private_netns, private_netns_argv
     from rigctl.telemetry.sinks import RECORDING_ID_ENV
 
-    try:
-        spec = parse_bus_spec(args.bus)
-    except BusConfigError as exc:
-        print(f"rigctl: {exc}", file=sys.stderr)
-        return 2
+    # before the namespace or the rig starts
+    problems: list[str] = []
+    spec = preflight.bus(args.bus, problems)
+    scenario = preflight.scenario(args.scenario, problems)
+    if spec is None or scenario is None:
+        return preflight.refuse("rigctl", problems)
     private_netns = spec.interface == "udp_multicast" and not in_private_netns()
     if args.rerun == "auto":
         # a viewer where there is a screen, else served on loopback; from inside a private
-        # network namespace no viewer outside can connect: record to a file instead
+        # network namespace no viewer outside can connect: record to a file instead (the
+        # demo's own default directory is the one output directory that is created)
         screen = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
-        args.rerun = "save:out/demo/demo.rrd" if private_netns else "spawn" if screen else "serve"
+        args.rerun = f"save:{DEMO_RRD}" if private_netns else "spawn" if screen else "serve"
+        if private_netns:
+            DEMO_RRD.parent.mkdir(parents=True, exist_ok=True)
+    problems = preflight.outputs(args, rerun_files="both")
+    if problems:
+        return preflight.refuse("rigctl", problems)
     if args.rerun.startswith("save:") and not in_private_netns():  # said once, outside
         from rigctl.telemetry.rerun_sink import truth_path
 
         rrd = Path(args.rerun.partition(":")[2])
-        rrd.parent.mkdir(parents=True, exist_ok=True)
         print(f"rigctl: live traces to {rrd} and {truth_path(rrd)}; view them with: "
               f".venv/bin/rerun {rrd} {truth_path(rrd)}")  # fmt: skip
     common = ["--bus", str(spec), "--scenario", str(args.scenario), "--rerun", args.rerun,
@@ -208,6 +220,9 @@ def _demo(args: argparse.Namespace) -> int:
             rig.kill()
 
 
+MAX_RIG_TIMEOUT_S = 3600.0  # longer, and a lost rig is not noticed for an hour
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rigctl", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -225,8 +240,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--lockstep", action="store_true", help="tick on the rig's samples")
     run.add_argument("--wait-rearm", action="store_true",
                      help="after a fault, hold the safe values and wait for SIGUSR1")  # fmt: skip
-    run.add_argument("--rig-timeout", type=float, default=10.0, help="s to wait for the rig")
-    run.add_argument("--cpu", type=int, help="pin the loop to this CPU")
+    run.add_argument("--rig-timeout", type=preflight.seconds(0.0, MAX_RIG_TIMEOUT_S),
+                     default=10.0, help="s to wait for the rig")  # fmt: skip
+    run.add_argument("--cpu", type=preflight.cpu_index, help="pin the loop to this CPU")
     run.add_argument(
         "--dbc", type=Path, help="the rig's frame layout (default: drivers/hst_rig.dbc)"
     )
@@ -257,8 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except ConfigError as exc:
-        print(f"rigctl: configuration error: {exc}", file=sys.stderr)
-        return 2
+        return preflight.refuse("rigctl: configuration error", list(exc.problems))
 
 
 if __name__ == "__main__":

@@ -4,17 +4,21 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import subprocess
 import sys
 from pathlib import Path
 
-from drivers.bus import BusConfigError, open_bus, parse_bus_spec
-from rigctl.params import ConfigError, load_scenario
+from drivers.bus import BusConfigError, open_bus
+from rigctl import preflight
+from rigctl.params import MAX_DURATION_S, Fault, Scenario
 from rigctl.runtime.signals import StopRequest
 from rigctl.telemetry.queue import TelemetryError
 from rigctl.telemetry.sinks import add_rerun_arguments, open_rig_truth
 from virtual_rig.faults import parse_fault
 from virtual_rig.nodes import VirtualRig
+
+IP_LINK_TIMEOUT_S = 5.0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -22,7 +26,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bus", default="auto", help="socketcan:vcan0 | udp_multicast | auto")
     parser.add_argument("--scenario", type=Path, required=True, help="scenario TOML")
     parser.add_argument("--lockstep", action="store_true", help="advance on LOCKSTEP_SYNC")
-    parser.add_argument("--duration", type=float, help="real time: stop after this many s")
+    parser.add_argument("--duration", type=preflight.seconds(0.0, MAX_DURATION_S),
+                        help="real time: stop after this many s")  # fmt: skip
     parser.add_argument("--trace", type=Path, help="write the plant's truth here (.npz)")
     parser.add_argument(
         "--fault", action="append", default=[], metavar="SPEC",
@@ -32,19 +37,19 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="virtual-rig: %(message)s")
     log = logging.getLogger("virtual_rig")
+    problems = preflight.outputs(args, rerun_files="rig")
+    spec = preflight.bus(args.bus, problems)
+    scenario = preflight.scenario(args.scenario, problems)
+    faults = _faults(args.fault, scenario, args.duration, problems)
+    losses = any(f.name == "bus_loss" for f in (scenario.faults if scenario else ()) + faults)
+    if spec is not None and spec.interface != "socketcan" and losses:
+        problems.append(f"fault bus_loss needs a SocketCAN interface, not {spec}")
+    if spec is None or scenario is None or problems:
+        return preflight.refuse("virtual-rig", problems)
     try:
-        scenario = load_scenario(args.scenario)
-        faults = tuple(parse_fault(text) for text in args.fault)
-        spec = parse_bus_spec(args.bus)
-        if (
-            any(f.name == "bus_loss" for f in scenario.faults + faults)
-            and spec.interface != "socketcan"
-        ):
-            raise BusConfigError(f"fault bus_loss needs a SocketCAN interface, not {spec}")
         bus = open_bus(spec)
-    except (ConfigError, BusConfigError, ValueError) as exc:
-        print(f"virtual-rig: {exc}", file=sys.stderr)
-        return 2
+    except BusConfigError as exc:
+        return preflight.refuse("virtual-rig", [str(exc)])
     stop = StopRequest()
     truth = None
     if args.rerun:  # Rerun is imported only when asked for (seconds in the vcan guest)
@@ -58,6 +63,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     rig = VirtualRig(bus, scenario, faults=faults, truth=truth,
                      set_link=lambda up: _ip_link(spec.channel, up))  # fmt: skip
+    rig.faults.stop = stop  # a burst of fault frames ends on SIGTERM too
     log.info("on %s, %s, scenario %s", spec, "lockstep" if args.lockstep else "real time",
              scenario.name)  # fmt: skip
     code = 0
@@ -88,8 +94,28 @@ def main(argv: list[str] | None = None) -> int:
     return code
 
 
+def _faults(specs: list[str], scenario: Scenario | None, duration_s: float | None,
+            problems: list[str]) -> tuple[Fault, ...]:  # fmt: skip
+    """The --fault specs; one that starts after the run ends would never act."""
+    faults = []
+    for text in specs:
+        try:
+            fault = parse_fault(text)
+        except ValueError as exc:
+            problems.extend(str(exc).splitlines())
+            continue
+        end_s = max(scenario.duration_s if scenario else math.inf, duration_s or 0.0)
+        if fault.start_s >= end_s:
+            problems.append(f"--fault '{text}': start_s: {fault.start_s:g} s is not before the "
+                            f"run's end at {end_s:g} s: the fault would never act")  # fmt: skip
+        faults.append(fault)
+    return tuple(faults)
+
+
 def _ip_link(interface: str, up: bool) -> None:
-    subprocess.run(["ip", "link", "set", interface, "up" if up else "down"], check=True)
+    # bounded: the rig waits on it in its loop
+    subprocess.run(["ip", "link", "set", interface, "up" if up else "down"], check=True,
+                   timeout=IP_LINK_TIMEOUT_S)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -67,7 +67,7 @@ def parse_fault(text: str) -> Fault:
               _float(m["param"]))  # fmt: skip
     problems = fault_problems(*fields)
     if problems:
-        raise ValueError("; ".join(f"--fault '{text}': {key}: {why}" for key, why in problems))
+        raise ValueError("\n".join(f"--fault '{text}': {key}: {why}" for key, why in problems))
     return Fault(*fields)  # type: ignore[arg-type]
 
 

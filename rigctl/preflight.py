@@ -1,0 +1,155 @@
+"""Every argument of a command checked before it opens a bus, applies real-time settings,
+starts a process or runs a scenario: the scenario and its files, the bus, the DBC, the
+numbers, and every output path (written by probing, never by creating directories). A
+refusal is exit 2 with one line a problem, each naming the file:table.key or the option
+and what is allowed."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import math
+import os
+import sys
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from rigctl.params import ConfigError, load_scenario
+
+if TYPE_CHECKING:
+    from cantools.database.can import Database
+
+    from drivers.bus import BusSpec
+    from rigctl.params import Scenario
+
+EXIT_REFUSED = 2
+
+
+def seconds(lo: float, hi: float) -> Callable[[str], float]:
+    """An argparse type: a finite number of seconds in (lo, hi]."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and lo < value <= hi):
+            raise argparse.ArgumentTypeError(f"{text!r}: expected seconds in ({lo:g}, {hi:g}]")
+        return value
+
+    return parse
+
+
+def cpu_index(text: str) -> int:
+    """An argparse type: one of the CPUs this process may run on."""
+    allowed = sorted(os.sched_getaffinity(0))
+    if not text.isdigit() or int(text) not in allowed:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected one of the CPUs available here, {allowed}"
+        )
+    return int(text)
+
+
+def _writable_file(option: str, path: Path, suffix: str | None = None) -> str | None:
+    """Why ``path`` cannot be written as the output of ``option`` (None if it can): its
+    directory must exist; the file is probed by opening it for appending (nothing in an
+    existing file changes; a file the probe created is removed)."""
+    if suffix is not None and path.suffix != suffix:
+        return f"{option} {path}: expected a {suffix} file"
+    if not path.parent.is_dir():
+        return f"{option} {path}: the directory {path.parent} does not exist (it is not created)"
+    if path.is_dir():
+        return f"{option} {path}: a directory, expected a file"
+    existed = path.exists()
+    try:
+        with open(path, "ab"):
+            pass
+    except OSError as exc:
+        return f"{option} {path}: cannot write: {exc.strerror or exc}"
+    finally:
+        if not existed and path.exists():
+            path.unlink()
+    return None
+
+
+def _writable_dir(option: str, path: Path) -> str | None:
+    """Why ``path`` cannot take the files of ``option``: it must be a writable directory,
+    or not exist in one (it is then created, and only it)."""
+    target = path if path.exists() else path.parent
+    if not target.is_dir():
+        what = "not a directory" if path.exists() else f"the directory {path.parent} does not exist"
+        return f"{option} {path}: {what}"
+    try:
+        with tempfile.TemporaryFile(dir=target):
+            pass
+    except OSError as exc:
+        return f"{option} {path}: cannot write in {target}: {exc.strerror or exc}"
+    return None
+
+
+def outputs(args: argparse.Namespace, *, rerun_files: str = "controller") -> list[str]:
+    """The problems of every output option ``args`` has: --report, --plot, --trace,
+    --record, --rerun (its mode, and for save:FILE.rrd the files written: the controller's,
+    the rig's beside it, or "both")."""
+    problems = []
+    if getattr(args, "report", None):
+        problems.append(_writable_file("--report", args.report))
+    if getattr(args, "plot", None):
+        problems.append(_writable_dir("--plot", args.plot))
+        if importlib.util.find_spec("matplotlib") is None:
+            problems.append("--plot: needs matplotlib (pip install 'rigctl[plot]')")
+    if getattr(args, "trace", None):
+        problems.append(_writable_file("--trace", args.trace, ".npz"))
+    if getattr(args, "record", None):
+        problems.append(_writable_file("--record", Path(args.record)))
+    if getattr(args, "rerun", None):
+        from rigctl.telemetry.rerun_sink import parse_rerun_mode, truth_path
+
+        try:
+            mode = parse_rerun_mode(args.rerun)
+        except ValueError as exc:
+            problems.append(str(exc))
+        else:
+            if mode.path is not None:
+                files = {"controller": [mode.path], "rig": [truth_path(mode.path)]}
+                for path in files.get(rerun_files, [mode.path, truth_path(mode.path)]):
+                    problems.append(_writable_file(f"--rerun {args.rerun}", path))
+    return [p for p in problems if p is not None]
+
+
+def scenario(path: Path, problems: list[str]) -> Scenario | None:
+    """The scenario, or None with its problems added."""
+    try:
+        return load_scenario(path)
+    except ConfigError as exc:
+        problems.extend(exc.problems)
+        return None
+
+
+def bus(text: str, problems: list[str]) -> BusSpec | None:
+    from drivers.bus import BusConfigError, parse_bus_spec
+
+    try:
+        return parse_bus_spec(text)
+    except BusConfigError as exc:
+        problems.append(str(exc))
+        return None
+
+
+def dbc(path: Path | None, problems: list[str]) -> Database | None:
+    from drivers.codec import DEFAULT_DBC, DbcError, load_database
+
+    try:
+        return load_database(path or DEFAULT_DBC)
+    except DbcError as exc:
+        problems.append(str(exc))
+        return None
+
+
+def refuse(prog: str, problems: list[str]) -> int:
+    """Each problem on its own line of stderr; the exit code of a refusal."""
+    for problem in problems:
+        print(f"{prog}: {problem}", file=sys.stderr)
+    return EXIT_REFUSED
