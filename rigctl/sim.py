@@ -161,7 +161,12 @@ def spectral_radii(matrices: np.ndarray) -> np.ndarray:
 
 
 def _rms(x: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(np.square(x))))
+    """NaN for no samples (a run shorter than SETTLE_S has no settled ones)."""
+    return float(np.sqrt(np.mean(np.square(x)))) if x.size else math.nan
+
+
+def _max_abs(x: np.ndarray) -> float:
+    return float(np.abs(x).max()) if x.size else math.nan
 
 
 def report(result: SimResult) -> dict[str, float | int | str]:
@@ -173,15 +178,14 @@ def report(result: SimResult) -> dict[str, float | int | str]:
     torque_err = c["tau_true_nm"] - c["tau_ref_nm"]
     tau_ref = r.column("tau_ref_nm")
     duration = r.trace.shape[0] * r.scenario.t_s_s
+    span = float(tau_ref.max() - tau_ref.min())  # 0 for a constant torque reference
     return {
         "scenario": r.scenario.name,
         "ticks": int(r.trace.shape[0]),
         "torque_rms_error_nm": _rms(torque_err),
-        "torque_max_error_nm": float(np.abs(torque_err).max()),
-        "torque_range_nm": float(tau_ref.max() - tau_ref.min()),
-        "torque_rms_error_percent_of_range": 100.0
-        * _rms(torque_err)
-        / float(tau_ref.max() - tau_ref.min()),
+        "torque_max_error_nm": _max_abs(torque_err),
+        "torque_range_nm": span,
+        "torque_rms_error_percent_of_range": 100.0 * _rms(torque_err) / span if span else math.nan,
         "alpha_m_rms_error": _rms(c["alpha_m_true"] - c["alpha_m_ref"]),
         "alpha_p_rms_estimation_error": _rms(c["alpha_p_est"] - c["alpha_p_true"]),
         "alpha_m_rms_estimation_error": _rms(c["alpha_m_est"] - c["alpha_m_true"]),

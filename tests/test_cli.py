@@ -1,9 +1,13 @@
-"""`rigctl sim` as a user runs it."""
+"""`rigctl` and `virtual-rig` as a user runs them; a refusal is exit 2 with a line per
+problem, before anything starts."""
 
 import json
 import subprocess
 import sys
 
+import pytest
+
+from . import cli_probe
 from .conftest import SCENARIOS
 
 REPORT_KEYS = {
@@ -71,3 +75,149 @@ def test_run_rejects_a_dbc_without_a_required_signal(tmp_path):
     assert out.returncode == 2
     assert f"{dbc}:SERVO_M_CMD.U_M_V: required signal missing" in out.stderr
     assert "paper_30s on" not in out.stdout
+
+
+# ------------------------------------------- every path and option checked before anything
+
+
+def short(tmp_configs, duration_s=0.5, extra=""):
+    """A scenario of the paper's references, ``duration_s`` long, in a copy of configs/."""
+    path = tmp_configs / "scenarios" / "short.toml"
+    path.write_text(
+        f'[scenario]\nbase = "paper.toml"\nname = "short"\nduration_s = {duration_s}\n{extra}'
+    )
+    return path
+
+
+def refused(watched, *needles):
+    """Exit 2, every stderr line naming a file:key or an option, nothing started."""
+    assert watched.code == 2, (watched.code, watched.stderr)
+    assert watched.started_nothing, watched
+    text = watched.stderr
+    for needle in needles:
+        assert needle in text, text
+    assert "Traceback" not in text
+    return watched
+
+
+def test_trace_to_an_unwritable_path_is_refused_before_the_run(tmp_configs):
+    path = short(tmp_configs)
+    for trace, why in [("/sys/ctl.npz", "cannot write: Permission denied"),
+                       (f"{path}/ctl.npz", f"the directory {path} does not exist (it is not created)"),
+                       (f"{tmp_configs}/ctl.txt", "expected a .npz file")]:  # fmt: skip
+        w = refused(cli_probe.rigctl(["run", "--scenario", str(path), "--bus", "virtual:x",
+                                      "--lockstep", "--trace", trace]), f"--trace {trace}: {why}")  # fmt: skip
+        assert w.stdout == ""  # no run started
+
+
+def test_record_into_a_nonexistent_directory_is_refused_and_creates_none(tmp_path, tmp_configs):
+    target = tmp_path / "nonexistent" / "deeper" / "x.mcap"
+    for argv in (["sim", str(short(tmp_configs))],
+                 ["run", "--scenario", str(short(tmp_configs)), "--bus", "virtual:x"]):  # fmt: skip
+        refused(cli_probe.rigctl([*argv, "--record", str(target)]),
+                f"--record {target}: the directory {target.parent} does not exist")  # fmt: skip
+    assert not (tmp_path / "nonexistent").exists()
+
+
+@pytest.mark.parametrize("mode", ["bogus", "save:", "serve:0", "spawn:99999"])
+def test_rerun_bogus_is_refused_before_the_bus_opens_and_before_real_time_setup(tmp_configs, mode):
+    """Was refused after the bus was open and SCHED_FIFO/mlockall applied."""
+    w = refused(cli_probe.rigctl(["run", "--scenario", str(short(tmp_configs)), "--bus",
+                                  "virtual:x", "--rerun", mode]), f"--rerun '{mode}': ")  # fmt: skip
+    assert w.realtime_setups == 0 and w.buses_opened == []
+
+
+def test_demo_checks_the_scenario_before_starting_the_namespace_or_the_rig(tmp_configs):
+    path = short(tmp_configs, duration_s="nan")
+    for bus in ("virtual:x", "udp_multicast"):  # udp_multicast: the private namespace path
+        w = refused(cli_probe.rigctl(["demo", "--scenario", str(path), "--bus", bus]),
+                    f"{path}:scenario.duration_s: expected a number in [0.05, 86400] s")  # fmt: skip
+        assert w.processes == []
+
+
+def test_demo_checks_its_outputs_before_starting_anything(tmp_path, tmp_configs):
+    target = tmp_path / "none" / "x.mcap"
+    refused(cli_probe.rigctl(["demo", "--scenario", str(short(tmp_configs)), "--bus", "virtual:x",
+                              "--record", str(target)]), f"--record {target}: the directory")  # fmt: skip
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-1", "0", "1e9", "soon"])
+def test_rig_timeout_nan_is_refused_with_its_range(tmp_configs, value):
+    """--rig-timeout nan was an endless busy loop at SCHED_FIFO 50 that ignored SIGTERM."""
+    refused(cli_probe.rigctl(["run", "--scenario", str(short(tmp_configs)), "--bus", "virtual:x",
+                              "--rig-timeout", value]),
+            f"argument --rig-timeout: '{value}': expected seconds in (0, 3600]")  # fmt: skip
+
+
+def test_cpu_that_is_not_available_is_refused(tmp_configs):
+    refused(cli_probe.rigctl(["run", "--scenario", str(short(tmp_configs)), "--bus", "virtual:x",
+                              "--cpu", "4096"]), "argument --cpu: '4096': expected one of the CPUs")  # fmt: skip
+
+
+def test_report_and_plot_paths_are_checked_before_the_simulation(tmp_path, tmp_configs):
+    path = short(tmp_configs)
+    report, plot = tmp_path / "no" / "r.json", tmp_path / "no" / "plots"
+    w = refused(cli_probe.rigctl(["sim", str(path), "--report", str(report), "--plot", str(plot)]),
+                f"--report {report}: the directory {report.parent} does not exist",
+                f"--plot {plot}: the directory {plot.parent} does not exist")  # fmt: skip
+    assert w.stdout == "" and not report.parent.exists()
+    (tmp_path / "file").write_text("")
+    refused(cli_probe.rigctl(["sim", str(path), "--plot", str(tmp_path / "file")]),
+            f"--plot {tmp_path / 'file'}: not a directory")  # fmt: skip
+    refused(cli_probe.rigctl(["run", "--scenario", str(path), "--bus", "virtual:x", "--report",
+                              str(tmp_path)]), f"--report {tmp_path}: a directory, expected a file")  # fmt: skip
+
+
+def test_all_option_and_file_problems_are_reported_together(tmp_path, tmp_configs):
+    path = short(tmp_configs, extra="seed = -3\n")
+    w = refused(cli_probe.rigctl(["run", "--scenario", str(path), "--bus", "bogus:x", "--trace",
+                                  "/sys/t.npz", "--rerun", "nope"]))  # fmt: skip
+    assert len(w.problems()) == 4, w.stderr
+    assert all(line.startswith("rigctl: ") for line in w.problems())
+
+
+def test_sim_and_run_accept_good_outputs_and_write_them(tmp_path, tmp_configs):
+    """The probe leaves nothing behind where it checks: only the run writes its outputs."""
+    path = short(tmp_configs)
+    w = cli_probe.rigctl(["sim", str(path), "--report", str(tmp_path / "r.json")])
+    assert w.code == 0, w.stderr
+    assert json.loads((tmp_path / "r.json").read_text())["ticks"] == 10
+    refused(cli_probe.rigctl(["sim", str(path), "--report", str(tmp_path / "none" / "r.json")]))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["configs", "r.json"]
+
+
+@pytest.mark.parametrize(
+    ("fault", "message"),
+    [
+        ("babble:DP_SENSOR@1+1=1e9", "param: babble takes a number in [0.1, 10] frames/ms, got 1000000000.0"),
+        ("delay:DP_SENSOR@1+1=-500", "param: delay takes a number in (0, 10000] ms, got -500.0"),
+        ("drop:DP_SENSOR@nan+1", "start_s: expected a number of seconds in [0, ∞), got nan"),
+        ("drop:DP_SENSOR@5+1", "start_s: 5 s is not before the run's end at 0.5 s: the fault would never act"),
+        ("bus_loss@0.1+1", "fault bus_loss needs a SocketCAN interface, not virtual:"),
+    ],
+)  # fmt: skip
+def test_virtual_rig_refuses_a_bad_fault_before_the_bus_opens(tmp_configs, fault, message):
+    """babble=1e9 flooded ~1 M frames and ignored SIGTERM; delay=-500 was accepted;
+    start nan silently never fired."""
+    refused(cli_probe.virtual_rig(["--scenario", str(short(tmp_configs)), "--bus", "virtual:x",
+                                   "--fault", fault]), message)  # fmt: skip
+
+
+def test_virtual_rig_refuses_bad_options_before_the_bus_opens(tmp_configs):
+    path = short(tmp_configs)
+    refused(cli_probe.virtual_rig(["--scenario", str(path), "--duration", "nan"]),
+            "argument --duration: 'nan': expected seconds in (0, 86400]")  # fmt: skip
+    refused(cli_probe.virtual_rig(["--scenario", str(path), "--bus", "virtual:x", "--trace",
+                                   "/sys/rig.npz"]), "--trace /sys/rig.npz: cannot write")  # fmt: skip
+    refused(cli_probe.virtual_rig(["--scenario", str(path), "--bus", "virtual:x", "--rerun",
+                                   f"save:{path.parent}/none/x.rrd"]),
+            f"--rerun save:{path.parent}/none/x.rrd {path.parent}/none/x.rig.rrd: the directory")  # fmt: skip
+
+
+def test_virtual_rig_with_a_good_fault_runs_and_its_frames_reach_the_bus(tmp_configs):
+    w = cli_probe.virtual_rig(["--scenario", str(short(tmp_configs)), "--bus", "virtual:probe",
+                               "--duration", "0.1", "--fault", "babble:DP_SENSOR@0+1=10"],
+                              channel="probe")  # fmt: skip
+    assert w.code == 0, w.stderr
+    babble = [m for m in w.frames if m.arbitration_id == 0x100 and bytes(m.data) == bytes(8)]
+    assert 0 < len(babble) <= 100 * 11  # at most 100 a 10 ms step
