@@ -101,9 +101,10 @@ class RigParams:
     # ε_M, the angle bound below eq. (7): a bent-axis motor keeps 0.05-1 of its displacement
     # (ε_M = 0 would leave no torque to control, f_c of eq. 16 vanishing)
     eps_m: float = _bounds(0.05, 1.0, "", "motor")
-    # the servo amplifiers' input range, at most what the DBC's command signals carry
-    u_p_limit_v: float = _positive(10.0, "V", "pump", dbc=U_P_SIGNAL, symmetric=True)
-    u_m_limit_v: float = _positive(10.0, "V", "motor", dbc=U_M_SIGNAL, symmetric=True)
+    # the servo amplifiers' input range (industrial analogue inputs span ±1 to ±10 V), at
+    # most what the DBC's command signals carry
+    u_p_limit_v: float = _bounds(1.0, 10.0, "V", "pump", dbc=U_P_SIGNAL, symmetric=True)
+    u_m_limit_v: float = _bounds(1.0, 10.0, "V", "motor", dbc=U_M_SIGNAL, symmetric=True)
     # pressure dynamics, eq. (6): 0.05-50 L of line per side at a bulk modulus of 0.5-2 GPa
     c_h_m3_per_pa: float = _bounds(1e-14, 1e-10, "m³/Pa", "hydraulics")
     # motor mechanics, eq. (8): a bare small motor (1e-4) up to a load machine with flywheel
@@ -116,19 +117,20 @@ class RigParams:
     leak_m3_per_s_pa: float = _bounds(0.0, 1e-11, "m³/(s·Pa)", "disturbance")
     tau_u_inertia_ratio: float = _bounds(0.0, 1.0, "", "disturbance")
     coulomb_nm: float = _bounds(0.0, 100.0, "N·m", "disturbance")
-    coulomb_omega_rad_per_s: float = _positive(10.0, "rad/s", "disturbance")
+    coulomb_omega_rad_per_s: float = _bounds(1e-3, 10.0, "rad/s", "disturbance")
     # sensor noise of the virtual plant (standard deviations): up to 2.5 % of a 40 MPa
     # transducer's span, and 10 rad/s for a coarse speed estimate
     dp_noise_pa: float = _bounds(0.0, 1e6, "Pa", "sensors")
     omega_m_noise_rad_per_s: float = _bounds(0.0, 10.0, "rad/s", "sensors")
     # operating envelope: the gridded range for analysis and the plausibility limits, within
-    # what the DBC's sensor signals carry (an electric pump drive turns forward only)
-    omega_p_min_rad_per_s: float = _positive(400.0, "rad/s", "envelope", dbc=OMEGA_P_SIGNAL)
-    omega_p_max_rad_per_s: float = _positive(400.0, "rad/s", "envelope", dbc=OMEGA_P_SIGNAL)
+    # what the DBC's sensor signals carry (an electric pump drive turns forward, at 1 rad/s
+    # or more)
+    omega_p_min_rad_per_s: float = _bounds(1.0, 400.0, "rad/s", "envelope", dbc=OMEGA_P_SIGNAL)
+    omega_p_max_rad_per_s: float = _bounds(1.0, 400.0, "rad/s", "envelope", dbc=OMEGA_P_SIGNAL)
     omega_m_min_rad_per_s: float = _bounds(-600.0, 600.0, "rad/s", "envelope", dbc=OMEGA_M_SIGNAL)
     omega_m_max_rad_per_s: float = _bounds(-600.0, 600.0, "rad/s", "envelope", dbc=OMEGA_M_SIGNAL)
-    # relief settings of HST circuits stay below 45 MPa
-    dp_max_pa: float = _positive(4.5e7, "Pa", "envelope", dbc=DP_SIGNAL, symmetric=True)
+    # relief settings of HST circuits lie between 1 and 45 MPa
+    dp_max_pa: float = _bounds(1e6, 4.5e7, "Pa", "envelope", dbc=DP_SIGNAL, symmetric=True)
 
 
 @dataclass(frozen=True)
@@ -140,27 +142,30 @@ class ControllerParams:
     Q = diag(1/dev²), R = 1/dev_u², Q_e = diag(σ²), R_e = diag(σ_meas²). The same numbers
     scale the Riccati equations, so they stay well conditioned across the Pa-to-rad range.
     The upper bounds are about twice the range each quantity can take on the rig (the
-    normalised angles ±1, Δp ±45 MPa, u ±10 V): a larger weight says "ignore it".
+    normalised angles ±1, Δp ±45 MPa, u ±10 V): a larger weight says "ignore it". The
+    lower bounds lie far below any useful weight (below the DBC's resolution, 2 kPa and
+    1 mV), where 1/dev² would still be far from overflowing.
     """
 
     # eq. (22): x_w = [alpha_P, dp, w]
-    dev_alpha_p: float = _positive(2.0, "", "feedback")
-    dev_dp_pa: float = _positive(1e8, "Pa", "feedback")
-    dev_w_nm_s: float = _positive(1e4, "N·m·s", "feedback")
-    dev_u_fb_v: float = _positive(20.0, "V", "feedback")
+    dev_alpha_p: float = _bounds(1e-4, 2.0, "", "feedback")
+    dev_dp_pa: float = _bounds(1.0, 1e8, "Pa", "feedback")
+    dev_w_nm_s: float = _bounds(1e-4, 1e4, "N·m·s", "feedback")
+    dev_u_fb_v: float = _bounds(1e-4, 20.0, "V", "feedback")
     # the proportional part of eq. (25) on x - x_r, x_r = [0, r/f_c]: not in the paper
     reference_state_feedforward: bool = _flag("feedback")
     # eq. (40): x_e = [alpha_P, alpha_M, dp, omega_M, q_U, tau_U], y_m = [dp, omega_M]
-    sigma_alpha_p: float = _positive(1.0, "", "observer")
-    sigma_alpha_m: float = _positive(1.0, "", "observer")
-    sigma_dp_pa: float = _positive(1e7, "Pa", "observer")
-    sigma_omega_m_rad_per_s: float = _positive(100.0, "rad/s", "observer")
-    sigma_q_u_m3_per_s: float = _positive(1e-3, "m³/s", "observer")
-    sigma_tau_u_nm: float = _positive(100.0, "N·m", "observer")
-    sigma_meas_dp_pa: float = _positive(1e7, "Pa", "observer")
-    sigma_meas_omega_m_rad_per_s: float = _positive(100.0, "rad/s", "observer")
-    # Riccati solver: relative residual at which an iteration has converged
-    dare_tol: float = _positive(1e-3, "", "riccati")
+    sigma_alpha_p: float = _bounds(1e-6, 1.0, "", "observer")
+    sigma_alpha_m: float = _bounds(1e-6, 1.0, "", "observer")
+    sigma_dp_pa: float = _bounds(1.0, 1e7, "Pa", "observer")
+    sigma_omega_m_rad_per_s: float = _bounds(1e-6, 100.0, "rad/s", "observer")
+    sigma_q_u_m3_per_s: float = _bounds(1e-12, 1e-3, "m³/s", "observer")
+    sigma_tau_u_nm: float = _bounds(1e-6, 100.0, "N·m", "observer")
+    sigma_meas_dp_pa: float = _bounds(1.0, 1e7, "Pa", "observer")
+    sigma_meas_omega_m_rad_per_s: float = _bounds(1e-6, 100.0, "rad/s", "observer")
+    # Riccati solver: relative residual at which an iteration has converged (1e-14: about
+    # what double precision can reach)
+    dare_tol: float = _bounds(1e-14, 1e-3, "", "riccati")
     dare_max_iter: int = _bounds(1, 1000, "iterations", "riccati")
     # runtime safety: a sensor counts as lost after stale_ticks (and at most
     # MAX_BLIND_S, checked with the scenario's T_s); stuck after stuck_frames equal frames

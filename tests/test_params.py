@@ -198,7 +198,7 @@ def test_u_p_limit_99_is_refused_with_the_dbc_range(tmp_configs):
     line = only(refusal(tmp_configs / "rig.toml", load_rig))
     assert line == (
         f"{tmp_configs / 'rig.toml'}:pump.u_p_limit_v: 99.0 is outside the allowed range "
-        f"(0, 10] V (the DBC's SERVO_P_CMD.U_P_V carries [{sig.minimum:g}, {sig.maximum:g}])"
+        f"[1, 10] V (the DBC's SERVO_P_CMD.U_P_V carries [{sig.minimum:g}, {sig.maximum:g}])"
     )
 
 
@@ -250,7 +250,7 @@ def test_t_s_of_1_s_is_refused_before_the_design_diverges(tmp_configs):
 def test_missing_key_names_its_table(tmp_configs):
     edit(tmp_configs / "controller.toml", "sigma_tau_u_nm = 0.5\n", "")
     assert only(refusal(tmp_configs / "controller.toml", load_controller)).endswith(
-        "controller.toml:observer.sigma_tau_u_nm: missing (a number in (0, 100] N·m)"
+        "controller.toml:observer.sigma_tau_u_nm: missing (a number in [1e-06, 100] N·m)"
     )
 
 
