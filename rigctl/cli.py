@@ -15,8 +15,11 @@ from rigctl.telemetry.sinks import add_telemetry_arguments
 
 
 def _sim(args: argparse.Namespace) -> int:
+    import numpy as np
     from tqdm import tqdm
 
+    from rigctl.control.dare import DareError
+    from rigctl.runtime.safety import Cause
     from rigctl.sim import report, simulate
     from rigctl.telemetry.sinks import open_rig_truth, open_sink
 
@@ -32,6 +35,9 @@ def _sim(args: argparse.Namespace) -> int:
     try:
         with tqdm(total=scenario.ticks, unit="tick", disable=None, leave=False) as bar:
             result = simulate(scenario, lambda done: bar.update(done - bar.n), sink, truth)
+    except (DareError, np.linalg.LinAlgError) as exc:  # a valid but numerically failing design
+        print(f"rigctl: numerical failure: {exc}", file=sys.stderr)
+        return int(Cause.NUMERICAL)
     finally:
         _close_sink(sink)
         if truth is not None:

@@ -16,7 +16,9 @@ from __future__ import annotations
 import bisect
 import dataclasses
 import itertools
+import json
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from functools import cache
@@ -391,6 +393,11 @@ def _interval(lo: float, hi: float, unit: str = "", open_lo: bool = False) -> st
     return f"{'(' if open_lo else '['}{lo:g}, {right}" + (f" {unit}" if unit else "")
 
 
+def _key(key: str) -> str:
+    """A key as TOML writes it in a dotted key: bare, or quoted."""
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key, ensure_ascii=False)
+
+
 def _show(value: Any) -> str:
     """A value for a message, cut short if long."""
     text = repr(value)
@@ -421,13 +428,14 @@ def read_toml(path: Path) -> dict[str, Any]:
 
 
 def _flatten(table: dict[str, Any], prefix: str = "") -> list[tuple[str, str, Any]]:
-    """(parameter name, dotted key, value) of every key, in tables or not."""
+    """(parameter name, dotted key, value) of every key, in tables or not; an empty table
+    is an item of its own."""
     items: list[tuple[str, str, Any]] = []
     for key, value in table.items():
-        if isinstance(value, dict):
-            items.extend(_flatten(value, f"{prefix}{key}."))
+        if isinstance(value, dict) and value:
+            items.extend(_flatten(value, f"{prefix}{_key(key)}."))
         else:
-            items.append((key, prefix + key, value))
+            items.append((key, prefix + _key(key), value))
     return items
 
 
@@ -496,8 +504,13 @@ def _build(cls: type[T], items: list[tuple[str, str, Any]], path: Path,
     fields = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
     values: dict[str, Any] = {}
     given: dict[str, str] = {}
+    tables = {_field(cls, name)[1].get("table") for name in fields}
     for name, dotted, value in items:
         where = f"{path}:{dotted}"
+        if value == {}:  # an empty table: known ones may lack keys (reported below)
+            if dotted not in tables:
+                problems.add(where, f"unknown table for {cls.__name__}")
+            continue
         if name not in fields:
             problems.add(where, f"unknown key for {cls.__name__}")
             continue
@@ -581,7 +594,7 @@ def _reference(table: Any, where: str, unit: str, problems: _Problems) -> Refere
         problems.add(where, f"expected a table with the lists t_s and value, got {_show(table)}")
         return None
     for key in table.keys() - {"t_s", "value"}:
-        problems.add(f"{where}.{key}", "unknown key (a reference has t_s and value)")
+        problems.add(f"{where}.{_key(key)}", "unknown key (a reference has t_s and value)")
     for key in ("t_s", "value"):
         if key not in table:
             problems.add(f"{where}.{key}", "missing (a list of numbers)")
@@ -669,7 +682,7 @@ def _head(head: dict[str, Any], where: str, problems: _Problems,
     """name, T_s, duration and seed of ``[scenario]``; a malformed section (not
     ``present``) has its own problem, not one for every key it lacks."""
     for key in head.keys() - _SCENARIO_KEYS:
-        problems.add(f"{where}.{key}", "unknown key")
+        problems.add(f"{where}.{_key(key)}", "unknown key")
     if not present:
         return None, None, None, None
     name = head.get("name")
@@ -692,7 +705,9 @@ def _references(refs: dict[str, Any] | None, path: Path,
     if refs is None:
         return [None] * len(_REFERENCES)
     for key in refs.keys() - _REFERENCES.keys():
-        problems.add(f"{path}:reference.{key}", f"unknown reference ({', '.join(_REFERENCES)})")
+        problems.add(
+            f"{path}:reference.{_key(key)}", f"unknown reference ({', '.join(_REFERENCES)})"
+        )
     out: list[Reference | None] = []
     for key, unit in _REFERENCES.items():
         if key not in refs:
@@ -710,11 +725,14 @@ def load_scenario(path: Path | str) -> Scenario:
     problems = _Problems()
     for section, value in data.items():
         if section not in _SECTIONS:
-            problems.add(f"{path}:{section}", "unknown section (scenario, reference, plant, fault)")
+            problems.add(
+                f"{path}:{_key(section)}", "unknown section (scenario, reference, plant, fault)"
+            )
         elif not isinstance(value, _SECTIONS[section]):
             shape = "[[fault]] tables" if section == "fault" else f"a [{section}] table"
             problems.add(f"{path}:{section}", f"expected {shape}, got {_show(value)}")
-    section = {s: data.get(s) if isinstance(data.get(s), kind) else None
+    # a section left out is empty; one of the wrong kind is None (its problem is reported)
+    section = {s: data.get(s, kind()) if isinstance(data.get(s, kind()), kind) else None
                for s, kind in _SECTIONS.items()}  # fmt: skip
     head, where = section["scenario"] or {}, f"{path}:scenario"
     name, t_s, duration, seed = _head(head, where, problems, section["scenario"] is not None)
@@ -799,7 +817,7 @@ def _plant(table: dict[str, Any], model: RigParams | None, path: Path,
     names = {f.name for f in dataclasses.fields(RigParams)}
     overrides: dict[str, Any] = {}
     for key, value in table.items():
-        where = f"{path}:plant.{key}"
+        where = f"{path}:plant.{_key(key)}"
         if key not in names:
             problems.add(where, "unknown plant parameter")
         elif (checked := _check_value(RigParams, key, value, where, problems)) is not None:
@@ -817,7 +835,7 @@ def _fault(table: Any, where: str, end_s: float | None, problems: _Problems) -> 
     if not isinstance(table, dict):
         problems.add(where, f"expected a [[fault]] table, got {_show(table)}")
         return None
-    bad = [(f"{where}.{k}", "unknown key") for k in sorted(table.keys() - _FAULT_KEYS)]
+    bad = [(f"{where}.{_key(k)}", "unknown key") for k in sorted(table.keys() - _FAULT_KEYS)]
     bad += [(f"{where}.{k}", "missing") for k in ("name", "start_s", "duration_s")
             if k not in table]  # fmt: skip
     if not bad:

@@ -221,3 +221,13 @@ def test_virtual_rig_with_a_good_fault_runs_and_its_frames_reach_the_bus(tmp_con
     assert w.code == 0, w.stderr
     babble = [m for m in w.frames if m.arbitration_id == 0x100 and bytes(m.data) == bytes(8)]
     assert 0 < len(babble) <= 100 * 11  # at most 100 a 10 ms step
+
+
+def test_sim_whose_riccati_solve_fails_exits_5_not_with_a_traceback(tmp_configs):
+    """dare_max_iter = 1 is in range, but one doubling step never converges: the
+    simulation's numerical failure is exit 5 (NUMERICAL), as in rigctl run."""
+    ctl = tmp_configs / "controller.toml"
+    ctl.write_text(ctl.read_text().replace("dare_max_iter = 60", "dare_max_iter = 1"))
+    w = cli_probe.rigctl(["sim", str(short(tmp_configs))])
+    assert w.code == 5
+    assert w.stderr == "rigctl: numerical failure: no stabilising solution after 1 doubling steps\n"
