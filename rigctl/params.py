@@ -491,7 +491,7 @@ def _check_value(cls: type, name: str, value: Any, where: str, problems: _Proble
     if bounds is not None:
         lo, hi, open_lo, text = bounds
         inside = (lo < value if open_lo else lo <= value) and value <= hi
-        if not inside and not (meta["or_zero"] and value == 0):
+        if not inside and not (meta.get("or_zero") and value == 0):
             problems.add(where, f"{value!r} is outside the allowed range {text}")
             return None
     return value
@@ -499,40 +499,33 @@ def _check_value(cls: type, name: str, value: Any, where: str, problems: _Proble
 
 def _build(cls: type[T], items: list[tuple[str, str, Any]], path: Path,
            problems: _Problems) -> T | None:  # fmt: skip
-    """A parameter dataclass from (name, dotted key, value) items: every unknown, misplaced,
-    repeated, missing and invalid key is a problem; None if there is any."""
+    """A parameter dataclass from (name, dotted key, value) items: every unknown,
+    misplaced, missing and invalid key is a problem; None if there is any."""
     fields = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
+    table_of = {name: _field(cls, name)[1]["table"] for name in fields}
     values: dict[str, Any] = {}
-    given: dict[str, str] = {}
-    tables = {_field(cls, name)[1].get("table") for name in fields}
+    seen: set[str] = set()
     for name, dotted, value in items:
         where = f"{path}:{dotted}"
-        if value == {}:  # an empty table: known ones may lack keys (reported below)
-            if dotted not in tables:
+        if value == {}:  # an empty table: a known one lacks keys (reported below)
+            if dotted not in table_of.values():
                 problems.add(where, f"unknown table for {cls.__name__}")
-            continue
-        if name not in fields:
+        elif name not in fields:
             problems.add(where, f"unknown key for {cls.__name__}")
-            continue
-        table = _field(cls, name)[1].get("table")
-        if table is not None and dotted != f"{table}.{name}":
-            problems.add(where, f"unknown key ({name} belongs in [{table}])")
-        elif name in given:
-            problems.add(where, f"'{name}' already given as {given[name]}")
+        elif dotted != f"{table_of[name]}.{name}":  # TOML itself refuses a key given twice
+            problems.add(where, f"unknown key ({name} belongs in [{table_of[name]}])")
         else:
-            given[name] = dotted
+            seen.add(name)
             checked = _check_value(cls, name, value, where, problems)
             if checked is not None:
                 values[name] = checked
     for name in fields:
-        if name not in given:
-            kind, meta = _field(cls, name)
-            key = f"{meta['table']}.{name}" if meta.get("table") else name
+        if name not in seen:
+            kind = _field(cls, name)[0]
             bounds = _field_range(cls, name)
-            what = (
-                "true or false" if kind is bool else "a number" if kind is float else "an integer"
-            )
-            problems.add(f"{path}:{key}", f"missing ({what}{f' in {bounds[3]}' if bounds else ''})")
+            what = {bool: "true or false", float: "a number", int: "an integer"}[kind]
+            allowed = f" in {bounds[3]}" if bounds else ""
+            problems.add(f"{path}:{table_of[name]}.{name}", f"missing ({what}{allowed})")
     return cls(**values) if len(values) == len(fields) else None
 
 

@@ -63,9 +63,8 @@ def _writable_file(option: str, path: Path, suffix: str | None = None) -> str | 
     if path.is_dir():
         return f"{option} {path}: a directory, expected a file"
     existed = path.exists()
-    try:
-        with open(path, "ab"):
-            pass
+    try:  # non-blocking: a FIFO without a reader refuses at once instead of waiting
+        os.close(os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NONBLOCK, 0o644))
     except OSError as exc:
         return f"{option} {path}: cannot write: {exc.strerror or exc}"
     finally:

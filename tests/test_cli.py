@@ -2,6 +2,7 @@
 problem, before anything starts."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -231,3 +232,53 @@ def test_sim_whose_riccati_solve_fails_exits_5_not_with_a_traceback(tmp_configs)
     w = cli_probe.rigctl(["sim", str(short(tmp_configs))])
     assert w.code == 5
     assert w.stderr == "rigctl: numerical failure: no stabilising solution after 1 doubling steps\n"
+
+
+LOAD_TIME_CASES = {
+    # the issue's "inputs accepted that should be refused at load time", as rigctl run sees them
+    "duration_nan": ("scenario", "duration_s = 0.5", "duration_s = nan", "scenario.duration_s"),
+    "duration_inf": ("scenario", "duration_s = 0.5", "duration_s = inf", "scenario.duration_s"),
+    "duration_true": ("scenario", "duration_s = 0.5", "duration_s = true", "scenario.duration_s"),
+    "duration_shorter_than_a_tick": ("scenario", "duration_s = 0.5", "duration_s = 0.01", "scenario.duration_s"),
+    "t_s_s_true": ("scenario", "duration_s = 0.5", "duration_s = 0.5\nt_s_s = true", "scenario.t_s_s"),
+    "t_s_not_a_list": ("scenario", "duration_s = 0.5", "duration_s = 0.5\n[reference.alpha_m]\nt_s = 3\nvalue = [0.9]", "reference.alpha_m.t_s"),
+    "rig_5": ("scenario", "duration_s = 0.5", "duration_s = 0.5\nrig = 5", "scenario.rig"),
+    "fault_5": ("scenario", "[scenario]", "fault = 5\n[scenario]", "fault"),
+    "tau_500": ("scenario", "duration_s = 0.5", "duration_s = 0.5\n[reference.tau_m_nm]\nt_s = [0.0]\nvalue = [500.0]", "reference.tau_m_nm"),
+    "alpha_m_5": ("scenario", "duration_s = 0.5", "duration_s = 0.5\n[reference.alpha_m]\nt_s = [0.0]\nvalue = [5.0]", "reference.alpha_m.value[0]"),
+    "alpha_m_0": ("scenario", "duration_s = 0.5", "duration_s = 0.5\n[reference.alpha_m]\nt_s = [0.0]\nvalue = [0.0]", "reference.alpha_m.value[0]"),
+    "omega_p_0": ("scenario", "duration_s = 0.5", "duration_s = 0.5\n[reference.omega_p_rad_per_s]\nt_s = [0.0]\nvalue = [0.0]", "reference.omega_p_rad_per_s.value[0]"),
+    "omega_p_1e4": ("scenario", "duration_s = 0.5", "duration_s = 0.5\n[reference.omega_p_rad_per_s]\nt_s = [0.0]\nvalue = [1e4]", "reference.omega_p_rad_per_s.value[0]"),
+    "u_p_limit_99": ("rig", "u_p_limit_v = 10.0", "u_p_limit_v = 99", "pump.u_p_limit_v"),
+    "j_v_900": ("rig", "j_v_kg_m2 = 1.5", "j_v_kg_m2 = 900", "mechanics.j_v_kg_m2"),
+    "stale_ticks_100": ("controller", "stale_ticks = 2", "stale_ticks = 100", "safety.stale_ticks"),
+    "safe_ramp_0_001": ("controller", "safe_ramp_u_p_v_per_s = 0.0", "safe_ramp_u_p_v_per_s = 0.001", "safety.safe_ramp_u_p_v_per_s"),
+    "missing_key": ("controller", "dare_tol = 1e-10\n", "", "riccati.dare_tol"),
+    "fault_param_abc": ("scenario", "duration_s = 0.5", 'duration_s = 0.5\n[[fault]]\nname = "delay"\ntarget = "DP_SENSOR"\nstart_s = 0.1\nduration_s = 1\nparam = "abc"', "fault[0].param"),
+    "fault_start_nan": ("scenario", "duration_s = 0.5", 'duration_s = 0.5\n[[fault]]\nname = "drop"\ntarget = "DP_SENSOR"\nstart_s = nan\nduration_s = 1', "fault[0].start_s"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("case", sorted(LOAD_TIME_CASES))
+def test_load_time_case_is_refused_by_run_with_nothing_on_the_bus(tmp_configs, case):
+    """Each case: exit 2, one line naming file:table.key and what is allowed, no bus
+    opened, no frame on the channel, no real-time setup."""
+    which, old, new, key = LOAD_TIME_CASES[case]
+    scenario = short(tmp_configs)
+    path = {"scenario": scenario, "rig": scenario.parent / "../rig.toml",
+            "controller": scenario.parent / "../controller.toml"}[which]  # fmt: skip
+    text = path.read_text()
+    assert old in text
+    path.write_text(text.replace(old, new, 1))
+    channel = cli_probe.new_channel()
+    w = refused(cli_probe.rigctl(["run", "--scenario", str(scenario), "--bus", f"virtual:{channel}",
+                                  "--lockstep"], channel))  # fmt: skip
+    (line,) = w.problems()
+    assert line.startswith(f"rigctl: {path}:{key}: "), line
+
+
+def test_output_that_is_a_fifo_is_refused_without_waiting_for_a_reader(tmp_path, tmp_configs):
+    fifo = tmp_path / "trace.npz"
+    os.mkfifo(fifo)
+    refused(cli_probe.rigctl(["run", "--scenario", str(short(tmp_configs)), "--bus", "virtual:x",
+                              "--trace", str(fifo)]), f"--trace {fifo}: cannot write: ")  # fmt: skip

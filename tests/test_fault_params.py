@@ -4,6 +4,9 @@ rig's stop request. In process, on python-can's virtual bus: no real time involv
 
 import itertools
 import math
+import signal
+import subprocess
+import sys
 
 import can
 import pytest
@@ -201,3 +204,20 @@ def test_shipped_scenarios_carry_no_fault_that_cannot_fire(paper):
     assert paper.faults == ()
     sc = load_scenario(paper.source)
     assert all(f.start_s < sc.duration_s for f in sc.faults)
+
+
+def test_virtual_rig_babbling_at_its_highest_rate_still_stops_on_sigterm(tmp_configs):
+    """babble=1e9 flooded ~1 M frames and ignored SIGTERM. At the highest allowed rate the
+    rig process, told to stop while babbling, ends by itself with exit 0 and its summary."""
+    path = tmp_configs / "scenarios" / "paper_30s.toml"
+    argv = [sys.executable, "-m", "virtual_rig.cli", "--scenario", str(path), "--bus",
+            "virtual:babble", "--fault", "babble:DP_SENSOR@0+60=10"]  # fmt: skip
+    with subprocess.Popen(argv, stderr=subprocess.PIPE, text=True) as proc:
+        assert proc.stderr is not None
+        for line in proc.stderr:  # until the fault acts (EOF if the rig died)
+            if "fault babble active" in line:
+                break
+        proc.send_signal(signal.SIGTERM)
+        _, rest = proc.communicate(timeout=60)
+    assert proc.returncode == 0, rest
+    assert "faults injected (frames or steps): {'babble':" in rest
