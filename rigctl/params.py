@@ -586,7 +586,7 @@ def _reference(table: Any, where: str, unit: str, problems: _Problems) -> Refere
     if not isinstance(table, dict):
         problems.add(where, f"expected a table with the lists t_s and value, got {_show(table)}")
         return None
-    for key in table.keys() - {"t_s", "value"}:
+    for key in sorted(table.keys() - {"t_s", "value"}):
         problems.add(f"{where}.{_key(key)}", "unknown key (a reference has t_s and value)")
     for key in ("t_s", "value"):
         if key not in table:
@@ -674,7 +674,7 @@ def _head(head: dict[str, Any], where: str, problems: _Problems,
           present: bool) -> tuple[Any, float | None, float | None, Any]:  # fmt: skip
     """name, T_s, duration and seed of ``[scenario]``; a malformed section (not
     ``present``) has its own problem, not one for every key it lacks."""
-    for key in head.keys() - _SCENARIO_KEYS:
+    for key in sorted(head.keys() - _SCENARIO_KEYS):
         problems.add(f"{where}.{_key(key)}", "unknown key")
     if not present:
         return None, None, None, None
@@ -697,7 +697,7 @@ def _references(refs: dict[str, Any] | None, path: Path,
     """α_M, τ_M and ω_P references of ``[reference]`` (None: malformed or missing)."""
     if refs is None:
         return [None] * len(_REFERENCES)
-    for key in refs.keys() - _REFERENCES.keys():
+    for key in sorted(refs.keys() - _REFERENCES.keys()):
         problems.add(
             f"{path}:reference.{_key(key)}", f"unknown reference ({', '.join(_REFERENCES)})"
         )
@@ -729,40 +729,21 @@ def load_scenario(path: Path | str) -> Scenario:
                for s, kind in _SECTIONS.items()}  # fmt: skip
     head, where = section["scenario"] or {}, f"{path}:scenario"
     name, t_s, duration, seed = _head(head, where, problems, section["scenario"] is not None)
-    rig_name = _file_name(head, "rig", "../rig.toml", where, problems)
-    ctl_name = _file_name(head, "controller", "../controller.toml", where, problems)
-    model = _load(RigParams, path.parent / rig_name, problems) if rig_name else None
-    controller = _load(ControllerParams, path.parent / ctl_name, problems) if ctl_name else None
-
-    ref = _references(section["reference"], path, problems)
+    rig_path, ctl_path = (_file_name(head, key, default, where, problems)
+                          for key, default in (("rig", "../rig.toml"),
+                                               ("controller", "../controller.toml")))  # fmt: skip
+    model = _load(RigParams, path.parent / rig_path, problems) if rig_path else None
+    controller = _load(ControllerParams, path.parent / ctl_path, problems) if ctl_path else None
+    alpha, tau, omega_p = _references(section["reference"], path, problems)
     plant = _plant(section["plant"] or {}, model, path, problems)
     faults = tuple(_fault(f, f"{path}:fault[{i}]", duration, problems)
                    for i, f in enumerate(section["fault"] or []))  # fmt: skip
-
-    if model is not None and t_s is not None:
-        _check_sampling(model, t_s, where, problems)
     if controller is not None and t_s is not None:
-        blind = controller.stale_ticks * t_s
-        if blind > MAX_BLIND_S + 1e-12:
-            problems.add(f"{path.parent / ctl_name}:safety.stale_ticks",  # type: ignore[operator]
-                         f"{controller.stale_ticks} ticks of {t_s:g} s leave the rig unwatched "
-                         f"for {blind:g} s; at most {MAX_BLIND_S:g} s "
-                         f"(stale_ticks <= {math.floor(MAX_BLIND_S / t_s + 1e-9)})")  # fmt: skip
-    alpha, tau, omega_p = ref
+        _check_blind_time(controller, t_s, f"{path.parent / str(ctl_path)}:safety.", problems)
     if model is not None:
-        reach = min(1.0, model.k_m_per_v * model.u_m_limit_v)
-        alpha_ok = alpha is not None and _check_knots(
-            alpha, f"{path}:reference.alpha_m", model.eps_m, reach,
-            f"[ε_M, min(1, k_M u_M,limit)] = {_interval(model.eps_m, reach)} (the motor's "
-            "angle range, eq. 7)", problems,
-        )  # fmt: skip
-        if omega_p is not None:
-            lo, hi = model.omega_p_min_rad_per_s, model.omega_p_max_rad_per_s
-            _check_knots(omega_p, f"{path}:reference.omega_p_rad_per_s", lo, hi,
-                         f"the rig's envelope {_interval(lo, hi, 'rad/s')}", problems)  # fmt: skip
-        if alpha_ok and alpha is not None and tau is not None:
-            _check_torque(alpha, tau, model, duration or 0.0, f"{path}:reference.tau_m_nm",
-                          problems)  # fmt: skip
+        if t_s is not None:
+            _check_sampling(model, t_s, where, problems)
+        _check_references(model, alpha, tau, omega_p, duration, path, problems)
     problems.raise_any()
     assert model and plant and controller and alpha and tau and omega_p and isinstance(seed, int)
     assert duration is not None and t_s is not None
@@ -780,6 +761,37 @@ def load_scenario(path: Path | str) -> Scenario:
         controller=controller,
         faults=faults,
     )
+
+
+def _check_blind_time(controller: ControllerParams, t_s: float, where: str,
+                      problems: _Problems) -> None:  # fmt: skip
+    """stale_ticks ticks of T_s at most MAX_BLIND_S (``where`` is file:safety.)."""
+    blind = controller.stale_ticks * t_s
+    if blind > MAX_BLIND_S + 1e-12:
+        problems.add(f"{where}stale_ticks",
+                     f"{controller.stale_ticks} ticks of {t_s:g} s leave the rig unwatched "
+                     f"for {blind:g} s; at most {MAX_BLIND_S:g} s "
+                     f"(stale_ticks <= {math.floor(MAX_BLIND_S / t_s + 1e-9)})")  # fmt: skip
+
+
+def _check_references(model: RigParams, alpha: Reference | None, tau: Reference | None,
+                      omega_p: Reference | None, duration: float | None, path: Path,
+                      problems: _Problems) -> None:  # fmt: skip
+    """The references within the rig's envelope: α_M in [ε_M, what the servo reaches],
+    ω_P within the envelope, τ_M within what the motor gives at α_M."""
+    reach = min(1.0, model.k_m_per_v * model.u_m_limit_v)
+    alpha_ok = alpha is not None and _check_knots(
+        alpha, f"{path}:reference.alpha_m", model.eps_m, reach,
+        f"[ε_M, min(1, k_M u_M,limit)] = {_interval(model.eps_m, reach)} (the motor's "
+        "angle range, eq. 7)", problems,
+    )  # fmt: skip
+    if omega_p is not None:
+        lo, hi = model.omega_p_min_rad_per_s, model.omega_p_max_rad_per_s
+        _check_knots(omega_p, f"{path}:reference.omega_p_rad_per_s", lo, hi,
+                     f"the rig's envelope {_interval(lo, hi, 'rad/s')}", problems)  # fmt: skip
+    if alpha_ok and alpha is not None and tau is not None:
+        _check_torque(alpha, tau, model, duration or 0.0, f"{path}:reference.tau_m_nm",
+                      problems)  # fmt: skip
 
 
 def _scenario_number(head: dict[str, Any], key: str, lo: float, hi: float, where: str,

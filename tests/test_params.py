@@ -240,11 +240,20 @@ def test_j_v_900_is_refused(tmp_configs):
 
 
 def test_t_s_of_1_s_is_refused_before_the_design_diverges(tmp_configs):
-    """T_s = 1 s made the warm-up's Riccati solve fail: Euler's servo pole 1 - T_s/T_uP."""
-    path = scenario_case(tmp_configs, "t_s_s = 0.05", "t_s_s = 0.3")
+    """T_s = 1 s made the warm-up's Riccati solve fail. It is beyond the blind limit; and
+    within it, a T_s at or above 2 T_uP puts Euler's servo pole 1 - T_s/T_uP outside the
+    unit circle."""
+    path = scenario_case(tmp_configs, "t_s_s = 0.05", "t_s_s = 1.0")
     assert (
-        f"{path}:scenario.t_s_s: 0.3 s: must be below 2 min(T_uP, T_uM) = 0.2 s" in refusal(path)[0]
+        only(refusal(path)) == f"{path}:scenario.t_s_s: expected a number in [0.01, 0.5] s, got 1.0"
     )
+    edit(path, "t_s_s = 1.0", "t_s_s = 0.2")
+    assert (
+        f"{path}:scenario.t_s_s: 0.2 s: must be below 2 min(T_uP, T_uM) = 0.2 s (beyond, Euler's servo pole is unstable)"
+        in refusal(path)
+    )
+    edit(path, "t_s_s = 0.2", "t_s_s = 0.19")
+    assert load_scenario(path).t_s_s == 0.19
 
 
 def test_missing_key_names_its_table(tmp_configs):
