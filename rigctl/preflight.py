@@ -14,7 +14,7 @@ import sys
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 from rigctl.params import ConfigError, load_scenario
 
@@ -88,7 +88,9 @@ def _writable_dir(option: str, path: Path) -> str | None:
     return None
 
 
-def outputs(args: argparse.Namespace, *, rerun_files: str = "controller") -> list[str]:
+def outputs(
+    args: argparse.Namespace, *, rerun_files: Literal["controller", "rig", "both"] = "controller"
+) -> list[str]:
     """The problems of every output option ``args`` has: --report, --plot, --trace,
     --record, --rerun (its mode, and for save:FILE.rrd the files written: the controller's,
     the rig's beside it, or "both")."""
@@ -113,7 +115,8 @@ def outputs(args: argparse.Namespace, *, rerun_files: str = "controller") -> lis
         else:
             if mode.path is not None:
                 files = {"controller": [mode.path], "rig": [truth_path(mode.path)]}
-                for path in files.get(rerun_files, [mode.path, truth_path(mode.path)]):
+                files["both"] = files["controller"] + files["rig"]
+                for path in files[rerun_files]:
                     problems.append(_writable_file(f"--rerun {args.rerun}", path))
     return [p for p in problems if p is not None]
 
