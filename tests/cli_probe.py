@@ -79,24 +79,29 @@ def _watching(watched: Watched) -> Iterator[None]:
                 signal.signal(sig, handler)
 
 
+Rig = tuple[threading.Thread, threading.Event]
+
+
 def watch(command: Callable[[list[str]], int], argv: list[str], channel: str,
-          rig: threading.Thread | None = None) -> Watched:  # fmt: skip
+          rig: Rig | None = None) -> Watched:  # fmt: skip
     """Run ``command(argv)`` (rigctl.cli.main or virtual_rig.cli.main) with stdout and stderr
-    captured and a listener on virtual bus ``channel``; ``rig`` (a thread on that channel)
-    is started just before and joined after. An argparse refusal (SystemExit) is its code."""
+    captured and a listener on virtual bus ``channel``; ``rig`` (a thread on that channel,
+    and the event that stops it) is started just before, stopped and joined after. An
+    argparse refusal (SystemExit) is its code."""
     listener = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
     out, err = io.StringIO(), io.StringIO()
     watched = Watched(0, "", "")
     try:
         with _watching(watched), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
             if rig is not None:
-                rig.start()
+                rig[0].start()
             try:
                 watched.code = command(argv)
             except SystemExit as exc:
                 watched.code = int(exc.code or 0)
         if rig is not None:
-            rig.join(10)
+            rig[1].set()  # a controller that stopped early leaves the lockstep rig waiting
+            rig[0].join(10)
         while (msg := listener.recv(timeout=0)) is not None:
             watched.frames.append(msg)
     finally:

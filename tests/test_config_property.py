@@ -367,22 +367,22 @@ def test_generated_files_load_or_are_refused_naming_file_and_key(mutations):
 SAFETY_EXITS = {int(c) for c in Cause if c != Cause.NONE}
 
 
-def rig_thread(example: Example, channel: str) -> threading.Thread | None:
+def rig_thread(example: Example, channel: str) -> cli_probe.Rig | None:
     """A lockstep virtual rig on ``channel`` if the files load (else no rig to run against)."""
     try:
         scenario = load_scenario(example.scenario)
     except ConfigError:
         return None
     bus = can.Bus(interface="virtual", channel=channel)
-    rig = VirtualRig(bus, scenario)
+    rig, stop = VirtualRig(bus, scenario), threading.Event()
 
     def run() -> None:
         try:
-            rig.run_lockstep(timeout_s=5.0)
+            rig.run_lockstep(stop=stop.is_set, timeout_s=30.0)
         finally:
             bus.shutdown()
 
-    return threading.Thread(target=run, daemon=True)
+    return threading.Thread(target=run, daemon=True), stop
 
 
 def check_command(example: Example, watched: cli_probe.Watched, prog: str,
