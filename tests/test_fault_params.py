@@ -20,6 +20,7 @@ from rigctl.params import (
     load_scenario,
     out_of_range_values,
 )
+from virtual_rig.cli import LinkError, _ip_link
 from virtual_rig.faults import FaultInjector, parse_fault
 
 from .test_params import edit, only, refusal
@@ -221,3 +222,10 @@ def test_virtual_rig_babbling_at_its_highest_rate_still_stops_on_sigterm(tmp_con
         _, rest = proc.communicate(timeout=60)
     assert proc.returncode == 0, rest
     assert "faults injected (frames or steps): {'babble':" in rest
+
+
+def test_a_link_that_cannot_be_set_is_a_link_error_not_a_hang_or_a_traceback():
+    """bus_loss runs `ip link`: bounded by a timeout, and its failure is one error line
+    (the rig then exits 3) rather than an exception from inside the rig's loop."""
+    with pytest.raises(LinkError, match=r"^fault bus_loss: ip link set rigctl-none0 down: "):
+        _ip_link("rigctl-none0", False)

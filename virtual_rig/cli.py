@@ -72,11 +72,15 @@ def main(argv: list[str] | None = None) -> int:
             rig.run_lockstep(stop=stop)
         else:
             rig.run_realtime(args.duration, stop=stop)
-    except TimeoutError as exc:
+    except (TimeoutError, LinkError) as exc:
         log.error("%s", exc)
         code = 3
     finally:
-        rig.faults.close()
+        try:
+            rig.faults.close()
+        except LinkError as exc:
+            log.error("%s", exc)
+            code = 3
         bus.shutdown()
         if truth is not None:
             try:
@@ -112,10 +116,16 @@ def _faults(specs: list[str], scenario: Scenario | None, duration_s: float | Non
     return tuple(faults)
 
 
+class LinkError(RuntimeError):
+    """bus_loss could not take the interface down or bring it back up."""
+
+
 def _ip_link(interface: str, up: bool) -> None:
-    # bounded: the rig waits on it in its loop
-    subprocess.run(["ip", "link", "set", interface, "up" if up else "down"], check=True,
-                   timeout=IP_LINK_TIMEOUT_S)  # fmt: skip
+    argv = ["ip", "link", "set", interface, "up" if up else "down"]
+    try:  # bounded: the rig's loop waits on it
+        subprocess.run(argv, check=True, capture_output=True, timeout=IP_LINK_TIMEOUT_S)
+    except (OSError, subprocess.SubprocessError) as exc:
+        raise LinkError(f"fault bus_loss: {' '.join(argv)}: {exc}") from None
 
 
 if __name__ == "__main__":
