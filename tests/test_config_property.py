@@ -16,7 +16,9 @@ directory or nothing. Properties:
   --bus virtual:...`` (against a virtual rig in a thread when the files load) and
   ``virtual-rig`` exit 0 or 2 (run: or the exit code of a safety cause), never with an
   exception; a refusal prints one file:key line a problem and puts no frame on the bus
-  (a listener on the channel) and opens no bus at all.
+  (a listener on the channel) and opens no bus at all;
+- as processes (``python -m``, RIGCTL_PROPERTY_PROCESS_EXAMPLES, 10 by default): rigctl sim
+  and virtual-rig the same, and never a traceback.
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ import json
 import math
 import os
 import re
+import subprocess
+import sys
 import tempfile
 import threading
 import tomllib
@@ -53,6 +57,7 @@ from . import cli_probe
 
 EXAMPLES = int(os.environ.get("RIGCTL_PROPERTY_EXAMPLES", "2000"))
 CLI_EXAMPLES = int(os.environ.get("RIGCTL_PROPERTY_CLI_EXAMPLES", "200"))
+PROCESS_EXAMPLES = int(os.environ.get("RIGCTL_PROPERTY_PROCESS_EXAMPLES", "10"))
 
 SHIPPED = {
     "rig": tomllib.loads((CONFIG_DIR / "rig.toml").read_text()),
@@ -413,6 +418,31 @@ def test_commands_exit_0_or_2_and_put_nothing_on_the_bus_when_refused(mutations,
         rig = cli_probe.virtual_rig(["--scenario", path, "--bus", "virtual:rig", "--duration",
                                      "0.02"], "rig")  # fmt: skip
         check_command(example, rig, "virtual-rig", refused, {0})
+
+
+@settings(max_examples=PROCESS_EXAMPLES, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow])  # fmt: skip
+@given(st.lists(mutation(), max_size=3), st.sampled_from([0.1, 0.25]))
+def test_entry_points_as_processes_never_end_in_a_traceback(mutations, duration_s):
+    """The same through ``python -m``, as a user runs them: what imports at start-up in a
+    fresh interpreter is covered too (the bus is watched in process, above)."""
+    with workdir() as tmp:
+        example = Example(Path(tmp), mutations, duration_s)
+        refused = load_or_problems(example) is not None
+        for prog, argv, ok in (
+            ("rigctl", ["rigctl.cli", "sim", str(example.scenario)], {0, 5}),
+            ("virtual-rig", ["virtual_rig.cli", "--scenario", str(example.scenario), "--bus",
+                             "virtual:x", "--duration", "0.02"], {0}),
+        ):  # fmt: skip
+            out = subprocess.run([sys.executable, "-m", *argv], capture_output=True, text=True,
+                                 timeout=120)  # fmt: skip
+            assert "Traceback" not in out.stderr, out.stderr
+            assert out.returncode in ok | {2}, (prog, out.returncode, out.stderr)
+            assert (out.returncode == 2) == refused, (prog, out.returncode, out.stderr)
+            if refused:
+                lines = out.stderr.splitlines()
+                assert all(line.startswith(f"{prog}: ") for line in lines), lines
+                example.check_message([line.removeprefix(f"{prog}: ") for line in lines])
 
 
 def test_the_generator_reaches_every_outcome():
