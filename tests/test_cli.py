@@ -2,6 +2,7 @@
 problem, before anything starts."""
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -282,3 +283,16 @@ def test_output_that_is_a_fifo_is_refused_without_waiting_for_a_reader(tmp_path,
     os.mkfifo(fifo)
     refused(cli_probe.rigctl(["run", "--scenario", str(short(tmp_configs)), "--bus", "virtual:x",
                               "--trace", str(fifo)]), f"--trace {fifo}: cannot write: ")  # fmt: skip
+
+
+def test_sim_shorter_than_the_settle_time_or_at_constant_torque_reports_nan(tmp_path, tmp_configs):
+    """A run shorter than the 2 s settle time has no settled samples, a constant torque
+    reference no range: those figures are NaN in the report, not a traceback."""
+    path = short(tmp_configs, extra="[reference.tau_m_nm]\nt_s = [0.0]\nvalue = [20.0]\n")
+    w = cli_probe.rigctl(["sim", str(path), "--report", str(tmp_path / "r.json")])
+    assert w.code == 0, w.stderr
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["torque_range_nm"] == 0.0 and rep["ticks"] == 10
+    assert math.isnan(rep["torque_rms_error_percent_of_range"]) and math.isnan(
+        rep["torque_rms_error_nm"]
+    )
