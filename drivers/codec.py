@@ -99,12 +99,18 @@ def quantiser(message_and_signal: tuple[str, str], path: Path = DEFAULT_DBC) -> 
 
 
 class FrameError(ValueError):
-    """A received frame failed a check; the message names the frame id and the reason."""
+    """A received frame failed a check; the message names the frame id and the reason.
 
-    def __init__(self, frame_id: int, reason: str) -> None:
+    ``sequence`` marks a frame whose CRC holds but whose alive counter breaks the sender's
+    sequence (a jump beyond ``MAX_DELTA_COUNTER``, or a repeated counter with other data):
+    the sign of a second node sending with the same id, which a receiver counts apart
+    from corruption and from a frozen sender's repeated frames."""
+
+    def __init__(self, frame_id: int, reason: str, *, sequence: bool = False) -> None:
         super().__init__(f"frame 0x{frame_id:03X}: {reason}")
         self.frame_id = frame_id
         self.reason = reason
+        self.sequence = sequence
 
 
 @dataclass(frozen=True)
@@ -127,6 +133,8 @@ class _Layout:
 
 
 COUNTER_MODULUS = 15  # E2E profile 2: the alive counter runs 0..14
+# E2E profile 2's MaxDeltaCounter: one lost frame between two received ones is tolerated
+MAX_DELTA_COUNTER = 2
 SYNC_HELLO = 0xFFFFFFFF  # LOCKSTEP_SYNC tick meaning "send the samples of tick 0"
 
 
@@ -151,10 +159,18 @@ class FrameCodec:
             )  # fmt: skip
         self._by_name = {lay.message.name: lay for lay in self._layouts.values()}
         self._tx_counter: dict[int, int] = {}
-        self._rx_counter: dict[int, int] = {}
+        self._rx_last: dict[int, tuple[int, bytes]] = {}  # per id: counter and data accepted
 
     def frame_id(self, name: str) -> int:
         return self._by_name[name].message.frame_id
+
+    def name(self, frame_id: int) -> str:
+        return self._layouts[frame_id].message.name
+
+    def cycle_time_s(self, name: str) -> float:
+        """The message's GenMsgCycleTime, in s (0 where the DBC gives none)."""
+        attr = self._by_name[name].message.dbc.attributes.get("GenMsgCycleTime")
+        return 0.0 if attr is None else 1e-3 * float(attr.value)
 
     def encode(self, name: str, values: dict[str, float], *, clip: bool = True) -> can.Message:
         """A frame of message ``name``; physical values are clipped to their DBC range
@@ -187,8 +203,18 @@ class FrameCodec:
         counter = int(decoded[lay.counter])
         if counter >= COUNTER_MODULUS:
             raise FrameError(fid, f"alive counter {counter} out of range")
-        if self._rx_counter.get(fid) == counter:
-            raise FrameError(fid, f"alive counter {counter} repeated")
+        last = self._rx_last.get(fid)
+        if last is not None:
+            delta = (counter - last[0]) % COUNTER_MODULUS
+            if delta == 0 and data == last[1]:
+                raise FrameError(fid, f"alive counter {counter} repeated")
+            if delta == 0 or delta > MAX_DELTA_COUNTER:
+                # resynchronise on it (AUTOSAR: a sender restarted or a burst was lost), but
+                # reject it: a second sender shows as one such break after another
+                self._rx_last[fid] = (counter, data)
+                what = "repeated with other data" if delta == 0 else f"after {last[0]}"
+                raise FrameError(fid, f"alive counter {counter} {what}", sequence=True)
+        self._rx_last[fid] = (counter, data)  # the sequence holds, whatever the payload
         values = {}
         for sig in lay.payload:
             value = float(decoded[sig.name])
@@ -197,5 +223,4 @@ class FrameCodec:
                     fid, f"{sig.name} = {value!r} outside [{sig.minimum}, {sig.maximum}]"
                 )
             values[sig.name] = value
-        self._rx_counter[fid] = counter
         return Frame(lay.message.name, values, counter, frame.timestamp)

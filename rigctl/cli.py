@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import ctypes
+import ctypes.util
 import json
+import signal
+import subprocess
 import sys
 from pathlib import Path
 
@@ -124,7 +128,8 @@ def _run(args: argparse.Namespace) -> int:
     stats = loop.stats.summary()
     print(f"rigctl: {outcome.message} after {outcome.ticks} ticks; " + ", ".join(
         f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in stats.items()
-    ) + f", bad frames {loop.rig.frame_errors}")  # fmt: skip
+    ) + f", bad frames {loop.rig.frame_errors}" + (
+        f" (last: {loop.rig.last_error})" if loop.rig.last_error else ""))  # fmt: skip
     if args.report:
         report = {"scenario": scenario.name, "bus": str(spec), "mode": mode,
                   "exit_code": outcome.exit_code, "message": outcome.message,
@@ -133,7 +138,9 @@ def _run(args: argparse.Namespace) -> int:
         args.report.write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
     if outcome.exit_code:
         print(f"rigctl: error: {outcome.message}", file=sys.stderr)
-    return outcome.exit_code
+        return outcome.exit_code
+    # stopped by a signal: the shell's convention, 128 + its number (130 for Ctrl-C)
+    return 0 if stop.signal is None else 128 + stop.signal
 
 
 def _close_sink(sink) -> None:
@@ -150,8 +157,6 @@ def _demo(args: argparse.Namespace) -> int:
     """Virtual rig (a child process) and controller on the embedded default bus, with the
     live view: a Rerun viewer where there is a screen, else Rerun served on loopback."""
     import os
-    import signal
-    import subprocess
 
     from drivers.bus import BusConfigError, in_private_netns, parse_bus_spec, private_netns_argv
     from rigctl.telemetry.sinks import RECORDING_ID_ENV
@@ -186,15 +191,12 @@ def _demo(args: argparse.Namespace) -> int:
         print("rigctl: no vcan0 here: UDP multicast in a private network namespace")
         record = ["--record", args.record] if args.record else []
         argv = [sys.executable, "-m", "rigctl.cli", "demo", *common, *record]
-        # Ctrl-C reaches the child too, which stops cleanly; here it must only not interrupt
-        # the wait (a handler, unlike SIG_IGN, is not inherited through exec)
-        signal.signal(signal.SIGINT, lambda *_: None)
-        return subprocess.call(private_netns_argv(argv))
+        return _supervise(subprocess.Popen(private_netns_argv(argv), preexec_fn=_die_with_parent))
     os.environ[RECORDING_ID_ENV] = args.rerun_recording_id
     # its own session: a terminal's Ctrl-C reaches the controller only, which commands the
-    # safe values first; the rig is stopped after
+    # safe values first; the rig is stopped after (and dies with us if we are killed)
     rig = subprocess.Popen([sys.executable, "-m", "virtual_rig.cli", *common],
-                           start_new_session=True)  # fmt: skip
+                           start_new_session=True, preexec_fn=_die_with_parent)  # fmt: skip
     try:
         args.trace = args.report = args.dbc = None
         args.wait_rearm, args.rig_timeout, args.cpu = False, 30.0, None
@@ -206,6 +208,23 @@ def _demo(args: argparse.Namespace) -> int:
             rig.wait(timeout=10)
         except subprocess.TimeoutExpired:
             rig.kill()
+            rig.wait()
+
+
+def _die_with_parent() -> None:
+    """In a child, before exec: SIGTERM when the parent dies (even by SIGKILL), so no
+    controller or rig outlives the demo that started it."""
+    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+    libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def _supervise(child: subprocess.Popen) -> int:
+    """Forward SIGINT and SIGTERM to ``child``, wait for it, return its exit code (128 +
+    the signal's number if a signal ended it, as a shell reports it)."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _frame: child.send_signal(signum))
+    code = child.wait()
+    return 128 - code if code < 0 else code
 
 
 def build_parser() -> argparse.ArgumentParser:

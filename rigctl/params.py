@@ -109,6 +109,8 @@ class ControllerParams:
     stale_ticks: int = _bounds(1, 100)
     stuck_frames: int = _bounds(2, 10_000)
     safe_ramp_u_p_v_per_s: float = _bounds(0.0, 1e3)
+    # arming: frames in a row on its DBC cycle that every sensor must deliver after warm-up
+    arm_cycles: int = _bounds(2, 100)
 
     def q_feedback(self) -> np.ndarray:
         """Diagonal of Q in eq. (22)."""

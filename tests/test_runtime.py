@@ -72,8 +72,14 @@ def test_lost_rig_is_noticed_within_two_ticks(paper):
     assert hb[-1][1].values["HB_FAULT"] == Cause.RIG_LOST
     u_p_last = [f for _, f in commands if f.name == "SERVO_P_CMD"][-1]
     assert u_p_last.values["U_P_V"] == 0.0  # safe: swashplate to neutral
-    u_m_hold = loop.safe_commands()[1]
-    assert u_m_hold == pytest.approx(loop.controller.observer.x_hat[1] / sc.model.k_m_per_v)
+    # u_M holds the last plausible estimate of α_M, as the DBC quantises it
+    u_m_last = [f for _, f in decoded_commands(decoded, "SERVO_M_CMD")][-1].values["U_M_V"]
+    alpha_m_est = loop.rows[-1][CONTROL_COLUMNS.index("alpha_m_est")]
+    assert u_m_last == loop._q_u_m(alpha_m_est / sc.model.k_m_per_v)
+
+
+def decoded_commands(decoded, name):
+    return [(m.timestamp, f) for m, f in decoded if f.name == name]
 
 
 def test_runtime_sends_only_the_controllers_frames(paper):
@@ -101,22 +107,3 @@ def test_histogram_percentiles_within_one_percent():
     for q in (50, 99):
         assert hist.percentile_s(q) == pytest.approx(np.percentile(samples, q), rel=0.011)
     assert hist.max_s == samples.max()
-
-
-def test_catching_up_after_a_stall_is_not_a_lost_rig(paper):
-    """After a stall the real-time loop runs the overdue ticks back to back: no new frame
-    can arrive between them, yet the samples are only milliseconds old. Staleness is age."""
-    from rigctl.runtime.loop import ControlLoop
-    from rigctl.runtime.rig_io import SENSORS, Sample
-    from rigctl.runtime.safety import SafetyFault
-
-    rig_io = RigInterface(can.Bus(interface="virtual", channel="stall-check"))
-    now = 100.0
-    rig_io.samples = {name: Sample(1.0 + i, now - 0.007) for i, name in enumerate(SENSORS)}
-    loop = ControlLoop(rig_io, paper)
-    for _ in range(3):  # three overdue ticks within a millisecond
-        loop._read(now)
-    later = now + 2 * paper.t_s_s  # and two periods later without a frame: lost
-    with pytest.raises(SafetyFault, match=r"DP_SENSOR .* for 2 ticks, the last 107 ms ago"):
-        loop._read(later)
-    rig_io.bus.shutdown()

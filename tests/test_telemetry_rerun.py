@@ -44,8 +44,8 @@ class TruthTee:
     def __init__(self, log, truth, t_s_s):
         self.log, self.truth, self.t_s_s = log, truth, t_s_s
 
-    def record(self, tick, row):
-        self.log.record(tick, row)
+    def record(self, tick, row, applied):
+        self.log.record(tick, row, applied)
         self.truth.log(tick, tick * self.t_s_s, dict(zip(PLANT_COLUMNS, row, strict=True)))
 
     def __getattr__(self, name):

@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
             except TelemetryError as exc:  # in serve mode the controller's proxy may be gone
                 log.warning("rerun: %s", exc)
         if args.trace:
-            rig.log.save(str(args.trace))
+            rig.log.save(str(args.trace), rig.events)
     injected = {name: n for name, n in rig.faults.injected.items() if n}
     if injected:
         log.info("faults injected (frames or steps): %s", injected)

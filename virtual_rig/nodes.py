@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -35,11 +36,20 @@ if TYPE_CHECKING:
 log = logging.getLogger("virtual_rig")
 
 PLANT_STEP_S = 0.01  # the sensors' cycle time in the DBC
+SAFE_STOP_STATE = 3  # HB_STATE of the controller's heartbeat (the DBC's value table)
+SECOND_SOURCE_BREAKS = 3  # alive-counter breaks of one command id within 1 s
 
 
 @dataclass
 class ServoAmplifier:
-    """Newest valid command, with the amplifier's fallback after its alive timeout."""
+    """Newest valid command, with the amplifier's fallback after its alive timeout.
+
+    The command applies over a whole plant step, so the fallback is taken at the first
+    step that would end beyond the timeout: it acts within ``timeout_s`` of the last valid
+    command, never later. Interleaved command frames whose alive counters break the
+    sequence (``SECOND_SOURCE_BREAKS`` within a second) mean a second command source: the
+    amplifier latches its fallback and ignores every command until the rig restarts.
+    """
 
     signal: str
     timeout_s: float
@@ -47,20 +57,37 @@ class ServoAmplifier:
     command_v: float = 0.0
     last_valid_s: float = -math.inf
     timed_out: bool = True
+    latched: str | None = None  # why the amplifier refuses commands
+    events: list[tuple[float, str]] = field(default_factory=list)  # (rig time, what)
+    _breaks: deque[float] = field(default_factory=deque)
 
     def accept(self, frame: Frame, now_s: float) -> None:
+        if self.latched is not None:
+            return
         self.command_v = frame.values[self.signal]
         self.last_valid_s = now_s
         self.timed_out = False
 
-    def output(self, now_s: float) -> float:
-        if now_s - self.last_valid_s > self.timeout_s:
-            if not self.timed_out:
-                log.warning("%s: no valid command for %.0f ms, fallback", self.signal,
-                            1e3 * self.timeout_s)  # fmt: skip
-            self.timed_out = True
-            if not self.hold_on_timeout:
-                self.command_v = 0.0
+    def sequence_break(self, frame_id: int, now_s: float) -> None:
+        self._breaks.append(now_s)
+        while self._breaks and self._breaks[0] < now_s - 1.0:
+            self._breaks.popleft()
+        if self.latched is None and len(self._breaks) >= SECOND_SOURCE_BREAKS:
+            self.latched = f"second command source on 0x{frame_id:03X}"
+            self._fall_back(now_s, self.latched)
+
+    def _fall_back(self, now_s: float, why: str) -> None:
+        self.timed_out = True
+        if not self.hold_on_timeout:
+            self.command_v = 0.0
+        self.events.append((now_s, f"{self.signal} fallback: {why}"))
+        log.warning("%s at %.3f s: fallback (%s)", self.signal, now_s, why)
+
+    def output(self, now_s: float, step_s: float = 0.0) -> float:
+        """The command over the plant step [now_s, now_s + step_s]."""
+        if not self.timed_out and now_s + step_s - self.last_valid_s > self.timeout_s:
+            silent_ms = 1e3 * (now_s - self.last_valid_s)
+            self._fall_back(now_s, f"no valid command for {silent_ms:.0f} ms")
         return self.command_v
 
 
@@ -73,12 +100,14 @@ class RigLog:
     truth: RigTruthLogger | None = None
     ticks: list[int] = field(default_factory=list)
     rows: list[tuple[float, ...]] = field(default_factory=list)
+    applied: list[tuple[float, float]] = field(default_factory=list)  # (u_P, u_M) in V
 
-    def record(self, tick: int, row: tuple[float, ...]) -> None:
+    def record(self, tick: int, row: tuple[float, ...], applied: tuple[float, float]) -> None:
         if self.truth is not None and (not self.ticks or self.ticks[-1] != tick):
             self.truth.log(tick, tick * self.t_s_s, dict(zip(PLANT_COLUMNS, row, strict=True)))
         self.ticks.append(tick)
         self.rows.append(row)
+        self.applied.append(applied)
 
     def torque_rms_error_nm(self, scenario: Scenario, settle_s: float = 2.0) -> float:
         """RMS of true minus reference torque over the logged ticks after ``settle_s``."""
@@ -90,10 +119,16 @@ class RigLog:
         ref = np.array([scenario.tau_m_ref_nm(k * scenario.t_s_s) for k in ticks[keep]])
         return float(np.sqrt(np.mean((torque - ref) ** 2)))
 
-    def save(self, path: str) -> None:
+    def save(self, path: str, events: list[tuple[float, str]] = ()) -> None:
+        """The truth per logged tick, the commands the amplifiers applied then, and the
+        amplifiers' events (fallbacks) with their rig times."""
         rows = np.array(self.rows, dtype=float).reshape(-1, len(PLANT_COLUMNS))
+        events = sorted(events)
         np.savez(path, ticks=np.array(self.ticks, dtype=np.int64), plant=rows,
-                 columns=np.array(PLANT_COLUMNS))  # fmt: skip
+                 columns=np.array(PLANT_COLUMNS),
+                 applied_v=np.array(self.applied, dtype=float).reshape(-1, 2),
+                 event_t_s=np.array([t for t, _ in events], dtype=float),
+                 events=np.array([what for _, what in events], dtype=str))  # fmt: skip
 
 
 class VirtualRig:
@@ -146,19 +181,25 @@ class VirtualRig:
 
     def _status(self, tick: int) -> None:
         neutral = self.servo_p.timed_out
+        latched = self.servo_p.latched is not None or self.servo_m.latched is not None
         self.faults.send(self.codec.encode("RIG_STATUS", {
-            "RIG_VALVES_NEUTRAL": float(neutral), "RIG_FAULT_ACTIVE": 0.0, "RIG_TICK": tick,
+            "RIG_VALVES_NEUTRAL": float(neutral), "RIG_FAULT_ACTIVE": float(latched),
+            "RIG_TICK": tick,
         }))  # fmt: skip
 
     def _handle(self, msg: can.Message, now_s: float) -> Frame | None:
         """Servo commands go to their amplifiers; other valid frames are returned."""
+        amplifiers = {self.codec.frame_id("SERVO_P_CMD"): self.servo_p,
+                      self.codec.frame_id("SERVO_M_CMD"): self.servo_m}  # fmt: skip
         try:
             frame = self.codec.decode(msg)
         except FrameError as exc:
-            if msg.arbitration_id in (self.codec.frame_id("SERVO_P_CMD"),
-                                      self.codec.frame_id("SERVO_M_CMD")):  # fmt: skip
+            amplifier = amplifiers.get(msg.arbitration_id)
+            if amplifier is not None:
                 self.frame_errors += 1
                 log.warning("%s", exc)
+                if exc.sequence:
+                    amplifier.sequence_break(msg.arbitration_id, now_s)
             return None
         if frame.name == "SERVO_P_CMD":
             self.servo_p.accept(frame, now_s)
@@ -168,10 +209,23 @@ class VirtualRig:
             return frame
         return None
 
+    @property
+    def events(self) -> list[tuple[float, str]]:
+        """The amplifiers' fallbacks, (rig time in s, what), for the rig's trace."""
+        return self.servo_p.events + self.servo_m.events
+
+    def _applied(self) -> tuple[float, float]:
+        return self.servo_p.command_v, self.servo_m.command_v
+
     # ----------------------------------------------------------------- modes
 
     def run_realtime(self, duration_s: float | None = None, stop=lambda: False) -> None:
-        """Advance on absolute deadlines t_j = t_0 + j·10 ms until ``stop()`` or the end."""
+        """Advance on absolute deadlines t_j = t_0 + j·10 ms until ``stop()`` or the end.
+
+        After a stall of the rig's own process, the plant takes every step that fell due
+        (its physics does not pause), but the sensors publish once, the newest state, and
+        resume their cycle: no backlog of samples in a burst.
+        """
         sc = self.scenario
         t0 = time.monotonic()
         j = 0
@@ -184,21 +238,24 @@ class VirtualRig:
                 if msg is not None:
                     frame = self._handle(msg, time.monotonic() - t0)
                     if frame is not None and frame.name == "RIGCTL_HEARTBEAT":
-                        self.log.record(
-                            int(frame.values["HB_TICK"]), plant_row(self.plant, omega_p)
-                        )
-            now = time.monotonic() - t0
-            u_p, u_m = self.servo_p.output(now), self.servo_m.output(now)
-            self.plant.step(u_p, u_m, omega_p, PLANT_STEP_S)
-            j += 1
-            omega_p = sc.omega_p_rad_per_s(j * PLANT_STEP_S)
-            self.faults.tick(j * PLANT_STEP_S)
+                        tick = int(frame.values["HB_TICK"])
+                        self.log.record(tick, plant_row(self.plant, omega_p), self._applied())
+            due = max(1, math.floor((time.monotonic() - t0) / PLANT_STEP_S) - j)
+            for _ in range(due):
+                start_s = j * PLANT_STEP_S
+                u_p = self.servo_p.output(start_s, PLANT_STEP_S)
+                u_m = self.servo_m.output(start_s, PLANT_STEP_S)
+                self.plant.step(u_p, u_m, omega_p, PLANT_STEP_S)
+                j += 1
+                omega_p = sc.omega_p_rad_per_s(j * PLANT_STEP_S)
+                self.faults.tick(j * PLANT_STEP_S)
+                if j % 10 == 0:
+                    self._status(j)
             self._publish(omega_p, j * PLANT_STEP_S)
-            if j % 10 == 0:
-                self._status(j)
 
     def run_lockstep(self, stop=lambda: False, timeout_s: float = 60.0) -> None:
-        """One T_s per LOCKSTEP_SYNC, until the scenario's last tick or ``stop()``.
+        """One T_s per LOCKSTEP_SYNC, until the scenario's last tick, the controller's
+        SAFE_STOP heartbeat (it has left the loop) or ``stop()``.
 
         Each tick's samples are followed by RIG_STATUS(tick), which tells the controller
         that the samples of that tick are complete. Tick 0's samples go out on request
@@ -207,10 +264,10 @@ class VirtualRig:
         sc = self.scenario
         k = 0
         omega_p = sc.omega_p_rad_per_s(0.0)
-        self.log.record(0, plant_row(self.plant, omega_p))
+        self.log.record(0, plant_row(self.plant, omega_p), self._applied())
         last_heard = time.monotonic()
         while k < sc.ticks and not stop():
-            msg = self.bus.recv(timeout=0.5)
+            msg = self.bus.recv(timeout=0.05)
             self.faults.restore_link()
             if msg is None:
                 if time.monotonic() - last_heard > timeout_s:
@@ -219,6 +276,11 @@ class VirtualRig:
             last_heard = time.monotonic()
             # In lockstep, amplifier time is tick time: a command is valid for its tick.
             frame = self._handle(msg, k * sc.t_s_s)
+            if frame is not None and frame.name == "RIGCTL_HEARTBEAT":
+                if frame.values["HB_STATE"] == SAFE_STOP_STATE:
+                    log.info("lockstep: the controller stopped at tick %d", k)
+                    return
+                continue
             if frame is None or frame.name != "LOCKSTEP_SYNC":
                 continue
             tick = int(frame.values["SYNC_TICK"])
@@ -226,12 +288,11 @@ class VirtualRig:
                 self._publish(omega_p, 0.0, draw=self._samples is None)
                 self._status(0)
             elif tick == k:
-                self.plant.step(self.servo_p.command_v, self.servo_m.command_v, omega_p,
-                                sc.t_s_s)  # fmt: skip
+                self.plant.step(*self._applied(), omega_p, sc.t_s_s)
                 k += 1
                 omega_p = sc.omega_p_rad_per_s(k * sc.t_s_s)
                 if k < sc.ticks:
-                    self.log.record(k, plant_row(self.plant, omega_p))
+                    self.log.record(k, plant_row(self.plant, omega_p), self._applied())
                     self.faults.tick(k * sc.t_s_s)
                     self._publish(omega_p, k * sc.t_s_s)
                     self._status(k)

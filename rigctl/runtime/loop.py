@@ -22,6 +22,7 @@ import contextlib
 import copy
 import ctypes
 import ctypes.util
+import math
 import os
 import time
 from collections.abc import Callable
@@ -33,7 +34,8 @@ from drivers.codec import SYNC_HELLO, U_M_SIGNAL, U_P_SIGNAL, quantiser
 from rigctl.control.controller import HstController
 from rigctl.control.dare import DareError
 from rigctl.params import Scenario
-from rigctl.runtime.rig_io import NOISY, SENSORS, BusError, RigInterface
+from rigctl.runtime.monitor import MonitorLimits, SensorMonitor
+from rigctl.runtime.rig_io import SENSORS, BusError, RigInterface, sensor_specs
 from rigctl.runtime.safety import Cause, SafetyFault, SafetyState, plausibility_error
 from rigctl.sim import CONTROL_COLUMNS, control_row
 from rigctl.telemetry.record import StateChange, TickRecord
@@ -109,7 +111,30 @@ def realtime_setup(cpu: int | None = None, priority: int = 50) -> str:
     return line + (f"; not permitted: {', '.join(refused)}" if refused else "")
 
 
+# longest single wait: a stop request is honoured within it even when no frame arrives
+WAIT_SLICE_S = 0.05
+LOCKSTEP_HEARTBEAT_S = 0.5  # while waiting for the rig in lockstep
+
+
+class _Stopped(Exception):
+    """A stop was requested while waiting (before the first tick)."""
+
+
 class ControlLoop:
+    """Schedules the ticks; the sensor monitor and the safety state decide.
+
+    Start-up (the arming handshake, README "Safety"): a warm-up step of a throwaway
+    controller copy pays the cold Riccati solves and first-call costs; then everything
+    received so far is drained and forgotten, and INIT -> ARMED only once every sensor has
+    delivered ``arm_cycles`` frames in a row on its DBC cycle. t_0 is placed half a sensor
+    cycle after the newest sample, so each tick wakes between two sensor frames. Lockstep
+    arms when the rig has answered SYNC_HELLO with tick 0's samples.
+
+    Each tick: wait for the deadline (receiving frames), drain the queue, honour a stop
+    request, then read -> update -> write. Any exception in a tick or in the warm-up becomes
+    a cause with its exit code and the safe values on the bus, once per tick.
+    """
+
     def __init__(
         self,
         rig: RigInterface,
@@ -121,6 +146,8 @@ class ControlLoop:
         rig_timeout_s: float = 10.0,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
+        if not (math.isfinite(rig_timeout_s) and rig_timeout_s > 0.0):
+            raise ValueError(f"rig timeout {rig_timeout_s!r} s: must be finite and > 0")
         self.rig = rig
         self.scenario = scenario
         self.lockstep = lockstep
@@ -129,6 +156,10 @@ class ControlLoop:
         self.rig_timeout_s = rig_timeout_s
         self.clock = clock
         self.safety = scenario.controller
+        self.monitor = SensorMonitor(
+            sensor_specs(rig.codec), MonitorLimits.of(scenario.t_s_s, scenario.controller)
+        )
+        rig.monitor = self.monitor
         self.controller = self._new_controller(scenario.alpha_m_ref(0.0))
         self._q_u_p, self._q_u_m = quantiser(U_P_SIGNAL), quantiser(U_M_SIGNAL)
         self.state = SafetyState.INIT
@@ -138,10 +169,10 @@ class ControlLoop:
         self.a_closed_loop: list[np.ndarray] = []
         self.a_observer_error: list[np.ndarray] = []
         self.transitions: list[StateChange] = []
-        self._fresh: dict[str, float] = {}  # sensor -> reception time seen at the last tick
-        self._missed: dict[str, int] = dict.fromkeys(SENSORS, 0)
-        self._u_p_safe = 0.0  # the ramping safe u_P
-        self._u_m_hold = 0.0
+        self._u_p_safe = 0.0  # the ramping safe u_P, from the last u_P sent
+        # the last estimate of α_M that passed the plausibility check: u_M's safe hold
+        self._alpha_m_good = scenario.alpha_m_ref(0.0)
+        self._last_safe: tuple[int, float] | None = None  # (tick, u_P) of the last safe frames
 
     def _new_controller(self, alpha_m_ref: float, x_hat0: np.ndarray | None = None):
         sc = self.scenario
@@ -152,31 +183,34 @@ class ControlLoop:
     def run(
         self, stop: Callable[[], bool] = lambda: False, rearm: Callable[[], bool] = lambda: False
     ) -> Outcome:
-        """Run the scenario. ``stop()`` ends it (safe values first); ``rearm()`` is asked in
-        SAFE_STOP whether an operator requested a re-arm (consumed when granted)."""
+        """Run the scenario. ``stop()`` ends it before the next command (safe values first);
+        ``rearm()`` is asked in SAFE_STOP whether an operator requested a re-arm (consumed
+        when granted)."""
         sc = self.scenario
         try:
-            self._await_first_samples()
+            self._warm_up()
+            t0 = self._arm(stop)
+        except _Stopped:
+            return self._finish(Cause.NONE, "stopped on request before arming", 0)
         except SafetyFault as exc:
             return self._finish(exc.cause, f"no start: {exc}", 0)
-        self._warm_up()
-        self._set_state(SafetyState.ARMED, "samples from every sensor", 0)
+        self._set_state(SafetyState.ARMED, "every sensor on cycle", 0)
         self._set_state(SafetyState.RUNNING, "scenario start", 0)
-        t0 = self.clock()
         for k in range(sc.ticks):
-            if stop():
-                return self._finish(Cause.NONE, "stopped on request", k)
             try:
-                wake, lateness = self._await_tick(k, t0)
+                wake, lateness = self._await_tick(k, t0, stop)
+                if stop():
+                    return self._finish(Cause.NONE, "stopped on request", k)
                 wall = time.time()
                 if self.state == SafetyState.RUNNING:
                     record = self._tick(k, wake)
                 else:
                     record = self._safe_tick(k, wake, rearm)
-            except SafetyFault as exc:
-                self._enter_safe_stop(exc, k)
+            except Exception as exc:  # every failure ends in the safe state
+                fault = as_fault(exc)
+                self._enter_safe_stop(fault, k)
                 if self._leave_after_fault():
-                    return self._finish(exc.cause, f"{exc.cause.name} at tick {k}: {exc}", k)
+                    return self._finish(fault.cause, f"{fault.cause.name} at tick {k}: {fault}", k)
                 continue
             done = self.clock()
             self.stats.compute.add(done - wake)
@@ -200,21 +234,24 @@ class ControlLoop:
     # ----------------------------------------------------------------- one tick
 
     def _warm_up(self) -> None:
-        """One step of a throwaway copy on the first samples: the cold Riccati solves and
-        first-call costs (library loading, page faults under mlockall) happen before t_0."""
-        s = self.rig.samples
-        copy.deepcopy(self.controller).step(
-            s["DP_SENSOR"].value, s["OMEGA_M_SENSOR"].value, s["PUMP_DRIVE_SPEED"].value,
-            self.scenario.tau_m_ref_nm(0.0), self.scenario.alpha_m_ref(0.0),
-        )  # fmt: skip
+        """One step of a throwaway copy at the scenario's start: the cold Riccati solves
+        and first-call costs (library loading, page faults under mlockall) happen before
+        arming. A configuration the laws cannot solve fails here, as NUMERICAL."""
+        sc = self.scenario
+        try:
+            copy.deepcopy(self.controller).step(
+                0.0, 0.0, sc.omega_p_rad_per_s(0.0), sc.tau_m_ref_nm(0.0), sc.alpha_m_ref(0.0)
+            )
+        except CONTROLLER_ERRORS as exc:
+            raise SafetyFault(Cause.NUMERICAL, f"warm-up step failed: {exc}") from exc
 
-    def _await_tick(self, k: int, t0: float) -> tuple[float, float]:
-        """Until tick k may start; returns (wake time, lateness)."""
+    def _await_tick(self, k: int, t0: float, stop: Callable[[], bool]) -> tuple[float, float]:
+        """Until tick k may start, then everything queued; returns (wake time, lateness)."""
         if self.lockstep:
-            self._await_rig_tick(k)
+            self._await_rig_tick(k, stop)
             return self.clock(), 0.0
         deadline = t0 + k * self.scenario.t_s_s
-        self.rig.poll(until_s=deadline)
+        self.rig.poll(until_s=deadline, done=stop)
         wake = self.clock()
         self.stats.lateness.add(wake - deadline)
         return wake, wake - deadline
@@ -230,20 +267,22 @@ class ControlLoop:
         tau_ref, alpha_ref = sc.tau_m_ref_nm(t), sc.alpha_m_ref(t)
         try:
             out = self.controller.step(measured[1], measured[2], measured[0], tau_ref, alpha_ref)
-        except (DareError, np.linalg.LinAlgError, ArithmeticError) as exc:
+        except CONTROLLER_ERRORS as exc:
             raise SafetyFault(Cause.NUMERICAL, f"controller failed: {exc}") from exc
         error = plausibility_error(out.x_hat, sc.model)
-        if error is None and not (np.isfinite(out.u_p_v) and np.isfinite(out.k_w).all()):
-            error = f"non-finite command or gain: u_P {out.u_p_v}, k_w {out.k_w}"
+        if error is None and not (np.isfinite([out.u_p_v, out.u_m_v]).all()
+                                  and np.isfinite(out.k_w).all()):  # fmt: skip
+            error = f"non-finite command or gain: u_P {out.u_p_v}, u_M {out.u_m_v}, k_w {out.k_w}"
         if error is not None:
             raise SafetyFault(Cause.NUMERICAL, error)
+        self._alpha_m_good = float(out.x_hat[1])
         self.rig.write(out.u_p_v, out.u_m_v)
         self.rig.heartbeat(self.state, Cause.NONE, k)
         if self.lockstep:
             self.rig.sync(k)
         # what went on the bus: the commands as the DBC quantised them
         u_p, u_m = self._q_u_p(out.u_p_v), self._q_u_m(out.u_m_v)
-        self._u_p_safe, self._u_m_hold = u_p, u_m
+        self._u_p_safe = u_p
         if self.keep_trace:
             self.rows.append(control_row(t, tau_ref, alpha_ref, measured, out, u_p, u_m))
             self.a_closed_loop.append(out.a_closed_loop)
@@ -254,43 +293,20 @@ class ControlLoop:
         )  # fmt: skip
 
     def _read(self, now: float) -> tuple[float, float, float]:
-        """The newest valid sample of each sensor; raises SafetyFault for a sensor without
-        a new valid frame for ``stale_ticks`` ticks, or a transducer stuck on one value.
-
-        Real time counts ticks by the sample's age (a loop catching up after a stall runs
-        ticks back to back, with no time for new frames); lockstep, where every tick must
-        bring its own samples, counts the ticks that brought none.
-        """
-        samples = self.rig.samples
-        for name in SENSORS:
-            sample = samples[name]
-            fresh = sample.received_s != self._fresh.get(name)
-            self._missed[name] = 0 if fresh else self._missed[name] + 1
-            self._fresh[name] = sample.received_s
-            age_s = now - sample.received_s
-            missed = self._missed[name] if self.lockstep else int(age_s / self.scenario.t_s_s)
-            if missed >= self.safety.stale_ticks:
-                fid = f"{name} (0x{self.rig.codec.frame_id(name):03X})"
-                raise SafetyFault(Cause.RIG_LOST,
-                    f"{fid} without a new valid frame for {missed} ticks, "
-                    f"the last {1e3 * age_s:.0f} ms ago")  # fmt: skip
-            if name in NOISY and sample.repeats + 1 >= self.safety.stuck_frames:
-                fid = f"{name} (0x{self.rig.codec.frame_id(name):03X})"
-                raise SafetyFault(Cause.SENSOR_STUCK,
-                    f"{fid} stuck at {sample.value:g} for {sample.repeats + 1} frames")  # fmt: skip
-        return (samples["PUMP_DRIVE_SPEED"].value, samples["DP_SENSOR"].value,
-                samples["OMEGA_M_SENSOR"].value)  # fmt: skip
+        """(ω_P, Δp, ω_M), the newest valid samples; SafetyFault from the monitor."""
+        dp, omega_m, omega_p = self.monitor.check(now, by_ticks=self.lockstep)
+        return omega_p, dp, omega_m
 
     # ----------------------------------------------------------------- safe stop
 
     def safe_commands(self) -> tuple[float, float]:
-        """This tick's safe values: u_P toward 0 V at the configured ramp (at once if 0),
-        u_M holding the estimated bent-axis angle."""
+        """This tick's safe values, finite by construction: u_P toward 0 V at the configured
+        ramp (at once if 0) from the last u_P sent, u_M holding the last plausible estimate
+        of the bent-axis angle."""
         step = self.safety.safe_ramp_u_p_v_per_s * self.scenario.t_s_s
         u_p = self._u_p_safe
         self._u_p_safe = 0.0 if step == 0.0 or abs(u_p) <= step else u_p - step * np.sign(u_p)
-        u_m = float(self.controller.observer.x_hat[1]) / self.scenario.model.k_m_per_v
-        return self._u_p_safe, u_m
+        return self._u_p_safe, self._q_u_m(self._alpha_m_good / self.scenario.model.k_m_per_v)
 
     def _leave_after_fault(self) -> bool:
         """Without re-arm, the loop ends once u_P is at 0 V; in lockstep at once (the rig
@@ -304,7 +320,15 @@ class ControlLoop:
         self._send_safe(k)
 
     def _send_safe(self, k: int) -> None:
+        """The safe commands and a heartbeat, once per tick (again only to reach 0 V)."""
+        if (
+            self._last_safe is not None
+            and self._last_safe[0] == k
+            and (self._last_safe[1] == 0.0 or self._u_p_safe != 0.0)
+        ):
+            return
         u_p, u_m = self.safe_commands()
+        self._last_safe = (k, u_p)
         # with the bus gone, the servo amplifiers fall back on their alive timeout
         with contextlib.suppress(BusError):
             self.rig.write(u_p, u_m)
@@ -332,8 +356,7 @@ class ControlLoop:
     def _rearm(self, k: int, measured: tuple[float, float, float]) -> None:
         """A new controller from the measurements, at the scenario's present reference."""
         alpha_ref = self.scenario.alpha_m_ref(k * self.scenario.t_s_s)
-        x_hat0 = np.array([0.0, float(self.controller.observer.x_hat[1]), measured[1],
-                           measured[2], 0.0, 0.0])  # fmt: skip
+        x_hat0 = np.array([0.0, self._alpha_m_good, measured[1], measured[2], 0.0, 0.0])
         self.controller = self._new_controller(alpha_ref, x_hat0)
         self.cause = Cause.NONE
         self._set_state(SafetyState.ARMED, "re-arm requested, sensors fresh", k)
@@ -341,41 +364,53 @@ class ControlLoop:
 
     # ----------------------------------------------------------------- waiting
 
-    def _await_first_samples(self) -> None:
-        """Until every sensor has been heard (lockstep: asking for tick 0's samples)."""
+    def _arm(self, stop: Callable[[], bool]) -> float:
+        """The arming handshake; returns t_0. Raises SafetyFault(RIG_LOST) naming what is
+        missing after ``rig_timeout_s``, or _Stopped."""
         give_up = self.clock() + self.rig_timeout_s
+        if self.lockstep:
 
-        def complete() -> bool:
-            heard = all(name in self.rig.samples for name in SENSORS)
-            return heard and (self.rig.rig_tick == 0 if self.lockstep else True)
+            def armed() -> bool:
+                heard = all(name in self.monitor.samples for name in SENSORS)
+                return heard and self.rig.rig_tick == 0
+        else:
+            self.rig.poll(until_s=self.clock())  # what queued up before the warm-up...
+            self.monitor.forget()  # ...proves nothing about now
 
-        while True:
+            def armed() -> bool:
+                return self.monitor.arming_status(self.clock()) is None
+
+        while not armed():
+            if stop():
+                raise _Stopped
+            if self.clock() >= give_up:
+                why = self.monitor.arming_status(self.clock()) or "no RIG_STATUS of tick 0"
+                raise SafetyFault(Cause.RIG_LOST, f"not armed within {self.rig_timeout_s:g} s: "
+                                  f"{why}")  # fmt: skip
             if self.lockstep:
                 self.rig.sync(SYNC_HELLO)
-            self.rig.poll(until_s=min(give_up, self.clock() + 0.5), done=complete)
-            if complete():
-                return
-            if self.clock() >= give_up:
-                missing = sorted(set(SENSORS) - set(self.rig.samples)) or ["RIG_STATUS"]
-                raise SafetyFault(
-                    Cause.RIG_LOST,
-                    f"no frames from {', '.join(missing)} within {self.rig_timeout_s} s",
-                )
+            self.rig.poll(until_s=min(give_up, self.clock() + WAIT_SLICE_S),
+                          done=lambda: stop() or armed())  # fmt: skip
+        if self.lockstep:
+            return self.clock()
+        cycle_s = min(spec.cycle_s for spec in self.monitor.sensors.values())
+        return self.monitor.newest_s() + 0.5 * cycle_s
 
-    def _await_rig_tick(self, k: int) -> None:
-        """Lockstep: until RIG_STATUS(k); a heartbeat each 0.5 s meanwhile shows we are alive
-        and finds a bus that has gone away."""
+    def _await_rig_tick(self, k: int, stop: Callable[[], bool]) -> None:
+        """Lockstep: until RIG_STATUS(k) or a stop request; a heartbeat each 0.5 s meanwhile
+        shows we are alive and finds a bus that has gone away."""
         give_up = self.clock() + self.rig_timeout_s
-        while self.rig.rig_tick != k:
+        next_heartbeat = self.clock() + LOCKSTEP_HEARTBEAT_S
+        while self.rig.rig_tick != k and not stop():
             if self.clock() >= give_up:
                 raise SafetyFault(
-                    Cause.RIG_LOST, f"no samples of tick {k} within {self.rig_timeout_s} s"
+                    Cause.RIG_LOST, f"no samples of tick {k} within {self.rig_timeout_s:g} s"
                 )
-            self.rig.poll(
-                until_s=min(give_up, self.clock() + 0.5), done=lambda: self.rig.rig_tick == k
-            )
-            if self.rig.rig_tick != k:
+            self.rig.poll(until_s=min(give_up, self.clock() + WAIT_SLICE_S),
+                          done=lambda: stop() or self.rig.rig_tick == k)  # fmt: skip
+            if self.rig.rig_tick != k and self.clock() >= next_heartbeat:
                 self.rig.heartbeat(self.state, self.cause, k)
+                next_heartbeat += LOCKSTEP_HEARTBEAT_S
 
     # ----------------------------------------------------------------- state
 
@@ -392,3 +427,14 @@ class ControlLoop:
         self._u_p_safe = 0.0  # leaving: the amplifier holds what we send last
         self._send_safe(ticks)
         return Outcome(int(cause), message, ticks)
+
+
+# what the laws raise on a configuration or an input they cannot solve
+CONTROLLER_ERRORS = (DareError, np.linalg.LinAlgError, ArithmeticError, ValueError)
+
+
+def as_fault(exc: Exception) -> SafetyFault:
+    """A tick's failure as a cause: its own, or INTERNAL for a defect of rigctl."""
+    if isinstance(exc, SafetyFault):
+        return exc
+    return SafetyFault(Cause.INTERNAL, f"internal error: {type(exc).__name__}: {exc}")

@@ -6,12 +6,13 @@ Like a ros2_control hardware interface, it only reads and writes; the loop decid
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import can
 
 from drivers.codec import FrameCodec, FrameError
+from rigctl.runtime.monitor import MonitorLimits, Sample, SensorMonitor, SensorSpec
 from rigctl.runtime.safety import Cause, SafetyFault
 from rigctl.telemetry.record import NullSink, Sink
 
@@ -23,6 +24,10 @@ SENSORS = {
 }
 # transducers whose noise makes a long run of equal values a fault (the drive speed is not)
 NOISY = ("DP_SENSOR", "OMEGA_M_SENSOR")
+# frames read after a late tick's deadline at most: a full 1 Mbit/s bus carries ~400 per
+# 50 ms tick, so this drains any honest backlog and bounds a babbling node's hold on us
+DRAIN_LIMIT = 4000
+ECHOES_KEPT = 64  # own frames remembered to tell their echoes from a second sender's
 
 
 class BusError(SafetyFault):
@@ -32,59 +37,97 @@ class BusError(SafetyFault):
         super().__init__(Cause.BUS_ERROR, message)
 
 
-@dataclass(frozen=True)
-class Sample:
-    value: float
-    received_s: float  # time.monotonic() at reception
-    repeats: int = 0  # how many frames before this one carried the same value
+def sensor_specs(codec: FrameCodec) -> dict[str, SensorSpec]:
+    return {name: SensorSpec(codec.frame_id(name), codec.cycle_time_s(name), name in NOISY)
+            for name in SENSORS}  # fmt: skip
+
+
+def reception_s(msg: can.Message) -> float:
+    """The frame's reception time on CLOCK_MONOTONIC. python-can stamps frames with the
+    kernel's wall-clock reception time (SocketCAN, UDP) or the send time (virtual bus);
+    a frame read late is as old as that says, not as old as the moment it was read."""
+    now_mono, now_wall = time.monotonic(), time.time()
+    age_s = now_wall - msg.timestamp if msg.timestamp > 0.0 else 0.0
+    return now_mono - min(max(age_s, 0.0), 3600.0)
 
 
 class RigInterface:
+    """Frames in, checked and handed to the sensor monitor; commands out.
+
+    ``poll`` receives until a monotonic time and then drains whatever is still queued, so
+    a late tick works on the newest samples. The controller's own frames come back on some
+    buses (UDP multicast): those it sent are dropped as echoes; any other frame with its ids
+    is a second sender's, reported to the monitor.
+    """
+
     def __init__(
-        self, bus: can.BusABC, codec: FrameCodec | None = None, sink: Sink | None = None
+        self,
+        bus: can.BusABC,
+        codec: FrameCodec | None = None,
+        sink: Sink | None = None,
     ) -> None:
         self.bus = bus
         self.codec = FrameCodec() if codec is None else codec
         self.sink: Sink = NullSink() if sink is None else sink
-        self.samples: dict[str, Sample] = {}
+        # the loop's monitor, which gets every valid sample and every integrity finding
+        self.monitor = SensorMonitor(sensor_specs(self.codec), MonitorLimits.unchecked())
         self.rig_tick: int | None = None  # the newest RIG_STATUS tick
         self.frame_errors = 0
         self.last_error: str | None = None
         self._inbound = frozenset(self.codec.frame_id(n) for n in (*SENSORS, "RIG_STATUS"))
+        self._sent: deque[tuple[int, bytes]] = deque(maxlen=ECHOES_KEPT)
+
+    @property
+    def samples(self) -> dict[str, Sample]:
+        return self.monitor.samples
 
     def poll(self, until_s: float, done: Callable[[], bool] = lambda: False) -> None:
-        """Receive and check frames until the monotonic time ``until_s``, or until ``done()``
-        holds after a frame."""
-        while True:
-            try:
-                msg = self.bus.recv(timeout=max(0.0, until_s - time.monotonic()))
-            except can.CanError as exc:
-                time.sleep(max(0.0, until_s - time.monotonic()))  # fail at the pace of ticks
-                raise BusError(f"receive failed: {exc}") from exc
-            if msg is None:
+        """Receive and check frames until the monotonic time ``until_s`` or until ``done()``
+        holds after a frame; then take every frame already queued (at most DRAIN_LIMIT)."""
+        while not done():
+            remaining = until_s - time.monotonic()
+            if remaining <= 0.0:
+                break
+            if (msg := self._recv(remaining)) is None:
                 return
             self._take(msg)
-            if done() or time.monotonic() >= until_s:
+        for _ in range(DRAIN_LIMIT):
+            if (msg := self._recv(0.0)) is None:
                 return
+            self._take(msg)
+
+    def _recv(self, timeout_s: float) -> can.Message | None:
+        try:
+            return self.bus.recv(timeout=timeout_s)
+        except can.CanError as exc:
+            time.sleep(max(0.0, timeout_s))  # fail at the pace of ticks
+            raise BusError(f"receive failed: {exc}") from exc
 
     def _take(self, msg: can.Message) -> None:
+        fid = msg.arbitration_id
+        if fid in self.codec.owner_ids and not msg.is_error_frame:
+            key = (fid, bytes(msg.data))
+            if key in self._sent:
+                self._sent.remove(key)  # our own frame, echoed by the bus
+            else:
+                self.sink.frame("rx", msg)
+                self.monitor.foreign_frame(self.codec.name(fid))
+            return
         self.sink.frame("rx", msg)
-        if msg.arbitration_id not in self._inbound:
-            return  # our own frames and other nodes' traffic are not ours to check
         if msg.is_error_frame:
             raise BusError(f"error frame on {self.bus.channel_info}")
+        if fid not in self._inbound:
+            return  # other nodes' traffic is not ours to check
         try:
             frame = self.codec.decode(msg)
         except FrameError as exc:
             self.frame_errors += 1
             self.last_error = str(exc)
+            if exc.sequence and fid != self.codec.frame_id("RIG_STATUS"):
+                self.monitor.sequence_break(self.codec.name(fid), reception_s(msg))
             return
-        now = time.monotonic()
         if frame.name in SENSORS:
-            value = frame.values[SENSORS[frame.name]]
-            old = self.samples.get(frame.name)
-            repeats = old.repeats + 1 if old is not None and old.value == value else 0
-            self.samples[frame.name] = Sample(value, now, repeats)
+            self.monitor.observe(frame.name, frame.values[SENSORS[frame.name]], reception_s(msg))
         elif frame.name == "RIG_STATUS":
             self.rig_tick = int(frame.values["RIG_TICK"])
 
@@ -96,6 +139,7 @@ class RigInterface:
             self.bus.send(msg)
         except can.CanError as exc:
             raise BusError(f"send of {name} failed: {exc}") from exc
+        self._sent.append((msg.arbitration_id, bytes(msg.data)))
         self.sink.frame("tx", msg)
 
     def write(self, u_p_v: float, u_m_v: float) -> None:

@@ -29,6 +29,8 @@ class Cause(enum.IntEnum):
     SENSOR_STUCK = 4
     NUMERICAL = 5  # observer or SDRE failure, or an implausible estimate
     BUS_ERROR = 6
+    SECOND_SENDER = 7  # another node sends with the controller's or a sensor's frame id
+    INTERNAL = 70  # a defect of rigctl itself (sysexits' EX_SOFTWARE), caught in the loop
 
 
 class SafetyFault(RuntimeError):
