@@ -17,33 +17,54 @@ _channels = itertools.count()
 
 def run_over_virtual_bus(
     scenario, sink=None, *, lockstep, faults=(), rig_stops_after_s=None, wait_rearm=False,
-    rearm=None, rig_hook=None,
+    rearm=None, rig_hook=None, rig_timeout_s=10.0, rig_starts=((0.0, None),), stop=None,
+    loop_hook=None,
 ):  # fmt: skip
     """Run ``scenario`` through ControlLoop (telemetry to ``sink``, which the caller closes)
     against a VirtualRig with ``faults``; ``rig_hook(rig)`` may wrap the rig before it
-    starts; the real-time rig stops after ``rig_stops_after_s``; with ``rearm`` the loop
-    waits in a safe stop for it. Returns loop, rig, outcome, and every frame the listener
-    saw."""
+    starts, ``loop_hook(loop)`` the loop; the real-time rig stops after
+    ``rig_stops_after_s``. ``rig_starts`` lists (delay after the previous start ended, run
+    time or None) for a rig started late or restarted: a new rig process each time. With
+    ``rearm`` the loop waits in a safe stop for it; ``stop`` is the loop's stop request.
+    Returns loop, the last rig, outcome, and every frame the listener saw."""
     channel = f"rigctl-test-{next(_channels)}"
-    rig_bus, ctl_bus, spy = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
-    rig = VirtualRig(rig_bus, scenario, faults=tuple(faults))
-    if rig_hook is not None:
-        rig_hook(rig)
-    stop = threading.Event()
-    if lockstep:
-        target, kwargs = rig.run_lockstep, {"stop": stop.is_set}
-    else:
-        target, kwargs = rig.run_realtime, {"duration_s": rig_stops_after_s, "stop": stop.is_set}
-    thread = threading.Thread(target=target, kwargs=kwargs, daemon=True)
+    ctl_bus, spy = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
+    done = threading.Event()
+    rigs: list[VirtualRig] = []
+
+    def new_rig() -> VirtualRig:
+        rig = VirtualRig(can.Bus(interface="virtual", channel=channel), scenario,
+                         faults=tuple(faults))  # fmt: skip
+        if rig_hook is not None:
+            rig_hook(rig)
+        rigs.append(rig)
+        return rig
+
+    def rig_life() -> None:
+        for delay_s, run_s in rig_starts:
+            if done.wait(delay_s):
+                return
+            rig = new_rig()
+            if lockstep:
+                rig.run_lockstep(stop=done.is_set)
+            else:
+                duration = run_s if run_s is not None else rig_stops_after_s
+                rig.run_realtime(duration, stop=done.is_set)
+            rig.bus.shutdown()
+
+    thread = threading.Thread(target=rig_life, daemon=True)
     thread.start()
     loop = ControlLoop(RigInterface(ctl_bus, sink=sink), scenario, lockstep=lockstep,
-                       wait_rearm=wait_rearm or rearm is not None)  # fmt: skip
-    outcome = loop.run(rearm=rearm or (lambda: False))
-    stop.set()
+                       wait_rearm=wait_rearm or rearm is not None,
+                       rig_timeout_s=rig_timeout_s)  # fmt: skip
+    if loop_hook is not None:
+        loop_hook(loop)
+    outcome = loop.run(stop=stop or (lambda: False), rearm=rearm or (lambda: False))
+    done.set()
     thread.join(5)
     frames = []
     while (msg := spy.recv(timeout=0)) is not None:
         frames.append(msg)
-    for bus in (rig_bus, ctl_bus, spy):
+    for bus in (ctl_bus, spy):
         bus.shutdown()
-    return loop, rig, outcome, frames
+    return loop, (rigs[-1] if rigs else None), outcome, frames

@@ -422,6 +422,8 @@ class ControlLoop:
 
     def _finish(self, cause: Cause, message: str, ticks: int) -> Outcome:
         """Safe values on the bus, then the outcome; the exit code is the cause."""
+        if self.cause == Cause.NONE:
+            self.cause = cause  # the last heartbeat says why the loop ended
         if self.state != SafetyState.SAFE_STOP:
             self._set_state(SafetyState.SAFE_STOP, message, ticks)
         self._u_p_safe = 0.0  # leaving: the amplifier holds what we send last

@@ -1,0 +1,104 @@
+"""Run tests again and again, with the other core kept busy, and count the passes.
+
+    scripts/flake-check TEST... [--runs 20] [--no-load] [--vcan]
+
+Each TEST is a pytest node id or file. Every run is a fresh pytest process (so a test that
+starts processes starts them anew). While the runs go, one busy process spins on the
+machine's last CPU (``--no-load`` leaves the machine as it is). With ``--vcan`` the runs
+go through scripts/vcan-run (one guest boot for all of them). Prints one line per test,
+``N/RUNS ok``, and exits 1 unless every run of every test passed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PYTHON = ROOT / ".venv" / "bin" / "python"
+
+
+@contextlib.contextmanager
+def busy_core(enabled: bool) -> Iterator[None]:
+    """A process spinning on the last CPU for as long as the block runs."""
+    if not enabled:
+        yield
+        return
+    cpu = max(os.sched_getaffinity(0))
+    spin = subprocess.Popen(
+        [sys.executable, "-c", f"import os; os.sched_setaffinity(0, {{{cpu}}})\nwhile True: pass"]
+    )
+    try:
+        yield
+    finally:
+        spin.kill()
+        spin.wait()
+
+
+def pytest_argv(test: str) -> list[str]:
+    return ["-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", test]
+
+
+def run_host(test: str, runs: int) -> list[bool]:
+    results = []
+    for i in range(runs):
+        t0 = time.monotonic()
+        out = subprocess.run([str(PYTHON), *pytest_argv(test)], cwd=ROOT, capture_output=True,
+                             text=True)  # fmt: skip
+        results.append(out.returncode == 0)
+        verdict = "ok" if out.returncode == 0 else f"FAILED (exit {out.returncode})"
+        print(f"  {test} run {i + 1}/{runs}: {verdict} in {time.monotonic() - t0:.1f} s",
+              flush=True)  # fmt: skip
+        if out.returncode != 0:
+            print("\n".join(out.stdout.splitlines()[-25:]), flush=True)
+    return results
+
+
+def run_vcan(tests: list[str], runs: int) -> dict[str, list[bool]]:
+    """All runs in one guest: a shell loop writes one line per run and test."""
+    log = ROOT / ".vcan-out" / "flake-check.log"
+    log.parent.mkdir(exist_ok=True)
+    log.unlink(missing_ok=True)
+    loop = "; ".join(
+        f"for i in $(seq {runs}); do {PYTHON} {' '.join(pytest_argv(t))} "
+        "-p no:hypothesispytest -p no:benchmark > /dev/null 2>&1; "
+        f'echo "{t} $?" >> {log}; done'
+        for t in tests
+    )
+    subprocess.run([str(ROOT / "scripts" / "vcan-run"), "--", "sh", "-c", loop], cwd=ROOT)
+    results: dict[str, list[bool]] = {t: [] for t in tests}
+    for line in log.read_text().splitlines() if log.exists() else []:
+        test, _, code = line.rpartition(" ")
+        results[test].append(code == "0")
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    raw = argparse.RawDescriptionHelpFormatter
+    parser = argparse.ArgumentParser(prog="flake-check", description=__doc__, formatter_class=raw)
+    parser.add_argument("tests", nargs="+", help="pytest node ids or files")
+    parser.add_argument("--runs", type=int, default=20)
+    parser.add_argument("--no-load", action="store_true", help="do not load the other core")
+    parser.add_argument("--vcan", action="store_true", help="run in the vcan guest")
+    args = parser.parse_args(argv)
+    if args.runs < 1:
+        parser.error("--runs must be at least 1")
+    with busy_core(not args.no_load):
+        if args.vcan:
+            results = run_vcan(args.tests, args.runs)
+        else:
+            results = {t: run_host(t, args.runs) for t in args.tests}
+    load = "no load" if args.no_load else "the other core busy"
+    for test, passed in results.items():
+        print(f"{test}: {sum(passed)}/{args.runs} ok ({load})")
+    return 0 if all(len(p) == args.runs and all(p) for p in results.values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
