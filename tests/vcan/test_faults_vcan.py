@@ -140,7 +140,7 @@ def test_signal_puts_safe_commands_on_the_bus_before_exit(tmp_path, sig):
         text = line + ctl.communicate(timeout=120)[0]
         rig.send_signal(signal.SIGTERM)
         rig.wait(60)
-    assert ctl.returncode == 0 and "stopped on request" in text, text
+    assert ctl.returncode == 128 + sig and "stopped on request" in text, text
     frames = dump.frames()
     hb = [f for _, f in frames if f.name == "RIGCTL_HEARTBEAT"]
     assert hb[-1].values["HB_STATE"] == SafetyState.SAFE_STOP
