@@ -65,3 +65,35 @@ def test_frames_of_one_message_are_not_valid_as_another(tx, rx):
     msg = tx.encode("SERVO_P_CMD", {"U_P_V": 3.0})
     with pytest.raises(FrameError, match="CRC mismatch"):
         rx.decode(corrupt(msg, arbitration_id=rx.frame_id("SERVO_M_CMD")))
+
+
+def test_the_heartbeat_value_tables_are_the_runtimes_states_and_causes():
+    from rigctl.runtime.safety import Cause, SafetyState
+
+    hb = FrameCodec().db.get_message_by_name("RIGCTL_HEARTBEAT")
+    for signal, enum in (("HB_STATE", SafetyState), ("HB_FAULT", Cause)):
+        choices = {int(v): str(n) for v, n in hb.get_signal_by_name(signal).choices.items()}
+        assert choices == {m.value: m.name for m in enum}
+
+
+def test_alive_counter_jumps_and_foreign_repeats_are_sequence_breaks():
+    ours, theirs, rx = FrameCodec(), FrameCodec(), FrameCodec()
+    rx.decode(ours.encode("DP_SENSOR", {"DP_PA": 1e5}))
+    ours.encode("DP_SENSOR", {"DP_PA": 1e5})  # one frame lost: tolerated
+    rx.decode(ours.encode("DP_SENSOR", {"DP_PA": 1e5}))
+    for _ in range(2):
+        ours.encode("DP_SENSOR", {"DP_PA": 1e5})  # two lost: a break, then in step again
+    with pytest.raises(FrameError, match="alive counter 5 after 2") as err:
+        rx.decode(ours.encode("DP_SENSOR", {"DP_PA": 1e5}))
+    assert err.value.sequence
+    rx.decode(ours.encode("DP_SENSOR", {"DP_PA": 1e5}))
+    for _ in range(6):
+        theirs.encode("DP_SENSOR", {"DP_PA": 2e5})
+    with pytest.raises(FrameError, match="alive counter 6 repeated with other data") as err:
+        rx.decode(theirs.encode("DP_SENSOR", {"DP_PA": 2e5}))  # counter 6 again, other data
+    assert err.value.sequence
+    frozen = ours.encode("DP_SENSOR", {"DP_PA": 1e5})
+    rx.decode(frozen)
+    with pytest.raises(FrameError, match=r"alive counter 7 repeated$") as err:
+        rx.decode(frozen)  # the same frame again: a frozen sender, not a second one
+    assert not err.value.sequence

@@ -124,8 +124,8 @@ def test_the_values_come_in_the_order_of_the_sensors():
 def test_a_frame_with_the_controllers_id_from_another_node_is_a_second_sender():
     mon = monitor()
     t = feed(mon, 100.0, 3)
-    mon.foreign_frame("SERVO_P_CMD")
-    with pytest.raises(SafetyFault, match="SERVO_P_CMD: 1 frame") as err:
+    mon.foreign_frame("SERVO_P_CMD (0x200)")
+    with pytest.raises(SafetyFault, match=r"SERVO_P_CMD \(0x200\): 1 frame") as err:
         mon.check(t, by_ticks=False)
     assert err.value.cause == Cause.SECOND_SENDER
 

@@ -36,7 +36,6 @@ if TYPE_CHECKING:
 log = logging.getLogger("virtual_rig")
 
 PLANT_STEP_S = 0.01  # the sensors' cycle time in the DBC
-SAFE_STOP_STATE = 3  # HB_STATE of the controller's heartbeat (the DBC's value table)
 SECOND_SOURCE_BREAKS = 3  # alive-counter breaks of one command id within 1 s
 
 
@@ -72,9 +71,14 @@ class ServoAmplifier:
         self._breaks.append(now_s)
         while self._breaks and self._breaks[0] < now_s - 1.0:
             self._breaks.popleft()
-        if self.latched is None and len(self._breaks) >= SECOND_SOURCE_BREAKS:
-            self.latched = f"second command source on 0x{frame_id:03X}"
-            self._fall_back(now_s, self.latched)
+        if len(self._breaks) >= SECOND_SOURCE_BREAKS:
+            self.latch(f"second command source on 0x{frame_id:03X}", now_s)
+
+    def latch(self, why: str, now_s: float) -> None:
+        """Fall back for good: every later command is refused."""
+        if self.latched is None:
+            self.latched = why
+            self._fall_back(now_s, why)
 
     def _fall_back(self, now_s: float, why: str) -> None:
         self.timed_out = True
@@ -156,6 +160,8 @@ class VirtualRig:
         # The motor amplifier starts at the command that holds the initial angle.
         self.servo_m.command_v = scenario.alpha_m_ref(0.0) / scenario.plant.k_m_per_v
         self.log = RigLog(scenario.t_s_s, truth)
+        self._safe_stop = _choice(self.codec, "HB_STATE", "SAFE_STOP")
+        self._second_sender = _choice(self.codec, "HB_FAULT", "SECOND_SENDER")
         self.frame_errors = 0
         self._samples: tuple[float, float, float] | None = None
 
@@ -209,6 +215,17 @@ class VirtualRig:
             return frame
         return None
 
+    def _controller_stopped(self, heartbeat: Frame, now_s: float) -> bool:
+        """Whether the controller's heartbeat says SAFE_STOP. If it stopped for a second
+        sender, the amplifiers latch their fallback: the frames that follow may be the other
+        sender's, in a sequence of their own that no counter check can tell apart."""
+        if heartbeat.values["HB_STATE"] != self._safe_stop:
+            return False
+        if heartbeat.values["HB_FAULT"] == self._second_sender:
+            for amplifier in (self.servo_p, self.servo_m):
+                amplifier.latch("the controller reported a second sender", now_s)
+        return True
+
     @property
     def events(self) -> list[tuple[float, str]]:
         """The amplifiers' fallbacks, (rig time in s, what), for the rig's trace."""
@@ -240,6 +257,7 @@ class VirtualRig:
                     if frame is not None and frame.name == "RIGCTL_HEARTBEAT":
                         tick = int(frame.values["HB_TICK"])
                         self.log.record(tick, plant_row(self.plant, omega_p), self._applied())
+                        self._controller_stopped(frame, time.monotonic() - t0)
             due = max(1, math.floor((time.monotonic() - t0) / PLANT_STEP_S) - j)
             for _ in range(due):
                 start_s = j * PLANT_STEP_S
@@ -277,7 +295,7 @@ class VirtualRig:
             # In lockstep, amplifier time is tick time: a command is valid for its tick.
             frame = self._handle(msg, k * sc.t_s_s)
             if frame is not None and frame.name == "RIGCTL_HEARTBEAT":
-                if frame.values["HB_STATE"] == SAFE_STOP_STATE:
+                if self._controller_stopped(frame, k * sc.t_s_s):
                     log.info("lockstep: the controller stopped at tick %d", k)
                     return
                 continue
@@ -296,3 +314,9 @@ class VirtualRig:
                     self.faults.tick(k * sc.t_s_s)
                     self._publish(omega_p, k * sc.t_s_s)
                     self._status(k)
+
+
+def _choice(codec: FrameCodec, signal: str, name: str) -> int:
+    """The value of a heartbeat signal's named choice in the DBC's value table."""
+    sig = codec.db.get_message_by_name("RIGCTL_HEARTBEAT").get_signal_by_name(signal)
+    return next(int(value) for value, label in (sig.choices or {}).items() if str(label) == name)

@@ -35,7 +35,7 @@ from rigctl.control.controller import HstController
 from rigctl.control.dare import DareError
 from rigctl.params import Scenario
 from rigctl.runtime.monitor import MonitorLimits, SensorMonitor
-from rigctl.runtime.rig_io import SENSORS, BusError, RigInterface, sensor_specs
+from rigctl.runtime.rig_io import SENSORS, RigInterface, sensor_specs
 from rigctl.runtime.safety import Cause, SafetyFault, SafetyState, plausibility_error
 from rigctl.sim import CONTROL_COLUMNS, control_row
 from rigctl.telemetry.record import StateChange, TickRecord
@@ -173,6 +173,9 @@ class ControlLoop:
         # the last estimate of α_M that passed the plausibility check: u_M's safe hold
         self._alpha_m_good = scenario.alpha_m_ref(0.0)
         self._last_safe: tuple[int, float] | None = None  # (tick, u_P) of the last safe frames
+        # what failed on the way to the safe state (a bus that refused the safe frames, a
+        # telemetry sink that raised): reported in the outcome, never raised
+        self.safe_path_errors: list[str] = []
 
     def _new_controller(self, alpha_m_ref: float, x_hat0: np.ndarray | None = None):
         sc = self.scenario
@@ -206,18 +209,18 @@ class ControlLoop:
                     record = self._tick(k, wake)
                 else:
                     record = self._safe_tick(k, wake, rearm)
+                done = self.clock()
+                self.stats.compute.add(done - wake)
+                if not self.lockstep and done > t0 + (k + 1) * sc.t_s_s:
+                    self.stats.misses += 1
+                if record is not None:  # SAFE_STOP ticks compute nothing to record
+                    self.rig.sink.tick(record(wall, lateness, done - wake))
             except Exception as exc:  # every failure ends in the safe state
                 fault = as_fault(exc)
                 self._enter_safe_stop(fault, k)
                 if self._leave_after_fault():
                     return self._finish(fault.cause, f"{fault.cause.name} at tick {k}: {fault}", k)
                 continue
-            done = self.clock()
-            self.stats.compute.add(done - wake)
-            if not self.lockstep and done > t0 + (k + 1) * sc.t_s_s:
-                self.stats.misses += 1
-            if record is not None:  # SAFE_STOP ticks compute nothing to record
-                self.rig.sink.tick(record(wall, lateness, done - wake))
             if self.state == SafetyState.SAFE_STOP and self._leave_after_fault():
                 return self._finish(self.cause, f"{self.cause.name}: safe values reached", k)
         return self._finish(self.cause, "scenario complete", sc.ticks)
@@ -329,10 +332,11 @@ class ControlLoop:
             return
         u_p, u_m = self.safe_commands()
         self._last_safe = (k, u_p)
-        # with the bus gone, the servo amplifiers fall back on their alive timeout
-        with contextlib.suppress(BusError):
+        try:
             self.rig.write(u_p, u_m)
             self.rig.heartbeat(self.state, self.cause, k)
+        except Exception as exc:  # the safe path must not raise: the amplifiers' alive
+            self.safe_path_errors.append(f"tick {k}: {exc}")  # timeout is the last resort
 
     def _safe_tick(
         self, k: int, now: float, rearm: Callable[[], bool]
@@ -417,8 +421,11 @@ class ControlLoop:
     def _set_state(self, new: SafetyState, cause: str, tick: int) -> None:
         change = StateChange(tick, time.time(), self.state, new, cause)
         self.transitions.append(change)
-        self.rig.sink.state(change)
         self.state = new
+        try:
+            self.rig.sink.state(change)
+        except Exception as exc:  # telemetry must not stand between us and the safe state
+            self.safe_path_errors.append(f"tick {tick}: telemetry: {exc}")
 
     def _finish(self, cause: Cause, message: str, ticks: int) -> Outcome:
         """Safe values on the bus, then the outcome; the exit code is the cause."""
@@ -428,6 +435,8 @@ class ControlLoop:
             self._set_state(SafetyState.SAFE_STOP, message, ticks)
         self._u_p_safe = 0.0  # leaving: the amplifier holds what we send last
         self._send_safe(ticks)
+        if self.safe_path_errors:
+            message += f" (on the way: {self.safe_path_errors[-1]})"
         return Outcome(int(cause), message, ticks)
 
 

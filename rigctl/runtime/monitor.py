@@ -102,9 +102,10 @@ class SensorMonitor:
         while breaks and breaks[0] < received_s - self.limits.sequence_window_s:
             breaks.popleft()
 
-    def foreign_frame(self, name: str) -> None:
-        """A frame with one of the controller's own ids that the controller did not send."""
-        self._foreign[name] = self._foreign.get(name, 0) + 1
+    def foreign_frame(self, label: str) -> None:
+        """A frame with one of the controller's own ids (``label``: its name and id) that
+        the controller did not send."""
+        self._foreign[label] = self._foreign.get(label, 0) + 1
 
     def forget(self) -> None:
         """Drop what was heard so far (before arming, after the warm-up)."""

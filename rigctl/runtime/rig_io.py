@@ -111,7 +111,7 @@ class RigInterface:
                 self._sent.remove(key)  # our own frame, echoed by the bus
             else:
                 self.sink.frame("rx", msg)
-                self.monitor.foreign_frame(self.codec.name(fid))
+                self.monitor.foreign_frame(f"{self.codec.name(fid)} (0x{fid:03X})")
             return
         self.sink.frame("rx", msg)
         if msg.is_error_frame:
