@@ -13,8 +13,10 @@ import sys
 import time
 from pathlib import Path
 
+import can
 import pytest
 
+from drivers.codec import FrameCodec
 from rigctl.runtime.safety import Cause, SafetyState
 
 from ..conftest import SCENARIOS
@@ -35,22 +37,31 @@ def results_file() -> Path:
     return out / "faults.jsonl"
 
 
-def run_fault(tmp_path, spec):
+def run_fault(tmp_path, *specs):
     logs = {name: open(tmp_path / f"{name}.log", "w") for name in ("rig", "ctl")}  # noqa: SIM115
     common = ["--bus", BUS, "--scenario", str(SCENARIO), "--lockstep"]
     with Candump(tmp_path / "bus.log") as dump:
-        rig = subprocess.Popen([sys.executable, "-m", "virtual_rig.cli", *common, "--fault", spec],
+        faults = [arg for spec in specs for arg in ("--fault", spec)]
+        rig = subprocess.Popen([sys.executable, "-m", "virtual_rig.cli", *common, *faults],
                                cwd=ROOT, stdout=logs["rig"], stderr=subprocess.STDOUT)  # fmt: skip
         ctl = subprocess.run([sys.executable, "-m", "rigctl.cli", "run", *common, "--rig-timeout",
                               "60"], cwd=ROOT, stdout=logs["ctl"], stderr=subprocess.STDOUT,
                              timeout=600)  # fmt: skip
-        if ctl.returncode != 0:  # the controller stopped early: the rig waits for its sync
-            rig.send_signal(signal.SIGTERM)
-        rig.wait(60)  # after a complete scenario the lockstep rig ends by itself
+        end_rig(rig)
     for f in logs.values():
         f.close()
     texts = {name: (tmp_path / f"{name}.log").read_text() for name in logs}
     return rig.returncode, ctl.returncode, dump.frames(), texts["rig"], texts["ctl"]
+
+
+def end_rig(rig):
+    """The lockstep rig ends by itself after the scenario or the controller's SAFE_STOP
+    heartbeat; only when none reached it (the link was down) is it told to."""
+    try:
+        rig.wait(20)
+    except subprocess.TimeoutExpired:
+        rig.send_signal(signal.SIGTERM)
+        rig.wait(60)
 
 
 def record(row):
@@ -138,10 +149,69 @@ def test_signal_puts_safe_commands_on_the_bus_before_exit(tmp_path, sig):
         time.sleep(3.0)
         ctl.send_signal(sig)
         text = line + ctl.communicate(timeout=120)[0]
-        rig.send_signal(signal.SIGTERM)
-        rig.wait(60)
+        end_rig(rig)
     assert ctl.returncode == 128 + sig and "stopped on request" in text, text
     frames = dump.frames()
     hb = [f for _, f in frames if f.name == "RIGCTL_HEARTBEAT"]
     assert hb[-1].values["HB_STATE"] == SafetyState.SAFE_STOP
     assert [f for _, f in frames if f.name == "SERVO_P_CMD"][-1].values["U_P_V"] == 0.0
+
+
+SPOOFER = """
+import sys, time, can
+from drivers.codec import FrameCodec
+name, signal, value, from_tick = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
+codec = FrameCodec()
+for _ in range(7):  # a node that has been counting for a while
+    codec.encode(name, {signal: value})
+heartbeat = codec.db.get_message_by_name("RIGCTL_HEARTBEAT")
+bus = can.Bus(interface="socketcan", channel="vcan0")
+print("ready", flush=True)
+while True:  # until the controller's heartbeat reaches the tick to start at
+    m = bus.recv(1.0)
+    if m is not None and m.arbitration_id == heartbeat.frame_id:
+        if heartbeat.decode(m.data)["HB_TICK"] >= from_tick:
+            break
+for _ in range(100):
+    bus.send(codec.encode(name, {signal: value}))
+    time.sleep(0.01)
+bus.shutdown()
+"""
+
+
+@pytest.mark.parametrize(
+    ("name", "signal", "value"),
+    [("SERVO_P_CMD", "U_P_V", 9.876), ("DP_SENSOR", "DP_PA", 3.0e7)],
+)
+def test_spoofed_frames_with_valid_crcs_on_vcan(tmp_path, name, signal, value):
+    """Another node sends frames with the id of a command (or of a sensor) and a valid CRC
+    from tick 80: the controller stops with SECOND_SENDER within 2 ticks, the safe values
+    on the bus."""
+    spoof = subprocess.Popen([sys.executable, "-c", SPOOFER, name, signal, str(value),
+                              str(FAULT_TICK)], cwd=ROOT, stdout=subprocess.PIPE, text=True)  # fmt: skip
+    assert spoof.stdout.readline().strip() == "ready"
+    rig_code, ctl_code, _, rig_text, ctl_text = run_fault(tmp_path)
+    spoof.kill()
+    spoof.wait(10)
+    assert "Traceback" not in rig_text + ctl_text, rig_text + ctl_text
+    assert rig_code == 0, rig_text
+    assert ctl_code == Cause.SECOND_SENDER, ctl_text
+    assert f"{name} (0x" in ctl_text
+    # from candump's log, by the DBC alone (the counter checks would reject the spoofs)
+    db = FrameCodec().db
+    spoof_id, hb = db.get_message_by_name(name).frame_id, db.get_message_by_name("RIGCTL_HEARTBEAT")
+    last_tick, first_spoof_tick, safe_tick = None, None, None
+    for m in can.LogReader(str(tmp_path / "bus.log")):
+        if m.arbitration_id == hb.frame_id:
+            values = hb.decode(m.data, decode_choices=False)
+            last_tick = values["HB_TICK"]
+            if values["HB_STATE"] == SafetyState.SAFE_STOP and safe_tick is None:
+                assert values["HB_FAULT"] == Cause.SECOND_SENDER
+                safe_tick = last_tick
+        elif (m.arbitration_id == spoof_id and first_spoof_tick is None
+              and db.decode_message(spoof_id, m.data)[signal] == pytest.approx(value)):  # fmt: skip
+            first_spoof_tick = last_tick
+    assert first_spoof_tick is not None and safe_tick is not None
+    record({"fault": f"spoofed {name}", "cause": "SECOND_SENDER", "exit_code": ctl_code,
+            "ticks_to_safe_stop": safe_tick - first_spoof_tick})  # fmt: skip
+    assert 0 <= safe_tick - first_spoof_tick <= 2
