@@ -41,9 +41,9 @@ class DisturbanceCompensator:
     """Eq. (31), holding v(k-1); before the first tick v(k-1) is taken equal to v(k)."""
 
     def __init__(self) -> None:
-        self._v_prev: float | None = None
+        self.v_prev: float | None = None  # v(k-1), the compensator's memory
 
     def step(self, v: float, k_v1: float, k_v0: float) -> float:
-        v_prev = v if self._v_prev is None else self._v_prev
-        self._v_prev = v
+        v_prev = v if self.v_prev is None else self.v_prev
+        self.v_prev = v
         return k_v1 * v + k_v0 * v_prev
