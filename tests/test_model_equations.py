@@ -5,10 +5,11 @@ import itertools
 
 import numpy as np
 import pytest
+import scipy.linalg
 
 from rigctl.control.feedforward import BentAxisFeedforward
 from rigctl.control.observer import C_M, observer_model
-from rigctl.control.sdc import f_c, sinc
+from rigctl.control.sdc import f_c, f_pump, sinc
 from rigctl.control.sdre_pi import controllability_matrix, design_model
 from virtual_rig.plant import hst_vector_field
 
@@ -50,14 +51,45 @@ def test_controller_design_model_equals_vector_field(rig):
 
 
 def test_observer_model_equals_vector_field(rig):
-    """A_e(x_1) x_e + B_e u of eq. (36)-(37) equals eq. (9) with constant disturbances."""
+    """A_e(x_1) x_e + B_e u of eq. (36)-(37) equals eq. (9) with constant disturbances: the
+    discrete (A_ed, B_ed) of eq. (38) tend to I + T_s A_e, T_s B_e as T_s -> 0, and the
+    rows ω_M, q_U, τ_U are that Euler step at any T_s."""
     for ap, am, dp, om, wp, qu, tu, up, um in random_states(rig):
         x_e = np.array([ap, am, dp, om, qu, tu])
-        a_ed, b_ed = observer_model(x_e, wp, T_S, rig)
-        dx = ((a_ed - np.eye(6)) @ x_e + b_ed @ np.array([up, um])) / T_S
+        u = np.array([up, um])
         truth = hst_vector_field((ap, am, dp, om), up, um, wp, qu, tu, rig)
-        np.testing.assert_allclose(dx, [*truth, 0.0, 0.0], rtol=1e-11, atol=1e-9)
+        a_ed, b_ed = observer_model(x_e, wp, 1e-9, rig)
+        dx = ((a_ed - np.eye(6)) @ x_e + b_ed @ u) / 1e-9  # the rows discretised exactly
+        terms = (np.abs(a_ed - np.eye(6)) @ np.abs(x_e) + np.abs(b_ed) @ np.abs(u)) / 1e-9
+        assert (np.abs(dx[:3] - truth[:3]) <= 1e-6 * terms[:3]).all()
+        a_ed, b_ed = observer_model(x_e, wp, T_S, rig)
+        dx = ((a_ed - np.eye(6)) @ x_e + b_ed @ u) / T_S
+        np.testing.assert_allclose(dx[3:], [truth[3], 0.0, 0.0], rtol=1e-11, atol=1e-9)
         np.testing.assert_array_equal(C_M @ x_e, [dp, om])
+
+
+def test_observer_lags_and_pressure_are_the_exact_zero_order_hold(rig):
+    """Rows α_P, α_M, Δp of (A_ed, B_ed) are the matrix exponential of the frozen SDC system
+    (36) on [α_P, α_M, Δp] with u_P, u_M and q_U held over the step (ω_M, τ_U do not enter)."""
+    for ap, am, dp, om, wp, qu, tu, _, _ in random_states(rig, n=50):
+        x_e = np.array([ap, am, dp, om, qu, tu])
+        a_c = np.zeros((3, 3))
+        a_c[0, 0], a_c[1, 1] = -1 / rig.t_up_s, -1 / rig.t_um_s
+        a_c[2, 0] = f_pump(ap, wp, rig)
+        a_c[2, 1] = -2 * rig.v_m_m3_per_rad * om * sinc(rig.alpha_m_max_rad * am) * rig.alpha_m_max_rad / rig.c_h_m3_per_pa
+        b_c = np.array([[rig.k_p_per_v / rig.t_up_s, 0, 0], [0, rig.k_m_per_v / rig.t_um_s, 0],
+                        [0, 0, -1 / rig.c_h_m3_per_pa]])  # fmt: skip
+        s = np.array([1.0, 1.0, 1e7])  # Δp in 10 MPa: expm of a well-scaled matrix
+        m = np.zeros((6, 6))
+        m[:3, :3] = a_c * s[None, :] / s[:, None] * T_S
+        m[:3, 3:] = b_c / s[:, None] * T_S
+        e = scipy.linalg.expm(m)
+        phi, gamma = e[:3, :3] * s[:, None] / s[None, :], e[:3, 3:] * s[:, None]
+        a_ed, b_ed = observer_model(x_e, wp, T_S, rig)
+        np.testing.assert_allclose(a_ed[:3, :3], phi, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(b_ed[:3], gamma[:, :2], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(a_ed[:3, 4], gamma[:, 2], rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(a_ed[:3, [3, 5]], 0.0)
 
 
 def test_feedforward_inverts_the_euler_lag_exactly(rig):

@@ -3,14 +3,16 @@
 x_e = [α_P, α_M, Δp, ω_M, q_U, τ_U] (33), measured y_m = [Δp, ω_M] = C_m x_e (34). The SPD
 system matrix (36) with the coefficients (37) makes A_e(x_1) x_e the exact nonlinear
 vector field of eq. (9) for constant disturbances, so the observer propagates the
-nonlinear model (ERRATA 5). Discretised by explicit Euler (38), the observer is (39) in
-predictor form; its gain H solves the dual (filter) Riccati equation (41)-(42) per
-ERRATA 4:  P_e = A P_e A' - A P_e C'(R_e + C P_e C')^-1 C P_e A' + Q_e,
+nonlinear model (ERRATA 5). It is discretised as eq. (38) by explicit Euler, but for the
+actuator lags and their path into Δp, which are discretised exactly (see observer_model);
+the observer is (39) in predictor form; its gain H solves the dual (filter) Riccati
+equation (41)-(42) per ERRATA 4:  P_e = A P_e A' - A P_e C'(R_e + C P_e C')^-1 C P_e A' + Q_e,
 H = A P_e C'(R_e + C P_e C')^-1, with A = A_ed, C = C_m.
 """
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -27,20 +29,38 @@ C_M = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0, 0.0, 0.0]])
 def observer_model(
     x_e: np.ndarray, omega_p: float, t_s: float, p: RigParams
 ) -> tuple[np.ndarray, np.ndarray]:
-    """A_ed = I + T_s A_e(x_1) and B_ed = T_s B_e of eq. (36)-(38)."""
+    """A_ed and B_ed of eq. (36)-(38), the SDC coefficients (37) frozen over the step.
+
+    The rows α_P, α_M and Δp are the exact zero-order-hold discretisation of (36): the lags
+    of eq. (7) decay by e^(-T_s/T_u), and Δp integrates the pump and motor flows f_1 α_P(t),
+    f_2 α_M(t) along the angles' travel within the step, so a command moves Δp already at
+    the next sample. The rows ω_M, q_U, τ_U are explicit Euler as printed, I + T_s A_e(x_1).
+
+    Why not Euler throughout (a departure from eq. 38): Euler lets u_P reach Δp only two
+    samples later and overstates the swashplate's one-step gain T_s k_P/T_uP by 27 % over
+    k_P (1 - e^(-T_s/T_uP)). The Δp that a command moves within its own step (0.9 MPa per
+    volt at ω_P = 190 rad/s) then comes back as innovation, and q̂_U and α̂_P, fed to the
+    compensation (31) and the feedback (25), turn it into a 5.6 Hz mode that is unstable at
+    α_M = 1, ω_P >= 185 rad/s and high torque (rigctl.analysis.full_loop shows it).
+    """
     alpha_p, alpha_m, _, omega_m = x_e[0], x_e[1], x_e[2], x_e[3]
     a = np.eye(6)
-    a[0, 0] -= t_s / p.t_up_s
-    a[1, 1] -= t_s / p.t_um_s
-    a[2, 0] = t_s * f_pump(alpha_p, omega_p, p)
-    a[2, 1] = t_s * f_2(alpha_m, omega_m, p)
+    b = np.zeros((6, 2))
+    lags = (
+        (p.t_up_s, p.k_p_per_v, f_pump(alpha_p, omega_p, p)),
+        (p.t_um_s, p.k_m_per_v, f_2(alpha_m, omega_m, p)),
+    )
+    for i, (t_u, k_u, flow_per_angle) in enumerate(lags):
+        step_gain = -math.expm1(-t_s / t_u)  # 1 - e^(-T_s/T_u), exact for small T_s too
+        mean_state = t_u * step_gain  # ∫ e^(-t/T_u) dt over the step
+        a[i, i] = 1.0 - step_gain
+        b[i, i] = k_u * step_gain
+        a[2, i] = flow_per_angle * mean_state  # ∫ f α(t) dt: the angle's decay
+        b[2, i] = flow_per_angle * k_u * (t_s - mean_state)  # and its travel to k u
     a[2, 4] = -t_s / p.c_h_m3_per_pa
     a[3, 2] = t_s * f_3(alpha_m, p)
     a[3, 3] -= t_s * p.d_v_nm_s_per_rad / p.j_v_kg_m2
     a[3, 5] = -t_s / p.j_v_kg_m2
-    b = np.zeros((6, 2))
-    b[0, 0] = t_s * p.k_p_per_v / p.t_up_s
-    b[1, 1] = t_s * p.k_m_per_v / p.t_um_s
     return a, b
 
 
