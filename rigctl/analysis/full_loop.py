@@ -30,6 +30,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -92,12 +93,19 @@ def _case(name: str, groups: tuple[str, ...], sign: float) -> Mismatch:
     return Mismatch(name, factors)
 
 
-MISMATCHES: tuple[Mismatch, ...] = (
-    Mismatch("nominal", ()),
-    *(_case(f"{g} {s:+.0%}", (g,), s / MISMATCH) for g in PARAMETER_GROUPS for s in (-MISMATCH, MISMATCH)),
-    *(_case(f"{', '.join(ISSUE_GROUPS)} {s:+.0%}", ISSUE_GROUPS, s / MISMATCH) for s in (-MISMATCH, MISMATCH)),
-    *(_case(f"all {s:+.0%}", tuple(PARAMETER_GROUPS), s / MISMATCH) for s in (-MISMATCH, MISMATCH)),
-)  # fmt: skip
+def _cases() -> tuple[Mismatch, ...]:
+    """Nominal; each group at -25 % and +25 %; the issue's four together; all together."""
+    cases = [Mismatch("nominal", ())]
+    for groups, label in (
+        *(((g,), g) for g in PARAMETER_GROUPS),
+        (ISSUE_GROUPS, ", ".join(ISSUE_GROUPS)),
+        (tuple(PARAMETER_GROUPS), "all"),
+    ):
+        cases += [_case(f"{label} {sign * MISMATCH:+.0%}", groups, sign) for sign in (-1.0, 1.0)]
+    return tuple(cases)
+
+
+MISMATCHES = _cases()
 
 
 # --------------------------------------------------------------------------- steady state
@@ -205,7 +213,7 @@ def controller_state(ctrl: HstController) -> np.ndarray:
             *ctrl.observer.x_hat,
             ctrl.feedback.w_nm_s,
             ctrl.compensator.v_prev,
-            ctrl.feedforward._alpha_ref_prev,  # noqa: SLF001 (the feedforward's one state)
+            ctrl.feedforward._alpha_ref_prev,  # its one state
         ]
     )
 
@@ -214,7 +222,7 @@ def set_controller_state(ctrl: HstController, c: np.ndarray) -> None:
     ctrl.observer.x_hat = np.array(c[:6])
     ctrl.feedback.w_nm_s = float(c[6])
     ctrl.compensator.v_prev = float(c[7])
-    ctrl.feedforward._alpha_ref_prev = float(c[8])  # noqa: SLF001
+    ctrl.feedforward._alpha_ref_prev = float(c[8])
 
 
 class LoopMap:
@@ -235,13 +243,15 @@ class LoopMap:
         self._weights = dataclasses.replace(weights, dare_tol=_DARE_TOL)
         self._plant = HstPlant(plant, (0.0, point[0], 0.0, 0.0), seed=0)
         self._base = HstController(model, self._weights, t_s_s, point[0], x_hat)
+        # the parameter sets are frozen: the copies of the controller share them
+        self._shared = {id(model): model, id(self._weights): self._weights}
         # one tick warms the Riccati solvers' start near the trim; the state is set anew
         self._base.step(x_hat[2], x_hat[3], point[1], point[2], point[0])
 
     def step(self, z: np.ndarray) -> tuple[np.ndarray, float]:
         """F(z), and u_FB + u_DC of that tick: the u_P of eq. (32) before its clip."""
         alpha_m_ref, omega_p, tau_ref = self.point
-        ctrl = copy.deepcopy(self._base, {id(self._model): self._model, id(self._weights): self._weights})
+        ctrl = copy.deepcopy(self._base, dict(self._shared))
         set_controller_state(ctrl, z[4:])
         out = ctrl.step(float(z[2]), float(z[3]), omega_p, tau_ref, alpha_m_ref)
         self._plant.x = (float(z[0]), float(z[1]), float(z[2]), float(z[3]))
@@ -314,7 +324,7 @@ def linearise(
     point: tuple[float, float, float],
 ) -> Linearisation:
     """Trim and linearise the complete loop at one operating point (module docstring)."""
-    alpha_m_ref, omega_p, tau_ref = point
+    alpha_m_ref, omega_p, _ = point
     pt = plant_trim(plant, model, *(np.array([v]) for v in point))
     x = np.array([pt.alpha_p[0], pt.alpha_m[0], pt.dp_pa[0], pt.omega_m_rad_per_s[0]])
     u = np.array([pt.u_p_v[0], pt.u_m_v[0]])
@@ -342,7 +352,8 @@ def linearise(
         residual = float(np.abs(r / scale).max())
         if residual <= _NEWTON_TOL:
             break
-        dz = np.linalg.solve(jac - np.eye(len(z)), -r)
+        # lstsq: a loop with a mode at exactly 1 (an integrator cut off) has no unique trim
+        dz = np.linalg.lstsq(jac - np.eye(len(z)), -r, rcond=None)[0]
         z, moved = z + dz, moved + dz
         if np.abs(moved / scale).max() > 1e-5:  # the chord has gone far: a new Jacobian
             jac, moved = loop.jacobian(z, scale), np.zeros_like(z)
@@ -445,8 +456,6 @@ def full_loop_map(
     nodes: tuple[int, int, int] = NODES,
     cases: tuple[Mismatch, ...] = MISMATCHES,
 ) -> FullLoopMap:
-    import time
-
     start = time.perf_counter()
     maps = tuple(case_map(c, model, weights, t_s_s, nodes) for c in cases)
     return FullLoopMap(maps, nodes, RHO_MAX, t_s_s, time.perf_counter() - start)

@@ -1,4 +1,14 @@
-"""Stability certificates of the SDRE PI loop and the SDRE observer: eq. (26), Figs. 4-5.
+"""Stability certificates: the complete loop as it runs, and the design-model LMIs of
+eq. (26), Figs. 4-5.
+
+The complete loop (full_loop.py): plant, observer, compensation, SDRE PI with its integrator
+and feedforward, linearised at trim points over the envelope, for the nominal plant and for
+±25 % mismatches of the plant against the controller's model. Certified when the spectral
+radius of every trim's controlled modes is at most RHO_MAX: local exponential stability at
+each of those trims. The load's own mode is reported beside it (full_loop docstring).
+
+The design-model LMIs below certify something narrower: the two halves of the loop on
+the Euler design model, each with true states.
 
 The controller loop. With the SDC factorisation of eq. (15)-(16) the Euler design model
 under the law (25) is exactly x_w(k+1) = A_c(θ(k)) x_w(k), A_c = A_wd - b_wd k_w', for r = 0,
@@ -37,6 +47,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from rigctl.analysis import full_loop
+from rigctl.analysis.full_loop import STATE_NAMES, CaseMap, FullLoopMap, full_loop_map
 from rigctl.analysis.lmi import LmiResult, check_lyapunov, lyapunov_lmi
 from rigctl.control.observer import C_M, SdreObserver, observer_model
 from rigctl.control.sdc import f_2, f_3, f_c, f_pump
@@ -52,11 +64,27 @@ if TYPE_CHECKING:
 CONTROLLER_NODES = (9, 5, 9)
 OBSERVER_NODES = (7, 3, 7, 5)
 
+FULL_LOOP_COVERED = (
+    "the complete discrete loop as it runs (HstController.step on HstPlant.step: nonlinear "
+    "plant over T_s with its servo lags, SDRE observer, compensation with v(k-1), SDRE PI "
+    "with its integrator, feedforward), linearised at the trim of every grid point: "
+    "locally exponentially stable there if its controlled modes have ρ <= rho_max",
+    "the nominal plant and each ±25 % mismatch of the plant against the controller's model "
+    "(cases), the model's gains evaluated where the loop actually settles",
+)
+FULL_LOOP_NOT_COVERED = (
+    "operating points between the grid's trims, and the load's own mode (a zero of the "
+    "torque path, exp(-T_s (d_V + τ_f') / (1.1 J_V)): reported, not the controller's)",
+    "large signals: moving references, transitions between trims, saturation of u_P, u_M "
+    "and the end stops (a trim keeps ALPHA_P_HEADROOM of the swashplate in reserve)",
+    "sensor noise and quantisation (off), and mismatches other than the cases",
+)
 COVERED = (
-    "the controller loop x_w(k+1) = A_c(θ(k)) x_w(k) of the Euler design model (eq. 21, 25, "
-    "r = 0, v = 0) and the observer error x̃_e(k+1) = (A_ed - H C_m)(θ(k)) x̃_e(k) (eq. 39), "
-    "each exponentially stable with the decay rate γ per step for every sequence of grid "
-    "operating points θ(k), however fast it varies",
+    "design model, true states: the controller loop x_w(k+1) = A_c(θ(k)) x_w(k) of the "
+    "Euler design model (eq. 21, 25, r = 0, v = 0) and the observer error "
+    "x̃_e(k+1) = (A_ed - H C_m)(θ(k)) x̃_e(k) (eq. 38-39), each exponentially stable "
+    "with the decay rate γ per step for every sequence of grid operating points θ(k), "
+    "however fast it varies",
     "with a common P_0 (eq. 26) also every convex combination of the grid matrices; with a "
     "parameter-dependent P(θ) switching among the grid matrices only",
 )
@@ -67,8 +95,8 @@ NOT_COVERED = (
     "gain; as the SDRE gain is not affine in them, they do not bound A_c and do not decide",
     "the reference, the reference state feedforward and the disturbance compensation "
     "(eq. 27-31) as inputs to the loop, and actuator saturation",
-    "the interconnection of observer and controller: the gain runs on the estimate, and "
-    "the separation principle does not hold for the nonlinear loop",
+    "the interconnection of observer and controller (the gain runs on the estimate; the "
+    "separation principle does not hold for the nonlinear loop): see the full loop",
     "the observer's nonlinear error term (A_ed(x) - A_ed(x̂)) x: A_ed - H C_m is frozen at "
     "one operating point per step, as in the paper",
     "the design model only: not a scenario's [plant] overrides, not the continuous plant "
@@ -219,13 +247,18 @@ class LoopCertificate:
 class Certificate:
     """Whether a parameter and weight set is proven stable over its operating range."""
 
-    certified: bool  # both loops
+    certified: bool  # the full loop's map and both design-model LMIs
     controller: LoopCertificate
     observer: LoopCertificate
+    full_loop: FullLoopMap | None  # None: not analysed, and then not certified
     t_s_s: float
-    min_margin: float  # certified means γ <= 1 - min_margin in both loops
+    min_margin: float  # certified means γ <= 1 - min_margin in both LMI loops
     operating_range: OperatingRange
     runtime_s: float
+
+    @property
+    def design_model_certified(self) -> bool:
+        return self.controller.certified and self.observer.certified
 
 
 Matrices = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -299,14 +332,18 @@ def certify(
     seed: int = 0,
     min_margin: float = 1e-3,
     gamma_tol: float = 2e-3,
+    full_loop_nodes: tuple[int, int, int] | None = full_loop.NODES,
+    mismatches: tuple[full_loop.Mismatch, ...] = full_loop.MISMATCHES,
 ) -> Certificate:
-    """Certify the SDRE PI loop and the SDRE observer of ``model`` with ``weights`` at the
-    sampling time ``t_s_s`` over the operating range (module docstring; eq. 26).
+    """Certify the complete loop, and the SDRE PI loop and the SDRE observer of the design
+    model, of ``model`` with ``weights`` at the sampling time ``t_s_s`` (module docstring).
 
-    Certified when, for both loops, a Lyapunov function found by the LMIs and checked with
-    numpy proves the decay rate γ <= 1 - ``min_margin`` at every grid node and at every one
-    of ``samples`` random operating points. Deterministic: the same arguments give the same
-    certificate (but ``runtime_s``).
+    Certified when the full loop's controlled modes have ρ <= RHO_MAX at every trim of the
+    ``full_loop_nodes`` grid for every plant of ``mismatches`` (None skips it, and then
+    nothing is certified), and when for both design-model loops a Lyapunov function found by
+    the LMIs and checked with numpy proves the decay rate γ <= 1 - ``min_margin`` at every
+    grid node and at every one of ``samples`` random operating points. Deterministic: the
+    same arguments give the same certificate (but the runtimes).
     """
     start = time.perf_counter()
     if samples < 1:
@@ -337,10 +374,19 @@ def certify(
         min_margin,
         gamma_tol,
     )
+    loop_map = (
+        None
+        if full_loop_nodes is None
+        else full_loop_map(model, weights, t_s_s, nodes=full_loop_nodes, cases=mismatches)
+    )
     return Certificate(
-        certified=controller.certified and observer.certified,
+        certified=controller.certified
+        and observer.certified
+        and loop_map is not None
+        and loop_map.certified,
         controller=controller,
         observer=observer,
+        full_loop=loop_map,
         t_s_s=t_s_s,
         min_margin=min_margin,
         operating_range=envelope,
@@ -393,11 +439,87 @@ def _loop_report(c: LoopCertificate, t_s_s: float) -> dict[str, Any]:
     }
 
 
+def _mode_hz(z: complex, t_s_s: float) -> float:
+    return abs(math.atan2(z.imag, z.real)) / (2.0 * math.pi * t_s_s)
+
+
+def _point_report(c: CaseMap, i: int, t_s_s: float) -> dict[str, Any]:
+    alpha_m_ref, omega_p, tau_ref = c.points[i]
+    mode = complex(c.dominant[i])
+    load = float(c.load_eigenvalue[i])
+    return {
+        "case": c.case.name,
+        "alpha_m_ref": float(alpha_m_ref),
+        "omega_p_rad_per_s": float(omega_p),
+        "tau_ref_nm": float(tau_ref),
+        "rho_controlled": float(c.rho_controlled[i]),
+        "rho": float(c.rho[i]),
+        "mode_modulus": abs(mode),
+        "mode_hz": _mode_hz(mode, t_s_s),
+        "load_eigenvalue": load if math.isfinite(load) else None,
+    }
+
+
+def worst_points(m: FullLoopMap, count: int = 10) -> list[tuple[CaseMap, int]]:
+    """The ``count`` trims of largest controlled spectral radius over all plants."""
+    ranked = sorted(
+        ((c, i) for c in m.cases for i in range(len(c.points))),
+        key=lambda ci: -ci[0].rho_controlled[ci[1]],
+    )
+    return ranked[:count]
+
+
+def _load_max(c: CaseMap) -> float | None:
+    found = c.load_eigenvalue[np.isfinite(c.load_eigenvalue)]
+    return float(found.max()) if found.size else None
+
+
+def _full_loop_report(m: FullLoopMap | None) -> dict[str, Any] | None:
+    if m is None:
+        return None
+    return {
+        "certified": m.certified,
+        "scope": "the complete loop as it runs, linearised at the trim of each grid point",
+        "rho_max": m.rho_max,
+        "worst_rho_controlled": m.worst_rho_controlled,
+        "max_trim_residual": m.max_residual,
+        "load_modes_found": m.load_modes_found,
+        "states": list(STATE_NAMES),
+        "nodes": dict(
+            zip(("alpha_m_ref", "omega_p_rad_per_s", "tau_ref_nm"), m.nodes, strict=True)
+        ),
+        "tau_ref_top": "the largest τ_d with α_P <= alpha_p_headroom (of the swashplate or "
+        "of k_P u_P,max) and Δp <= dp_max, per plant",
+        "alpha_p_headroom": full_loop.ALPHA_P_HEADROOM,
+        "plants": len(m.cases),
+        "trims": sum(len(c.points) for c in m.cases),
+        "runtime_s": m.runtime_s,
+        "worst_points": [_point_report(c, i, m.t_s_s) for c, i in worst_points(m)],
+        "cases": [
+            {
+                "case": c.case.name,
+                "plant_factors": dict(c.case.factors),
+                "max_rho_controlled": float(c.rho_controlled.max()),
+                "max_rho": float(c.rho.max()),
+                "max_load_eigenvalue": _load_max(c),
+                "worst": _point_report(c, c.worst, m.t_s_s),
+                "points": c.points.tolist(),
+                "rho_controlled": c.rho_controlled.tolist(),
+                "rho": c.rho.tolist(),
+            }
+            for c in m.cases
+        ],
+        "covered": list(FULL_LOOP_COVERED),
+        "not_covered": list(FULL_LOOP_NOT_COVERED),
+    }
+
+
 def report(cert: Certificate) -> dict[str, Any]:
     """The certificate as JSON-ready data."""
     env = cert.operating_range
     return {
         "certified": cert.certified,
+        "design_model_certified": cert.design_model_certified,
         "t_s_s": cert.t_s_s,
         "min_margin": cert.min_margin,
         "runtime_s": cert.runtime_s,
@@ -408,6 +530,7 @@ def report(cert: Certificate) -> dict[str, Any]:
             "omega_m_rad_per_s": list(env.omega_m_rad_per_s),
             "dp_pa": list(env.dp_pa),
         },
+        "full_loop": _full_loop_report(cert.full_loop),
         "controller": _loop_report(cert.controller, cert.t_s_s),
         "observer": _loop_report(cert.observer, cert.t_s_s),
         "covered": list(COVERED),
@@ -415,9 +538,53 @@ def report(cert: Certificate) -> dict[str, Any]:
     }
 
 
+def _point_text(c: CaseMap, i: int, t_s_s: float) -> str:
+    alpha_m_ref, omega_p, tau_ref = c.points[i]
+    mode = complex(c.dominant[i])
+    return (
+        f"ρ {c.rho_controlled[i]:.4f} ({_mode_hz(mode, t_s_s):.2f} Hz) at α_M,d {alpha_m_ref:.2f}, "
+        f"ω_P {omega_p:.0f} rad/s, τ_d {tau_ref:.1f} N·m, plant {c.case.name}"
+    )
+
+
+def full_loop_summary(m: FullLoopMap) -> list[str]:
+    n_am, n_wp, n_tau = m.nodes
+    trims = len(m.cases[0].points)
+    verdict = "certified" if m.certified else "NOT certified"
+    lines = [
+        f"full loop [{', '.join(STATE_NAMES)}] as it runs, linearised at {trims} trims x "
+        f"{len(m.cases)} plants (α_M,d {n_am} x ω_P {n_wp} x τ_d {n_tau} nodes, τ_d from 0 to "
+        f"the top torque): {verdict}, controlled modes ρ <= {m.worst_rho_controlled:.4f} "
+        f"(bound {m.rho_max})",
+        "  worst trims:",
+        *(f"    {_point_text(c, i, m.t_s_s)}" for c, i in worst_points(m, 5)),
+    ]
+    per_plant = [f"{c.case.name} {c.rho_controlled.max():.4f}" for c in m.cases]
+    lines.append("  worst per plant:")
+    lines += ["    " + "; ".join(per_plant[i : i + 5]) for i in range(0, len(per_plant), 5)]
+    loads = [(v, c.case.name) for c in m.cases if (v := _load_max(c)) is not None]
+    if loads:
+        value, name = max(loads)
+        lines.append(
+            f"  the load's own mode exp(-T_s (d_V + τ_f')/(1.1 J_V)), not the controller's: "
+            f"up to {value:.4f} (plant {name})"
+        )
+    if not m.load_modes_found:
+        lines.append(f"  a trim above {m.rho_max} where the load's mode was not identified")
+    if m.max_residual > 1e-8:
+        lines.append(f"  a trim not found: residual {m.max_residual:.1e}")
+    lines.append(f"  ({m.runtime_s:.1f} s)")
+    return lines
+
+
 def summary(cert: Certificate) -> str:
     """A few lines for the terminal."""
-    lines = []
+    lines = (
+        full_loop_summary(cert.full_loop)
+        if cert.full_loop is not None
+        else ["full loop: not analysed (nothing is certified without it)"]
+    )
+    lines.append("design model (eq. 21, 38), true states, each half alone: the LMIs of eq. (26)")
     for c in (cert.controller, cert.observer):
         vertices = f"paper's {c.paper_vertices.matrices} vertices"
         head = f"{c.name} [{', '.join(c.states)}], {c.grid_points} grid points:"
@@ -447,8 +614,13 @@ def summary(cert: Certificate) -> str:
             if r is not None:
                 outcome = f"γ = {r.rate:.4f}" if r.certified else "not certified"
                 lines.append(f"  {label}: {outcome} ({r.solver or '-'} {r.status})")
+    full = "-" if cert.full_loop is None else ("yes" if cert.full_loop.certified else "NO")
+    design = "yes" if cert.design_model_certified else "NO"
     verdict = "CERTIFIED" if cert.certified else "NOT CERTIFIED"
-    lines.append(f"{verdict} (T_s = {cert.t_s_s} s, {cert.runtime_s:.1f} s)")
+    lines.append(
+        f"{verdict}: full loop at its trims {full}, design-model LMIs {design} "
+        f"(T_s = {cert.t_s_s} s, {cert.runtime_s:.1f} s)"
+    )
     return "\n".join(lines)
 
 
@@ -511,6 +683,87 @@ def write_eigenvalue_maps(cert: Certificate, out_dir: Path) -> list[Path]:
     return written
 
 
+def write_full_loop_figures(m: FullLoopMap, out_dir: Path) -> list[Path]:
+    """PNGs of the full loop's map: the controlled modes' spectral radius over the grid (one
+    panel per α_M,d node, the worst over all plants, the nominal value written beside), and
+    every trim's eigenvalues in the unit disc with the worst radius per plant."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    n_am, n_wp, n_tau = m.nodes
+    shape = (n_am, n_wp, n_tau)
+    worst = np.max([c.rho_controlled.reshape(shape) for c in m.cases], axis=0)
+    nominal = next((c for c in m.cases if not c.case.factors), m.cases[0])
+    nom = nominal.rho_controlled.reshape(shape)
+    grid = nominal.points.reshape((*shape, 3))
+    share = np.linspace(0.0, 1.0, n_tau)
+    lo, hi = min(float(worst.min()), m.rho_max - 0.1), max(float(worst.max()), 1.0)
+    fig, axes = plt.subplots(1, n_am, figsize=(3.2 * n_am + 1.5, 3.8), squeeze=False, sharey=True)
+    image = None
+    for j, ax in enumerate(axes[0]):
+        image = ax.imshow(
+            worst[j].T, origin="lower", aspect="auto", cmap="RdYlGn_r", vmin=lo, vmax=hi,
+            extent=(-0.5, n_wp - 0.5, -0.5, n_tau - 0.5),
+        )  # fmt: skip
+        for a in range(n_wp):
+            for b in range(n_tau):
+                ax.text(a, b, f"{worst[j, a, b]:.3f}\n({nom[j, a, b]:.3f})", ha="center",
+                        va="center", fontsize=7)  # fmt: skip
+        ax.set_xticks(range(n_wp), [f"{w:.0f}" for w in grid[j, :, 0, 1]])
+        ax.set_yticks(range(n_tau), [f"{x:.0%}" for x in share])
+        ax.set(xlabel="ω_P [rad/s]", title=f"α_M,d = {grid[j, 0, 0, 0]:.2f}")
+    axes[0][0].set_ylabel("τ_d / top torque")
+    fig.colorbar(image, ax=axes[0].tolist(), label="ρ of the controlled modes")
+    verdict = "certified" if m.certified else "NOT certified"
+    fig.suptitle(
+        f"Full loop linearised at its trims: worst over {len(m.cases)} plants (nominal in "
+        f"brackets), bound {m.rho_max}: {verdict}",
+        fontsize=10,
+    )
+    path_map = out_dir / "fig_full_loop_spectral_radius.png"
+    fig.savefig(path_map, dpi=110)
+    plt.close(fig)
+
+    fig, (ax_z, ax_b) = plt.subplots(1, 2, figsize=(12, 5.5))
+    circle = np.exp(1j * np.linspace(0.0, 2.0 * np.pi, 721))
+    ax_z.plot(circle.real, circle.imag, "k-", lw=0.8, label="unit circle")
+    ax_z.plot(m.rho_max * circle.real, m.rho_max * circle.imag, "g--", lw=0.8,
+              label=f"ρ = {m.rho_max}")  # fmt: skip
+    for c in (*(c for c in m.cases if c is not nominal), nominal):  # the nominal on top
+        e = c.eigenvalues.ravel()
+        ax_z.plot(e.real, e.imag, ".", ms=2, color="C0" if c is nominal else "0.6")
+    ax_z.plot([], [], ".", color="C0", label="nominal plant")
+    ax_z.plot([], [], ".", color="0.6", label="mismatched plants")
+    loads = np.concatenate([c.load_eigenvalue[np.isfinite(c.load_eigenvalue)] for c in m.cases])
+    ax_z.plot(loads, np.zeros_like(loads), "x", ms=4, color="C3", label="the load's own mode")
+    ax_z.set(xlim=(-1.05, 1.05), ylim=(-1.05, 1.05), xlabel="Re z", ylabel="Im z",
+             title="eigenvalues of dF/dz at every trim")  # fmt: skip
+    ax_z.set_aspect("equal")
+    ax_z.grid(True, alpha=0.3)
+    ax_z.legend(fontsize=7, loc="lower left")
+    names = [c.case.name for c in m.cases]
+    ax_b.barh(names, [c.rho_controlled.max() for c in m.cases], color="C0",
+              label="controlled modes")  # fmt: skip
+    load_max = [_load_max(c) for c in m.cases]
+    ax_b.plot([np.nan if v is None else v for v in load_max], names, "x", color="C3",
+              label="the load's own mode")  # fmt: skip
+    ax_b.axvline(m.rho_max, color="g", ls="--", lw=0.8, label=f"bound {m.rho_max}")
+    ax_b.axvline(1.0, color="k", lw=0.8)
+    ax_b.set(xlim=(0.8, max(1.02, max(c.rho.max() for c in m.cases) + 0.01)),
+             xlabel="largest spectral radius over the grid", title="per plant")  # fmt: skip
+    ax_b.invert_yaxis()
+    ax_b.tick_params(axis="y", labelsize=7)
+    ax_b.legend(fontsize=7, loc="lower left", framealpha=1.0)
+    fig.tight_layout()
+    path_eig = out_dir / "fig_full_loop_eigenvalues.png"
+    fig.savefig(path_eig, dpi=110)
+    plt.close(fig)
+    return [path_map, path_eig]
+
+
 # --------------------------------------------------------------------------- command line
 
 
@@ -530,6 +783,8 @@ def _verify(args: argparse.Namespace) -> int:
     t_s = args.t_s_s if args.t_s_s is not None else t_s
     if not 0.0 < t_s <= 1.0:
         raise ConfigError(f"--t-s-s {t_s}: must be in (0, 1] s")
+    if min(args.full_loop_nodes) < 2:
+        raise ConfigError(f"--full-loop-nodes {args.full_loop_nodes}: at least 2 per axis")
     try:
         cert = certify(
             model,
@@ -539,6 +794,7 @@ def _verify(args: argparse.Namespace) -> int:
             controller_nodes=tuple(args.controller_nodes),
             observer_nodes=tuple(args.observer_nodes),
             samples=args.samples,
+            full_loop_nodes=tuple(args.full_loop_nodes),
         )
     except DareError as exc:  # no stabilising gain somewhere: nothing to certify
         print(f"rigctl verify: NOT CERTIFIED, a Riccati equation has no solution: {exc}")
@@ -548,7 +804,10 @@ def _verify(args: argparse.Namespace) -> int:
         args.report.parent.mkdir(parents=True, exist_ok=True)
         args.report.write_text(json.dumps(report(cert), indent=2, sort_keys=True) + "\n")
     if args.plot:
-        for path in write_eigenvalue_maps(cert, args.plot):
+        paths = write_eigenvalue_maps(cert, args.plot)
+        if cert.full_loop is not None:
+            paths += write_full_loop_figures(cert.full_loop, args.plot)
+        for path in paths:
             print(f"wrote {path}")
     return 0 if cert.certified else 1
 
@@ -558,7 +817,8 @@ def register(subparsers: Any) -> None:
     1 when not, 2 on a configuration error."""
     p = subparsers.add_parser(
         "verify",
-        help="stability certificates of the torque loop and the observer (eq. 26, Figs. 4-5)",
+        help="stability certificates: the full loop's spectral radius map over the envelope and "
+        "±25 %% plant mismatch, and the design-model LMIs (eq. 26, Figs. 4-5)",
     )
     p.add_argument("--scenario", type=Path, help="a scenario TOML: its model, weights and T_s")
     p.add_argument("--rig", type=Path, help="rig TOML (default configs/rig.toml)")
@@ -576,6 +836,12 @@ def register(subparsers: Any) -> None:
         "--observer-nodes", type=int, nargs=4, default=OBSERVER_NODES,
         metavar=("N_ALPHA_P", "N_OMEGA_P", "N_ALPHA_M", "N_OMEGA_M"),
         help="grid nodes (default 7 3 7 5)",
+    )  # fmt: skip
+    p.add_argument(
+        "--full-loop-nodes", type=int, nargs=3, default=full_loop.NODES,
+        metavar=("N_ALPHA_M", "N_OMEGA_P", "N_TAU"),
+        help="trims of the full loop per plant: α_M,d from ε_M to 1, ω_P over the envelope, "
+        "τ_d from 0 to the top torque (default 4 4 4, for each of the 23 plants)",
     )  # fmt: skip
     p.add_argument("--samples", type=int, default=1000, help="random off-grid points per loop")
     p.add_argument("--report", type=Path, help="write the JSON report here")
