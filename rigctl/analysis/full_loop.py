@@ -326,6 +326,11 @@ def linearise(
     """Trim and linearise the complete loop at one operating point (module docstring)."""
     alpha_m_ref, omega_p, _ = point
     pt = plant_trim(plant, model, *(np.array([v]) for v in point))
+    if not (abs(pt.alpha_p[0]) < 1.0 and abs(pt.u_p_v[0]) < plant.u_p_limit_v):
+        raise ValueError(
+            f"τ_d = {point[2]} N·m at α_M,d = {alpha_m_ref}, ω_P = {omega_p} rad/s needs more "
+            f"flow than the pump has (α_P = {pt.alpha_p[0]:.3f}): no trim inside the stops"
+        )
     x = np.array([pt.alpha_p[0], pt.alpha_m[0], pt.dp_pa[0], pt.omega_m_rad_per_s[0]])
     u = np.array([pt.u_p_v[0], pt.u_m_v[0]])
     # the observer's own steady state with zero innovation: its model's rates give q̂_U, τ̂_U
