@@ -76,7 +76,10 @@ def test_observer_lags_and_pressure_are_the_exact_zero_order_hold(rig):
         a_c = np.zeros((3, 3))
         a_c[0, 0], a_c[1, 1] = -1 / rig.t_up_s, -1 / rig.t_um_s
         a_c[2, 0] = f_pump(ap, wp, rig)
-        a_c[2, 1] = -2 * rig.v_m_m3_per_rad * om * sinc(rig.alpha_m_max_rad * am) * rig.alpha_m_max_rad / rig.c_h_m3_per_pa
+        x_m = rig.alpha_m_max_rad * am
+        a_c[2, 1] = (
+            -2 * rig.v_m_m3_per_rad * om * sinc(x_m) * rig.alpha_m_max_rad / rig.c_h_m3_per_pa
+        )
         b_c = np.array([[rig.k_p_per_v / rig.t_up_s, 0, 0], [0, rig.k_m_per_v / rig.t_um_s, 0],
                         [0, 0, -1 / rig.c_h_m3_per_pa]])  # fmt: skip
         s = np.array([1.0, 1.0, 1e7])  # Δp in 10 MPa: expm of a well-scaled matrix

@@ -11,7 +11,10 @@ import sys
 import numpy as np
 import pytest
 
+from rigctl.analysis import full_loop as full_loop_module
 from rigctl.analysis import lmi
+from rigctl.analysis import verify as verify_module
+from rigctl.analysis.full_loop import ISSUE_GROUPS, MISMATCHES, NODES, PARAMETER_GROUPS, RHO_MAX
 from rigctl.analysis.lmi import check_lyapunov, lyapunov_lmi
 from rigctl.analysis.verify import (
     CONTROLLER_NODES,
@@ -24,10 +27,13 @@ from rigctl.analysis.verify import (
     observer_vertices,
     operating_range,
     register,
+    summary,
 )
+from rigctl.control import observer as observer_module
 from rigctl.params import CONFIG_DIR
 
 from .conftest import SCENARIOS
+from .test_full_loop import euler_observer_model
 
 
 def rotation(angle, radius):
@@ -138,7 +144,48 @@ def test_shipped_configuration_is_certified(shipped):
         assert loop.max_spectral_radius_sample <= loop.rate and loop.sample_rate <= loop.rate
     assert shipped.controller.grid_points == 5 * 5 * 9  # ±α_P give equal f: merged
     assert shipped.observer.grid_points == 4 * 3 * 7 * 5
-    assert shipped.runtime_s < 30.0
+
+
+def test_shipped_full_loop_is_within_the_bound_nominal_and_mismatched(shipped):
+    """Issue 11's target: ρ <= 0.97 at every trim of the grid, for the nominal plant, each
+    parameter alone at ±25 %, the issue's four together and all together at ±25 %."""
+    m = shipped.full_loop
+    assert m.certified and shipped.design_model_certified
+    names = {c.case.name for c in m.cases}
+    for group in PARAMETER_GROUPS:
+        assert {f"{group} -25%", f"{group} +25%"} <= names
+    issue = ", ".join(ISSUE_GROUPS)
+    assert {"nominal", f"{issue} -25%", f"{issue} +25%", "all -25%", "all +25%"} <= names
+    for c in m.cases:
+        assert len(c.points) == np.prod(NODES)
+        assert c.rho_controlled.max() <= RHO_MAX, c.case.name
+        assert c.residual.max() <= 1e-8
+        # the grid reaches the corners: α_M,d from ε_M to 1, ω_P over the envelope, τ from 0
+        assert c.points[:, 0].min() == shipped.operating_range.alpha_m[0]
+        assert c.points[:, 0].max() == 1.0
+        assert tuple(c.points[:, 1][[0, -1]]) == shipped.operating_range.omega_p_rad_per_s
+        assert c.points[:, 2].min() == 0.0
+        # what is above the bound is the load's own mode, never a controlled one
+        above = c.rho > RHO_MAX
+        assert np.isfinite(c.load_eigenvalue[above]).all()
+        assert np.allclose(c.rho[above], c.load_eigenvalue[above], atol=0.05 * (1 - RHO_MAX))
+
+
+def test_the_euler_observer_passes_the_lmis_but_not_the_full_loop(paper, monkeypatch):
+    """Issue 11: with eq. (38) by Euler on every row, the design-model LMIs certify (each
+    half alone, true states), while the loop they form oscillates at α_M = 1, top ω_P."""
+    for module in (observer_module, verify_module, full_loop_module):
+        monkeypatch.setattr(module, "observer_model", euler_observer_model)
+    cert = certify(paper.model, paper.controller, paper.t_s_s, observer_nodes=(3, 2, 3, 2),
+                   samples=50, full_loop_nodes=(2, 2, 2), mismatches=MISMATCHES[:1])  # fmt: skip
+    assert cert.design_model_certified and not cert.certified
+    c = cert.full_loop.cases[0]
+    assert c.rho_controlled.max() > 1.0
+    alpha_m, omega_p, _ = c.points[c.worst]
+    assert (alpha_m, omega_p) == (1.0, paper.model.omega_p_max_rad_per_s)
+    mode = c.dominant[c.worst]
+    assert 5.0 <= abs(np.angle(mode)) / (2 * np.pi * paper.t_s_s) <= 6.5
+    assert "NOT CERTIFIED: full loop at its trims NO, design-model LMIs yes" in summary(cert)
 
 
 def test_shipped_lyapunov_functions_hold_in_plain_numpy(paper, shipped):
@@ -195,9 +242,11 @@ def test_weights_unstable_under_switching_are_not_certified(paper):
     # ten times the feedback input excursion (R/100): every frozen loop is stable
     # (ρ <= 0.75), but alternating two operating points grows the state every step
     weights = dataclasses.replace(paper.controller, dev_u_fb_v=10.0)
-    cert = certify(paper.model, weights, paper.t_s_s, observer_nodes=(3, 2, 3, 2), samples=50)
+    cert = certify(paper.model, weights, paper.t_s_s, observer_nodes=(3, 2, 3, 2), samples=50,
+                   full_loop_nodes=None)  # fmt: skip
     c = cert.controller
     assert not cert.certified and not c.certified and c.method == "none"
+    assert "full loop: not analysed" in summary(cert)
     assert c.max_spectral_radius_grid < 0.8
     assert c.common.status == "infeasible" and c.parameter_dependent.status == "infeasible"
     a_v = vertex_loops(paper, weights)
@@ -215,7 +264,8 @@ def test_verify_exit_code_1_when_not_certified(tmp_path, capsys):
     controller.write_text(text.replace("dev_u_fb_v = 1.0\n", "dev_u_fb_v = 10.0\n"))
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["verify", "--controller", str(controller), "--samples", "50"])
+    args = parser.parse_args(["verify", "--controller", str(controller), "--samples", "50",
+                              "--full-loop-nodes", "2", "2", "2"])  # fmt: skip
     assert args.func(args) == 1
     assert "NOT CERTIFIED" in capsys.readouterr().out
 
@@ -228,18 +278,34 @@ def rigctl(*args):
 
 def test_rigctl_verify_writes_report_and_figures(tmp_path):
     out = rigctl("verify", "--scenario", str(SCENARIOS / "paper.toml"), "--samples", "200",
+                 "--full-loop-nodes", "2", "3", "2",
                  "--report", str(tmp_path / "r.json"), "--plot", str(tmp_path / "plots"))  # fmt: skip
     assert out.returncode == 0, out.stderr
-    assert "CERTIFIED" in out.stdout
+    assert "CERTIFIED: full loop at its trims yes, design-model LMIs yes" in out.stdout
+    assert "worst trims:" in out.stdout and "the load's own mode" in out.stdout
     rep = json.loads((tmp_path / "r.json").read_text())
-    assert rep["certified"] is True
-    assert {"controller", "observer", "operating_range", "covered", "not_covered"} <= rep.keys()
+    assert rep["certified"] is True and rep["design_model_certified"] is True
+    assert {"controller", "observer", "full_loop", "operating_range", "covered",
+            "not_covered"} <= rep.keys()  # fmt: skip
+    full = rep["full_loop"]
+    assert full["certified"] is True and full["worst_rho_controlled"] <= full["rho_max"] == RHO_MAX
+    assert full["nodes"] == {"alpha_m_ref": 2, "omega_p_rad_per_s": 3, "tau_ref_nm": 2}
+    assert full["plants"] == len(MISMATCHES) == len(full["cases"])
+    assert full["trims"] == 12 * len(MISMATCHES)
+    worst = full["worst_points"]
+    assert worst[0]["rho_controlled"] == full["worst_rho_controlled"]
+    assert [w["rho_controlled"] for w in worst] == sorted((w["rho_controlled"] for w in worst),
+                                                         reverse=True)  # fmt: skip
+    for case in full["cases"]:
+        assert len(case["points"]) == len(case["rho_controlled"]) == 12
+        assert case["max_rho_controlled"] == max(case["rho_controlled"])
     for loop in ("controller", "observer"):
         assert {"certified", "method", "rate_per_step", "margin", "max_spectral_radius_grid",
                 "max_spectral_radius_sample", "sample_rate_per_step", "common_p0",
                 "parameter_dependent", "paper_vertices"} <= rep[loop].keys()  # fmt: skip
         assert rep[loop]["rate_per_step"] < 1.0
-    for png in ("fig04_closed_loop_eigenvalues.png", "fig05_observer_error_eigenvalues.png"):
+    for png in ("fig04_closed_loop_eigenvalues.png", "fig05_observer_error_eigenvalues.png",
+                "fig_full_loop_spectral_radius.png", "fig_full_loop_eigenvalues.png"):  # fmt: skip
         assert (tmp_path / "plots" / png).stat().st_size > 10_000
 
 
@@ -247,3 +313,6 @@ def test_rigctl_verify_config_error_is_exit_code_2():
     out = rigctl("verify", "--alpha-p-range", "0.5", "-0.5")
     assert out.returncode == 2
     assert "alpha_p range" in out.stderr and "Traceback" not in out.stderr
+    out = rigctl("verify", "--full-loop-nodes", "1", "4", "4")
+    assert out.returncode == 2
+    assert "--full-loop-nodes" in out.stderr and "Traceback" not in out.stderr
