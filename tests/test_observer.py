@@ -1,8 +1,9 @@
 """The SDRE observer (eq. 33-42) converges on the true nonlinear plant from a wrong start."""
 
 import numpy as np
+import pytest
 
-from rigctl.control.observer import SdreObserver
+from rigctl.control.observer import SdreObserver, observer_model
 from virtual_rig.plant import HstPlant
 
 T_S = 0.05
@@ -31,3 +32,27 @@ def test_converges_from_wrong_initial_state(paper):
     q_u_tol = 2 * rig.v_p_m3_per_rad * 150.0 * rig.alpha_p_max_rad * 1e-3
     limits = np.array([0.01, 0.01, 1e5, 0.3, q_u_tol, 1.0])
     assert (late < limits).all(), late / limits
+
+
+def test_one_step_prediction_sees_a_command_move_the_pressure_within_its_step(paper):
+    """Eq. (38) with the lags discretised exactly: over the envelope, the Δp that a u_P
+    pulse moves by the next sample (the swashplate travels within the step) is predicted
+    to 3 %. Explicit Euler predicts none of it, and the α_P step 27 % too large."""
+    rig = paper.model
+    rng = np.random.default_rng(4)
+    for _ in range(40):
+        ap, am = rng.uniform(-0.9, 0.9), rng.uniform(rig.eps_m, 1.0)
+        dp, om = rng.uniform(0.0, 3e7), rng.uniform(0.0, 150.0)
+        wp = rng.uniform(rig.omega_p_min_rad_per_s, rig.omega_p_max_rad_per_s)
+        u = np.array([rng.uniform(-8.0, 8.0), am / rig.k_m_per_v])
+
+        def plant_after(du, x=(ap, am, dp, om), u=u, wp=wp):
+            plant = HstPlant(rig, x, seed=0)
+            plant.step(u[0] + du, u[1], wp, T_S)
+            return np.array(plant.x)
+
+        true = (plant_after(1e-3) - plant_after(-1e-3)) / 2e-3  # per volt of u_P
+        _, b_ed = observer_model(np.array([ap, am, dp, om, 0.0, 0.0]), wp, T_S, rig)
+        assert b_ed[0, 0] == pytest.approx(true[0], rel=1e-3)
+        assert b_ed[2, 0] == pytest.approx(true[2], rel=0.03)
+        assert T_S * rig.k_p_per_v / rig.t_up_s > 1.25 * true[0]  # what Euler would give
