@@ -23,6 +23,12 @@ the path from u_P to the torque, at exp(-T_s (d_V + τ_f'(ω_M)) / ((1 + 0.1) J_
 speed on the substitute rig. A torque controller moves it only by giving up the torque. It
 is identified by that value and reported apart; ``rho_controlled`` is the spectral radius
 of the other modes, which the controller does set.
+
+At α_M,d = 1 (or ε_M) the bent axis rests on its stop and moves one way only, so its
+column of dF/dz is a mean of the two sides. Its row is fed by the feedforward alone, which
+no other state reaches: the pair is upstream of the loop and the other eigenvalues do not
+depend on it. Controller memory not in z (a reference prefilter, say) is held where the
+trim's first tick left it; it is upstream too, with the references held.
 """
 
 from __future__ import annotations
