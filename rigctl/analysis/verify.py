@@ -756,7 +756,7 @@ def write_full_loop_figures(m: FullLoopMap, out_dir: Path) -> list[Path]:
              xlabel="largest spectral radius over the grid", title="per plant")  # fmt: skip
     ax_b.invert_yaxis()
     ax_b.tick_params(axis="y", labelsize=7)
-    ax_b.legend(fontsize=7, loc="lower left", framealpha=1.0)
+    ax_b.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3)
     fig.tight_layout()
     path_eig = out_dir / "fig_full_loop_eigenvalues.png"
     fig.savefig(path_eig, dpi=110)
