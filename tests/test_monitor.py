@@ -87,7 +87,7 @@ def test_catching_up_after_a_stall_is_not_a_lost_rig():
 def test_real_time_staleness_is_the_age_in_whole_ticks(age_s):
     mon = monitor(stale_ticks=2)
     t = feed(mon, 100.0, 3)
-    if int(age_s / 0.05) >= 2:
+    if int(((t + age_s) - t) / 0.05) >= 2:  # the age as the monitor computes it
         with pytest.raises(SafetyFault) as err:
             mon.check(t + age_s, by_ticks=False)
         assert err.value.cause == Cause.RIG_LOST
