@@ -176,6 +176,9 @@ class ControllerParams:
     stale_ticks: int = _bounds(1, 10, "ticks", "safety")
     stuck_frames: int = _bounds(2, 500, "frames", "safety")
     safe_ramp_u_p_v_per_s: float = _bounds(5.0, 1e3, "V/s", "safety", or_zero=True)
+    # arming: frames in a row on its DBC cycle that every sensor must deliver after
+    # warm-up (100 is 1 s at the sensors' 10 ms cycle)
+    arm_cycles: int = _bounds(2, 100, "frames", "safety")
 
     def q_feedback(self) -> np.ndarray:
         """Diagonal of Q in eq. (22)."""
