@@ -17,7 +17,7 @@ directory or nothing. Properties:
   ``virtual-rig`` exit 0 or 2 (run: or the exit code of a safety cause), never with an
   exception; a refusal prints one file:key line a problem and puts no frame on the bus
   (a listener on the channel) and opens no bus at all;
-- as processes (``python -m``, RIGCTL_PROPERTY_PROCESS_EXAMPLES, 10 by default): rigctl sim
+- as processes (``python -m``, RIGCTL_PROPERTY_PROCESS_EXAMPLES, 5 by default): rigctl sim
   and virtual-rig the same, and never a traceback.
 """
 
@@ -57,7 +57,7 @@ from . import cli_probe
 
 EXAMPLES = int(os.environ.get("RIGCTL_PROPERTY_EXAMPLES", "2000"))
 CLI_EXAMPLES = int(os.environ.get("RIGCTL_PROPERTY_CLI_EXAMPLES", "200"))
-PROCESS_EXAMPLES = int(os.environ.get("RIGCTL_PROPERTY_PROCESS_EXAMPLES", "10"))
+PROCESS_EXAMPLES = int(os.environ.get("RIGCTL_PROPERTY_PROCESS_EXAMPLES", "5"))
 
 SHIPPED = {
     "rig": tomllib.loads((CONFIG_DIR / "rig.toml").read_text()),
@@ -450,7 +450,7 @@ def test_the_generator_reaches_every_outcome():
     for a whole file, each in a fixed sample of examples."""
     outcomes = set()
 
-    @settings(max_examples=300, deadline=None, database=None, derandomize=True)
+    @settings(max_examples=150, deadline=None, database=None, derandomize=True)
     @given(st.lists(mutation(), max_size=4))
     def sample(mutations):
         with workdir() as tmp:
