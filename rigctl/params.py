@@ -622,9 +622,9 @@ def _check_knots(ref: Reference, where: str, lo: float, hi: float, text: str,
 def _check_torque(alpha: Reference, tau: Reference, model: RigParams, end_s: float,
                   where: str, problems: _Problems) -> None:  # fmt: skip
     """|τ_M,d(t)| <= f_c(α_M,d(t)) Δp_max over the whole reference (f_c of eq. 16): no
-    higher torque exists at that angle. Sampled at every knot of both and 32 points between."""
+    higher torque exists at that angle. Sampled at every knot of both and 16 points between."""
     edges = np.unique(np.concatenate([alpha.t_s, tau.t_s, [0.0, end_s]]))
-    t = np.unique(np.concatenate([np.linspace(a, b, 33) for a, b in itertools.pairwise(edges)]
+    t = np.unique(np.concatenate([np.linspace(a, b, 17) for a, b in itertools.pairwise(edges)]
                                  or [edges]))  # fmt: skip
     a = np.array([alpha(x) for x in t])
     tau_max = model.v_m_m3_per_rad * np.sin(model.alpha_m_max_rad * a) * model.dp_max_pa

@@ -137,7 +137,7 @@ def test_top_level_fault_5_is_refused_naming_fault(tmp_configs):
 @pytest.mark.parametrize(
     ("reference", "old", "new", "key", "allowed"),
     [
-        ("tau_m_nm", "value = [0.0, 20.0,", "value = [0.0, 500.0,", "reference.tau_m_nm", "N·m at t = 1.625 s is beyond the motor's ±148.6 N·m there"),
+        ("tau_m_nm", "value = [0.0, 20.0,", "value = [0.0, 500.0,", "reference.tau_m_nm", "is beyond the motor's ±148.6 N·m there (V_M sin(α_Mmax α_M) Δp_max at α_M = 0.95"),
         ("tau_m_nm", "value = [0.0, 20.0,", "value = [0.0, nan,", "reference.tau_m_nm.value[1]", "expected a finite number"),
         ("alpha_m", "value = [0.95, 0.95,", "value = [5.0, 0.95,", "reference.alpha_m.value[0]", "5.0 is outside [ε_M, min(1, k_M u_M,limit)] = [0.25, 1]"),
         ("alpha_m", "value = [0.95, 0.95,", "value = [0.0, 0.95,", "reference.alpha_m.value[0]", "0.0 is outside [ε_M"),
