@@ -8,7 +8,8 @@ A parameter belongs to one TOML table (``[pump]``, ``[feedback]``, ...).
 Loading checks everything it reads (types, finiteness, ranges, the scenario's references
 against the rig's envelope, the fault parameters) and raises one :class:`ConfigError`
 listing every problem, each naming ``file:table.key`` and what is allowed
-(``configs/rig.toml:hydraulics.c_h_m3_per_pa: 1e-06 is outside [1e-14, 1e-10] m³/Pa``).
+(``configs/rig.toml:hydraulics.c_h_m3_per_pa: 1e-06 is outside the allowed range [1e-14,
+1e-10] m³/Pa``).
 """
 
 from __future__ import annotations
@@ -59,19 +60,14 @@ class _Problems(list[str]):
 
 
 def _bounds(
-    lo: float, hi: float, unit: str, table: str, *, open_lo: bool = False,
-    or_zero: bool = False, dbc: tuple[str, str] | None = None, symmetric: bool = False,
+    lo: float, hi: float, unit: str, table: str, *, or_zero: bool = False,
+    dbc: tuple[str, str] | None = None, symmetric: bool = False,
 ) -> Any:  # fmt: skip
-    """A parameter in ``[lo, hi]`` (``(lo, hi]`` if ``open_lo``; also exactly 0 if
-    ``or_zero``) of TOML table ``table``. With ``dbc``, also within that DBC signal's
-    range; ``symmetric``: ±value within it (a limit or magnitude)."""
+    """A parameter in ``[lo, hi]`` (also exactly 0 if ``or_zero``) of TOML table ``table``.
+    With ``dbc``, also within that DBC signal's range; ``symmetric``: ±value within it (a
+    limit or magnitude)."""
     return field(metadata={"lo": lo, "hi": hi, "unit": unit, "table": table,
-                           "open_lo": open_lo, "or_zero": or_zero, "dbc": dbc,
-                           "symmetric": symmetric})  # fmt: skip
-
-
-def _positive(hi: float, unit: str, table: str, **kw: Any) -> Any:
-    return _bounds(0.0, hi, unit, table, open_lo=True, **kw)
+                           "or_zero": or_zero, "dbc": dbc, "symmetric": symmetric})  # fmt: skip
 
 
 def _flag(table: str) -> Any:
@@ -449,13 +445,13 @@ def _field(cls: type, name: str) -> tuple[type, Any]:
 
 
 @cache
-def _field_range(cls: type, name: str) -> tuple[float, float, bool, str] | None:
-    """(lo, hi, open_lo, text) of a parameter with a range: its own, narrowed to its DBC
-    signal's; the text says both."""
+def _field_range(cls: type, name: str) -> tuple[float, float, str] | None:
+    """(lo, hi, text) of a parameter with a range: its own, narrowed to its DBC signal's;
+    the text says both."""
     meta = _field(cls, name)[1]
     if meta.get("lo") is None:
         return None
-    lo, hi, open_lo = meta["lo"], meta["hi"], meta["open_lo"]
+    lo, hi = meta["lo"], meta["hi"]
     dbc_note = ""
     if meta["dbc"] is not None:
         sig = dbc_signal(*meta["dbc"])
@@ -463,18 +459,17 @@ def _field_range(cls: type, name: str) -> tuple[float, float, bool, str] | None:
         if meta["symmetric"]:
             hi = min(hi, -smin, smax)
         else:
-            open_lo = open_lo and lo >= smin
             lo, hi = max(lo, smin), min(hi, smax)
         dbc_note = f" (the DBC's {'.'.join(meta['dbc'])} carries [{smin:g}, {smax:g}])"
-    text = _interval(lo, hi, meta["unit"], open_lo) + dbc_note
-    return lo, hi, open_lo, ("0 or " if meta["or_zero"] else "") + text
+    text = _interval(lo, hi, meta["unit"]) + dbc_note
+    return lo, hi, ("0 or " if meta["or_zero"] else "") + text
 
 
 def _check_value(cls: type, name: str, value: Any, where: str, problems: _Problems) -> Any:
     """The value, converted to the parameter's type; None (and a problem) if invalid."""
     kind, meta = _field(cls, name)
     bounds = _field_range(cls, name)
-    allowed = f" in {bounds[3]}" if bounds else ""
+    allowed = f" in {bounds[2]}" if bounds else ""
     if kind is bool:
         if not isinstance(value, bool):
             problems.add(where, f"expected true or false, got {_show(value)}")
@@ -492,9 +487,8 @@ def _check_value(cls: type, name: str, value: Any, where: str, problems: _Proble
             problems.add(where, f"expected a finite number{allowed}, got {value!r}")
             return None
     if bounds is not None:
-        lo, hi, open_lo, text = bounds
-        inside = (lo < value if open_lo else lo <= value) and value <= hi
-        if not inside and not (meta.get("or_zero") and value == 0):
+        lo, hi, text = bounds
+        if not lo <= value <= hi and not (meta.get("or_zero") and value == 0):
             problems.add(where, f"{value!r} is outside the allowed range {text}")
             return None
     return value
@@ -527,7 +521,7 @@ def _build(cls: type[T], items: list[tuple[str, str, Any]], path: Path,
             kind = _field(cls, name)[0]
             bounds = _field_range(cls, name)
             what = {bool: "true or false", float: "a number", int: "an integer"}[kind]
-            allowed = f" in {bounds[3]}" if bounds else ""
+            allowed = f" in {bounds[2]}" if bounds else ""
             problems.add(f"{path}:{table_of[name]}.{name}", f"missing ({what}{allowed})")
     return cls(**values) if len(values) == len(fields) else None
 

@@ -164,7 +164,7 @@ def ranged(which: str, name: str) -> st.SearchStrategy[Any]:
         lo = lo if m["symmetric"] else max(lo, sig.minimum)
     if f.type in ("int", int):
         return st.integers(lo, hi)
-    first = math.nextafter(lo, math.inf) if m["open_lo"] else lo
+    first = lo
     inside = st.floats(first, hi)
     return st.one_of(inside, st.sampled_from([first, hi])) | (
         st.just(0.0) if m["or_zero"] else st.nothing()
@@ -188,7 +188,7 @@ def outside(which: str, name: str) -> st.SearchStrategy[Any]:
         below = st.integers(max_value=lo - 1) if lo > -(2**63) else st.nothing()
         above = st.integers(min_value=hi + 1, max_value=2**63 - 1)
         return st.one_of(wrong_type, st.booleans(), st.floats(allow_nan=True), below, above)
-    below = st.floats(max_value=lo, exclude_max=not m["open_lo"]).filter(
+    below = st.floats(max_value=lo, exclude_max=True).filter(
         lambda v: not (m["or_zero"] and v == 0)
     )
     above = st.floats(min_value=hi, exclude_min=True)

@@ -357,9 +357,9 @@ def cases(cls):
         if isinstance(lo, int) and not isinstance(lo, float):
             yield f.name, meta["table"], [lo - 1, hi + 1], [lo, hi]
             continue
-        first = math.nextafter(lo, math.inf) if meta["open_lo"] else lo
+        first = lo
         outside = [
-            lo if meta["open_lo"] else math.nextafter(lo, -math.inf),
+            math.nextafter(lo, -math.inf),
             math.nextafter(hi, math.inf),
         ]
         yield f.name, meta["table"], outside, [first, hi]
