@@ -93,6 +93,13 @@ class ControllerParams:
     dev_u_fb_v: float = _positive(100.0)
     # the proportional part of eq. (25) on x - x_r, x_r = [0, r/f_c]: not in the paper
     reference_state_feedforward: bool
+    # [reference]: the torque reference generator (rigctl/control/reference.py), not in the
+    # paper; with reference_state_feedforward only. Off: x_r = [0, r/f_c], no u_r.
+    reference_generator: bool
+    ref_alpha_p_margin: float = _bounds(0.0, 0.9)
+    ref_alpha_p_rate_per_s: float = _positive(1e3)
+    ref_time_constant_s: float = _positive(10.0)
+    ref_jerk_max_nm_per_s3: float = _positive(1e9)
     # eq. (40): x_e = [alpha_P, alpha_M, dp, omega_M, q_U, tau_U], y_m = [dp, omega_M]
     sigma_alpha_p: float = _positive(10.0)
     sigma_alpha_m: float = _positive(10.0)

@@ -6,12 +6,13 @@ trip would quantise them, so a run over the bus in lockstep gives the same numbe
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -24,6 +25,7 @@ from drivers.codec import (
     quantiser,
 )
 from rigctl.control.controller import ControlOutput, HstController
+from rigctl.control.sdc import f_c
 from rigctl.params import Scenario
 from rigctl.runtime.safety import SafetyState
 from rigctl.telemetry.record import Sink, TickRecord
@@ -53,6 +55,8 @@ CONTROL_COLUMNS = (
     "u_m_v",
     "u_fb_v",
     "u_dc_v",
+    "tau_ref_shaped_nm",
+    "w_nm_s",
 )
 # What only the plant knows at tick k; the virtual rig logs the same columns.
 PLANT_COLUMNS = (
@@ -75,7 +79,7 @@ def control_row(
 ) -> tuple[float, ...]:  # fmt: skip
     """CONTROL_COLUMNS of one tick; ``measured`` = (ω_P, Δp, ω_M) as the controller got them."""
     return (t, tau_ref, alpha_ref, *measured, out.torque_est_nm, *out.x_hat,
-            u_p, u_m, out.u_fb_v, out.u_dc_v)  # fmt: skip
+            u_p, u_m, out.u_fb_v, out.u_dc_v, out.tau_ref_shaped_nm, out.w_nm_s)  # fmt: skip
 
 
 def plant_row(plant: HstPlant, omega_p: float) -> tuple[float, ...]:
@@ -161,27 +165,153 @@ def spectral_radii(matrices: np.ndarray) -> np.ndarray:
 
 
 def _rms(x: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(np.square(x))))
+    return float(np.sqrt(np.mean(np.square(x)))) if x.size else 0.0
 
 
-def report(result: SimResult) -> dict[str, float | int | str]:
-    """The run's figures; every key but ``wall_time_s`` and ``realtime_factor`` is a pure
-    function of the scenario (same seed, same bytes)."""
+STEP_WINDOW_S = 1.0  # after a step (and after the start from rest) errors are transients
+SETTLING_BAND = 0.02  # the 2 % band of the settling time, as a fraction of the step
+HIGHPASS_HZ = 2.0  # corner of the oscillation indicator: tracking lag below, ringing above
+TAIL_S = 2.0  # the end of the run, where a growing oscillation would be largest
+
+
+@dataclass(frozen=True)
+class StepResponse:
+    """One jump of the torque reference (all of it between two ticks), measured on the true
+    torque against the reference as given (not a shaped one), over the hold that follows.
+
+    overshoot: the largest excursion of τ beyond the new level, in the direction of the
+    step, in % of the step's size (0 if τ never passes it). Settling: the time from the
+    step until |τ - r| stays within the band until the end of the hold; if it is outside
+    the band at the hold's last tick, the hold's length, with settled false. The band is
+    2 % of the step's size, but not below the torque-equivalent of 3σ of the Δp sensor's
+    noise, 3 σ_Δp f_c(α_M,d), which no loop fed by that sensor rejects (0.22 N·m at
+    α_M = 0.8: the whole 2 % band of an 11 N·m step).
+    """
+
+    t_s: float  # the first tick with the new reference
+    from_nm: float
+    to_nm: float
+    overshoot_percent: float
+    settling_s: float
+    settled: bool
+    saturated_before: bool  # u_P was at its limit in the second before the step
+    band_nm: float  # the settling band
+
+
+def step_responses(result: SimResult) -> list[StepResponse]:
+    """Every step of the scenario's torque reference, with its overshoot and settling."""
     r = result
+    t, ref, tau = r.column("t_s"), r.column("tau_ref_nm"), r.column("tau_true_nm")
+    alpha_ref = r.column("alpha_m_ref")
+    sat = u_p_saturated(r)
+    moving = np.abs(np.diff(ref)) > 1e-9
+    # a step is a change confined to one tick: the reference is constant on both sides
+    alone = moving & ~np.r_[False, moving[:-1]] & ~np.r_[moving[1:], False]
+    starts = np.flatnonzero(alone) + 1
+    changes = np.flatnonzero(moving) + 1
+    out = []
+    for k0 in starts:
+        later = changes[changes > k0]
+        k1 = int(later[0]) if later.size else len(t)  # end of the hold
+        r0, r1 = float(ref[k0 - 1]), float(ref[k0])
+        size = abs(r1 - r0)
+        noise = 3.0 * r.scenario.plant.dp_noise_pa * f_c(float(alpha_ref[k0]), r.scenario.model)
+        band = max(SETTLING_BAND * size, noise)
+        excursion = (tau[k0:k1] - r1) * np.sign(r1 - r0)
+        outside = np.flatnonzero(np.abs(tau[k0:k1] - r1) > band)
+        settled = not outside.size or outside[-1] < k1 - k0 - 1
+        last_out = int(outside[-1]) + 1 if outside.size else 0
+        window = slice(max(0, k0 - round(1.0 / r.scenario.t_s_s)), k0)
+        out.append(
+            StepResponse(
+                t_s=float(t[k0]),
+                from_nm=r0,
+                to_nm=r1,
+                overshoot_percent=100.0 * max(0.0, float(excursion.max())) / size,
+                settling_s=last_out * r.scenario.t_s_s if settled else (k1 - k0) * r.scenario.t_s_s,
+                settled=bool(settled),
+                saturated_before=bool(sat[window].any()),
+                band_nm=band,
+            )
+        )
+    return out
+
+
+def settled_mask(result: SimResult) -> np.ndarray:
+    """The ticks outside STEP_WINDOW_S after the start and after each reference step."""
+    t = result.column("t_s")
+    mask = t >= STEP_WINDOW_S
+    for s in step_responses(result):
+        mask &= ~((t >= s.t_s) & (t < s.t_s + STEP_WINDOW_S))
+    return mask
+
+
+def u_p_saturated(result: SimResult) -> np.ndarray:
+    """Ticks whose u_P command sat at the servo's input limit."""
+    limit = result.scenario.model.u_p_limit_v
+    return np.abs(result.column("u_p_v")) >= limit - 1e-6
+
+
+def u_m_saturated(result: SimResult) -> np.ndarray:
+    limit = result.scenario.model.u_m_limit_v
+    return np.abs(result.column("u_m_v")) >= limit - 1e-6
+
+
+def highpass(x: np.ndarray, t_s: float, corner_hz: float = HIGHPASS_HZ) -> np.ndarray:
+    """First-order (RC, backward Euler) high-pass of a sampled signal:
+    y(k) = a (y(k-1) + x(k) - x(k-1)), a = RC / (RC + T_s), RC = 1/(2π f_c)."""
+    rc = 1.0 / (2.0 * math.pi * corner_hz)
+    a = rc / (rc + t_s)
+    y = np.zeros_like(x)
+    for k in range(1, len(x)):
+        y[k] = a * (y[k - 1] + x[k] - x[k - 1])
+    return y
+
+
+def report(result: SimResult) -> dict[str, Any]:
+    """The run's figures; every key but ``wall_time_s`` and ``realtime_factor`` is a pure
+    function of the scenario (same seed, same bytes).
+
+    The torque error is the true torque minus the reference the scenario gives, over three
+    windows: ``whole_run`` (every tick), ``torque_*_error_nm`` (after the first SETTLE_S,
+    the paper's study figure) and ``settled`` (outside STEP_WINDOW_S after the start and
+    after each step, see settled_mask). The oscillation indicator is the RMS of the
+    torque error high-passed at HIGHPASS_HZ, over the settled window and over the last
+    TAIL_S of the run (a growing oscillation shows there).
+    """
+    r = result
+    t_s = r.scenario.t_s_s
     settled = r.column("t_s") >= SETTLE_S
     c = {name: r.column(name)[settled] for name in TRACE_COLUMNS}
-    torque_err = c["tau_true_nm"] - c["tau_ref_nm"]
+    error_all = r.column("tau_true_nm") - r.column("tau_ref_nm")
+    torque_err = error_all[settled]
+    window = settled_mask(r)
+    hp = highpass(error_all, t_s)
+    tail = r.column("t_s") >= r.column("t_s")[-1] - TAIL_S
     tau_ref = r.column("tau_ref_nm")
-    duration = r.trace.shape[0] * r.scenario.t_s_s
+    torque_range = float(tau_ref.max() - tau_ref.min())
+    steps = step_responses(r)
+    duration = r.trace.shape[0] * t_s
     return {
         "scenario": r.scenario.name,
         "ticks": int(r.trace.shape[0]),
         "torque_rms_error_nm": _rms(torque_err),
         "torque_max_error_nm": float(np.abs(torque_err).max()),
-        "torque_range_nm": float(tau_ref.max() - tau_ref.min()),
-        "torque_rms_error_percent_of_range": 100.0
-        * _rms(torque_err)
-        / float(tau_ref.max() - tau_ref.min()),
+        "torque_range_nm": torque_range,
+        "torque_rms_error_percent_of_range": 100.0 * _rms(torque_err) / torque_range,
+        "torque_rms_error_whole_run_nm": _rms(error_all),
+        "torque_max_error_whole_run_nm": float(np.abs(error_all).max()),
+        "torque_rms_error_settled_nm": _rms(error_all[window]),
+        "torque_max_error_settled_nm": float(np.abs(error_all[window]).max(initial=0.0)),
+        "torque_rms_error_settled_percent_of_range": 100.0 * _rms(error_all[window]) / torque_range,
+        "torque_error_highpass_rms_settled_nm": _rms(hp[window]),
+        "torque_error_highpass_rms_tail_nm": _rms(hp[tail]),
+        "ticks_u_p_saturated": int(u_p_saturated(r).sum()),
+        "ticks_u_m_saturated": int(u_m_saturated(r).sum()),
+        "steps": len(steps),
+        "step_overshoot_max_percent": max((s.overshoot_percent for s in steps), default=0.0),
+        "step_settling_max_s": max((s.settling_s for s in steps), default=0.0),
+        "step_responses": [dataclasses.asdict(s) for s in steps],
         "alpha_m_rms_error": _rms(c["alpha_m_true"] - c["alpha_m_ref"]),
         "alpha_p_rms_estimation_error": _rms(c["alpha_p_est"] - c["alpha_p_true"]),
         "alpha_m_rms_estimation_error": _rms(c["alpha_m_est"] - c["alpha_m_true"]),

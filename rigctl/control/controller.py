@@ -2,13 +2,14 @@
 servo commands and the internals out. No block reads the plant's truth.
 
 Order within tick k, all from the observer's prediction x̂(k) of eq. (39):
-feedforward (13) -> SDRE PI feedback (24)-(25) -> compensation (31) -> u_P (32),
-then the integrator (17) and the observer update (39) with this tick's command and
-measurement.
+feedforward (13) -> torque reference generator (reference.py) -> SDRE PI feedback
+(24)-(25) -> compensation (31) -> u_P (32), then the integrator (17) with its anti-windup
+and the observer update (39) with this tick's command and measurement.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -21,7 +22,13 @@ from rigctl.control.disturbance import (
 )
 from rigctl.control.feedforward import BentAxisFeedforward
 from rigctl.control.observer import SdreObserver
-from rigctl.control.sdc import f_c
+from rigctl.control.reference import (
+    ReferenceState,
+    TorqueReferenceGenerator,
+    rate_limits,
+    reference_state,
+)
+from rigctl.control.sdc import f_c, f_pump
 from rigctl.control.sdre_pi import SdrePiFeedback, design_model
 
 if TYPE_CHECKING:
@@ -42,6 +49,8 @@ class ControlOutput:
     h: np.ndarray  # observer gain of eq. (42)
     a_closed_loop: np.ndarray  # A_wd - b_wd k_w' (3, 3), for eq. (26) and Fig. 4
     a_observer_error: np.ndarray  # A_ed - H C_m (6, 6), for Fig. 5
+    tau_ref_shaped_nm: float = math.nan  # τ_s of the reference generator (r without it)
+    integrated: bool = True  # False: the anti-windup held the integral this tick
 
 
 def initial_estimate(alpha_m_ref0: float) -> np.ndarray:
@@ -61,11 +70,18 @@ class HstController:
         self._p = model
         self._t_s = t_s_s
         self._reference_state = weights.reference_state_feedforward
+        self._weights = weights
         self.feedforward = BentAxisFeedforward(model, t_s_s, alpha_m_ref0)
         self.feedback = SdrePiFeedback(weights, t_s_s)
         self.compensator = DisturbanceCompensator()
         x0 = initial_estimate(alpha_m_ref0) if x_hat0 is None else x_hat0
         self.observer = SdreObserver(model, weights, t_s_s, x0)
+        # starts from the estimated torque: at rest 0, at a re-arm what the rig holds
+        self.generator = (
+            TorqueReferenceGenerator(weights, t_s_s, f_c(x0[1], model) * x0[2])
+            if weights.reference_state_feedforward and weights.reference_generator
+            else None
+        )
 
     def step(
         self,
@@ -84,17 +100,19 @@ class HstController:
         k_w = self.feedback.gain(m)
         w = self.feedback.w_nm_s
         torque_per_pa = f_c(alpha_m, p)
-        dp_ref = torque_ref_nm / torque_per_pa if self._reference_state else 0.0
-        u_fb = self.feedback.control(k_w, alpha_p, dp, dp_ref)
+        tau_ref, ref = self._reference(torque_ref_nm, x, omega_p_rad_per_s)
+        u_fb = self.feedback.control(k_w, alpha_p, dp, ref.dp_pa, ref.alpha_p, ref.u_v)
         k_v1, k_v0 = compensation_coefficients(m.a_d, m.b_d, m.e_d, m.c, k_w[:2])
         v = lumped_disturbance(alpha_m, omega_m, q_u, p)
         u_dc = self.compensator.step(v, k_v1, k_v0)
 
-        u_p = min(max(u_fb + u_dc, -p.u_p_limit_v), p.u_p_limit_v)
+        u_p_wanted = u_fb + u_dc
+        u_p = min(max(u_p_wanted, -p.u_p_limit_v), p.u_p_limit_v)
         u_m = min(max(u_m, -p.u_m_limit_v), p.u_m_limit_v)
 
         torque = torque_per_pa * dp
-        self.feedback.integrate(torque_ref_nm, torque)
+        saturation = int(u_p_wanted > p.u_p_limit_v) - int(u_p_wanted < -p.u_p_limit_v)
+        integrated = self.feedback.integrate(tau_ref, torque, saturation, float(k_w[2]))
         h, a_err = self.observer.update(
             np.array([u_p, u_m]), np.array([dp_pa, omega_m_rad_per_s]), omega_p_rad_per_s
         )
@@ -111,4 +129,22 @@ class HstController:
             h=h,
             a_closed_loop=m.a_wd - np.outer(m.b_wd, k_w),
             a_observer_error=a_err,
+            tau_ref_shaped_nm=tau_ref,
+            integrated=integrated,
         )
+
+    def _reference(
+        self, torque_ref_nm: float, x: np.ndarray, omega_p: float
+    ) -> tuple[float, ReferenceState]:
+        """The torque the integral tracks and the reference state of the law (25):
+        r and [0, r/f_c] or [0, 0] without the generator, else τ_s and its x_r, u_r."""
+        p = self._p
+        torque_per_pa = f_c(x[1], p)
+        if self.generator is None:
+            dp_ref = torque_ref_nm / torque_per_pa if self._reference_state else 0.0
+            return torque_ref_nm, ReferenceState(0.0, dp_ref, 0.0)
+        f = f_pump(x[0], omega_p, p)
+        v = lumped_disturbance(x[1], x[3], x[4], p)
+        limits = rate_limits(torque_per_pa, f, omega_p, v, p, self._weights)
+        shaped = self.generator.step(torque_ref_nm, limits)
+        return shaped.tau_nm, reference_state(shaped, torque_per_pa, f, self._t_s, p)

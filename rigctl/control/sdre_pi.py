@@ -84,16 +84,44 @@ class SdrePiFeedback:
         self._p_scaled = sol.p
         return sol.k[0] * self._b_scale  # K = dev_u K_s S^-1
 
-    def control(self, k_w: np.ndarray, alpha_p: float, dp_pa: float, dp_ref_pa: float) -> float:
-        """Eq. (25), u_FB = -k_w' [α_P, Δp - Δp_r, w], with the reference state Δp_r.
+    def control(
+        self,
+        k_w: np.ndarray,
+        alpha_p: float,
+        dp_pa: float,
+        dp_ref_pa: float,
+        alpha_p_ref: float = 0.0,
+        u_ref_v: float = 0.0,
+    ) -> float:
+        """Eq. (25) about a reference state x_r = [α_P,r, Δp_r] and input u_r:
 
-        Δp_r = 0 is the paper's law as printed. Δp_r = r / f_c(α_M), the pressure at which
-        y = r, lets the proportional part act on the reference at once instead of through
-        the integral only: the type-1 servo of eq. (25) alone lags a torque ramp by its
-        closed-loop time constant (see configs/controller.toml).
+            u_FB = u_r - k_w' [α_P - α_P,r, Δp - Δp_r, w].
+
+        x_r = 0, u_r = 0 is the paper's law as printed. Δp_r = r / f_c(α_M), the pressure
+        at which y = r, lets the proportional part act on the reference at once instead of
+        through the integral only: the type-1 servo of eq. (25) alone lags a torque ramp by
+        its closed-loop time constant (see configs/controller.toml). α_P,r and u_r are the
+        rest of the state and input along a shaped reference (rigctl/control/reference.py).
         """
-        return -(k_w[0] * alpha_p + k_w[1] * (dp_pa - dp_ref_pa) + k_w[2] * self.w_nm_s)
+        return u_ref_v - (
+            k_w[0] * (alpha_p - alpha_p_ref) + k_w[1] * (dp_pa - dp_ref_pa) + k_w[2] * self.w_nm_s
+        )
 
-    def integrate(self, torque_ref_nm: float, torque_nm: float) -> None:
-        """Eq. (17) by Euler, the last row of (21): w(k+1) = w(k) + T_s (r(k) - y(k))."""
-        self.w_nm_s += self._t_s * (torque_ref_nm - torque_nm)
+    def integrate(
+        self, torque_ref_nm: float, torque_nm: float, saturation: int = 0, k_w_w: float = 0.0
+    ) -> bool:
+        """Eq. (17) by Euler, the last row of (21): w(k+1) = w(k) + T_s (r(k) - y(k)),
+        with conditional integration as anti-windup (not in the paper).
+
+        ``saturation`` is the side (+1 or -1) at which u_P sat at its limit this tick, 0 if
+        it did not; ``k_w_w`` the gain k_w3 of w in this tick's law. While saturated, a step
+        that would drive u_FB = ... - k_w3 w further into that side is skipped: the
+        integral keeps what it held when the limit was reached, the value of the last
+        reachable operating point, and resumes as soon as the error turns or the command
+        leaves the limit. Returns whether it integrated.
+        """
+        step = self._t_s * (torque_ref_nm - torque_nm)
+        if saturation and -k_w_w * step * saturation > 0.0:
+            return False
+        self.w_nm_s += step
+        return True

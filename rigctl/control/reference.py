@@ -1,0 +1,181 @@
+"""Torque reference generator and the reference state it implies (not in the paper).
+
+Why a generator, not a linear prefilter. A torque step asks for an infinite rate of Δp;
+fed to the reference state feedforward of eq. (25) it jumps u_FB, and the integral (17)
+fills while the loop catches up: 31-35 % overshoot. A linear two-degree-of-freedom
+prefilter would tame steps but lag every ramp by its time constant. The generator here
+passes a reference the rig can follow unchanged and reshapes only what it cannot: the
+shaped torque τ_s has a bounded rate (the pump's flow left over by the motor) and a bounded
+second derivative (the swashplate's rate), and approaches a new level without overshoot.
+Its derivatives then give the reference state [α_P,r, Δp_r] and input u_r that make the
+design model follow τ_s exactly, so the feedback (25) and the integral only trim.
+
+Limits, from the design model (15) at the current estimate, with the compensation (31)
+cancelling the lumped disturbance v of eq. (14) (v = -(motor flow) - q_U, in m³/s):
+
+    C_H dΔp/dt = q_P(α_P) + v,            q_P(α) = 2 V_P tan(α_Pmax α) ω_P,
+    τ = f_c(α_M) Δp                  =>   dτ/dt = f_c/C_H (q_P(α_P) + v),
+
+so with a share m of the swashplate range kept for the feedback (α_P within ±(1 - m)),
+
+    rate_hi = f_c/C_H (q_P(1 - m) + v) ≥ 0,   rate_lo = f_c/C_H (q_P(-(1 - m)) + v) ≤ 0,
+
+(clamped at 0: the generator limits rates, it never pulls the level back; a level the pump
+cannot hold saturates u_P, which the integral's anti-windup handles). With f = f_pump of
+eq. (16) (dΔp/dt per unit α_P), d²τ/dt² = f_c f dα_P/dt, and the swashplate rate the
+shaped reference may ask for, ρ [1/s], bounds it: |d²τ_s/dt²| ≤ a_max = f_c f ρ.
+
+Tracking law, per tick (T_s): with e = τ_s - r and ė = dτ_s/dt - dr/dt, the wanted relative
+rate is the square-root law of a double integrator braking at D = a_max/2 (so braking
+never needs more than half the bound), linear near zero with gain K = 1/T_r:
+
+    ė_d = -K e                                     for |e| ≤ D/K²,
+    ė_d = -sgn(e) sqrt(2 D (|e| - D/(2K²)))        beyond (continuous in value and slope),
+
+    dτ_s/dt(k+1) = clip(ṙ + T_s r̈ + ė_d, rate_lo, rate_hi),
+    d²τ_s/dt²    = clip((dτ_s/dt(k+1) - dτ_s/dt(k)) / T_s, ±a_max),
+
+ė_d also bounded by |e|/T_s (never cross r within a tick); τ_s and dτ_s/dt advance
+exactly for the held second derivative. The rates ṙ, r̈ of the
+given reference are backward differences over three ticks (exact for a parabola). Where
+they exceed the limits, or the third difference exceeds T_s³ j_max (a jerk no smooth
+reference has: a step of more than T_s³ j_max, seen for the three ticks whose differences
+it spoils), the reference is not followable and they are taken as zero, so a step is a
+change of level only. A reference inside the limits, once joined, is passed
+through (e = ė = 0 keeps d²τ_s/dt² = r̈).
+
+Reference state (the design model driven along τ_s, α_M held over the tick):
+
+    Δp_r = τ_s / f_c,   α_P,r = (dτ_s/dt) / (f_c f),   dα_P,r/dt = (d²τ_s/dt²) / (f_c f),
+    u_r = (α_P,r + T_s/(1 - a) dα_P,r/dt) / k_P,   a = exp(-T_s/T_uP),
+
+u_r being the held input of the exact zero-order-hold servo lag (7) that moves α_P from
+α_P,r by T_s dα_P,r/dt in one tick (Euler's T_uP would overstate the servo gain by 27 %).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, NamedTuple
+
+if TYPE_CHECKING:
+    from rigctl.params import ControllerParams, RigParams
+
+
+class RateLimits(NamedTuple):
+    """What the rig can follow at this tick, in torque units."""
+
+    rate_lo_nm_per_s: float  # ≤ 0
+    rate_hi_nm_per_s: float  # ≥ 0
+    accel_max_nm_per_s2: float  # > 0
+
+
+class ShapedReference(NamedTuple):
+    tau_nm: float  # τ_s(k)
+    rate_nm_per_s: float  # dτ_s/dt(k)
+    accel_nm_per_s2: float  # d²τ_s/dt², held over [k, k+1)
+
+
+class ReferenceState(NamedTuple):
+    alpha_p: float  # α_P,r
+    dp_pa: float  # Δp_r
+    u_v: float  # u_r
+
+
+def rate_limits(
+    f_c_m3_per_rad: float,
+    f_pump_pa_per_s: float,
+    omega_p_rad_per_s: float,
+    v_m3_per_s: float,
+    p: RigParams,
+    weights: ControllerParams,
+) -> RateLimits:
+    """The limits of the module docstring at the operating point (f_c, f, ω_P, v)."""
+    reach = 1.0 - weights.ref_alpha_p_margin
+    q_top = 2.0 * p.v_p_m3_per_rad * math.tan(p.alpha_p_max_rad * reach) * omega_p_rad_per_s
+    per_flow = f_c_m3_per_rad / p.c_h_m3_per_pa
+    return RateLimits(
+        min(0.0, per_flow * (-q_top + v_m3_per_s)),
+        max(0.0, per_flow * (q_top + v_m3_per_s)),
+        f_c_m3_per_rad * f_pump_pa_per_s * weights.ref_alpha_p_rate_per_s,
+    )
+
+
+class TorqueReferenceGenerator:
+    """The tracking law of the module docstring; its state is (τ_s, dτ_s/dt) and the last
+    two given references."""
+
+    def __init__(self, weights: ControllerParams, t_s_s: float, tau0_nm: float) -> None:
+        self._t_s = t_s_s
+        # the linear law's double pole at z = exp(-T_s/T_r), for the ZOH double integrator
+        pole = math.exp(-t_s_s / weights.ref_time_constant_s)
+        self._k1 = (1.0 - pole) ** 2 / t_s_s**2
+        self._k2 = (1.0 - pole) * (3.0 + pole) / (2.0 * t_s_s)
+        self._tau = tau0_nm
+        self._rate = 0.0
+        self._accel = 0.0
+        self._jump_nm = weights.ref_jerk_max_nm_per_s3 * t_s_s**3
+        self._lock_nm = 0.1 * self._jump_nm
+        self._r_hist: tuple[float, float, float] | None = None  # r(k-1), r(k-2), r(k-3)
+        self._locked = False
+
+    def step(self, r_nm: float, limits: RateLimits) -> ShapedReference:
+        t_s = self._t_s
+        # advance the state over the last tick with its held second derivative
+        tau = self._tau + t_s * self._rate + 0.5 * t_s * t_s * self._accel
+        rate = self._rate + t_s * self._accel
+        r_rate, r_accel, followable = self._reference_rates(r_nm, limits)
+        e, e_rate = tau - r_nm, rate - r_rate
+        # locked: on a followable reference, which is passed as given with its rates; a
+        # step unlocks, and the chase locks again once within lock_nm of the new level
+        self._locked = followable and (self._locked or abs(e) <= self._lock_nm)
+        if self._locked:
+            self._tau, self._rate, self._accel = r_nm, r_rate, r_accel
+            return ShapedReference(r_nm, r_rate, r_accel)
+        a_max = limits.accel_max_nm_per_s2
+        accel = r_accel - self._k1 * e - self._k2 * e_rate
+        # braking: toward r no faster than a stop at D = a_max/2 allows, sqrt(2 D |e|)
+        closing = -e_rate if e > 0.0 else e_rate
+        brake = math.sqrt(a_max * abs(e))
+        if closing > brake:
+            accel = r_accel + math.copysign((closing - brake) / t_s, e)
+        accel = min(max(accel, -a_max), a_max)
+        next_rate = rate + t_s * accel
+        next_rate = min(max(next_rate, limits.rate_lo_nm_per_s), limits.rate_hi_nm_per_s)
+        accel = (next_rate - rate) / t_s
+        self._tau, self._rate, self._accel = tau, rate, accel
+        return ShapedReference(tau, rate, accel)
+
+    def _reference_rates(self, r_nm: float, limits: RateLimits) -> tuple[float, float, bool]:
+        """ṙ, r̈ by three-tick backward differences, and whether r is followable (if not,
+        the rates are zero)."""
+        hist = self._r_hist
+        r1, r2, r3 = (r_nm, r_nm, r_nm) if hist is None else hist
+        self._r_hist = (r_nm, r1, r2)
+        t_s = self._t_s
+        # the cubic through the last four references: its rate at k, its second
+        # derivative at k + 1/2 (the middle of the tick the held value acts over)
+        rate = (11.0 * r_nm - 18.0 * r1 + 9.0 * r2 - 2.0 * r3) / (6.0 * t_s)
+        accel = (2.0 * r_nm - 5.0 * r1 + 4.0 * r2 - r3) / (t_s * t_s)
+        followable = (
+            abs(r_nm - 3.0 * r1 + 3.0 * r2 - r3) <= self._jump_nm
+            and limits.rate_lo_nm_per_s <= rate <= limits.rate_hi_nm_per_s
+            and abs(accel) <= limits.accel_max_nm_per_s2
+        )
+        return (rate, accel, True) if followable else (0.0, 0.0, False)
+
+
+def reference_state(
+    shaped: ShapedReference,
+    f_c_m3_per_rad: float,
+    f_pump_pa_per_s: float,
+    t_s_s: float,
+    p: RigParams,
+) -> ReferenceState:
+    """[α_P,r, Δp_r] and u_r of the module docstring."""
+    per_alpha = f_c_m3_per_rad * f_pump_pa_per_s  # dτ/dt per unit α_P
+    alpha_p = shaped.rate_nm_per_s / per_alpha
+    alpha_p_rate = shaped.accel_nm_per_s2 / per_alpha
+    lag = math.exp(-t_s_s / p.t_up_s)
+    u = (alpha_p + t_s_s / (1.0 - lag) * alpha_p_rate) / p.k_p_per_v
+    return ReferenceState(alpha_p, shaped.tau_nm / f_c_m3_per_rad, u)
