@@ -170,6 +170,7 @@ def _rms(x: np.ndarray) -> float:
 
 STEP_WINDOW_S = 1.0  # after a step (and after the start from rest) errors are transients
 SETTLING_BAND = 0.02  # the 2 % band of the settling time, as a fraction of the step
+NOISE_FLOOR_SIGMAS = 4.0  # the band's floor, in σ of the Δp sensor noise (as torque)
 HIGHPASS_HZ = 2.0  # corner of the oscillation indicator: tracking lag below, ringing above
 TAIL_S = 2.0  # the end of the run, where a growing oscillation would be largest
 
@@ -183,9 +184,10 @@ class StepResponse:
     step, in % of the step's size (0 if τ never passes it). Settling: the time from the
     step until |τ - r| stays within the band until the end of the hold; if it is outside
     the band at the hold's last tick, the hold's length, with settled false. The band is
-    2 % of the step's size, but not below the torque-equivalent of 3σ of the Δp sensor's
-    noise, 3 σ_Δp f_c(α_M,d), which no loop fed by that sensor rejects (0.22 N·m at
-    α_M = 0.8: the whole 2 % band of an 11 N·m step).
+    2 % of the step's size, but not below NOISE_FLOOR_SIGMAS σ of the Δp sensor's noise in
+    torque, 4 σ_Δp f_c(α_M,d): the loop fed by that sensor jitters by about its σ, so a
+    narrower band is left now and then by noise alone, long after the step (0.29 N·m at
+    α_M = 0.8, the 2 % band of a 14 N·m step).
     """
 
     t_s: float  # the first tick with the new reference
@@ -215,7 +217,7 @@ def step_responses(result: SimResult) -> list[StepResponse]:
         k1 = int(later[0]) if later.size else len(t)  # end of the hold
         r0, r1 = float(ref[k0 - 1]), float(ref[k0])
         size = abs(r1 - r0)
-        noise = 3.0 * r.scenario.plant.dp_noise_pa * f_c(float(alpha_ref[k0]), r.scenario.model)
+        noise = NOISE_FLOOR_SIGMAS * r.scenario.plant.dp_noise_pa * f_c(float(alpha_ref[k0]), r.scenario.model)
         band = max(SETTLING_BAND * size, noise)
         excursion = (tau[k0:k1] - r1) * np.sign(r1 - r0)
         outside = np.flatnonzero(np.abs(tau[k0:k1] - r1) > band)

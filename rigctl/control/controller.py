@@ -25,6 +25,7 @@ from rigctl.control.observer import SdreObserver
 from rigctl.control.reference import (
     ReferenceState,
     TorqueReferenceGenerator,
+    motor_flow_change,
     rate_limits,
     reference_state,
 )
@@ -39,7 +40,7 @@ if TYPE_CHECKING:
 class ControlOutput:
     u_p_v: float  # eq. (32), clipped to the servo input range
     u_m_v: float  # eq. (13), clipped likewise
-    u_fb_v: float  # eq. (25)
+    u_fb_v: float  # eq. (25), with the reference feedforward (reference.py)
     u_dc_v: float  # eq. (31)
     x_hat: np.ndarray  # x̂(k) = [α_P, α_M, Δp, ω_M, q_U, τ_U], the estimate the laws used
     torque_est_nm: float  # f_c(α̂_M) Δp̂, the output y of eq. (15)
@@ -106,6 +107,8 @@ class HstController:
         v = lumped_disturbance(alpha_m, omega_m, q_u, p)
         u_dc = self.compensator.step(v, k_v1, k_v0)
 
+        if self.generator is not None:
+            u_fb += (k_v1 + k_v0) * motor_flow_change(tau_ref, torque_per_pa, x, self._t_s, p)
         u_p_wanted = u_fb + u_dc
         u_p = min(max(u_p_wanted, -p.u_p_limit_v), p.u_p_limit_v)
         u_m = min(max(u_m, -p.u_m_limit_v), p.u_m_limit_v)

@@ -58,6 +58,8 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, NamedTuple
 
+import numpy as np
+
 if TYPE_CHECKING:
     from rigctl.params import ControllerParams, RigParams
 
@@ -179,3 +181,20 @@ def reference_state(
     lag = math.exp(-t_s_s / p.t_up_s)
     u = (alpha_p + t_s_s / (1.0 - lag) * alpha_p_rate) / p.k_p_per_v
     return ReferenceState(alpha_p, shaped.tau_nm / f_c_m3_per_rad, u)
+
+
+def motor_flow_change(
+    tau_s_nm: float, f_c_m3_per_rad: float, x_hat: np.ndarray, t_s_s: float, p: RigParams
+) -> float:
+    """Δv, the change over the coming tick of the lumped disturbance v of eq. (14) that the
+    shaped torque causes by accelerating the motor, in m³/s:
+
+        Δv = -2 f_c T_s dω_M/dt,   J_V dω_M/dt = τ_s - d_V ω̂_M - τ̂_U    (eq. 9, row 4).
+
+    The compensation (31) is causal by a delay: it acts with v(k), v(k-1) where the
+    compensator (29) wants v(k+1), v(k). For a v moving by Δv a tick the difference is
+    (k_V1 + k_V0) Δv, which the controller adds: without it, the motor's flow while it
+    accelerates along a 1 s ramp leaves the torque ~1 N·m behind even on true states.
+    """
+    omega_dot = (tau_s_nm - p.d_v_nm_s_per_rad * x_hat[3] - x_hat[5]) / p.j_v_kg_m2
+    return -2.0 * f_c_m3_per_rad * t_s_s * omega_dot
