@@ -170,7 +170,8 @@ def _rms(x: np.ndarray) -> float:
 
 STEP_WINDOW_S = 1.0  # after a step (and after the start from rest) errors are transients
 SETTLING_BAND = 0.02  # the 2 % band of the settling time, as a fraction of the step
-NOISE_FLOOR_SIGMAS = 4.0  # the band's floor, in σ of the Δp sensor noise (as torque)
+NOISE_FLOOR_SIGMAS = 3.0  # the band's floor, in σ of the Δp sensor noise (as torque)
+SETTLING_AVERAGE_TICKS = 3  # the torque averaged over 150 ms for the settling time
 HIGHPASS_HZ = 2.0  # corner of the oscillation indicator: tracking lag below, ringing above
 TAIL_S = 2.0  # the end of the run, where a growing oscillation would be largest
 
@@ -181,13 +182,14 @@ class StepResponse:
     torque against the reference as given (not a shaped one), over the hold that follows.
 
     overshoot: the largest excursion of τ beyond the new level, in the direction of the
-    step, in % of the step's size (0 if τ never passes it). Settling: the time from the
-    step until |τ - r| stays within the band until the end of the hold; if it is outside
-    the band at the hold's last tick, the hold's length, with settled false. The band is
-    2 % of the step's size, but not below NOISE_FLOOR_SIGMAS σ of the Δp sensor's noise in
-    torque, 4 σ_Δp f_c(α_M,d): the loop fed by that sensor jitters by about its σ, so a
-    narrower band is left now and then by noise alone, long after the step (0.29 N·m at
-    α_M = 0.8, the 2 % band of a 14 N·m step).
+    step, in % of the step's size (0 if τ never passes it), on τ tick by tick. Settling:
+    the time from the step until |τ̄ - r| stays within the band until the end of the hold,
+    τ̄ being τ averaged over SETTLING_AVERAGE_TICKS centred ticks; if it is outside the band
+    at the hold's last tick, the hold's length, with settled false. The band is 2 % of the
+    step's size, but not below NOISE_FLOOR_SIGMAS σ of the Δp sensor's noise in torque,
+    σ_Δp f_c(α_M,d). Both for the same reason: the loop fed by that sensor jitters by about
+    its σ (0.07-0.09 N·m for α_M 0.8-1), and a 2 % band of a small step (0.1 N·m for
+    5 N·m) is left now and then by that jitter alone, long after the step has settled.
     """
 
     t_s: float  # the first tick with the new reference
@@ -205,6 +207,8 @@ def step_responses(result: SimResult) -> list[StepResponse]:
     r = result
     t, ref, tau = r.column("t_s"), r.column("tau_ref_nm"), r.column("tau_true_nm")
     alpha_ref = r.column("alpha_m_ref")
+    n = SETTLING_AVERAGE_TICKS
+    smooth = np.convolve(np.pad(tau, n // 2, mode="edge"), np.full(n, 1.0 / n), mode="valid")
     sat = u_p_saturated(r)
     moving = np.abs(np.diff(ref)) > 1e-9
     # a step is a change confined to one tick: the reference is constant on both sides
@@ -217,10 +221,14 @@ def step_responses(result: SimResult) -> list[StepResponse]:
         k1 = int(later[0]) if later.size else len(t)  # end of the hold
         r0, r1 = float(ref[k0 - 1]), float(ref[k0])
         size = abs(r1 - r0)
-        noise = NOISE_FLOOR_SIGMAS * r.scenario.plant.dp_noise_pa * f_c(float(alpha_ref[k0]), r.scenario.model)
+        noise = (
+            NOISE_FLOOR_SIGMAS
+            * r.scenario.plant.dp_noise_pa
+            * f_c(float(alpha_ref[k0]), r.scenario.model)
+        )
         band = max(SETTLING_BAND * size, noise)
         excursion = (tau[k0:k1] - r1) * np.sign(r1 - r0)
-        outside = np.flatnonzero(np.abs(tau[k0:k1] - r1) > band)
+        outside = np.flatnonzero(np.abs(smooth[k0:k1] - r1) > band)
         settled = not outside.size or outside[-1] < k1 - k0 - 1
         last_out = int(outside[-1]) + 1 if outside.size else 0
         window = slice(max(0, k0 - round(1.0 / r.scenario.t_s_s)), k0)

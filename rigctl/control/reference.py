@@ -119,7 +119,7 @@ class TorqueReferenceGenerator:
         self._jump_nm = weights.ref_jerk_max_nm_per_s3 * t_s_s**3
         self._lock_nm = 0.1 * self._jump_nm
         self._r_hist: tuple[float, float, float] | None = None  # r(k-1), r(k-2), r(k-3)
-        self._locked = False
+        self.locked = False
 
     def step(self, r_nm: float, limits: RateLimits) -> ShapedReference:
         t_s = self._t_s
@@ -130,8 +130,8 @@ class TorqueReferenceGenerator:
         e, e_rate = tau - r_nm, rate - r_rate
         # locked: on a followable reference, which is passed as given with its rates; a
         # step unlocks, and the chase locks again once within lock_nm of the new level
-        self._locked = followable and (self._locked or abs(e) <= self._lock_nm)
-        if self._locked:
+        self.locked = followable and (self.locked or abs(e) <= self._lock_nm)
+        if self.locked:
             self._tau, self._rate, self._accel = r_nm, r_rate, r_accel
             return ShapedReference(r_nm, r_rate, r_accel)
         a_max = limits.accel_max_nm_per_s2
@@ -186,15 +186,18 @@ def reference_state(
 def motor_flow_change(
     tau_s_nm: float, f_c_m3_per_rad: float, x_hat: np.ndarray, t_s_s: float, p: RigParams
 ) -> float:
-    """Δv, the change over the coming tick of the lumped disturbance v of eq. (14) that the
-    shaped torque causes by accelerating the motor, in m³/s:
+    """Δv, how far the lumped disturbance v of eq. (14) moves over the 1.5 ticks by which
+    the compensation (31) lags it, because the shaped torque accelerates the motor (m³/s):
 
-        Δv = -2 f_c T_s dω_M/dt,   J_V dω_M/dt = τ_s - d_V ω̂_M - τ̂_U    (eq. 9, row 4).
+        Δv = -2 f_c (1.5 T_s) dω_M/dt,   J_V dω_M/dt = τ_s - d_V ω̂_M - τ̂_U   (eq. 9, row 4).
 
-    The compensation (31) is causal by a delay: it acts with v(k), v(k-1) where the
-    compensator (29) wants v(k+1), v(k). For a v moving by Δv a tick the difference is
-    (k_V1 + k_V0) Δv, which the controller adds: without it, the motor's flow while it
-    accelerates along a 1 s ramp leaves the torque ~1 N·m behind even on true states.
+    The compensator (29) is exact for the Euler model, in which v(k) acts over the tick
+    [k, k+1] and u_DC(k) = k_V1 v(k+1) + k_V0 v(k). On the rig a held tick sees, on average,
+    the v of its middle, v(k + 1/2), so the exact compensator wants k_V1 v(k + 3/2) +
+    k_V0 v(k + 1/2), and eq. (31), causal, uses k_V1 v(k) + k_V0 v(k-1): 1.5 ticks late.
+    For a v moving at a steady rate the difference is (k_V1 + k_V0) Δv, which the
+    controller adds. Without it the motor's flow while it accelerates along a 1 s ramp
+    leaves the torque ~1 N·m behind even on true states.
     """
     omega_dot = (tau_s_nm - p.d_v_nm_s_per_rad * x_hat[3] - x_hat[5]) / p.j_v_kg_m2
-    return -2.0 * f_c_m3_per_rad * t_s_s * omega_dot
+    return -2.0 * f_c_m3_per_rad * 1.5 * t_s_s * omega_dot

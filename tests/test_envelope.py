@@ -1,0 +1,189 @@
+"""The loop over the operating envelope: the shipped envelope scenarios held to the issue's
+numbers, and generated steps and ramps at operating points no file names.
+
+The numbers (rigctl/sim.py defines each): torque RMS error outside 1 s after the start and
+each step (``settled``) ≤ 1 % of the torque range; no growing oscillation (the RMS of the
+high-passed torque error over the run's last 2 s not above its RMS over the settled window
+by more than half, nor above 1 % of the range); step overshoot ≤ 10 %; 2 % settling
+≤ 1 s on the nominal plant; recovery from a saturation of u_P ≤ 1 s; 1 s S-ramps within
+1 N·m.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import rigctl.control.sdre_pi
+from rigctl.control.sdc import f_c
+from rigctl.params import Reference, Scenario, load_scenario
+from rigctl.sim import report, settled_mask, simulate, step_responses
+
+from .conftest import SCENARIOS
+
+NOMINAL = ("steps", "ramps", "corner_low", "corner_high", "saturation")
+MISMATCH = ("mismatch25_high", "mismatch25_low")
+WITH_STEPS = ("steps", "corner_low", "mismatch25_high", "mismatch25_low")
+
+
+@functools.cache
+def run(name: str) -> dict:
+    return report(simulate(load_scenario(SCENARIOS / f"{name}.toml")))
+
+
+def assert_no_growing_oscillation(rep: dict) -> None:
+    tail, settled = (
+        rep["torque_error_highpass_rms_tail_nm"],
+        rep["torque_error_highpass_rms_settled_nm"],
+    )
+    assert tail <= 1.5 * settled + 1e-3, rep["scenario"]
+    assert tail <= 0.01 * rep["torque_range_nm"], rep["scenario"]
+
+
+@pytest.mark.parametrize("name", [n for n in NOMINAL + MISMATCH if n != "saturation"])
+def test_settled_torque_error_within_one_percent_of_range(name):
+    assert run(name)["torque_rms_error_settled_percent_of_range"] <= 1.0
+
+
+@pytest.mark.parametrize("name", NOMINAL + MISMATCH)
+def test_no_growing_oscillation(name):
+    assert_no_growing_oscillation(run(name))
+
+
+@pytest.mark.parametrize("name", WITH_STEPS)
+def test_steps_overshoot_at_most_ten_percent(name):
+    rep = run(name)
+    assert rep["steps"] >= 2
+    assert rep["step_overshoot_max_percent"] <= 10.0
+
+
+@pytest.mark.parametrize("name", ["steps", "corner_low"])
+def test_nominal_steps_settle_within_a_second(name):
+    rep = run(name)
+    assert all(s["settled"] for s in rep["step_responses"])
+    assert rep["step_settling_max_s"] <= 1.0
+
+
+def test_ramps_track_within_one_newton_metre():
+    rep = run("ramps")
+    assert rep["steps"] == 0  # every change is a 1 s S-ramp, so all but the start counts
+    assert rep["torque_max_error_settled_nm"] <= 1.0
+
+
+def test_saturation_recovers_within_a_second():
+    """u_P sits at its limit for seconds; once the reference is reachable the torque is in
+    its band within 1 s."""
+    sc = load_scenario(SCENARIOS / "saturation.toml")
+    r = simulate(sc)
+    rep = report(r)
+    assert rep["ticks_u_p_saturated"] >= 100
+    (step,) = rep["step_responses"]
+    assert step["saturated_before"] and step["settled"]
+    assert step["settling_s"] <= 1.0
+    after = r.column("t_s") >= step["t_s"] + 1.0
+    error = r.column("tau_true_nm")[after] - r.column("tau_ref_nm")[after]
+    assert np.sqrt(np.mean(error**2)) <= 0.01 * rep["torque_range_nm"]
+
+
+def test_recovery_is_the_anti_windups_doing(monkeypatch):
+    """The same run with the integral always integrating (no anti-windup) does not recover
+    within the second: the test above can fail."""
+    plain = rigctl.control.sdre_pi.SdrePiFeedback.integrate
+
+    def always(self, torque_ref_nm, torque_nm, saturation=0, k_w_w=0.0):
+        return plain(self, torque_ref_nm, torque_nm)
+
+    monkeypatch.setattr(rigctl.control.sdre_pi.SdrePiFeedback, "integrate", always)
+    rep = report(simulate(load_scenario(SCENARIOS / "saturation.toml")))
+    (step,) = rep["step_responses"]
+    assert step["settling_s"] > 1.0
+
+
+def test_motor_gain_error_stays_stable_and_bounded():
+    """k_M 25 % low: α_M is not measured, so the torque is f_c(α_M,true)/f_c(α_M,model) of
+    what the loop regulates. Held to stability and to that static factor, not to 1 %."""
+    sc = load_scenario(SCENARIOS / "motor_gain25.toml")
+    r = simulate(sc)
+    rep = report(r)
+    assert_no_growing_oscillation(rep)
+    assert rep["ticks_u_p_saturated"] == 0
+    alpha = sc.alpha_m_ref(0.0)
+    ratio = f_c(alpha * sc.plant.k_m_per_v / sc.model.k_m_per_v, sc.model) / f_c(alpha, sc.model)
+    hold = settled_mask(r)
+    tau, ref = r.column("tau_true_nm")[hold], r.column("tau_ref_nm")[hold]
+    assert np.abs(tau - ratio * ref).max() <= 0.02 * ref.max()
+
+
+# ----------------------------------------------------------------- generated cases
+
+
+def held(value: float) -> Reference:
+    return Reference((0.0,), (value,))
+
+
+def flow_ok(sc: Scenario, tau_nm: float, alpha_m: float, omega_p: float) -> bool:
+    """The torque is held with the swashplate within 0.7 and Δp within 80 % of its limit."""
+    p = sc.model
+    fc = f_c(alpha_m, p)
+    omega_m = (tau_nm - p.coulomb_nm) / p.d_v_nm_s_per_rad
+    flow = 2.0 * fc * max(omega_m, 0.0) + p.leak_m3_per_s_pa * tau_nm / fc
+    pump = 2.0 * p.v_p_m3_per_rad * math.tan(0.7 * p.alpha_p_max_rad) * omega_p
+    return flow <= pump and tau_nm / fc <= 0.8 * p.dp_max_pa
+
+
+def generated(paper: Scenario, tau: Reference, alpha_m: float, omega_p: float, seed: int):
+    return dataclasses.replace(
+        paper, name="generated", duration_s=tau.t_s[-1] + 2.5, seed=seed, tau_m_ref_nm=tau,
+        alpha_m_ref=held(alpha_m), omega_p_rad_per_s=held(omega_p),
+    )  # fmt: skip
+
+
+operating_point = st.tuples(
+    st.floats(0.3, 1.0),  # α_M
+    st.floats(100.0, 190.0),  # ω_P
+    st.integers(0, 2**16),  # noise seed
+)
+
+
+@settings(
+    max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    point=operating_point,
+    level=st.floats(5.0, 45.0),
+    size=st.floats(5.0, 40.0),
+    up=st.booleans(),
+)
+def test_generated_steps_overshoot_and_settle(paper, point, level, size, up):
+    """A step of 5-40 N·m from a held level, anywhere in the envelope the pump's flow
+    allows: overshoot ≤ 10 %, settled within 1 s, no growing oscillation."""
+    alpha_m, omega_p, seed = point
+    lo, hi = (level, level + size) if up else (level + size, level)
+    if max(lo, hi) > 50.0 or not flow_ok(paper, max(lo, hi), alpha_m, omega_p):
+        return
+    tau = Reference((0.0, 3.0, 3.001), (lo, lo, hi))
+    r = simulate(generated(paper, tau, alpha_m, omega_p, seed))
+    (step,) = step_responses(r)
+    assert step.overshoot_percent <= 10.0, step
+    assert step.settled and step.settling_s <= 1.0, step
+
+
+@settings(
+    max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(point=operating_point, a=st.floats(10.0, 45.0), b=st.floats(10.0, 45.0))
+def test_generated_s_ramps_track_within_one_newton_metre(paper, point, a, b):
+    """A 1 s S-ramp between two levels in 10-45 N·m: the torque within 1 N·m throughout."""
+    alpha_m, omega_p, seed = point
+    if not flow_ok(paper, max(a, b), alpha_m, omega_p):
+        return
+    tau = Reference((0.0, 3.0, 4.0), (a, a, b))
+    rep = report(simulate(generated(paper, tau, alpha_m, omega_p, seed)))
+    assert rep["steps"] == 0
+    assert rep["torque_max_error_settled_nm"] <= 1.0
