@@ -35,13 +35,27 @@ def _sim(args: argparse.Namespace) -> int:
             _close_sink(truth)
     rep = report(result)
     print(
-        f"{rep['scenario']}: {rep['ticks']} ticks, torque RMS error "
+        f"{rep['scenario']}: {rep['ticks']} ticks, torque RMS error after 2 s "
         f"{rep['torque_rms_error_nm']:.3f} N·m ({rep['torque_rms_error_percent_of_range']:.2f} % "
         f"of {rep['torque_range_nm']:.1f} N·m), max {rep['torque_max_error_nm']:.3f} N·m, "
         f"α_M RMS error {rep['alpha_m_rms_error']:.4f}, "
         f"ρ_max {rep['max_closed_loop_spectral_radius']:.3f}, "
         f"{rep['realtime_factor']:.0f}× real time"
     )
+    print(
+        f"  whole run: RMS {rep['torque_rms_error_whole_run_nm']:.3f} N·m; settled (outside "
+        f"1 s after the start and each step): RMS {rep['torque_rms_error_settled_nm']:.3f} N·m "
+        f"({rep['torque_rms_error_settled_percent_of_range']:.2f} %), max "
+        f"{rep['torque_max_error_settled_nm']:.3f} N·m; oscillation (high-passed error RMS): "
+        f"{rep['torque_error_highpass_rms_settled_nm']:.3f} settled, "
+        f"{rep['torque_error_highpass_rms_tail_nm']:.3f} last 2 s; ticks saturated: "
+        f"u_P {rep['ticks_u_p_saturated']}, u_M {rep['ticks_u_m_saturated']}"
+    )
+    if rep["steps"]:
+        print(
+            f"  {rep['steps']} steps: overshoot ≤ {rep['step_overshoot_max_percent']:.1f} %, "
+            f"2 % settling ≤ {rep['step_settling_max_s']:.2f} s"
+        )
     if args.report:
         args.report.parent.mkdir(parents=True, exist_ok=True)
         args.report.write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")

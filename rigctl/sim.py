@@ -57,6 +57,7 @@ CONTROL_COLUMNS = (
     "u_dc_v",
     "tau_ref_shaped_nm",
     "w_nm_s",
+    "u_m_wanted_v",
 )
 # What only the plant knows at tick k; the virtual rig logs the same columns.
 PLANT_COLUMNS = (
@@ -79,7 +80,8 @@ def control_row(
 ) -> tuple[float, ...]:  # fmt: skip
     """CONTROL_COLUMNS of one tick; ``measured`` = (ω_P, Δp, ω_M) as the controller got them."""
     return (t, tau_ref, alpha_ref, *measured, out.torque_est_nm, *out.x_hat,
-            u_p, u_m, out.u_fb_v, out.u_dc_v, out.tau_ref_shaped_nm, out.w_nm_s)  # fmt: skip
+            u_p, u_m, out.u_fb_v, out.u_dc_v, out.tau_ref_shaped_nm, out.w_nm_s,
+            out.u_m_wanted_v)  # fmt: skip
 
 
 def plant_row(plant: HstPlant, omega_p: float) -> tuple[float, ...]:
@@ -257,14 +259,15 @@ def settled_mask(result: SimResult) -> np.ndarray:
 
 
 def u_p_saturated(result: SimResult) -> np.ndarray:
-    """Ticks whose u_P command sat at the servo's input limit."""
-    limit = result.scenario.model.u_p_limit_v
-    return np.abs(result.column("u_p_v")) >= limit - 1e-6
+    """Ticks whose u_P, u_FB + u_DC of eq. (32), was clipped at the servo's input limit."""
+    wanted = result.column("u_fb_v") + result.column("u_dc_v")
+    return np.abs(wanted) > result.scenario.model.u_p_limit_v
 
 
 def u_m_saturated(result: SimResult) -> np.ndarray:
-    limit = result.scenario.model.u_m_limit_v
-    return np.abs(result.column("u_m_v")) >= limit - 1e-6
+    """Ticks whose u_M of eq. (13) was clipped (α_M,d = 1 asks for exactly the limit: not
+    clipped, so not counted)."""
+    return np.abs(result.column("u_m_wanted_v")) > result.scenario.model.u_m_limit_v + 1e-9
 
 
 def highpass(x: np.ndarray, t_s: float, corner_hz: float = HIGHPASS_HZ) -> np.ndarray:

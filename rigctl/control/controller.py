@@ -52,6 +52,7 @@ class ControlOutput:
     a_observer_error: np.ndarray  # A_ed - H C_m (6, 6), for Fig. 5
     tau_ref_shaped_nm: float = math.nan  # τ_s of the reference generator (r without it)
     integrated: bool = True  # False: the anti-windup held the integral this tick
+    u_m_wanted_v: float = math.nan  # eq. (13) before the clip
 
 
 def initial_estimate(alpha_m_ref0: float) -> np.ndarray:
@@ -111,6 +112,7 @@ class HstController:
             u_fb += (k_v1 + k_v0) * motor_flow_change(tau_ref, torque_per_pa, x, self._t_s, p)
         u_p_wanted = u_fb + u_dc
         u_p = min(max(u_p_wanted, -p.u_p_limit_v), p.u_p_limit_v)
+        u_m_wanted = u_m
         u_m = min(max(u_m, -p.u_m_limit_v), p.u_m_limit_v)
 
         torque = torque_per_pa * dp
@@ -134,6 +136,7 @@ class HstController:
             a_observer_error=a_err,
             tau_ref_shaped_nm=tau_ref,
             integrated=integrated,
+            u_m_wanted_v=u_m_wanted,
         )
 
     def _reference(
