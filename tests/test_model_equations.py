@@ -1,15 +1,27 @@
 """The SDC factorisations (eq. 15-16, 36-37) reproduce the nonlinear model (eq. 9), the
-feedforward inverts the Euler lag (eq. 11-13), and the design model is controllable (eq. 20)."""
+feedforward inverts the Euler lag (eq. 11-13), the design model is controllable (eq. 20);
+the torque reference generator and the integral's anti-windup do what they claim."""
 
+import dataclasses
 import itertools
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from rigctl.control.feedforward import BentAxisFeedforward
 from rigctl.control.observer import C_M, observer_model
-from rigctl.control.sdc import f_c, sinc
-from rigctl.control.sdre_pi import controllability_matrix, design_model
+from rigctl.control.reference import (
+    RateLimits,
+    ShapedReference,
+    TorqueReferenceGenerator,
+    rate_limits,
+    reference_state,
+)
+from rigctl.control.sdc import f_c, f_pump, sinc
+from rigctl.control.sdre_pi import SdrePiFeedback, controllability_matrix, design_model
+from rigctl.params import Reference
 from virtual_rig.plant import hst_vector_field
 
 T_S = 0.05
@@ -95,3 +107,90 @@ def test_controllability_is_lost_without_pump_speed(rig):
     m = design_model(0.3, 0.8, 0.0, T_S, rig)
     q_c = controllability_matrix((m.a_wd - np.eye(3)) / T_S, m.b_wd / T_S)
     assert np.linalg.matrix_rank(q_c) < 3
+
+
+# ------------------------------------------------- reference generator and anti-windup
+
+
+def test_generator_passes_a_followable_reference_unchanged(paper):
+    """A smooth reference within the limits (1 s S-ramps, the jerk of a 35 N·m one is
+    2100 N·m/s³) is passed tick for tick, its rates those of the reference."""
+    w = paper.controller
+    limits = RateLimits(-2000.0, 2000.0, 5000.0)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        knots = np.cumsum(rng.uniform(1.0, 3.0, 6))
+        ref = Reference(tuple(knots), tuple(rng.uniform(5.0, 45.0, 6)))
+        gen = TorqueReferenceGenerator(w, T_S, ref(0.0))
+        t = np.arange(0.0, knots[-1] + 1.0, T_S)
+        shaped = [gen.step(ref(x), limits) for x in t]
+        np.testing.assert_array_equal([s.tau_nm for s in shaped], [ref(x) for x in t])
+        slope = np.gradient([ref(x) for x in t], t)
+        assert np.abs([s.rate_nm_per_s for s in shaped] - slope).max() <= 0.05 * np.abs(slope).max()
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    start=st.floats(0.0, 60.0),
+    target=st.floats(0.0, 60.0),
+    rate_lo=st.floats(-3000.0, -5.0),
+    rate_hi=st.floats(5.0, 3000.0),
+    accel=st.floats(50.0, 20000.0),
+    time_constant=st.floats(0.05, 0.5),
+)
+def test_generator_moves_to_a_step_within_its_limits_without_overshoot(
+    paper, start, target, rate_lo, rate_hi, accel, time_constant
+):
+    w = dataclasses.replace(paper.controller, ref_time_constant_s=time_constant)
+    limits = RateLimits(rate_lo, rate_hi, accel)
+    gen = TorqueReferenceGenerator(w, T_S, start)
+    gen.step(start, limits)  # held: locked on it
+    out = [gen.step(target, limits) for _ in range(2000)]
+    tau = np.array([s.tau_nm for s in out])
+    beyond = (tau - target) * np.sign(target - start)
+    assert beyond.max(initial=0.0) <= 1e-9 + 1e-6 * abs(target - start)
+    assert all(-accel - 1e-9 <= s.accel_nm_per_s2 <= accel + 1e-9 for s in out)
+    assert all(rate_lo - 1e-9 <= s.rate_nm_per_s <= rate_hi + 1e-9 for s in out)
+    assert tau[-1] == target  # locked on the new level
+
+
+def test_reference_state_moves_the_zoh_servo_as_shaped(rig):
+    """u_r holds α_P on α_P,r + T_s dα_P,r/dt after one tick of the exact servo lag (7),
+    and α_P,r delivers the shaped rate through the pump term of eq. (16)."""
+    rng = np.random.default_rng(5)
+    lag = np.exp(-T_S / rig.t_up_s)
+    for _ in range(100):
+        shaped = ShapedReference(*rng.uniform([0, -300, -3000], [50, 300, 3000]))
+        alpha_m, alpha_p = rng.uniform(rig.eps_m, 1.0), rng.uniform(-0.5, 0.5)
+        fc, f = f_c(alpha_m, rig), f_pump(alpha_p, rng.uniform(100, 190), rig)
+        ref = reference_state(shaped, fc, f, T_S, rig)
+        after = lag * ref.alpha_p + (1 - lag) * rig.k_p_per_v * ref.u_v
+        rate_of_alpha = shaped.accel_nm_per_s2 / (fc * f)
+        assert after == pytest.approx(ref.alpha_p + T_S * rate_of_alpha, rel=1e-12, abs=1e-15)
+        assert fc * f * ref.alpha_p == pytest.approx(shaped.rate_nm_per_s, rel=1e-12)
+        assert fc * ref.dp_pa == pytest.approx(shaped.tau_nm, rel=1e-12)
+
+
+def test_rate_limits_are_the_pump_flow_left_over(paper, rig):
+    w = paper.controller
+    fc, omega_p = f_c(0.8, rig), 150.0
+    q = 2 * rig.v_p_m3_per_rad * np.tan(rig.alpha_p_max_rad * (1 - w.ref_alpha_p_margin)) * omega_p
+    motor = -0.3 * q  # v: the motor takes 30 % of that flow
+    lim = rate_limits(fc, 1.0, omega_p, motor, rig, w)
+    assert lim.rate_hi_nm_per_s == pytest.approx(fc / rig.c_h_m3_per_pa * 0.7 * q)
+    assert lim.rate_lo_nm_per_s == pytest.approx(-fc / rig.c_h_m3_per_pa * 1.3 * q)
+    assert rate_limits(fc, 1.0, omega_p, -2 * q, rig, w).rate_hi_nm_per_s == 0.0  # never < 0
+
+
+@pytest.mark.parametrize(("saturation", "error", "k_w_w", "integrates"), [
+    (0, 1.0, 2.0, True), (0, -1.0, 2.0, True),
+    # u_FB = ... - k_w3 w: a positive error with k_w3 > 0 lowers u, a negative one raises it
+    (1, 1.0, 2.0, True), (1, -1.0, 2.0, False), (-1, 1.0, 2.0, False), (-1, -1.0, 2.0, True),
+    (1, -1.0, -2.0, True), (1, 1.0, -2.0, False),
+])  # fmt: skip
+def test_integral_is_held_only_while_it_would_push_further_into_the_limit(
+    paper, saturation, error, k_w_w, integrates
+):
+    fb = SdrePiFeedback(paper.controller, T_S)
+    assert fb.integrate(10.0 + error, 10.0, saturation, k_w_w) is integrates
+    assert fb.w_nm_s == (T_S * error if integrates else 0.0)

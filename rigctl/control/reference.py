@@ -25,24 +25,25 @@ cannot hold saturates u_P, which the integral's anti-windup handles). With f = f
 eq. (16) (dΔp/dt per unit α_P), d²τ/dt² = f_c f dα_P/dt, and the swashplate rate the
 shaped reference may ask for, ρ [1/s], bounds it: |d²τ_s/dt²| ≤ a_max = f_c f ρ.
 
-Tracking law, per tick (T_s): with e = τ_s - r and ė = dτ_s/dt - dr/dt, the wanted relative
-rate is the square-root law of a double integrator braking at D = a_max/2 (so braking
-never needs more than half the bound), linear near zero with gain K = 1/T_r:
+Tracking law, per tick (T_s). The state (τ_s, dτ_s/dt) is a double integrator whose second
+derivative a is held over the tick (τ_s gains T_s dτ_s/dt + T_s² a/2). Locked on a
+followable reference it is that reference: τ_s = r, dτ_s/dt = ṙ, a = r̈. After a step it
+chases r with e = τ_s - r by a linear law with a double pole at z = exp(-T_s/T_r),
 
-    ė_d = -K e                                     for |e| ≤ D/K²,
-    ė_d = -sgn(e) sqrt(2 D (|e| - D/(2K²)))        beyond (continuous in value and slope),
+    a = r̈ - k_1 e - k_2 (dτ_s/dt - ṙ),   k_1 = (1 - z)²/T_s²,   k_2 = (1 - z)(3 + z)/(2 T_s),
 
-    dτ_s/dt(k+1) = clip(ṙ + T_s r̈ + ė_d, rate_lo, rate_hi),
-    d²τ_s/dt²    = clip((dτ_s/dt(k+1) - dτ_s/dt(k)) / T_s, ±a_max),
+which from rest reaches a new level monotonically, e(k) = e(0) (1 + c k) z^k with c > 0.
+Two bounds keep that true at the limits: the rate toward r after the tick is at most
+sqrt(2 D |e|) with D = a_max/2 (a stop at half the bound) and at most what reaches r
+within the tick (2|e|/T_s less the present rate toward it); then dτ_s/dt is clipped to
+[rate_lo, rate_hi] and a to ±a_max. It locks again within lock_nm = T_s³ j_max/10 of r.
 
-ė_d also bounded by |e|/T_s (never cross r within a tick); τ_s and dτ_s/dt advance
-exactly for the held second derivative. The rates ṙ, r̈ of the
-given reference are backward differences over three ticks (exact for a parabola). Where
-they exceed the limits, or the third difference exceeds T_s³ j_max (a jerk no smooth
-reference has: a step of more than T_s³ j_max, seen for the three ticks whose differences
-it spoils), the reference is not followable and they are taken as zero, so a step is a
-change of level only. A reference inside the limits, once joined, is passed
-through (e = ė = 0 keeps d²τ_s/dt² = r̈).
+The rates ṙ, r̈ of the given reference are backward differences over the last four ticks
+(exact for a cubic; ṙ at k, r̈ clipped to ±a_max). Where ṙ leaves [rate_lo, rate_hi], or
+the third difference exceeds T_s³ j_max (a jerk no smooth reference has: a step of more
+than T_s³ j_max, seen for the three ticks whose differences it spoils), the reference is
+not followable: the lock is lost, the chase starts at rest where τ_s was, and a step is a
+change of level only. A smaller jump is passed as given.
 
 Reference state (the design model driven along τ_s, α_M held over the tick):
 
@@ -123,11 +124,15 @@ class TorqueReferenceGenerator:
 
     def step(self, r_nm: float, limits: RateLimits) -> ShapedReference:
         t_s = self._t_s
+        r_rate, r_accel, followable = self._reference_rates(r_nm, limits)
+        if self.locked and not followable:
+            # the rates passed while locked came from differences a jump may have spoiled:
+            # the chase starts at rest where the last tick left the shaped torque
+            self._rate = self._accel = 0.0
         # advance the state over the last tick with its held second derivative
         tau = self._tau + t_s * self._rate + 0.5 * t_s * t_s * self._accel
         rate = self._rate + t_s * self._accel
-        r_rate, r_accel, followable = self._reference_rates(r_nm, limits)
-        e, e_rate = tau - r_nm, rate - r_rate
+        e = tau - r_nm
         # locked: on a followable reference, which is passed as given with its rates; a
         # step unlocks, and the chase locks again once within lock_nm of the new level
         self.locked = followable and (self.locked or abs(e) <= self._lock_nm)
@@ -135,16 +140,20 @@ class TorqueReferenceGenerator:
             self._tau, self._rate, self._accel = r_nm, r_rate, r_accel
             return ShapedReference(r_nm, r_rate, r_accel)
         a_max = limits.accel_max_nm_per_s2
-        accel = r_accel - self._k1 * e - self._k2 * e_rate
-        # braking: toward r no faster than a stop at D = a_max/2 allows, sqrt(2 D |e|)
-        closing = -e_rate if e > 0.0 else e_rate
-        brake = math.sqrt(a_max * abs(e))
-        if closing > brake:
-            accel = r_accel + math.copysign((closing - brake) / t_s, e)
-        accel = min(max(accel, -a_max), a_max)
+        # the linear law, critically damped: a double pole at exp(-T_s/T_r)
+        accel = r_accel - self._k1 * e - self._k2 * (rate - r_rate)
         next_rate = rate + t_s * accel
+        # braking: the rate toward r after this tick no more than a stop at D = a_max/2
+        # allows, sqrt(2 D |e|), nor more than reaches r within the tick (the mean of the
+        # two rates times T_s is at most |e|)
+        toward = -1.0 if e > 0.0 else 1.0
+        closing_now = toward * (rate - r_rate)
+        cap = max(0.0, min(2.0 * abs(e) / t_s - closing_now, math.sqrt(a_max * abs(e))))
+        closing = toward * (next_rate - r_rate)
+        if closing > cap:
+            next_rate = r_rate - math.copysign(cap, e)
         next_rate = min(max(next_rate, limits.rate_lo_nm_per_s), limits.rate_hi_nm_per_s)
-        accel = (next_rate - rate) / t_s
+        accel = min(max((next_rate - rate) / t_s, -a_max), a_max)
         self._tau, self._rate, self._accel = tau, rate, accel
         return ShapedReference(tau, rate, accel)
 
@@ -162,9 +171,11 @@ class TorqueReferenceGenerator:
         followable = (
             abs(r_nm - 3.0 * r1 + 3.0 * r2 - r3) <= self._jump_nm
             and limits.rate_lo_nm_per_s <= rate <= limits.rate_hi_nm_per_s
-            and abs(accel) <= limits.accel_max_nm_per_s2
         )
-        return (rate, accel, True) if followable else (0.0, 0.0, False)
+        if not followable:
+            return 0.0, 0.0, False
+        a_max = limits.accel_max_nm_per_s2
+        return rate, min(max(accel, -a_max), a_max), True
 
 
 def reference_state(
