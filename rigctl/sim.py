@@ -170,6 +170,11 @@ def _rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x)))) if x.size else 0.0
 
 
+def _percent(x: float, of: float) -> float:
+    """x in % of ``of`` (a held reference has no range: then inf unless x is 0)."""
+    return 100.0 * x / of if of > 0.0 else (math.inf if x > 0.0 else 0.0)
+
+
 STEP_WINDOW_S = 1.0  # after a step (and after the start from rest) errors are transients
 SETTLING_BAND = 0.02  # the 2 % band of the settling time, as a fraction of the step
 NOISE_FLOOR_SIGMAS = 3.0  # the band's floor, in σ of the Δp sensor noise (as torque)
@@ -192,6 +197,8 @@ class StepResponse:
     σ_Δp f_c(α_M,d). Both for the same reason: the loop fed by that sensor jitters by about
     its σ (0.07-0.09 N·m for α_M 0.8-1), and a 2 % band of a small step (0.1 N·m for
     5 N·m) is left now and then by that jitter alone, long after the step has settled.
+    The mean of 3 ticks passes a third of a 5 Hz ring: ringing shows in the overshoot
+    (raw ticks) and in the high-passed error of the report, not in the settling time.
     """
 
     t_s: float  # the first tick with the new reference
@@ -311,12 +318,14 @@ def report(result: SimResult) -> dict[str, Any]:
         "torque_rms_error_nm": _rms(torque_err),
         "torque_max_error_nm": float(np.abs(torque_err).max()),
         "torque_range_nm": torque_range,
-        "torque_rms_error_percent_of_range": 100.0 * _rms(torque_err) / torque_range,
+        "torque_rms_error_percent_of_range": _percent(_rms(torque_err), torque_range),
         "torque_rms_error_whole_run_nm": _rms(error_all),
         "torque_max_error_whole_run_nm": float(np.abs(error_all).max()),
         "torque_rms_error_settled_nm": _rms(error_all[window]),
         "torque_max_error_settled_nm": float(np.abs(error_all[window]).max(initial=0.0)),
-        "torque_rms_error_settled_percent_of_range": 100.0 * _rms(error_all[window]) / torque_range,
+        "torque_rms_error_settled_percent_of_range": _percent(
+            _rms(error_all[window]), torque_range
+        ),
         "torque_error_highpass_rms_settled_nm": _rms(hp[window]),
         "torque_error_highpass_rms_tail_nm": _rms(hp[tail]),
         "ticks_u_p_saturated": int(u_p_saturated(r).sum()),

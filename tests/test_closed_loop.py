@@ -31,7 +31,11 @@ def torque_error_bound_nm(sc) -> float:
 
 
 def test_paper_scenario_tracks_torque(paper, paper_run):
+    """The paper's references are followable: the generator passes them as given."""
     rep = report(paper_run)
+    np.testing.assert_array_equal(
+        paper_run.column("tau_ref_shaped_nm"), paper_run.column("tau_ref_nm")
+    )
     assert rep["torque_max_error_nm"] <= torque_error_bound_nm(paper)
     assert rep["torque_rms_error_nm"] <= 0.01 * rep["torque_range_nm"]  # the 1 % goal
     assert rep["alpha_m_rms_error"] <= 0.005  # feedforward alone (Fig. 12)
@@ -68,15 +72,29 @@ def test_mismatch_stays_stable_and_bounded(name, paper_run):
     assert rep["torque_rms_error_nm"] <= 2 * report(paper_run)["torque_rms_error_nm"]
 
 
-def test_paper_law_as_printed_is_stable_and_tracks(paper):
+@pytest.mark.parametrize(
+    ("reference_state", "generator", "share_of_range"),
+    [(False, False, 0.05), (True, False, 0.01)],
+    ids=["eq25_as_printed", "reference_state_without_generator"],
+)
+def test_variants_without_the_reference_generator_are_stable_and_track(
+    paper, paper_run, reference_state, generator, share_of_range
+):
     """Without the reference state feedforward the law is eq. (25) verbatim: still stable
-    and tracking, with the ramp lag of a type-1 servo."""
-    sc = dataclasses.replace(
-        paper, controller=dataclasses.replace(paper.controller, reference_state_feedforward=False)
+    and tracking, with the ramp lag of a type-1 servo. With it but without the generator
+    (x_r = [0, r/f_c], no u_r: the previous default) it tracks within 1 %, and the
+    generator's feedforward does better on the same scenario."""
+    weights = dataclasses.replace(
+        paper.controller,
+        reference_state_feedforward=reference_state,
+        reference_generator=generator,
     )
-    rep = report(simulate(sc))
+    r = simulate(dataclasses.replace(paper, controller=weights))
+    rep = report(r)
     assert rep["max_closed_loop_spectral_radius"] < 1.0
-    assert rep["torque_rms_error_nm"] <= 0.05 * rep["torque_range_nm"]
+    assert rep["torque_rms_error_nm"] <= share_of_range * rep["torque_range_nm"]
+    assert rep["torque_rms_error_nm"] > report(paper_run)["torque_rms_error_nm"]
+    np.testing.assert_array_equal(r.column("tau_ref_shaped_nm"), r.column("tau_ref_nm"))
 
 
 def test_same_seed_gives_byte_identical_report(paper, paper_run):

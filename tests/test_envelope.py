@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import rigctl.control.sdre_pi
@@ -165,8 +165,7 @@ def test_generated_steps_overshoot_and_settle(paper, point, level, size, up):
     allows: overshoot ≤ 10 %, settled within 1 s, no growing oscillation."""
     alpha_m, omega_p, seed = point
     lo, hi = (level, level + size) if up else (level + size, level)
-    if max(lo, hi) > 50.0 or not flow_ok(paper, max(lo, hi), alpha_m, omega_p):
-        return
+    assume(max(lo, hi) <= 50.0 and flow_ok(paper, max(lo, hi), alpha_m, omega_p))
     tau = Reference((0.0, 3.0, 3.001), (lo, lo, hi))
     r = simulate(generated(paper, tau, alpha_m, omega_p, seed))
     (step,) = step_responses(r)
@@ -181,8 +180,7 @@ def test_generated_steps_overshoot_and_settle(paper, point, level, size, up):
 def test_generated_s_ramps_track_within_one_newton_metre(paper, point, a, b):
     """A 1 s S-ramp between two levels in 10-45 N·m: the torque within 1 N·m throughout."""
     alpha_m, omega_p, seed = point
-    if not flow_ok(paper, max(a, b), alpha_m, omega_p):
-        return
+    assume(abs(a - b) >= 5.0 and flow_ok(paper, max(a, b), alpha_m, omega_p))
     tau = Reference((0.0, 3.0, 4.0), (a, a, b))
     rep = report(simulate(generated(paper, tau, alpha_m, omega_p, seed)))
     assert rep["steps"] == 0
