@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import math
 
 import numpy as np
@@ -144,6 +145,47 @@ def generated(paper: Scenario, tau: Reference, alpha_m: float, omega_p: float, s
     )  # fmt: skip
 
 
+def check_step(paper: Scenario, alpha_m: float, omega_p: float, lo: float, hi: float, seed: int):
+    """Hold lo for 3 s, step to hi: overshoot ≤ 10 %, settled within 1 s."""
+    tau = Reference((0.0, 3.0, 3.001), (lo, lo, hi))
+    (step,) = step_responses(simulate(generated(paper, tau, alpha_m, omega_p, seed)))
+    assert step.overshoot_percent <= 10.0, step
+    assert step.settled and step.settling_s <= 1.0, step
+
+
+def check_ramp(paper: Scenario, alpha_m: float, omega_p: float, a: float, b: float, seed: int):
+    """Hold a for 3 s, a 1 s S-ramp to b: the torque within 1 N·m of it throughout."""
+    tau = Reference((0.0, 3.0, 4.0), (a, a, b))
+    rep = report(simulate(generated(paper, tau, alpha_m, omega_p, seed)))
+    assert rep["steps"] == 0
+    assert rep["torque_max_error_settled_nm"] <= 1.0, rep["torque_max_error_settled_nm"]
+
+
+GRID = list(itertools.product((0.3, 0.5, 0.75, 1.0), (100.0, 145.0, 190.0)))
+STEPS = ((5, 10), (10, 5), (10, 25), (25, 10), (5, 45), (45, 5), (20, 40), (40, 20))
+RAMPS = ((10, 45), (45, 10), (20, 30))
+
+
+def grid_cases(pairs):
+    """Every (α_M, ω_P, from, to) of the grid whose torques the pump's flow allows."""
+    paper = load_scenario(SCENARIOS / "paper.toml")
+    return [
+        pytest.param(am, wp, a, b, id=f"alpha_m={am}-omega_p={wp:g}-{a}to{b}")
+        for (am, wp), (a, b) in itertools.product(GRID, pairs)
+        if flow_ok(paper, max(a, b), am, wp)
+    ]
+
+
+@pytest.mark.parametrize(("alpha_m", "omega_p", "lo", "hi"), grid_cases(STEPS))
+def test_grid_steps_overshoot_and_settle(paper, alpha_m, omega_p, lo, hi):
+    check_step(paper, alpha_m, omega_p, lo, hi, seed=3)
+
+
+@pytest.mark.parametrize(("alpha_m", "omega_p", "a", "b"), grid_cases(RAMPS))
+def test_grid_s_ramps_track_within_one_newton_metre(paper, alpha_m, omega_p, a, b):
+    check_ramp(paper, alpha_m, omega_p, a, b, seed=3)
+
+
 operating_point = st.tuples(
     st.floats(0.3, 1.0),  # α_M
     st.floats(100.0, 190.0),  # ω_P
@@ -162,15 +204,11 @@ operating_point = st.tuples(
 )
 def test_generated_steps_overshoot_and_settle(paper, point, level, size, up):
     """A step of 5-40 N·m from a held level, anywhere in the envelope the pump's flow
-    allows: overshoot ≤ 10 %, settled within 1 s, no growing oscillation."""
+    allows."""
     alpha_m, omega_p, seed = point
     lo, hi = (level, level + size) if up else (level + size, level)
     assume(max(lo, hi) <= 50.0 and flow_ok(paper, max(lo, hi), alpha_m, omega_p))
-    tau = Reference((0.0, 3.0, 3.001), (lo, lo, hi))
-    r = simulate(generated(paper, tau, alpha_m, omega_p, seed))
-    (step,) = step_responses(r)
-    assert step.overshoot_percent <= 10.0, step
-    assert step.settled and step.settling_s <= 1.0, step
+    check_step(paper, alpha_m, omega_p, lo, hi, seed)
 
 
 @settings(
@@ -178,10 +216,7 @@ def test_generated_steps_overshoot_and_settle(paper, point, level, size, up):
 )
 @given(point=operating_point, a=st.floats(10.0, 45.0), b=st.floats(10.0, 45.0))
 def test_generated_s_ramps_track_within_one_newton_metre(paper, point, a, b):
-    """A 1 s S-ramp between two levels in 10-45 N·m: the torque within 1 N·m throughout."""
+    """A 1 s S-ramp between two levels in 10-45 N·m, anywhere the pump's flow allows."""
     alpha_m, omega_p, seed = point
     assume(abs(a - b) >= 5.0 and flow_ok(paper, max(a, b), alpha_m, omega_p))
-    tau = Reference((0.0, 3.0, 4.0), (a, a, b))
-    rep = report(simulate(generated(paper, tau, alpha_m, omega_p, seed)))
-    assert rep["steps"] == 0
-    assert rep["torque_max_error_settled_nm"] <= 1.0
+    check_ramp(paper, alpha_m, omega_p, a, b, seed)
