@@ -3,8 +3,9 @@ servo commands and the internals out. No block reads the plant's truth.
 
 Order within tick k, all from the observer's prediction x̂(k) of eq. (39):
 feedforward (13) -> torque reference generator (reference.py) -> SDRE PI feedback
-(24)-(25) -> compensation (31) -> u_P (32), then the integrator (17) with its anti-windup
-and the observer update (39) with this tick's command and measurement.
+(24)-(25) about its reference state -> compensation (31), led by the motor flow the shaped
+torque will draw -> u_P (32), then the integrator (17) with its anti-windup (conditional
+integration) and the observer update (39) with this tick's command and measurement.
 """
 
 from __future__ import annotations
@@ -108,7 +109,7 @@ class HstController:
         v = lumped_disturbance(alpha_m, omega_m, q_u, p)
         u_dc = self.compensator.step(v, k_v1, k_v0)
 
-        if self.generator is not None:
+        if self.generator is not None:  # eq. (31) lags v by 1.5 ticks: see motor_flow_change
             u_fb += (k_v1 + k_v0) * motor_flow_change(tau_ref, torque_per_pa, x, self._t_s, p)
         u_p_wanted = u_fb + u_dc
         u_p = min(max(u_p_wanted, -p.u_p_limit_v), p.u_p_limit_v)
