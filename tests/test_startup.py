@@ -206,6 +206,50 @@ class StallingBus:
         return getattr(self._bus, name)
 
 
+class PausingBus(StallingBus):
+    """The rig's bus: a pause of the whole machine at ``at_s``, which ``machine`` announces
+    (``paused``) and ends (``resumed``) for the controller as well."""
+
+    def __init__(self, bus, at_s, stall_s, machine):
+        super().__init__(bus, at_s, stall_s)
+        self.machine = machine
+
+    def recv(self, timeout=None):
+        if self._stall and time.monotonic() >= self._at:
+            self.machine["paused"].set()
+            time.sleep(self._stall)
+            self._stall = 0.0
+            self.machine["resumed"].set()
+        return self._bus.recv(timeout)
+
+
+def test_a_pause_of_the_whole_machine_is_no_lost_rig(paper):
+    """Controller and rig pause together for 300 ms (a VM that was not scheduled): when
+    both resume, the rig's first frames are on their way, so the late tick waits two sensor
+    cycles for them before it judges staleness."""
+    machine = {"paused": threading.Event(), "resumed": threading.Event()}
+
+    def pause_the_controller_too(loop):
+        poll = loop.rig.poll
+
+        def paused_poll(*args, **kw):
+            if machine["paused"].is_set() and not machine["resumed"].is_set():
+                machine["resumed"].wait(5.0)
+            return poll(*args, **kw)
+
+        loop.rig.poll = paused_poll
+
+    def rig_hook(rig):
+        rig.bus = PausingBus(rig.bus, 1.0, 0.3, machine)
+
+    loop, _, outcome, _ = run_over_virtual_bus(short(paper, 3.0), lockstep=False,
+                                               rig_hook=rig_hook,
+                                               loop_hook=pause_the_controller_too)  # fmt: skip
+    assert machine["resumed"].is_set()
+    assert outcome.exit_code == 0, outcome.message
+    assert loop.stats.misses >= 4  # the pause was real: six ticks fell due in it
+
+
 def test_the_rig_resumes_its_cycle_after_a_stall_without_a_burst(paper):
     rig_bus, spy = (can.Bus(interface="virtual", channel="rig-stall") for _ in range(2))
     rig = VirtualRig(StallingBus(rig_bus, 0.5, 0.3), short(paper, 2.0))

@@ -114,6 +114,7 @@ def realtime_setup(cpu: int | None = None, priority: int = 50) -> str:
 # longest single wait: a stop request is honoured within it even when no frame arrives
 WAIT_SLICE_S = 0.05
 LOCKSTEP_HEARTBEAT_S = 0.5  # while waiting for the rig in lockstep
+RESUME_GRACE_CYCLES = 2  # sensor cycles a tick late by more than a period waits for frames
 
 
 class _Stopped(Exception):
@@ -256,8 +257,17 @@ class ControlLoop:
         deadline = t0 + k * self.scenario.t_s_s
         self.rig.poll(until_s=deadline, done=stop)
         wake = self.clock()
-        self.stats.lateness.add(wake - deadline)
-        return wake, wake - deadline
+        lateness = wake - deadline
+        self.stats.lateness.add(lateness)
+        if lateness > self.scenario.t_s_s and not self.monitor.fresh(wake):
+            # we stalled for more than a period, and may not have been alone (a VM or the
+            # whole machine paused): a rig that resumed with us has its first frames on the
+            # way. Two sensor cycles for them, before staleness is judged.
+            cycle_s = min(spec.cycle_s for spec in self.monitor.sensors.values())
+            self.rig.poll(until_s=wake + RESUME_GRACE_CYCLES * cycle_s,
+                          done=lambda: stop() or self.monitor.fresh(self.clock()))  # fmt: skip
+            wake = self.clock()
+        return wake, lateness
 
     def _tick(
         self, k: int, now: float, measured: tuple[float, float, float] | None = None

@@ -137,6 +137,13 @@ class SensorMonitor:
     def newest_s(self) -> float:
         return max(s.received_s for s in self.samples.values())
 
+    def fresh(self, now_s: float) -> bool:
+        """Whether every sensor has a sample younger than ``stale_ticks`` ticks."""
+        limit_s = self.limits.stale_ticks * self.limits.t_s_s
+        return len(self.samples) == len(self.sensors) and all(
+            now_s - s.received_s < limit_s for s in self.samples.values()
+        )
+
     def check_integrity(self) -> None:
         """Raises SafetyFault(SECOND_SENDER) when another node sends with our ids or with
         a sensor's id."""
