@@ -152,6 +152,17 @@ class ControllerParams:
     dev_u_fb_v: float = _bounds(1e-4, 20.0, "V", "feedback")
     # the proportional part of eq. (25) on x - x_r, x_r = [0, r/f_c]: not in the paper
     reference_state_feedforward: bool = _flag("feedback")
+    # [reference]: the torque reference generator (rigctl/control/reference.py), not in the
+    # paper; with reference_state_feedforward only. Off: x_r = [0, r/f_c], no u_r.
+    reference_generator: bool = _flag("reference")
+    # a share of the swashplate range kept for the feedback (0.9 leaves the reference 10 %);
+    # the swashplate rate, from 100 s across its range to what a 5 ms servo lag with ±10 V
+    # reaches; the final approach's time constant; the jerk beyond which a reference is a
+    # step (1 N·m/s³ is far below any ramp)
+    ref_alpha_p_margin: float = _bounds(0.0, 0.9, "", "reference")
+    ref_alpha_p_rate_per_s: float = _bounds(0.01, 1e3, "1/s", "reference")
+    ref_time_constant_s: float = _bounds(1e-3, 10.0, "s", "reference")
+    ref_jerk_max_nm_per_s3: float = _bounds(1.0, 1e9, "N·m/s³", "reference")
     # eq. (40): x_e = [alpha_P, alpha_M, dp, omega_M, q_U, tau_U], y_m = [dp, omega_M]
     sigma_alpha_p: float = _bounds(1e-6, 1.0, "", "observer")
     sigma_alpha_m: float = _bounds(1e-6, 1.0, "", "observer")
