@@ -63,7 +63,6 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     rig = VirtualRig(bus, scenario, faults=faults, truth=truth,
                      set_link=lambda up: _ip_link(spec.channel, up))  # fmt: skip
-    rig.faults.stop = stop  # a burst of fault frames ends on SIGTERM too
     log.info("on %s, %s, scenario %s", spec, "lockstep" if args.lockstep else "real time",
              scenario.name)  # fmt: skip
     code = 0

@@ -244,6 +244,7 @@ class VirtualRig:
         resume their cycle: no backlog of samples in a burst.
         """
         sc = self.scenario
+        self.faults.stop = stop  # a burst of fault frames ends on the stop request too
         t0 = time.monotonic()
         j = 0
         omega_p = sc.omega_p_rad_per_s(0.0)
@@ -280,6 +281,7 @@ class VirtualRig:
         (SYNC_HELLO), as often as asked, without a new noise draw.
         """
         sc = self.scenario
+        self.faults.stop = stop
         k = 0
         omega_p = sc.omega_p_rad_per_s(0.0)
         self.log.record(0, plant_row(self.plant, omega_p), self._applied())
