@@ -1,4 +1,4 @@
-"""DARE (eq. 23-24, ERRATA 3) and its dual (eq. 41-42, ERRATA 4) against python-control."""
+"""DARE (eq. 23-24, docs/paper.md slip 3) and its dual (eq. 41-42, docs/paper.md slip 4) against python-control."""
 
 import control
 import numpy as np

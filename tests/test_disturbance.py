@@ -32,7 +32,7 @@ def test_compensation_cancels_disturbance_path(rig, paper):
         g_e = control.ss2tf(control.ss(a_c, m.e_d[:, None], m.c[None, :], 0, T_S))
         lhs = g_b(z) * (k_v1 * z + k_v0) + g_e(z)
         assert np.abs(lhs).max() <= 1e-9 * np.abs(g_e(z)).max()
-        # and the coefficients are the ones the paper's structure implies (ERRATA 6):
+        # and the coefficients are the ones the paper's structure implies (docs/paper.md, slip 6):
         # G_b has no finite zeros, G_e one, so -G_e/G_b is first order in z
         assert degree(g_b.num[0][0]) == 0
         assert degree(g_e.num[0][0]) == 1

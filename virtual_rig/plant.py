@@ -31,7 +31,7 @@ def hst_vector_field(
 ) -> State:
     """Eq. (9), with the lag gains as in eq. (7).
 
-    ERRATA 1: the pump lag uses k_P/T_uP with u_P, the motor lag k_M/T_uM with u_M.
+    docs/paper.md, slip 1: the pump lag uses k_P/T_uP with u_P, the motor lag k_M/T_uM with u_M.
     """
     alpha_p, alpha_m, dp, omega_m = x
     sin_m = math.sin(p.alpha_m_max_rad * alpha_m)
