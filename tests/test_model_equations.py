@@ -47,7 +47,7 @@ def random_states(rig, n=200, seed=0):
 def test_sinc_is_unnormalised():
     assert sinc(0.0) == 1.0
     assert sinc(0.3) == pytest.approx(np.sin(0.3) / 0.3, rel=1e-15)
-    assert sinc(0.3) != pytest.approx(np.sinc(0.3))  # docs/paper.md slip 2: not numpy's normalised sinc
+    assert sinc(0.3) != pytest.approx(np.sinc(0.3))  # slip 2: not numpy's normalised sinc
 
 
 def test_controller_design_model_equals_vector_field(rig):
