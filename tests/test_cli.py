@@ -8,6 +8,8 @@ import sys
 
 import pytest
 
+from drivers.codec import FrameCodec
+
 from . import cli_probe
 from .conftest import SCENARIOS
 
@@ -292,3 +294,20 @@ def test_sim_shorter_than_the_settle_time_and_at_constant_torque_reports(tmp_pat
     assert w.code == 0, w.stderr
     rep = json.loads((tmp_path / "r.json").read_text())
     assert rep["torque_range_nm"] == 0.0 and rep["ticks"] == 10
+
+
+def test_run_whose_warm_up_cannot_solve_exits_5_with_the_safe_values(tmp_configs):
+    """The same failure on the bus: the warm-up step raises, the run ends as NUMERICAL
+    (exit 5) in one line, and the bus holds the SAFE_STOP heartbeat and the safe values."""
+    ctl = tmp_configs / "controller.toml"
+    ctl.write_text(ctl.read_text().replace("dare_max_iter = 60", "dare_max_iter = 1"))
+    w = cli_probe.rigctl(["run", "--scenario", str(short(tmp_configs)), "--bus", "virtual:warm"],
+                         channel="warm")  # fmt: skip
+    assert w.code == 5, w.stderr
+    assert "rigctl: error: no start: warm-up step failed: no stabilising solution" in w.stderr
+    assert "Traceback" not in w.stderr
+    db = FrameCodec().db
+    sent = {db.get_message_by_frame_id(m.arbitration_id).name:
+            db.decode_message(m.arbitration_id, m.data, decode_choices=False) for m in w.frames}  # fmt: skip
+    assert (sent["RIGCTL_HEARTBEAT"]["HB_STATE"], sent["RIGCTL_HEARTBEAT"]["HB_FAULT"]) == (3, 5)
+    assert sent["SERVO_P_CMD"]["U_P_V"] == 0.0
