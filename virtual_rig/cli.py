@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +20,7 @@ from virtual_rig.faults import parse_fault
 from virtual_rig.nodes import VirtualRig
 
 IP_LINK_TIMEOUT_S = 5.0
+RIG_PRIORITY = 45  # SCHED_FIFO, below the controller loop's 50
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -65,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
                      set_link=lambda up: _ip_link(spec.channel, up))  # fmt: skip
     log.info("on %s, %s, scenario %s", spec, "lockstep" if args.lockstep else "real time",
              scenario.name)  # fmt: skip
+    if not args.lockstep:
+        log.info("%s", _hardware_priority())
     code = 0
     try:
         if args.lockstep:
@@ -117,6 +121,16 @@ def _faults(specs: list[str], scenario: Scenario | None, duration_s: float | Non
 
 class LinkError(RuntimeError):
     """bus_loss could not take the interface down or bring it back up."""
+
+
+def _hardware_priority() -> str:
+    """SCHED_FIFO just below the controller's (50), where permitted: the rig stands for
+    hardware, whose sensor nodes keep their 10 ms cycle whatever else the machine runs."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RIG_PRIORITY))
+    except OSError as exc:
+        return f"real-time: not permitted ({exc.strerror}); the cycle may slip under load"
+    return f"real-time: SCHED_FIFO {RIG_PRIORITY}"
 
 
 def _ip_link(interface: str, up: bool) -> None:
