@@ -111,5 +111,9 @@ class SdreObserver:
         a_ed, b_ed = observer_model(self.x_hat, omega_p, self._t_s, self._p)
         h = self.gain(a_ed)
         x = self.x_hat
-        self.x_hat = a_ed @ x + b_ed @ u + h @ (y_m - x[2:4])
+        x_next = a_ed @ x + b_ed @ u + h @ (y_m - x[2:4])
+        # the leakage of eq. (43) follows Δp: its change over the step is a known input to
+        # q_U, so the random walk of (33) carries only what the model's coefficient misses
+        x_next[4] += self._p.leak_m3_per_s_pa * (x_next[2] - x[2])
+        self.x_hat = x_next
         return h, a_ed - h @ C_M

@@ -1,0 +1,164 @@
+"""The sweep behind configs/controller.toml's [feedback]/[observer] weights: reproducible.
+
+Each candidate (a few weights around the shipped ones, the rest as shipped) is scored on
+every envelope scenario and on the deterministic grid of steps and S-ramps of
+tests/test_envelope.py, against the issue's numbers:
+
+    settled RMS ≤ 1 % of the range, step overshoot ≤ 10 %, 2 % settling ≤ 1 s on the
+    nominal plant, S-ramps within 1 N·m, no growing oscillation,
+
+and, for the best admissible ones, on the full loop's spectral radius (rigctl.analysis.full_loop)
+≤ 0.97 over the 23 plants of `rigctl verify` and the two plants of the mismatch25_* scenarios. The rule: of the candidates that meet every
+number, the one whose worst margin (1 - value/limit over all the numbers) is largest;
+the paper scenario's RMS (≤ 0.128 N·m) is printed beside it.
+
+    .venv/bin/python scripts/tune_weights.py            # the sweep (~10 min with 2 jobs)
+    .venv/bin/python scripts/tune_weights.py --quick    # ω_P = 100 rad/s grid only
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import math
+import multiprocessing
+from pathlib import Path
+
+from rigctl.analysis.full_loop import MISMATCHES, Mismatch, full_loop_map
+from rigctl.control.sdc import f_c
+from rigctl.params import Reference, Scenario, load_scenario
+from rigctl.sim import report, simulate, step_responses
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "configs" / "scenarios"
+NOMINAL = ("steps", "ramps", "corner_low", "corner_high", "saturation")
+MISMATCH = ("mismatch25_high", "mismatch25_low")
+SETTLE_LIMITED = ("steps", "corner_low")
+# the candidates: each axis around its shipped value
+AXES = {
+    "dev_w_nm_s": (1.5, 2.0, 3.0),
+    "sigma_dp_pa": (1.0e5, 2.0e5),
+    "sigma_q_u_m3_per_s": (1.0e-6, 2.0e-6),
+    "ref_time_constant_s": (0.1, 0.12, 0.15),
+}
+GRID = list(itertools.product((0.3, 0.5, 0.75, 1.0), (100.0, 145.0, 190.0)))
+STEPS = ((5, 10), (10, 5), (10, 25), (25, 10), (5, 45), (45, 5), (20, 40), (40, 20))
+RAMPS = ((10, 45), (45, 10), (20, 30))
+
+
+def held(value: float) -> Reference:
+    return Reference((0.0,), (value,))
+
+
+def flow_ok(sc: Scenario, tau_nm: float, alpha_m: float, omega_p: float) -> bool:
+    """As tests/test_envelope.py: the torque held with α_P within 0.7, Δp within 80 %."""
+    p = sc.model
+    fc = f_c(alpha_m, p)
+    omega_m = (tau_nm - p.coulomb_nm) / p.d_v_nm_s_per_rad
+    flow = 2.0 * fc * max(omega_m, 0.0) + p.leak_m3_per_s_pa * tau_nm / fc
+    pump = 2.0 * p.v_p_m3_per_rad * math.tan(0.7 * p.alpha_p_max_rad) * omega_p
+    return flow <= pump and tau_nm / fc <= 0.8 * p.dp_max_pa
+
+
+def with_weights(sc: Scenario, weights: dict[str, float]) -> Scenario:
+    return dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, **weights))
+
+
+def margins(weights: dict[str, float], omega_ps: tuple[float, ...]) -> dict[str, float]:
+    """1 - value/limit of every number (negative: missed), the worst per kind."""
+    m: dict[str, float] = {}
+
+    def worst(key: str, value: float) -> None:
+        m[key] = min(m.get(key, math.inf), value)
+
+    for name in NOMINAL + MISMATCH:
+        rep = report(simulate(with_weights(load_scenario(SCENARIOS / f"{name}.toml"), weights)))
+        if name != "saturation":
+            worst("settled_rms", 1.0 - rep["torque_rms_error_settled_percent_of_range"] / 1.0)
+        tail, settled = (
+            rep["torque_error_highpass_rms_tail_nm"],
+            rep["torque_error_highpass_rms_settled_nm"],
+        )
+        worst("oscillation", 1.0 - tail / (1.5 * settled + 1e-3))
+        worst("oscillation", 1.0 - tail / (0.01 * rep["torque_range_nm"]))
+        if rep["steps"]:
+            worst("overshoot", 1.0 - rep["step_overshoot_max_percent"] / 10.0)
+        if name in SETTLE_LIMITED:
+            worst("settling", 1.0 - rep["step_settling_max_s"] / 1.0)
+        if name == "ramps":
+            worst("ramp", 1.0 - rep["torque_max_error_settled_nm"] / 1.0)
+        if name == "saturation":
+            (step,) = rep["step_responses"]
+            worst("recovery", 1.0 - step["settling_s"] / 1.0)
+    paper = with_weights(load_scenario(SCENARIOS / "paper.toml"), weights)
+    for (am, wp), (a, b) in itertools.product(GRID, STEPS + RAMPS):
+        if wp not in omega_ps or not flow_ok(paper, max(a, b), am, wp):
+            continue
+        ramp = (a, b) in RAMPS
+        tau = Reference((0.0, 3.0, 4.0 if ramp else 3.001), (a, a, b))
+        sc = dataclasses.replace(
+            paper, name="grid", duration_s=tau.t_s[-1] + 2.5, seed=3, tau_m_ref_nm=tau,
+            alpha_m_ref=held(am), omega_p_rad_per_s=held(wp),
+        )  # fmt: skip
+        r = simulate(sc)
+        if ramp:
+            worst("ramp", 1.0 - report(r)["torque_max_error_settled_nm"] / 1.0)
+        else:
+            (s,) = step_responses(r)
+            worst("overshoot", 1.0 - s.overshoot_percent / 10.0)
+            worst("settling", 1.0 - (s.settling_s if s.settled else math.inf) / 1.0)
+    m["paper_rms"] = 1.0 - report(simulate(paper))["torque_rms_error_nm"] / 0.128
+    return m
+
+
+def scenario_mismatch(name: str) -> Mismatch:
+    """The plant of an envelope scenario as a Mismatch of the full-loop map. The scenarios
+    move C_H, J_V, d_V, leakage, friction and the servo lags together, without the servo
+    gains: a combination the 23 plants of `rigctl verify` do not hold."""
+    sc = load_scenario(SCENARIOS / f"{name}.toml")
+    factors = tuple(
+        (f.name, getattr(sc.plant, f.name) / getattr(sc.model, f.name))
+        for f in dataclasses.fields(sc.model)
+        if isinstance(getattr(sc.model, f.name), float)
+        and getattr(sc.model, f.name) != 0.0
+        and getattr(sc.plant, f.name) != getattr(sc.model, f.name)
+    )
+    return Mismatch(name, factors)
+
+
+def score(weights: dict[str, float], omega_ps: tuple[float, ...]) -> tuple[float, dict, dict]:
+    m = margins(weights, omega_ps)
+    return min(m.values()), weights, m
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="the grid at ω_P = 100 rad/s only")
+    ap.add_argument("--top", type=int, default=3, help="full-loop maps for this many")
+    ap.add_argument("--jobs", type=int, default=2)
+    args = ap.parse_args()
+    omega_ps = (100.0,) if args.quick else (100.0, 145.0, 190.0)
+    candidates = [dict(zip(AXES, v, strict=True)) for v in itertools.product(*AXES.values())]
+    with multiprocessing.Pool(args.jobs) as pool:
+        rows = pool.starmap(score, [(w, omega_ps) for w in candidates])
+    for worst, weights, m in rows:
+        text = " ".join(f"{k}={v:+.3f}" for k, v in m.items())
+        print(f"{worst:+.3f} {weights} {text}")
+    rows.sort(key=lambda row: -row[0])
+    paper = load_scenario(SCENARIOS / "paper.toml")
+    cases = (*MISMATCHES, *(scenario_mismatch(n) for n in MISMATCH))
+    print("\nadmissible, best first; the full loop's worst controlled-mode ρ over the 23")
+    print("plants of `rigctl verify` and over the two scenario plants:")
+    for worst, weights, m in [row for row in rows if row[0] >= 0.0][: args.top]:
+        loop = full_loop_map(
+            paper.model, with_weights(paper, weights).controller, paper.t_s_s, cases=cases
+        )
+        verify = max(float(c.rho_controlled.max()) for c in loop.cases[: len(MISMATCHES)])
+        scen = max(float(c.rho_controlled.max()) for c in loop.cases[len(MISMATCHES) :])
+        rms = 0.128 * (1.0 - m["paper_rms"])
+        print(f"{worst:+.3f} {weights} rho_verify={verify:.4f} rho_scenarios={scen:.4f} "
+              f"paper_rms={rms:.4f}", flush=True)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
