@@ -7,10 +7,11 @@ tests/test_envelope.py, against the issue's numbers:
     settled RMS ≤ 1 % of the range, step overshoot ≤ 10 %, 2 % settling ≤ 1 s on the
     nominal plant, S-ramps within 1 N·m, no growing oscillation,
 
-and, for the best admissible ones, on the full loop's spectral radius (rigctl.analysis.full_loop)
-≤ 0.97 over the 23 plants of `rigctl verify` and the two plants of the mismatch25_* scenarios. The rule: of the candidates that meet every
-number, the one whose worst margin (1 - value/limit over all the numbers) is largest;
-the paper scenario's RMS (≤ 0.128 N·m) is printed beside it.
+and, for the best admissible ones, on the full loop's spectral radius
+(rigctl.analysis.full_loop) over the 23 plants of `rigctl verify` and the two plants of the
+mismatch25_* scenarios. The rule: of the candidates that meet every number, the one whose
+worst margin (1 - value/limit over all the numbers) is largest among those whose full loop
+keeps ρ ≤ 0.97 on every plant; the paper scenario's RMS (≤ 0.128 N·m) is printed beside it.
 
     .venv/bin/python scripts/tune_weights.py            # the sweep (~10 min with 2 jobs)
     .venv/bin/python scripts/tune_weights.py --quick    # ω_P = 100 rad/s grid only
@@ -25,7 +26,7 @@ import math
 import multiprocessing
 from pathlib import Path
 
-from rigctl.analysis.full_loop import MISMATCHES, Mismatch, full_loop_map
+from rigctl.analysis.full_loop import MISMATCHES, RHO_MAX, Mismatch, full_loop_map
 from rigctl.control.sdc import f_c
 from rigctl.params import Reference, Scenario, load_scenario
 from rigctl.sim import report, simulate, step_responses
@@ -149,6 +150,7 @@ def main() -> None:
     cases = (*MISMATCHES, *(scenario_mismatch(n) for n in MISMATCH))
     print("\nadmissible, best first; the full loop's worst controlled-mode ρ over the 23")
     print("plants of `rigctl verify` and over the two scenario plants:")
+    chosen = None
     for worst, weights, m in [row for row in rows if row[0] >= 0.0][: args.top]:
         loop = full_loop_map(
             paper.model, with_weights(paper, weights).controller, paper.t_s_s, cases=cases
@@ -158,6 +160,9 @@ def main() -> None:
         rms = 0.128 * (1.0 - m["paper_rms"])
         print(f"{worst:+.3f} {weights} rho_verify={verify:.4f} rho_scenarios={scen:.4f} "
               f"paper_rms={rms:.4f}", flush=True)  # fmt: skip
+        if chosen is None and max(verify, scen) <= RHO_MAX:
+            chosen = weights
+    print(f"\nchosen (best worst margin with ρ <= {RHO_MAX}): {chosen}")
 
 
 if __name__ == "__main__":

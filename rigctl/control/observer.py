@@ -8,6 +8,13 @@ actuator lags and their path into Δp, which are discretised exactly (see observ
 the observer is (39) in predictor form; its gain H solves the dual (filter) Riccati
 equation (41)-(42) per ERRATA 4:  P_e = A P_e A' - A P_e C'(R_e + C P_e C')^-1 C P_e A' + Q_e,
 H = A P_e C'(R_e + C P_e C')^-1, with A = A_ed, C = C_m.
+
+One known input is added to the disturbance model (a departure from eq. 33, which holds
+q_U constant): the leakage of eq. (43), q_U = λ Δp with the model's λ, moves with Δp, so
+each step adds λ (Δp̂(k+1) - Δp̂(k)) to q̂_U and the random walk carries only what λ
+misses. Without it q̂_U lags every move of Δp by the random walk's time constant
+(~0.5 s): the torque lags a shaped step or an S-ramp, the integral (17) fills, and the
+overshoot it returns took 1.3 s to settle at ω_P = 100 rad/s (α_M = 0.3, 5 -> 10 N·m).
 """
 
 from __future__ import annotations
@@ -64,8 +71,15 @@ def observer_model(
     return a, b
 
 
+def leakage_change(dp_change_pa: float, p: RigParams) -> float:
+    """The known input to q̂_U over one step (m³/s): the leakage of eq. (43), λ Δp with the
+    model's λ, follows Δp, so the random walk of (33) carries only what λ misses."""
+    return p.leak_m3_per_s_pa * dp_change_pa
+
+
 class SdreObserver:
-    """Eq. (39): x̂(k+1) = A_ed x̂(k) + B_ed u(k) + H (y_m(k) - C_m x̂(k)).
+    """Eq. (39): x̂(k+1) = A_ed x̂(k) + B_ed u(k) + H (y_m(k) - C_m x̂(k)), and the
+    leakage's known change λ (Δp̂(k+1) - Δp̂(k)) added to q̂_U (module docstring).
 
     ``x_hat`` is the prediction of the current tick's state from the data up to the last
     tick; ``update`` consumes this tick's command and measurement. The DARE is solved in
@@ -112,8 +126,6 @@ class SdreObserver:
         h = self.gain(a_ed)
         x = self.x_hat
         x_next = a_ed @ x + b_ed @ u + h @ (y_m - x[2:4])
-        # the leakage of eq. (43) follows Δp: its change over the step is a known input to
-        # q_U, so the random walk of (33) carries only what the model's coefficient misses
-        x_next[4] += self._p.leak_m3_per_s_pa * (x_next[2] - x[2])
+        x_next[4] += leakage_change(x_next[2] - x[2], self._p)
         self.x_hat = x_next
         return h, a_ed - h @ C_M
