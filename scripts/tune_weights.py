@@ -7,14 +7,22 @@ tests/test_envelope.py, against the issue's numbers:
     settled RMS ≤ 1 % of the range, step overshoot ≤ 10 %, 2 % settling ≤ 1 s on the
     nominal plant, S-ramps within 1 N·m, no growing oscillation,
 
-and, for the best admissible ones, on the full loop's spectral radius
-(rigctl.analysis.full_loop) over the 23 plants of `rigctl verify` and the two plants of the
-mismatch25_* scenarios. The rule: of the candidates that meet every number, the one whose
-worst margin (1 - value/limit over all the numbers) is largest among those whose full loop
-keeps ρ ≤ 0.97 on every plant; the paper scenario's RMS (≤ 0.128 N·m) is printed beside it.
+and the full loop's spectral radius (rigctl.analysis.full_loop) over the 23 plants of
+`rigctl verify` and the two plants of the mismatch25_* scenarios, which move C_H, J_V, d_V,
+leakage, friction and the servo lags together. The rule: the numbers are constraints, the
+robustness is the objective. Of the candidates inside every number by --min-margin (15 %)
+or more, the one with the smallest full-loop ρ (at most 0.97); the paper scenario's RMS
+(≤ 0.128 N·m) is printed beside it.
 
-    .venv/bin/python scripts/tune_weights.py            # the sweep (~10 min with 2 jobs)
+    .venv/bin/python scripts/tune_weights.py --noise-floor-sigmas 4   # ~8 min, 2 jobs
     .venv/bin/python scripts/tune_weights.py --quick    # ω_P = 100 rad/s grid only
+
+The shipped weights are the choice with the settling band's floor at 4 σ of the Δp sensor
+noise instead of rigctl/sim.py's 3: at α_M = 1 the loop's torque jitter (the 3-tick mean of
+the true torque on a held reference, no step) has σ 0.092-0.099 N·m = 1.04-1.11 σ_Δp f_c
+and reaches 0.28-0.33 N·m = 3.1-3.7 σ within 20 s, so a 3 σ band (0.267 N·m) is left by
+noise alone, and with it a candidate passes or fails the 1 s settling by where one noise
+spike falls (seed 3: 4.3 s, 1.25 s after a step that was in its band at 0.55 s).
 """
 
 from __future__ import annotations
@@ -26,9 +34,10 @@ import math
 import multiprocessing
 from pathlib import Path
 
+import rigctl.sim
 from rigctl.analysis.full_loop import MISMATCHES, RHO_MAX, Mismatch, full_loop_map
 from rigctl.control.sdc import f_c
-from rigctl.params import Reference, Scenario, load_scenario
+from rigctl.params import ControllerParams, Reference, Scenario, load_scenario
 from rigctl.sim import report, simulate, step_responses
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "configs" / "scenarios"
@@ -127,7 +136,10 @@ def scenario_mismatch(name: str) -> Mismatch:
     return Mismatch(name, factors)
 
 
-def score(weights: dict[str, float], omega_ps: tuple[float, ...]) -> tuple[float, dict, dict]:
+def score(
+    weights: dict[str, float], omega_ps: tuple[float, ...], floor_sigmas: float
+) -> tuple[float, dict, dict]:
+    rigctl.sim.NOISE_FLOOR_SIGMAS = floor_sigmas  # in this worker's rigctl.sim
     m = margins(weights, omega_ps)
     return min(m.values()), weights, m
 
@@ -135,34 +147,45 @@ def score(weights: dict[str, float], omega_ps: tuple[float, ...]) -> tuple[float
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the grid at ω_P = 100 rad/s only")
-    ap.add_argument("--top", type=int, default=3, help="full-loop maps for this many")
+    ap.add_argument(
+        "--min-margin", type=float, default=0.15,
+        help="full-loop maps for the candidates this far (a fraction) inside every number",
+    )  # fmt: skip
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument(
+        "--noise-floor-sigmas", type=float, default=rigctl.sim.NOISE_FLOOR_SIGMAS,
+        help="the settling band's floor in σ of the Δp sensor (rigctl/sim.py; see below)",
+    )  # fmt: skip
     args = ap.parse_args()
     omega_ps = (100.0,) if args.quick else (100.0, 145.0, 190.0)
     candidates = [dict(zip(AXES, v, strict=True)) for v in itertools.product(*AXES.values())]
     with multiprocessing.Pool(args.jobs) as pool:
-        rows = pool.starmap(score, [(w, omega_ps) for w in candidates])
+        jobs = [(w, omega_ps, args.noise_floor_sigmas) for w in candidates]
+        rows = pool.starmap(score, jobs)
     for worst, weights, m in rows:
         text = " ".join(f"{k}={v:+.3f}" for k, v in m.items())
         print(f"{worst:+.3f} {weights} {text}")
-    rows.sort(key=lambda row: -row[0])
     paper = load_scenario(SCENARIOS / "paper.toml")
-    cases = (*MISMATCHES, *(scenario_mismatch(n) for n in MISMATCH))
-    print("\nadmissible, best first; the full loop's worst controlled-mode ρ over the 23")
-    print("plants of `rigctl verify` and over the two scenario plants:")
-    chosen = None
-    for worst, weights, m in [row for row in rows if row[0] >= 0.0][: args.top]:
-        loop = full_loop_map(
-            paper.model, with_weights(paper, weights).controller, paper.t_s_s, cases=cases
-        )
-        verify = max(float(c.rho_controlled.max()) for c in loop.cases[: len(MISMATCHES)])
-        scen = max(float(c.rho_controlled.max()) for c in loop.cases[len(MISMATCHES) :])
+    kept = [row for row in rows if row[0] >= args.min_margin]
+    with multiprocessing.Pool(args.jobs) as pool:
+        rhos = pool.map(loop_rho, [with_weights(paper, w).controller for _, w, _ in kept])
+    print(f"\nwithin every number by {args.min_margin:.0%} or more; the full loop's worst")
+    print("controlled-mode ρ over the 23 plants of `rigctl verify` and the mismatch25_* plants:")
+    for (worst, weights, m), (verify, scen) in zip(kept, rhos, strict=True):
         rms = 0.128 * (1.0 - m["paper_rms"])
         print(f"{worst:+.3f} {weights} rho_verify={verify:.4f} rho_scenarios={scen:.4f} "
-              f"paper_rms={rms:.4f}", flush=True)  # fmt: skip
-        if chosen is None and max(verify, scen) <= RHO_MAX:
-            chosen = weights
-    print(f"\nchosen (best worst margin with ρ <= {RHO_MAX}): {chosen}")
+              f"paper_rms={rms:.4f}")  # fmt: skip
+    best = min(range(len(kept)), key=lambda i: max(rhos[i]), default=None)
+    chosen = None if best is None or max(rhos[best]) > RHO_MAX else kept[best][1]
+    print(f"\nchosen (the smallest full-loop ρ, at most {RHO_MAX}): {chosen}")
+
+
+def loop_rho(weights: ControllerParams) -> tuple[float, float]:
+    paper = load_scenario(SCENARIOS / "paper.toml")
+    cases = (*MISMATCHES, *(scenario_mismatch(n) for n in MISMATCH))
+    loop = full_loop_map(paper.model, weights, paper.t_s_s, cases=cases)
+    rho = [float(c.rho_controlled.max()) for c in loop.cases]
+    return max(rho[: len(MISMATCHES)]), max(rho[len(MISMATCHES) :])
 
 
 if __name__ == "__main__":
