@@ -177,7 +177,7 @@ def _percent(x: float, of: float) -> float:
 
 STEP_WINDOW_S = 1.0  # after a step (and after the start from rest) errors are transients
 SETTLING_BAND = 0.02  # the 2 % band of the settling time, as a fraction of the step
-NOISE_FLOOR_SIGMAS = 3.0  # the band's floor, in σ of the Δp sensor noise (as torque)
+NOISE_FLOOR_SIGMAS = 4.5  # the band's floor, in σ of the Δp sensor noise (as torque)
 SETTLING_AVERAGE_TICKS = 3  # the torque averaged over 150 ms for the settling time
 HIGHPASS_HZ = 2.0  # corner of the oscillation indicator: tracking lag below, ringing above
 TAIL_S = 2.0  # the end of the run, where a growing oscillation would be largest
@@ -195,8 +195,10 @@ class StepResponse:
     at the hold's last tick, the hold's length, with settled false. The band is 2 % of the
     step's size, but not below NOISE_FLOOR_SIGMAS σ of the Δp sensor's noise in torque,
     σ_Δp f_c(α_M,d). Both for the same reason: the loop fed by that sensor jitters by about
-    its σ (0.07-0.09 N·m for α_M 0.8-1), and a 2 % band of a small step (0.1 N·m for
-    5 N·m) is left now and then by that jitter alone, long after the step has settled.
+    its σ (0.07-0.1 N·m for α_M 0.8-1), and a 2 % band of a small step (0.1 N·m for
+    5 N·m) is left now and then by that jitter alone, long after the step has settled. A
+    hold has ~100 ticks: a Gaussian jitter leaves ±3σ in one of them with a probability
+    of ~25 %, ±4.5σ with ~0.1 %, so the floor is 4.5σ (measured peaks: 3.1-3.7σ in 20 s).
     The mean of 3 ticks passes a third of a 5 Hz ring: ringing shows in the overshoot
     (raw ticks) and in the high-passed error of the report, not in the settling time.
     """

@@ -52,8 +52,11 @@ def euler_observer_model(x_e, omega_p, t_s, p):
 
 @pytest.fixture
 def euler_observer(monkeypatch):
+    """The observer as eq. (38) and (33) print it: Euler throughout, q_U a pure random
+    walk (no known leakage input)."""
     for module in (rigctl.control.observer, rigctl.analysis.full_loop):
         monkeypatch.setattr(module, "observer_model", euler_observer_model)
+    monkeypatch.setattr(rigctl.control.observer, "leakage_change", lambda *_: 0.0)
 
 
 def kicked_run(plant, model, weights, lin, kick, ticks):
