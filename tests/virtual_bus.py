@@ -3,8 +3,11 @@ in a thread, and an independent listener on the same channel."""
 
 from __future__ import annotations
 
+import contextlib
 import itertools
+import os
 import threading
+from collections.abc import Iterator
 
 import can
 
@@ -13,6 +16,23 @@ from rigctl.runtime.rig_io import RigInterface
 from virtual_rig.nodes import VirtualRig
 
 _channels = itertools.count()
+RIG_PRIORITY, LOOP_PRIORITY = 45, 50  # as virtual-rig and rigctl run take them
+
+
+@contextlib.contextmanager
+def realtime_thread(priority: int) -> Iterator[None]:
+    """The calling thread at SCHED_FIFO ``priority`` for the block, where permitted (Linux
+    schedules threads, not processes): the rig thread stands for hardware and the loop for
+    the real-time process, so neither waits behind the machine's other work, as in a run."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError:
+        yield
+        return
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 def run_over_virtual_bus(
@@ -41,6 +61,10 @@ def run_over_virtual_bus(
         return rig
 
     def rig_life() -> None:
+        with realtime_thread(RIG_PRIORITY):
+            rig_runs()
+
+    def rig_runs() -> None:
         for delay_s, run_s in rig_starts:
             if done.wait(delay_s):
                 return
@@ -59,7 +83,8 @@ def run_over_virtual_bus(
                        rig_timeout_s=rig_timeout_s)  # fmt: skip
     if loop_hook is not None:
         loop_hook(loop)
-    outcome = loop.run(stop=stop or (lambda: False), rearm=rearm or (lambda: False))
+    with realtime_thread(LOOP_PRIORITY):
+        outcome = loop.run(stop=stop or (lambda: False), rearm=rearm or (lambda: False))
     done.set()
     thread.join(5)
     frames = []
