@@ -20,6 +20,7 @@ from .test_startup import decoded, heartbeats, short
 from .virtual_bus import run_over_virtual_bus
 
 TICK = 30
+CODEC = FrameCodec()
 
 
 class Injected(Exception):
@@ -197,7 +198,10 @@ def test_spoofed_frames_with_valid_crcs_are_a_safe_stop_within_two_ticks(paper, 
     safe = next(c for c in loop.transitions if c.new == SafetyState.SAFE_STOP)
     first_spoof_wall_s = time.time() - time.monotonic() + spoof["sent"][0]
     assert 0.0 < (safe.wall_s - first_spoof_wall_s) / paper.t_s_s <= 2.0
-    assert_safe_on_the_bus(frames, Cause.SECOND_SENDER)
+    spoofed = CODEC.db.get_message_by_name(name)
+    ours = [m for m in frames if m.arbitration_id != spoofed.frame_id
+            or spoofed.decode(m.data) != pytest.approx(values)]  # fmt: skip
+    assert_safe_on_the_bus(ours, Cause.SECOND_SENDER)  # the spoofer may go on after it
     # the rig, given every frame of the bus in order, latches its amplifiers to neutral
     replayed = VirtualRig(can.Bus(interface="virtual", channel="replay"), short(paper, 6.0))
     for msg in frames:
