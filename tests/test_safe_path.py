@@ -199,8 +199,14 @@ def test_spoofed_frames_with_valid_crcs_are_a_safe_stop_within_two_ticks(paper, 
     first_spoof_wall_s = time.time() - time.monotonic() + spoof["sent"][0]
     assert 0.0 < (safe.wall_s - first_spoof_wall_s) / paper.t_s_s <= 2.0
     spoofed = CODEC.db.get_message_by_name(name)
-    ours = [m for m in frames if m.arbitration_id != spoofed.frame_id
-            or spoofed.decode(m.data) != pytest.approx(values)]  # fmt: skip
+
+    def is_spoof(m):
+        return m.arbitration_id == spoofed.frame_id and all(
+            spoofed.decode(m.data)[k] == pytest.approx(v) for k, v in values.items()
+        )
+
+    ours = [m for m in frames if not is_spoof(m)]
+    assert len(ours) < len(frames)  # the spoofer's frames were on the bus, and are left out
     assert_safe_on_the_bus(ours, Cause.SECOND_SENDER)  # the spoofer may go on after it
     # the rig, given every frame of the bus in order, latches its amplifiers to neutral
     replayed = VirtualRig(can.Bus(interface="virtual", channel="replay"), short(paper, 6.0))
