@@ -3,6 +3,7 @@ warm-up) ends in SAFE_STOP with its cause and exit code, and the bus shows a SAF
 heartbeat with that cause, u_P = 0 V and a finite u_M: no exception escapes the loop.
 A second sender, of commands or of samples, is a safe stop within two ticks."""
 
+import dataclasses
 import math
 import threading
 import time
@@ -20,6 +21,20 @@ from .test_startup import decoded, heartbeats, short
 from .virtual_bus import run_over_virtual_bus
 
 TICK = 30
+# These tests are about injected failures and second senders, not lost sensors: their
+# scenario tolerates the longest silence the configuration allows (stale_ticks · T_s of
+# 0.5 s), so that an in-process rig thread starved by a loaded machine is not what ends
+# the run. Staleness itself is tested in test_monitor, test_startup and test_faults.
+TOLERANT_STALE_TICKS = 10
+
+
+def tolerant(scenario, duration_s):
+    sc = short(scenario, duration_s)
+    return dataclasses.replace(
+        sc, controller=dataclasses.replace(sc.controller, stale_ticks=TOLERANT_STALE_TICKS)
+    )
+
+
 CODEC = FrameCodec()
 
 
@@ -94,7 +109,7 @@ def assert_safe_on_the_bus(frames, cause):
 def test_failure_in_a_tick_ends_in_the_safe_state(paper, case, lockstep):
     where, attr, fail, cause = INJECTIONS[case]
     # the NaN measurement is caught by the plausibility check of the next tick's estimate
-    loop, _, outcome, frames = run_over_virtual_bus(short(paper, 3.0), lockstep=lockstep,
+    loop, _, outcome, frames = run_over_virtual_bus(tolerant(paper, 3.0), lockstep=lockstep,
                                                     loop_hook=inject(where, attr, fail))  # fmt: skip
     assert outcome.exit_code == cause, outcome.message
     assert abs(outcome.ticks - TICK) <= 1, outcome.message  # the tick it was injected in
@@ -132,7 +147,7 @@ def test_a_bus_that_refuses_the_safe_frames_does_not_crash_the_stop(paper):
 
         loop.rig.bus.send = send_until_tick_30
 
-    loop, _, outcome, _ = run_over_virtual_bus(short(paper, 3.0), lockstep=False, loop_hook=hook)
+    loop, _, outcome, _ = run_over_virtual_bus(tolerant(paper, 3.0), lockstep=False, loop_hook=hook)
     assert outcome.exit_code == Cause.BUS_ERROR
     assert "on the way: tick 30: send of SERVO_P_CMD failed" in outcome.message
     assert loop.safe_path_errors
@@ -191,7 +206,7 @@ def test_spoofed_frames_with_valid_crcs_are_a_safe_stop_within_two_ticks(paper, 
         thread, spoof["sent"] = spoofer(loop.rig.bus.channel_id, name, values, start_s=2.0)
         thread.start()
 
-    loop, _, outcome, frames = run_over_virtual_bus(short(paper, 6.0), lockstep=False,
+    loop, _, outcome, frames = run_over_virtual_bus(tolerant(paper, 6.0), lockstep=False,
                                                     loop_hook=hook)  # fmt: skip
     assert outcome.exit_code == Cause.SECOND_SENDER, outcome.message
     assert what in outcome.message
