@@ -131,7 +131,7 @@ def test_a_frame_with_the_controllers_id_from_another_node_is_a_second_sender():
 
 
 @given(st.lists(st.floats(0.0, 3.0), min_size=1, max_size=12))
-def test_counter_breaks_mean_a_second_sender_only_when_three_fall_within_a_second(times):
+def test_counter_breaks_mean_a_second_sender_only_when_two_fall_within_a_second(times):
     mon = monitor()
     times = sorted(times)
     for t in times:
@@ -139,7 +139,7 @@ def test_counter_breaks_mean_a_second_sender_only_when_three_fall_within_a_secon
     feed(mon, 103.0, 2)
     last = times[-1]
     recent = [t for t in times if t >= last - 1.0]
-    if len(recent) >= 3:
+    if len(recent) >= mon.limits.sequence_breaks == 2:
         with pytest.raises(SafetyFault, match=r"DP_SENSOR \(0x100\): alive counter broken"):
             mon.check(103.01, by_ticks=False)
     else:

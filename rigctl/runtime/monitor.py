@@ -56,7 +56,9 @@ class MonitorLimits:
     stale_ticks: int
     stuck_frames: int
     arm_cycles: int
-    sequence_breaks: int = 3
+    # a restart of a sender or a lost burst breaks a sequence once; an interleaved second
+    # sender breaks it at its first frame and again at the next genuine one
+    sequence_breaks: int = 2
     sequence_window_s: float = 1.0
 
     @classmethod
