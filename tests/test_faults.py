@@ -10,6 +10,7 @@ import can
 import pytest
 
 import rigctl.control.sdre_pi
+from drivers.codec import FrameCodec
 from rigctl.control.dare import DareError
 from rigctl.params import Fault
 from rigctl.runtime.loop import ControlLoop
@@ -22,13 +23,32 @@ from .virtual_bus import run_over_virtual_bus
 
 _channels = itertools.count()
 FAULT_AT_S = 2.0
+STUCK_FRAMES = 25  # configs/controller.toml [safety]
+CODEC = FrameCodec()
 
 
-def run_with_faults(scenario, faults, *, wait_rearm=False, rearm=None, duration_s=6.0):
+def run_with_faults(scenario, faults, *, wait_rearm=False, rearm=None, duration_s=6.0,
+                    rig_hook=None):  # fmt: skip
     sc = dataclasses.replace(scenario, duration_s=duration_s)
     loop, rig, outcome, _ = run_over_virtual_bus(sc, lockstep=False, faults=faults,
-                                                 wait_rearm=wait_rearm, rearm=rearm)  # fmt: skip
+                                                 wait_rearm=wait_rearm, rearm=rearm,
+                                                 rig_hook=rig_hook)  # fmt: skip
     return loop, rig, outcome
+
+
+def record_sends(sent):
+    """A rig hook keeping (wall time, frame) of every frame the rig sends."""
+
+    def hook(rig):
+        send = rig.faults.send
+
+        def recorded(msg):
+            send(msg)
+            sent.append((time.time(), msg))
+
+        rig.faults.send = recorded
+
+    return hook
 
 
 def ticks_to_safe_stop(loop, rig, name):
@@ -50,11 +70,21 @@ def ticks_to_safe_stop(loop, rig, name):
 )
 def test_fault_leads_to_safe_stop(paper, spec, cause, max_ticks):
     name = spec.split(":")[0]
-    loop, rig, outcome = run_with_faults(paper, [parse_fault(f"{spec}@{FAULT_AT_S}+2")])
+    sent = []
+    loop, rig, outcome = run_with_faults(paper, [parse_fault(f"{spec}@{FAULT_AT_S}+2")],
+                                         rig_hook=record_sends(sent))  # fmt: skip
     assert outcome.exit_code == cause, outcome.message
     assert rig.faults.injected[name] > 0
-    ticks = ticks_to_safe_stop(loop, rig, name)
-    assert 0 < ticks <= max_ticks + 0.5  # +0.5: the tick's phase against the fault's start
+    if name == "stuck":  # counted in frames, whatever pace a loaded machine left the rig
+        dp = CODEC.frame_id("DP_SENSOR")  # thread: the 25th equal value (last reading + 24)
+        stuck = [
+            t for t, m in sent if m.arbitration_id == dp and t >= rig.faults.first_wall_s[name]
+        ]
+        safe = next(c for c in loop.transitions if c.new == SafetyState.SAFE_STOP)
+        assert 0 < (safe.wall_s - stuck[STUCK_FRAMES - 2]) / paper.t_s_s <= 1.5
+    else:
+        ticks = ticks_to_safe_stop(loop, rig, name)
+        assert 0 < ticks <= max_ticks + 0.5  # +0.5: the tick's phase against the fault's start
     assert loop.rig.write  # safe values went out: checked on the bus in the vcan tests
     assert loop.safe_commands()[0] == 0.0
 
