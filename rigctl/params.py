@@ -230,6 +230,11 @@ class Reference:
     t_s: tuple[float, ...]
     value: tuple[float, ...]
 
+    @classmethod
+    def constant(cls, value: float) -> Reference:
+        """A reference held at ``value`` for the whole run."""
+        return cls((0.0,), (value,))
+
     def __call__(self, t: float) -> float:
         knots, values = self.t_s, self.value
         if t <= knots[0]:

@@ -26,7 +26,7 @@ from drivers.codec import (
 )
 from rigctl.control.controller import ControlOutput, HstController
 from rigctl.control.sdc import f_c
-from rigctl.params import Scenario
+from rigctl.params import RigParams, Scenario
 from rigctl.runtime.safety import SafetyState
 from rigctl.telemetry.record import Sink, TickRecord
 from virtual_rig.plant import HstPlant, initial_plant_state
@@ -359,3 +359,14 @@ def report_text(result: SimResult) -> str:
     runs of one scenario (in process, over a bus) compare byte for byte."""
     rep = report(result)
     return json.dumps({k: v for k, v in rep.items() if k not in TIMING_KEYS}, sort_keys=True)
+
+
+def torque_holdable(model: RigParams, tau_nm: float, alpha_m: float, omega_p: float) -> bool:
+    """Whether the torque ``tau_nm`` can be held in steady state at α_M and ω_P with the
+    swashplate within 0.7 of its range and Δp within 80 % of its limit (eq. 9 + 43): the
+    operating points generated cases and weight sweeps may ask for."""
+    fc = f_c(alpha_m, model)
+    omega_m = (tau_nm - model.coulomb_nm) / model.d_v_nm_s_per_rad
+    flow = 2.0 * fc * max(omega_m, 0.0) + model.leak_m3_per_s_pa * tau_nm / fc
+    pump = 2.0 * model.v_p_m3_per_rad * math.tan(0.7 * model.alpha_p_max_rad) * omega_p
+    return flow <= pump and tau_nm / fc <= 0.8 * model.dp_max_pa

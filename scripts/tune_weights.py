@@ -36,9 +36,8 @@ from pathlib import Path
 
 import rigctl.sim
 from rigctl.analysis.full_loop import MISMATCHES, RHO_MAX, Mismatch, full_loop_map
-from rigctl.control.sdc import f_c
 from rigctl.params import ControllerParams, Reference, Scenario, load_scenario
-from rigctl.sim import report, simulate, step_responses
+from rigctl.sim import report, simulate, step_responses, torque_holdable
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "configs" / "scenarios"
 NOMINAL = ("steps", "ramps", "corner_low", "corner_high", "saturation")
@@ -54,20 +53,6 @@ AXES = {
 GRID = list(itertools.product((0.3, 0.5, 0.75, 1.0), (100.0, 145.0, 190.0)))
 STEPS = ((5, 10), (10, 5), (10, 25), (25, 10), (5, 45), (45, 5), (20, 40), (40, 20))
 RAMPS = ((10, 45), (45, 10), (20, 30))
-
-
-def held(value: float) -> Reference:
-    return Reference((0.0,), (value,))
-
-
-def flow_ok(sc: Scenario, tau_nm: float, alpha_m: float, omega_p: float) -> bool:
-    """As tests/test_envelope.py: the torque held with α_P within 0.7, Δp within 80 %."""
-    p = sc.model
-    fc = f_c(alpha_m, p)
-    omega_m = (tau_nm - p.coulomb_nm) / p.d_v_nm_s_per_rad
-    flow = 2.0 * fc * max(omega_m, 0.0) + p.leak_m3_per_s_pa * tau_nm / fc
-    pump = 2.0 * p.v_p_m3_per_rad * math.tan(0.7 * p.alpha_p_max_rad) * omega_p
-    return flow <= pump and tau_nm / fc <= 0.8 * p.dp_max_pa
 
 
 def with_weights(sc: Scenario, weights: dict[str, float]) -> Scenario:
@@ -102,13 +87,13 @@ def margins(weights: dict[str, float], omega_ps: tuple[float, ...]) -> dict[str,
             worst("recovery", 1.0 - step["settling_s"] / 1.0)
     paper = with_weights(load_scenario(SCENARIOS / "paper.toml"), weights)
     for (am, wp), (a, b) in itertools.product(GRID, STEPS + RAMPS):
-        if wp not in omega_ps or not flow_ok(paper, max(a, b), am, wp):
+        if wp not in omega_ps or not torque_holdable(paper.model, max(a, b), am, wp):
             continue
         ramp = (a, b) in RAMPS
         tau = Reference((0.0, 3.0, 4.0 if ramp else 3.001), (a, a, b))
         sc = dataclasses.replace(
             paper, name="grid", duration_s=tau.t_s[-1] + 2.5, seed=3, tau_m_ref_nm=tau,
-            alpha_m_ref=held(am), omega_p_rad_per_s=held(wp),
+            alpha_m_ref=Reference.constant(am), omega_p_rad_per_s=Reference.constant(wp),
         )  # fmt: skip
         r = simulate(sc)
         if ramp:

@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import itertools
-import math
 
 import numpy as np
 import pytest
@@ -24,7 +23,7 @@ from hypothesis import strategies as st
 import rigctl.control.sdre_pi
 from rigctl.control.sdc import f_c
 from rigctl.params import Reference, Scenario, load_scenario
-from rigctl.sim import report, settled_mask, simulate, step_responses
+from rigctl.sim import report, settled_mask, simulate, step_responses, torque_holdable
 
 from .conftest import SCENARIOS
 
@@ -124,24 +123,10 @@ def test_motor_gain_error_stays_stable_and_bounded():
 # ----------------------------------------------------------------- generated cases
 
 
-def held(value: float) -> Reference:
-    return Reference((0.0,), (value,))
-
-
-def flow_ok(sc: Scenario, tau_nm: float, alpha_m: float, omega_p: float) -> bool:
-    """The torque is held with the swashplate within 0.7 and Δp within 80 % of its limit."""
-    p = sc.model
-    fc = f_c(alpha_m, p)
-    omega_m = (tau_nm - p.coulomb_nm) / p.d_v_nm_s_per_rad
-    flow = 2.0 * fc * max(omega_m, 0.0) + p.leak_m3_per_s_pa * tau_nm / fc
-    pump = 2.0 * p.v_p_m3_per_rad * math.tan(0.7 * p.alpha_p_max_rad) * omega_p
-    return flow <= pump and tau_nm / fc <= 0.8 * p.dp_max_pa
-
-
 def generated(paper: Scenario, tau: Reference, alpha_m: float, omega_p: float, seed: int):
     return dataclasses.replace(
         paper, name="generated", duration_s=tau.t_s[-1] + 2.5, seed=seed, tau_m_ref_nm=tau,
-        alpha_m_ref=held(alpha_m), omega_p_rad_per_s=held(omega_p),
+        alpha_m_ref=Reference.constant(alpha_m), omega_p_rad_per_s=Reference.constant(omega_p),
     )  # fmt: skip
 
 
@@ -172,7 +157,7 @@ def grid_cases(pairs):
     return [
         pytest.param(am, wp, a, b, id=f"alpha_m={am}-omega_p={wp:g}-{a}to{b}")
         for (am, wp), (a, b) in itertools.product(GRID, pairs)
-        if flow_ok(paper, max(a, b), am, wp)
+        if torque_holdable(paper.model, max(a, b), am, wp)
     ]
 
 
@@ -207,7 +192,7 @@ def test_generated_steps_overshoot_and_settle(paper, point, level, size, up):
     allows."""
     alpha_m, omega_p, seed = point
     lo, hi = (level, level + size) if up else (level + size, level)
-    assume(max(lo, hi) <= 50.0 and flow_ok(paper, max(lo, hi), alpha_m, omega_p))
+    assume(max(lo, hi) <= 50.0 and torque_holdable(paper.model, max(lo, hi), alpha_m, omega_p))
     check_step(paper, alpha_m, omega_p, lo, hi, seed)
 
 
@@ -218,5 +203,5 @@ def test_generated_steps_overshoot_and_settle(paper, point, level, size, up):
 def test_generated_s_ramps_track_within_one_newton_metre(paper, point, a, b):
     """A 1 s S-ramp between two levels in 10-45 N·m, anywhere the pump's flow allows."""
     alpha_m, omega_p, seed = point
-    assume(abs(a - b) >= 5.0 and flow_ok(paper, max(a, b), alpha_m, omega_p))
+    assume(abs(a - b) >= 5.0 and torque_holdable(paper.model, max(a, b), alpha_m, omega_p))
     check_ramp(paper, alpha_m, omega_p, a, b, seed)
