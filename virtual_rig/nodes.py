@@ -162,6 +162,8 @@ class VirtualRig:
         self.log = RigLog(scenario.t_s_s, truth)
         self._safe_stop = _choice(self.codec, "HB_STATE", "SAFE_STOP")
         self._second_sender = _choice(self.codec, "HB_FAULT", "SECOND_SENDER")
+        self._amplifiers = {self.codec.frame_id("SERVO_P_CMD"): self.servo_p,
+                            self.codec.frame_id("SERVO_M_CMD"): self.servo_m}  # fmt: skip
         self.frame_errors = 0
         self._samples: tuple[float, float, float] | None = None
 
@@ -195,12 +197,10 @@ class VirtualRig:
 
     def _handle(self, msg: can.Message, now_s: float) -> Frame | None:
         """Servo commands go to their amplifiers; other valid frames are returned."""
-        amplifiers = {self.codec.frame_id("SERVO_P_CMD"): self.servo_p,
-                      self.codec.frame_id("SERVO_M_CMD"): self.servo_m}  # fmt: skip
         try:
             frame = self.codec.decode(msg)
         except FrameError as exc:
-            amplifier = amplifiers.get(msg.arbitration_id)
+            amplifier = self._amplifiers.get(msg.arbitration_id)
             if amplifier is not None:
                 self.frame_errors += 1
                 log.warning("%s", exc)

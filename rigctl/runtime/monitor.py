@@ -139,11 +139,14 @@ class SensorMonitor:
     def newest_s(self) -> float:
         return max(s.received_s for s in self.samples.values())
 
+    def _ticks_old(self, sample: Sample, now_s: float) -> int:
+        """Whole ticks since the sample's reception: real time's staleness measure."""
+        return int(max(0.0, now_s - sample.received_s) / self.limits.t_s_s)
+
     def fresh(self, now_s: float) -> bool:
         """Whether every sensor has a sample younger than ``stale_ticks`` ticks."""
-        limit_s = self.limits.stale_ticks * self.limits.t_s_s
         return len(self.samples) == len(self.sensors) and all(
-            now_s - s.received_s < limit_s for s in self.samples.values()
+            self._ticks_old(s, now_s) < self.limits.stale_ticks for s in self.samples.values()
         )
 
     def check_integrity(self) -> None:
@@ -183,7 +186,7 @@ class SensorMonitor:
             self._missed_ticks[name] = 0 if fresh else self._missed_ticks[name] + 1
             self._seen_at_tick[name] = sample.received_s
             age_s = max(0.0, now_s - sample.received_s)
-            missed = self._missed_ticks[name] if by_ticks else int(age_s / lim.t_s_s)
+            missed = self._missed_ticks[name] if by_ticks else self._ticks_old(sample, now_s)
             if missed >= lim.stale_ticks:
                 raise SafetyFault(Cause.RIG_LOST,
                     f"{self._fid(name)} without a new valid frame for {missed} ticks, "
