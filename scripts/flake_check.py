@@ -22,6 +22,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 PYTHON = ROOT / ".venv" / "bin" / "python"
+# a generous bound on one run in the guest (a whole vcan suite pass takes 8-12 min)
+VCAN_RUN_S = 1800
 
 
 @contextlib.contextmanager
@@ -61,17 +63,26 @@ def run_host(test: str, runs: int) -> list[bool]:
 
 
 def run_vcan(tests: list[str], runs: int) -> dict[str, list[bool]]:
-    """All runs in one guest: a shell loop writes one line per run and test."""
-    log = ROOT / ".vcan-out" / "flake-check.log"
-    log.parent.mkdir(exist_ok=True)
+    """All runs in one guest: a shell loop writes one line per run and test.
+
+    Each run's output is kept in .vcan-out/flake-check/, one file per test and run, so that
+    a failure can be read.
+    """
+    out = ROOT / ".vcan-out" / "flake-check"
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "results.log"
     log.unlink(missing_ok=True)
-    loop = "; ".join(
-        f"for i in $(seq {runs}); do {PYTHON} {' '.join(pytest_argv(t))} "
-        "-p no:hypothesispytest -p no:benchmark > /dev/null 2>&1; "
-        f'echo "{t} $?" >> {log}; done'
-        for t in tests
+    # runs outer, tests inner: a guest stopped early leaves the same count for each test
+    body = "; ".join(
+        f"{PYTHON} {' '.join(pytest_argv(t))} -p no:hypothesispytest -p no:benchmark "
+        f'> {out}/{k}-run$i.out 2>&1; echo "{t} $?" >> {log}'
+        for k, t in enumerate(tests)
     )
-    subprocess.run([str(ROOT / "scripts" / "vcan-run"), "--", "sh", "-c", loop], cwd=ROOT)
+    loop = f"for i in $(seq {runs}); do {body}; done"
+    # vcan-run's default limit (20 min) is one suite pass; allow VCAN_RUN_S per run
+    limit_s = VCAN_RUN_S * runs * len(tests)
+    subprocess.run([str(ROOT / "scripts" / "vcan-run"), "--timeout", str(limit_s), "--", "sh",
+                    "-c", loop], cwd=ROOT)  # fmt: skip
     results: dict[str, list[bool]] = {t: [] for t in tests}
     for line in log.read_text().splitlines() if log.exists() else []:
         test, _, code = line.rpartition(" ")
