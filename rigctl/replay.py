@@ -31,11 +31,12 @@ from typing import Any
 import can
 import numpy as np
 
-from drivers.codec import U_M_SIGNAL, U_P_SIGNAL, load_database, quantiser
+from drivers.codec import load_database
 from rigctl.control.controller import HstController
+from rigctl.control.tick import control_tick, scenario_controller
+from rigctl.names import X_HAT_NAMES, Measurements
 from rigctl.params import ControllerParams, Scenario, load_controller
 from rigctl.telemetry.mcap_sink import (
-    X_HAT,
     Recording,
     RecordingError,
     git_revision,
@@ -43,7 +44,6 @@ from rigctl.telemetry.mcap_sink import (
     recorded_scenario,
     tick_message,
 )
-from rigctl.telemetry.record import TickRecord
 from rigctl.telemetry.sinks import state_name
 
 # the commands on the bus, against the replayed tick message's quantised commands
@@ -137,36 +137,16 @@ def _command_frames(rec: Recording) -> dict[tuple[int, str], float]:
 
 def _controller(sc: Scenario, recorded: dict[str, Any], restart: bool) -> HstController:
     """As the loop builds it: at the start from the scenario; at a re-arm from x̂ then."""
-    k = recorded["tick"]
-    x_hat0 = np.array([recorded["x_hat"][n] for n in X_HAT]) if restart else None
-    return HstController(sc.model, sc.controller, sc.t_s_s, sc.alpha_m_ref(k * sc.t_s_s), x_hat0)
+    x_hat0 = np.array([recorded["x_hat"][n] for n in X_HAT_NAMES]) if restart else None
+    return scenario_controller(sc, recorded["tick"], x_hat0)
 
 
 def _step(ctl: HstController, sc: Scenario, recorded: dict[str, Any]) -> dict[str, Any]:
     """One tick as the loop runs it, on the recorded samples; its tick message."""
-    k = recorded["tick"]
-    t = k * sc.t_s_s
-    tau_ref, alpha_ref = sc.tau_m_ref_nm(t), sc.alpha_m_ref(t)
-    dp, omega_m = recorded["dp_pa"], recorded["omega_m_rad_per_s"]
-    omega_p = recorded["omega_p_rad_per_s"]
-    out = ctl.step(dp, omega_m, omega_p, tau_ref, alpha_ref)
-    record = TickRecord(
-        tick=k,
-        t_s=t,
-        wall_s=0.0,
-        tau_ref_nm=tau_ref,
-        alpha_m_ref=alpha_ref,
-        omega_p_rad_per_s=omega_p,
-        dp_pa=dp,
-        omega_m_rad_per_s=omega_m,
-        output=out,
-        u_p_sent_v=quantiser(U_P_SIGNAL)(out.u_p_v),
-        u_m_sent_v=quantiser(U_M_SIGNAL)(out.u_m_v),
-        lateness_s=0.0,
-        compute_s=0.0,
-        state=0,
+    measured = Measurements(
+        recorded["dp_pa"], recorded["omega_m_rad_per_s"], recorded["omega_p_rad_per_s"]
     )
-    return tick_message(record)
+    return tick_message(control_tick(ctl, sc, recorded["tick"], measured))
 
 
 def _notes(rec: Recording, controller_file: Path | None) -> list[str]:

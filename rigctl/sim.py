@@ -16,77 +16,21 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from drivers.codec import (
-    DP_SIGNAL,
-    OMEGA_M_SIGNAL,
-    OMEGA_P_SIGNAL,
-    U_M_SIGNAL,
-    U_P_SIGNAL,
-    quantiser,
-)
-from rigctl.control.controller import ControlOutput, HstController
+from drivers.codec import DP_SIGNAL, OMEGA_M_SIGNAL, OMEGA_P_SIGNAL, quantiser
 from rigctl.control.sdc import f_c
+from rigctl.control.tick import control_tick, scenario_controller
+from rigctl.names import COL, CONTROL_COLUMNS, PLANT_COLUMNS, TRACE_COLUMNS, Measurements
 from rigctl.params import RigParams, Scenario
 from rigctl.runtime.safety import SafetyState
 from rigctl.telemetry.record import Sink, TickRecord
-from virtual_rig.plant import HstPlant, initial_plant_state
+from virtual_rig.plant import HstPlant, initial_plant_state, plant_row
+
+__all__ = ["COL", "CONTROL_COLUMNS", "PLANT_COLUMNS", "TRACE_COLUMNS"]  # the trace's schema
 
 if TYPE_CHECKING:
     from rigctl.telemetry.rerun_sink import RigTruthLogger
 
 SETTLE_S = 2.0  # the start-up transient left out of the error metrics
-
-# What the controller knows at tick k; the runtime logs the same columns.
-CONTROL_COLUMNS = (
-    "t_s",
-    "tau_ref_nm",
-    "alpha_m_ref",
-    "omega_p_meas_rad_per_s",
-    "dp_meas_pa",
-    "omega_m_meas_rad_per_s",
-    "tau_est_nm",
-    "alpha_p_est",
-    "alpha_m_est",
-    "dp_est_pa",
-    "omega_m_est_rad_per_s",
-    "q_u_est_m3_per_s",
-    "tau_u_est_nm",
-    "u_p_v",
-    "u_m_v",
-    "u_fb_v",
-    "u_dc_v",
-    "tau_ref_shaped_nm",
-    "w_nm_s",
-    "u_m_wanted_v",
-)
-# What only the plant knows at tick k; the virtual rig logs the same columns.
-PLANT_COLUMNS = (
-    "omega_p_rad_per_s",
-    "tau_true_nm",
-    "alpha_p_true",
-    "alpha_m_true",
-    "dp_true_pa",
-    "omega_m_true_rad_per_s",
-    "q_u_true_m3_per_s",
-    "tau_u_true_nm",
-)
-TRACE_COLUMNS = CONTROL_COLUMNS + PLANT_COLUMNS
-COL = {name: i for i, name in enumerate(TRACE_COLUMNS)}
-
-
-def control_row(
-    t: float, tau_ref: float, alpha_ref: float, measured: tuple[float, float, float],
-    out: ControlOutput, u_p: float, u_m: float,
-) -> tuple[float, ...]:  # fmt: skip
-    """CONTROL_COLUMNS of one tick; ``measured`` = (ω_P, Δp, ω_M) as the controller got them."""
-    return (t, tau_ref, alpha_ref, *measured, out.torque_est_nm, *out.x_hat,
-            u_p, u_m, out.u_fb_v, out.u_dc_v, out.tau_ref_shaped_nm, out.w_nm_s,
-            out.u_m_wanted_v)  # fmt: skip
-
-
-def plant_row(plant: HstPlant, omega_p: float) -> tuple[float, ...]:
-    """PLANT_COLUMNS of the plant's present state."""
-    return (omega_p, plant.torque_nm(), *plant.x, *plant.disturbances(omega_p))
 
 
 @dataclass(frozen=True)
@@ -112,35 +56,28 @@ def simulate(
     sc = scenario
     t_s = sc.t_s_s
     q_dp, q_om, q_op = quantiser(DP_SIGNAL), quantiser(OMEGA_M_SIGNAL), quantiser(OMEGA_P_SIGNAL)
-    q_up, q_um = quantiser(U_P_SIGNAL), quantiser(U_M_SIGNAL)
 
-    alpha_m0 = sc.alpha_m_ref(0.0)
-    plant = HstPlant(sc.plant, initial_plant_state(alpha_m0), seed=sc.seed)
-    ctrl = HstController(sc.model, sc.controller, t_s, alpha_m0)
+    plant = HstPlant(sc.plant, initial_plant_state(sc.alpha_m_ref(0.0)), seed=sc.seed)
+    ctrl = scenario_controller(sc)
     trace = np.empty((sc.ticks, len(TRACE_COLUMNS)))
     a_cl = np.empty((sc.ticks, 3, 3))
     a_err = np.empty((sc.ticks, 6, 6))
 
     start = time.perf_counter()
     for k in range(sc.ticks):
-        t = k * t_s
-        omega_p = sc.omega_p_rad_per_s(t)
-        tau_ref, alpha_ref = sc.tau_m_ref_nm(t), sc.alpha_m_ref(t)
+        omega_p = sc.omega_p_rad_per_s(k * t_s)
         dp_meas, om_meas = plant.measure()
-        measured = (q_op(omega_p), q_dp(dp_meas), q_om(om_meas))
-
-        out = ctrl.step(measured[1], measured[2], measured[0], tau_ref, alpha_ref)
-        u_p, u_m = q_up(out.u_p_v), q_um(out.u_m_v)
+        tick = control_tick(ctrl, sc, k, Measurements(q_dp(dp_meas), q_om(om_meas), q_op(omega_p)))
+        out = tick.output
 
         truth_row = plant_row(plant, omega_p)
-        trace[k] = control_row(t, tau_ref, alpha_ref, measured, out, u_p, u_m) + truth_row
+        trace[k] = tick.row() + truth_row
         if sink is not None:
-            sink.tick(TickRecord(k, t, time.time(), tau_ref, alpha_ref, *measured, out, u_p, u_m,
-                                 0.0, 0.0, SafetyState.RUNNING))  # fmt: skip
+            sink.tick(TickRecord(tick, time.time(), 0.0, 0.0, SafetyState.RUNNING))
         if truth is not None:
-            truth.log(k, t, dict(zip(PLANT_COLUMNS, truth_row, strict=True)))
+            truth.log(k, tick.t_s, dict(zip(PLANT_COLUMNS, truth_row, strict=True)))
         a_cl[k], a_err[k] = out.a_closed_loop, out.a_observer_error
-        plant.step(u_p, u_m, omega_p, t_s)
+        plant.step(tick.u_p_sent_v, tick.u_m_sent_v, omega_p, t_s)
         if progress is not None and (k + 1) % 200 == 0:
             progress(k + 1)
     return SimResult(sc, trace, a_cl, a_err, time.perf_counter() - start)

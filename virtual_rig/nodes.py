@@ -25,10 +25,10 @@ import can
 import numpy as np
 
 from drivers.codec import SYNC_HELLO, Frame, FrameCodec, FrameError
+from rigctl.names import PLANT_COLUMNS
 from rigctl.params import Fault, Scenario
-from rigctl.sim import PLANT_COLUMNS, plant_row
 from virtual_rig.faults import FaultInjector
-from virtual_rig.plant import HstPlant, initial_plant_state
+from virtual_rig.plant import HstPlant, initial_plant_state, plant_row
 
 if TYPE_CHECKING:
     from rigctl.telemetry.rerun_sink import RigTruthLogger

@@ -128,3 +128,8 @@ class HstPlant:
 
 def _axpy(x: State, a: float, d: State) -> State:
     return (x[0] + a * d[0], x[1] + a * d[1], x[2] + a * d[2], x[3] + a * d[3])
+
+
+def plant_row(plant: HstPlant, omega_p: float) -> tuple[float, ...]:
+    """PLANT_COLUMNS (rigctl.names) of the plant's present state."""
+    return (omega_p, plant.torque_nm(), *plant.x, *plant.disturbances(omega_p))

@@ -42,9 +42,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from rigctl.control.controller import HstController
+from rigctl.control.controller import HstController, initial_estimate
 from rigctl.control.disturbance import lumped_disturbance
 from rigctl.control.observer import observer_model
+from rigctl.names import ALPHA_P, DP, OMEGA_M, Q_U, TAU_U
 from virtual_rig.plant import HstPlant
 
 if TYPE_CHECKING:
@@ -252,7 +253,7 @@ class LoopMap:
         # the parameter sets are frozen: the copies of the controller share them
         self._shared = {id(model): model, id(self._weights): self._weights}
         # one tick warms the Riccati solvers' start near the trim; the state is set anew
-        self._base.step(x_hat[2], x_hat[3], point[1], point[2], point[0])
+        self._base.step(x_hat[DP], x_hat[OMEGA_M], point[1], point[2], point[0])
 
     def step(self, z: np.ndarray) -> tuple[np.ndarray, float]:
         """F(z), and u_FB + u_DC of that tick: the u_P of eq. (32) before its clip."""
@@ -340,11 +341,13 @@ def linearise(
     x = np.array([pt.alpha_p[0], pt.alpha_m[0], pt.dp_pa[0], pt.omega_m_rad_per_s[0]])
     u = np.array([pt.u_p_v[0], pt.u_m_v[0]])
     # the observer's own steady state with zero innovation: its model's rates give q̂_U, τ̂_U
-    x_hat = np.array([model.k_p_per_v * u[0], alpha_m_ref, x[2], x[3], 0.0, 0.0])
+    x_hat = initial_estimate(alpha_m_ref)
+    x_hat[ALPHA_P], x_hat[DP], x_hat[OMEGA_M] = model.k_p_per_v * u[0], x[DP], x[OMEGA_M]
     a_ed, b_ed = observer_model(x_hat, omega_p, t_s_s, model)
     rate = a_ed @ x_hat + b_ed @ u - x_hat
-    x_hat[4], x_hat[5] = rate[2] / -a_ed[2, 4], rate[3] / -a_ed[3, 5]
-    v = lumped_disturbance(alpha_m_ref, x[3], x_hat[4], model)
+    x_hat[Q_U] = rate[DP] / -a_ed[DP, Q_U]
+    x_hat[TAU_U] = rate[OMEGA_M] / -a_ed[OMEGA_M, TAU_U]
+    v = lumped_disturbance(alpha_m_ref, x[OMEGA_M], x_hat[Q_U], model)
     loop = LoopMap(plant, model, weights, t_s_s, point, x_hat)
     scale = state_scale(model)
 

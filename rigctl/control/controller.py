@@ -32,6 +32,7 @@ from rigctl.control.reference import (
 )
 from rigctl.control.sdc import f_c, f_pump
 from rigctl.control.sdre_pi import SdrePiFeedback, design_model
+from rigctl.names import ALPHA_M, ALPHA_P, DP, OMEGA_M, Q_U, X_HAT_SIZE
 
 if TYPE_CHECKING:
     from rigctl.params import ControllerParams, RigParams
@@ -43,7 +44,7 @@ class ControlOutput:
     u_m_v: float  # eq. (13), clipped likewise
     u_fb_v: float  # eq. (25), with the reference feedforward (reference.py)
     u_dc_v: float  # eq. (31)
-    x_hat: np.ndarray  # x̂(k) = [α_P, α_M, Δp, ω_M, q_U, τ_U], the estimate the laws used
+    x_hat: np.ndarray  # x̂(k), the estimate the laws used (layout: rigctl.names)
     torque_est_nm: float  # f_c(α̂_M) Δp̂, the output y of eq. (15)
     w_nm_s: float  # the integral state of eq. (17) used in this tick's law
     k_w: np.ndarray  # eq. (24)
@@ -58,7 +59,9 @@ class ControlOutput:
 
 def initial_estimate(alpha_m_ref0: float) -> np.ndarray:
     """The rig at rest: swashplate neutral, motor at its commanded angle, no disturbance."""
-    return np.array([0.0, alpha_m_ref0, 0.0, 0.0, 0.0, 0.0])
+    x = np.zeros(X_HAT_SIZE)
+    x[ALPHA_M] = alpha_m_ref0
+    return x
 
 
 class HstController:
@@ -81,7 +84,7 @@ class HstController:
         self.observer = SdreObserver(model, weights, t_s_s, x0)
         # starts from the estimated torque: at rest 0, at a re-arm what the rig holds
         self.generator = (
-            TorqueReferenceGenerator(weights, t_s_s, f_c(x0[1], model) * x0[2])
+            TorqueReferenceGenerator(weights, t_s_s, f_c(x0[ALPHA_M], model) * x0[DP])
             if weights.reference_state_feedforward and weights.reference_generator
             else None
         )
@@ -96,7 +99,7 @@ class HstController:
     ) -> ControlOutput:
         p = self._p
         x = self.observer.x_hat
-        alpha_p, alpha_m, dp, omega_m, q_u = x[0], x[1], x[2], x[3], x[4]
+        alpha_p, alpha_m, dp, omega_m, q_u = x[ALPHA_P], x[ALPHA_M], x[DP], x[OMEGA_M], x[Q_U]
 
         u_m = self.feedforward.step(alpha_m_ref)
         m = design_model(alpha_p, alpha_m, omega_p_rad_per_s, self._t_s, p)
@@ -146,12 +149,12 @@ class HstController:
         """The torque the integral tracks and the reference state of the law (25):
         r and [0, r/f_c] or [0, 0] without the generator, else τ_s and its x_r, u_r."""
         p = self._p
-        torque_per_pa = f_c(x[1], p)
+        torque_per_pa = f_c(x[ALPHA_M], p)
         if self.generator is None:
             dp_ref = torque_ref_nm / torque_per_pa if self._reference_state else 0.0
             return torque_ref_nm, ReferenceState(0.0, dp_ref, 0.0)
-        f = f_pump(x[0], omega_p, p)
-        v = lumped_disturbance(x[1], x[3], x[4], p)
+        f = f_pump(x[ALPHA_P], omega_p, p)
+        v = lumped_disturbance(x[ALPHA_M], x[OMEGA_M], x[Q_U], p)
         limits = rate_limits(torque_per_pa, f, omega_p, v, p, self._weights)
         shaped = self.generator.step(torque_ref_nm, limits)
         return shaped.tau_nm, reference_state(shaped, torque_per_pa, f, self._t_s, p)

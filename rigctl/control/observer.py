@@ -26,6 +26,7 @@ import numpy as np
 
 from rigctl.control.dare import solve_dare
 from rigctl.control.sdc import f_2, f_3, f_pump
+from rigctl.names import DP, Q_U
 
 if TYPE_CHECKING:
     from rigctl.params import ControllerParams, RigParams
@@ -126,6 +127,6 @@ class SdreObserver:
         h = self.gain(a_ed)
         x = self.x_hat
         x_next = a_ed @ x + b_ed @ u + h @ (y_m - x[2:4])
-        x_next[4] += leakage_change(x_next[2] - x[2], self._p)
+        x_next[Q_U] += leakage_change(x_next[DP] - x[DP], self._p)
         self.x_hat = x_next
         return h, a_ed - h @ C_M

@@ -61,6 +61,8 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
+from rigctl.names import OMEGA_M, TAU_U
+
 if TYPE_CHECKING:
     from rigctl.params import ControllerParams, RigParams
 
@@ -210,5 +212,5 @@ def motor_flow_change(
     controller adds. Without it the motor's flow while it accelerates along a 1 s ramp
     leaves the torque ~1 N·m behind even on true states.
     """
-    omega_dot = (tau_s_nm - p.d_v_nm_s_per_rad * x_hat[3] - x_hat[5]) / p.j_v_kg_m2
+    omega_dot = (tau_s_nm - p.d_v_nm_s_per_rad * x_hat[OMEGA_M] - x_hat[TAU_U]) / p.j_v_kg_m2
     return -2.0 * f_c_m3_per_rad * 1.5 * t_s_s * omega_dot

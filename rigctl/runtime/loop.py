@@ -30,14 +30,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.codec import SYNC_HELLO, U_M_SIGNAL, U_P_SIGNAL, quantiser
-from rigctl.control.controller import HstController
+from drivers.codec import SYNC_HELLO
 from rigctl.control.dare import DareError
+from rigctl.control.tick import (
+    control_tick,
+    quantised_u_m,
+    rearm_estimate,
+    scenario_controller,
+)
+from rigctl.names import ALPHA_M, CONTROL_COLUMNS, Measurements
 from rigctl.params import Scenario
 from rigctl.runtime.monitor import MonitorLimits, SensorMonitor
 from rigctl.runtime.rig_io import SENSORS, RigInterface, sensor_specs
 from rigctl.runtime.safety import Cause, SafetyFault, SafetyState, plausibility_error
-from rigctl.sim import CONTROL_COLUMNS, control_row
 from rigctl.telemetry.record import StateChange, TickRecord
 
 
@@ -161,8 +166,7 @@ class ControlLoop:
             sensor_specs(rig.codec), MonitorLimits.of(scenario.t_s_s, scenario.controller)
         )
         rig.monitor = self.monitor
-        self.controller = self._new_controller(scenario.alpha_m_ref(0.0))
-        self._q_u_p, self._q_u_m = quantiser(U_P_SIGNAL), quantiser(U_M_SIGNAL)
+        self.controller = scenario_controller(scenario)
         self.state = SafetyState.INIT
         self.cause = Cause.NONE
         self.stats = TickStats()
@@ -177,10 +181,6 @@ class ControlLoop:
         # what failed on the way to the safe state (a bus that refused the safe frames, a
         # telemetry sink that raised): reported in the outcome, never raised
         self.safe_path_errors: list[str] = []
-
-    def _new_controller(self, alpha_m_ref: float, x_hat0: np.ndarray | None = None):
-        sc = self.scenario
-        return HstController(sc.model, sc.controller, sc.t_s_s, alpha_m_ref, x_hat0)
 
     # ----------------------------------------------------------------- public
 
@@ -243,9 +243,9 @@ class ControlLoop:
         arming. A configuration the laws cannot solve fails here, as NUMERICAL."""
         sc = self.scenario
         try:
-            copy.deepcopy(self.controller).step(
-                0.0, 0.0, sc.omega_p_rad_per_s(0.0), sc.tau_m_ref_nm(0.0), sc.alpha_m_ref(0.0)
-            )
+            tick = control_tick(copy.deepcopy(self.controller), sc, 0,
+                                Measurements(0.0, 0.0, sc.omega_p_rad_per_s(0.0)))  # fmt: skip
+            _ = tick.u_p_sent_v, tick.u_m_sent_v  # the quantisers' first calls, too
         except CONTROLLER_ERRORS as exc:
             raise SafetyFault(Cause.NUMERICAL, f"warm-up step failed: {exc}") from exc
 
@@ -270,45 +270,39 @@ class ControlLoop:
         return wake, lateness
 
     def _tick(
-        self, k: int, now: float, measured: tuple[float, float, float] | None = None
+        self, k: int, now: float, measured: Measurements | None = None
     ) -> Callable[[float, float, float], TickRecord]:
         """Read -> update -> write; returns the tick's telemetry record, less its timing."""
         sc = self.scenario
         if measured is None:
-            measured = self._read(now)  # (ω_P, Δp, ω_M)
-        t = k * sc.t_s_s
-        tau_ref, alpha_ref = sc.tau_m_ref_nm(t), sc.alpha_m_ref(t)
+            measured = self._read(now)
         try:
-            out = self.controller.step(measured[1], measured[2], measured[0], tau_ref, alpha_ref)
+            tick = control_tick(self.controller, sc, k, measured)
         except CONTROLLER_ERRORS as exc:
             raise SafetyFault(Cause.NUMERICAL, f"controller failed: {exc}") from exc
+        out = tick.output
         error = plausibility_error(out.x_hat, sc.model)
         if error is None and not (np.isfinite([out.u_p_v, out.u_m_v]).all()
                                   and np.isfinite(out.k_w).all()):  # fmt: skip
             error = f"non-finite command or gain: u_P {out.u_p_v}, u_M {out.u_m_v}, k_w {out.k_w}"
         if error is not None:
             raise SafetyFault(Cause.NUMERICAL, error)
-        self._alpha_m_good = float(out.x_hat[1])
+        self._alpha_m_good = float(out.x_hat[ALPHA_M])
         self.rig.write(out.u_p_v, out.u_m_v)
         self.rig.heartbeat(self.state, Cause.NONE, k)
         if self.lockstep:
             self.rig.sync(k)
-        # what went on the bus: the commands as the DBC quantised them
-        u_p, u_m = self._q_u_p(out.u_p_v), self._q_u_m(out.u_m_v)
-        self._u_p_safe = u_p
+        self._u_p_safe = tick.u_p_sent_v  # what went on the bus, as the DBC quantised it
         if self.keep_trace:
-            self.rows.append(control_row(t, tau_ref, alpha_ref, measured, out, u_p, u_m))
+            self.rows.append(tick.row())
             self.a_closed_loop.append(out.a_closed_loop)
             self.a_observer_error.append(out.a_observer_error)
-        return lambda wall, lateness, compute: TickRecord(
-            k, t, wall, tau_ref, alpha_ref, *measured, out, u_p, u_m, lateness, compute,
-            self.state,
-        )  # fmt: skip
+        return lambda wall, lateness, compute: TickRecord(tick, wall, lateness, compute,
+                                                          self.state)  # fmt: skip
 
-    def _read(self, now: float) -> tuple[float, float, float]:
-        """(ω_P, Δp, ω_M), the newest valid samples; SafetyFault from the monitor."""
-        dp, omega_m, omega_p = self.monitor.check(now, by_ticks=self.lockstep)
-        return omega_p, dp, omega_m
+    def _read(self, now: float) -> Measurements:
+        """The newest valid samples; SafetyFault from the monitor."""
+        return Measurements(*self.monitor.check(now, by_ticks=self.lockstep))
 
     # ----------------------------------------------------------------- safe stop
 
@@ -319,7 +313,7 @@ class ControlLoop:
         step = self.safety.safe_ramp_u_p_v_per_s * self.scenario.t_s_s
         u_p = self._u_p_safe
         self._u_p_safe = 0.0 if step == 0.0 or abs(u_p) <= step else u_p - step * np.sign(u_p)
-        return self._u_p_safe, self._q_u_m(self._alpha_m_good / self.scenario.model.k_m_per_v)
+        return self._u_p_safe, quantised_u_m(self._alpha_m_good / self.scenario.model.k_m_per_v)
 
     def _leave_after_fault(self) -> bool:
         """Without re-arm, the loop ends once u_P is at 0 V; in lockstep at once (the rig
@@ -367,11 +361,10 @@ class ControlLoop:
         self._send_safe(k)
         return None
 
-    def _rearm(self, k: int, measured: tuple[float, float, float]) -> None:
+    def _rearm(self, k: int, measured: Measurements) -> None:
         """A new controller from the measurements, at the scenario's present reference."""
-        alpha_ref = self.scenario.alpha_m_ref(k * self.scenario.t_s_s)
-        x_hat0 = np.array([0.0, self._alpha_m_good, measured[1], measured[2], 0.0, 0.0])
-        self.controller = self._new_controller(alpha_ref, x_hat0)
+        x_hat0 = rearm_estimate(self._alpha_m_good, measured)
+        self.controller = scenario_controller(self.scenario, k, x_hat0)
         self.cause = Cause.NONE
         self._set_state(SafetyState.ARMED, "re-arm requested, sensors fresh", k)
         self._set_state(SafetyState.RUNNING, "re-armed", k)

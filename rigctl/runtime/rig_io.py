@@ -16,7 +16,7 @@ from rigctl.runtime.monitor import MonitorLimits, Sample, SensorMonitor, SensorS
 from rigctl.runtime.safety import Cause, SafetyFault
 from rigctl.telemetry.record import NullSink, Sink
 
-# sensor frame -> its signal
+# sensor frame -> its signal, in the order of rigctl.names.Measurements
 SENSORS = {
     "DP_SENSOR": "DP_PA",
     "OMEGA_M_SENSOR": "OMEGA_M_RAD_PER_S",

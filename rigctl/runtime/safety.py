@@ -7,6 +7,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from rigctl.names import ALPHA_M, ALPHA_P, DP, OMEGA_M
+
 if TYPE_CHECKING:
     from rigctl.params import RigParams
 
@@ -43,10 +45,10 @@ def plausibility_error(x_hat: np.ndarray, p: RigParams) -> str | None:
     """Why an estimate is outside the physical envelope (25 % beyond the rig's limits)."""
     span = p.omega_m_max_rad_per_s - p.omega_m_min_rad_per_s
     limits = (
-        ("α_P", x_hat[0], -1.25, 1.25),
-        ("α_M", x_hat[1], p.eps_m - 0.25, 1.25),
-        ("Δp", x_hat[2], -1.25 * p.dp_max_pa, 1.25 * p.dp_max_pa),
-        ("ω_M", x_hat[3], p.omega_m_min_rad_per_s - 0.25 * span,
+        ("α_P", x_hat[ALPHA_P], -1.25, 1.25),
+        ("α_M", x_hat[ALPHA_M], p.eps_m - 0.25, 1.25),
+        ("Δp", x_hat[DP], -1.25 * p.dp_max_pa, 1.25 * p.dp_max_pa),
+        ("ω_M", x_hat[OMEGA_M], p.omega_m_min_rad_per_s - 0.25 * span,
          p.omega_m_max_rad_per_s + 0.25 * span),
     )  # fmt: skip
     if not np.isfinite(x_hat).all():

@@ -3,7 +3,7 @@
 Every entity is a :class:`rerun.Scalars` series of one quantity in its SI unit (the unit is
 in the series' name), one scalar per series and tick. The controller logs under ``ctl/``,
 ``sched/`` and ``safety/``; the virtual rig logs its ground truth under ``rig/truth/``, one
-entity per column of :data:`rigctl.sim.PLANT_COLUMNS`, into the same recording, so each
+entity per column of :data:`rigctl.names.PLANT_COLUMNS`, into the same recording, so each
 estimate shares its plot with the truth.
 """
 
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import rerun.blueprint as rrb
 
-from rigctl.sim import PLANT_COLUMNS
+from rigctl.names import PLANT_COLUMNS
 
 Rgb = tuple[int, int, int]
 

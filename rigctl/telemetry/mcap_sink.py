@@ -53,6 +53,8 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from drivers.codec import load_database
+from rigctl.control.tick import ControlTick
+from rigctl.names import X_HAT_NAMES
 from rigctl.params import Scenario, load_scenario, read_toml
 from rigctl.telemetry.queue import TelemetryQueue
 from rigctl.telemetry.record import StateChange, TickRecord
@@ -63,7 +65,6 @@ SCHEDULER_TOPIC = "/scheduler"
 STATE_TOPIC = "/safety/state"
 FRAME_TOPICS = {"rx": "/can/rx", "tx": "/can/tx"}
 SIGNALS_TOPIC = "/can/signals/{}"
-X_HAT = ("alpha_p", "alpha_m", "dp_pa", "omega_m_rad_per_s", "q_u_m3_per_s", "tau_u_nm")
 ROOT = Path(__file__).resolve().parents[2]
 
 _NUMBER = {"type": "number"}
@@ -115,7 +116,7 @@ TICK_SCHEMA = _schema(
         "x_hat": {
             "type": "object",
             "description": "x̂(k), the estimate the laws used",
-            "properties": dict.fromkeys(X_HAT, _NUMBER),
+            "properties": dict.fromkeys(X_HAT_NAMES, _NUMBER),
         },
         "w_nm_s": {"type": "number", "description": "integral state, eq. (17)"},
         "k_w": {**_ARRAY, "description": "SDRE PI gain, eq. (24), on [α_P, Δp, w]"},
@@ -172,19 +173,19 @@ def _signals_schema(message: Any) -> bytes:
     return _schema(f"rigctl.signals.{message.name}", message.comment or message.name, props)
 
 
-def tick_message(r: TickRecord) -> dict[str, Any]:
+def tick_message(c: ControlTick) -> dict[str, Any]:
     """The ``/control/tick`` message of a tick: its controller inputs and outputs only
     (no timing), so a replay of the same inputs must give the same message."""
-    o = r.output
+    o, m = c.output, c.measured
     return {
-        "tick": r.tick,
-        "t_s": float(r.t_s),
-        "tau_ref_nm": float(r.tau_ref_nm),
-        "alpha_m_ref": float(r.alpha_m_ref),
-        "omega_p_rad_per_s": float(r.omega_p_rad_per_s),
-        "dp_pa": float(r.dp_pa),
-        "omega_m_rad_per_s": float(r.omega_m_rad_per_s),
-        "x_hat": dict(zip(X_HAT, np.asarray(o.x_hat, dtype=float).tolist(), strict=True)),
+        "tick": c.tick,
+        "t_s": float(c.t_s),
+        "tau_ref_nm": float(c.tau_ref_nm),
+        "alpha_m_ref": float(c.alpha_m_ref),
+        "omega_p_rad_per_s": float(m.omega_p_rad_per_s),
+        "dp_pa": float(m.dp_pa),
+        "omega_m_rad_per_s": float(m.omega_m_rad_per_s),
+        "x_hat": dict(zip(X_HAT_NAMES, np.asarray(o.x_hat, dtype=float).tolist(), strict=True)),
         "w_nm_s": float(o.w_nm_s),
         "k_w": np.asarray(o.k_w, dtype=float).tolist(),
         "k_v": [float(v) for v in o.k_v],
@@ -192,8 +193,8 @@ def tick_message(r: TickRecord) -> dict[str, Any]:
         "u_dc_v": float(o.u_dc_v),
         "u_p_v": float(o.u_p_v),
         "u_m_v": float(o.u_m_v),
-        "u_p_sent_v": float(r.u_p_sent_v),
-        "u_m_sent_v": float(r.u_m_sent_v),
+        "u_p_sent_v": float(c.u_p_sent_v),
+        "u_m_sent_v": float(c.u_m_sent_v),
         "torque_est_nm": float(o.torque_est_nm),
         "h": np.asarray(o.h, dtype=float).tolist(),
     }
@@ -394,13 +395,13 @@ class _McapWriter:
 
     def _tick(self, r: TickRecord, dropped: int) -> None:
         wall_ns = round(r.wall_s * 1e9)
-        self._add(self._tick_channel, wall_ns, tick_message(r))
+        self._add(self._tick_channel, wall_ns, tick_message(r.control))
         missed = not self._lockstep and r.lateness_s + r.compute_s > self._t_s_s
         self._add(
             self._sched_channel,
             wall_ns,
             {
-                "tick": r.tick,
+                "tick": r.control.tick,
                 "wall_s": r.wall_s,
                 "lateness_s": r.lateness_s,
                 "compute_s": r.compute_s,

@@ -7,24 +7,16 @@ from typing import Protocol
 
 import can
 
-from rigctl.control.controller import ControlOutput
+from rigctl.control.tick import ControlTick
 
 
 @dataclass(frozen=True)
 class TickRecord:
-    """One tick of the loop: its inputs, the controller's internals and its timing."""
+    """One tick of the loop: the controller's tick (inputs, internals, commands) and its
+    timing."""
 
-    tick: int
-    t_s: float  # tick time k·T_s (the scenario's clock)
+    control: ControlTick
     wall_s: float  # time.time() at the tick's start
-    tau_ref_nm: float
-    alpha_m_ref: float
-    omega_p_rad_per_s: float  # as measured (quantised)
-    dp_pa: float
-    omega_m_rad_per_s: float
-    output: ControlOutput
-    u_p_sent_v: float  # the commands as they went on the bus (DBC-quantised)
-    u_m_sent_v: float
     lateness_s: float  # real time: wake-up after the deadline; lockstep: 0
     compute_s: float  # read -> write of this tick
     state: int  # SafetyState

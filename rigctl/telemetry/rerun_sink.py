@@ -41,6 +41,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 import rerun_cli
 
+from rigctl.names import ALPHA_M, ALPHA_P, DP, OMEGA_M, Q_U, TAU_U
 from rigctl.params import Scenario
 from rigctl.telemetry import blueprint as bp
 from rigctl.telemetry.queue import TelemetryQueue
@@ -191,19 +192,19 @@ def _arrow(
 
 def _tick_rows(r: TickRecord, dropped: int) -> dict[str, tuple[float, ...]]:
     """The controller's entities at one tick (the order of each Series' names)."""
-    o = r.output
-    x = o.x_hat  # [α_P, α_M, Δp, ω_M, q_U, τ_U]
+    c = r.control
+    o, m, x = c.output, c.measured, c.output.x_hat
     return {
-        bp.TORQUE.path: (r.tau_ref_nm, o.torque_est_nm),
-        bp.DP.path: (r.dp_pa, float(x[2])),
-        bp.OMEGA_M.path: (r.omega_m_rad_per_s, float(x[3])),
-        bp.OMEGA_P.path: (r.omega_p_rad_per_s,),
-        bp.ALPHA_M.path: (r.alpha_m_ref, float(x[1])),
-        bp.ALPHA_P.path: (float(x[0]),),
-        bp.Q_U.path: (float(x[4]),),
-        bp.TAU_U.path: (float(x[5]),),
-        bp.U_P.path: (o.u_p_v, o.u_fb_v, o.u_dc_v, r.u_p_sent_v),
-        bp.U_M.path: (o.u_m_v, r.u_m_sent_v),
+        bp.TORQUE.path: (c.tau_ref_nm, o.torque_est_nm),
+        bp.DP.path: (m.dp_pa, float(x[DP])),
+        bp.OMEGA_M.path: (m.omega_m_rad_per_s, float(x[OMEGA_M])),
+        bp.OMEGA_P.path: (m.omega_p_rad_per_s,),
+        bp.ALPHA_M.path: (c.alpha_m_ref, float(x[ALPHA_M])),
+        bp.ALPHA_P.path: (float(x[ALPHA_P]),),
+        bp.Q_U.path: (float(x[Q_U]),),
+        bp.TAU_U.path: (float(x[TAU_U]),),
+        bp.U_P.path: (o.u_p_v, o.u_fb_v, o.u_dc_v, c.u_p_sent_v),
+        bp.U_M.path: (o.u_m_v, c.u_m_sent_v),
         bp.TIMING.path: (1e3 * r.lateness_s, 1e3 * r.compute_s),
         bp.DROPPED.path: (float(dropped),),
         bp.STATE_CODE.path: (float(r.state),),
@@ -254,7 +255,7 @@ class _RerunWriter:
             if isinstance(item, TickRecord):
                 lost = sum(dropped.values())
                 for path, values in _tick_rows(item, lost).items():
-                    self._columns.add(path, item.tick, item.t_s, values)
+                    self._columns.add(path, item.control.tick, item.control.t_s, values)
             elif isinstance(item, StateChange):
                 self._state(item)
             else:
