@@ -44,7 +44,7 @@ from rigctl.telemetry.mcap_sink import (
     recorded_scenario,
     tick_message,
 )
-from rigctl.telemetry.sinks import state_name
+from rigctl.telemetry.record import state_name
 
 # the commands on the bus, against the replayed tick message's quantised commands
 COMMAND_FRAMES = (("SERVO_P_CMD", "U_P_V", "u_p_sent_v"), ("SERVO_M_CMD", "U_M_V", "u_m_sent_v"))

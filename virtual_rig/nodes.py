@@ -17,9 +17,9 @@ import logging
 import math
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import can
 import numpy as np
@@ -30,8 +30,13 @@ from rigctl.params import Fault, Scenario
 from virtual_rig.faults import FaultInjector
 from virtual_rig.plant import HstPlant, initial_plant_state, plant_row
 
-if TYPE_CHECKING:
-    from rigctl.telemetry.rerun_sink import RigTruthLogger
+
+class TruthLogger(Protocol):
+    """Takes the plant's truth once per controller tick (rigctl's Rerun truth logger)."""
+
+    def log(self, tick: int, t_s: float, values: Mapping[str, float]) -> None:
+        """``values`` keyed by PLANT_COLUMNS names; ``t_s`` = tick · T_s."""
+
 
 log = logging.getLogger("virtual_rig")
 
@@ -101,7 +106,7 @@ class RigLog:
     once per tick to the Rerun truth logger if there is one."""
 
     t_s_s: float
-    truth: RigTruthLogger | None = None
+    truth: TruthLogger | None = None
     ticks: list[int] = field(default_factory=list)
     rows: list[tuple[float, ...]] = field(default_factory=list)
     applied: list[tuple[float, float]] = field(default_factory=list)  # (u_P, u_M) in V
@@ -143,7 +148,7 @@ class VirtualRig:
         codec: FrameCodec | None = None,
         faults: tuple[Fault, ...] = (),
         set_link: Callable[[bool], None] | None = None,
-        truth: RigTruthLogger | None = None,
+        truth: TruthLogger | None = None,
     ):
         self.bus = bus
         self.scenario = scenario

@@ -57,8 +57,7 @@ from rigctl.control.tick import ControlTick
 from rigctl.names import X_HAT_NAMES
 from rigctl.params import Scenario, load_scenario, read_toml
 from rigctl.telemetry.queue import TelemetryQueue
-from rigctl.telemetry.record import StateChange, TickRecord
-from rigctl.telemetry.sinks import state_name
+from rigctl.telemetry.record import StateChange, TickRecord, state_name
 
 TICK_TOPIC = "/control/tick"
 SCHEDULER_TOPIC = "/scheduler"

@@ -3,11 +3,24 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 from typing import Protocol
 
 import can
 
+from drivers.codec import signal
 from rigctl.control.tick import ControlTick
+
+
+@cache
+def _state_names() -> dict[int, str]:
+    choices = signal("RIGCTL_HEARTBEAT", "HB_STATE").choices or {}
+    return {int(value): str(name) for value, name in choices.items()}
+
+
+def state_name(state: int) -> str:
+    """A safety state's name as the heartbeat's HB_STATE value table in the DBC gives it."""
+    return _state_names().get(int(state), f"state {int(state)}")
 
 
 @dataclass(frozen=True)

@@ -45,8 +45,7 @@ from rigctl.names import ALPHA_M, ALPHA_P, DP, OMEGA_M, Q_U, TAU_U
 from rigctl.params import Scenario
 from rigctl.telemetry import blueprint as bp
 from rigctl.telemetry.queue import TelemetryQueue
-from rigctl.telemetry.record import StateChange, TickRecord
-from rigctl.telemetry.sinks import state_name
+from rigctl.telemetry.record import StateChange, TickRecord, state_name
 
 APPLICATION_ID = "rigctl"
 DEFAULT_PORT = 9876

@@ -13,12 +13,10 @@ import argparse
 import os
 import uuid
 from collections.abc import Sequence
-from functools import cache
 from typing import TYPE_CHECKING
 
 import can
 
-from drivers.codec import signal
 from rigctl.telemetry.record import NullSink, Sink, StateChange, TickRecord
 
 if TYPE_CHECKING:
@@ -26,17 +24,6 @@ if TYPE_CHECKING:
     from rigctl.telemetry.rerun_sink import RigTruthLogger
 
 RECORDING_ID_ENV = "RIGCTL_RERUN_RECORDING_ID"
-
-
-@cache
-def _state_names() -> dict[int, str]:
-    choices = signal("RIGCTL_HEARTBEAT", "HB_STATE").choices or {}
-    return {int(value): str(name) for value, name in choices.items()}
-
-
-def state_name(state: int) -> str:
-    """A safety state's name as the heartbeat's HB_STATE value table in the DBC gives it."""
-    return _state_names().get(int(state), f"state {int(state)}")
 
 
 class FanOut:
