@@ -14,11 +14,13 @@ from pathlib import Path
 
 import can
 
+from rigctl.errors import RigctlError
+
 UDP_GROUP = "239.74.163.2"  # python-can's IPv4 default group, routed to lo in our netns
 INTERFACES = ("socketcan", "udp_multicast", "virtual")
 
 
-class BusConfigError(ValueError):
+class BusConfigError(RigctlError, ValueError):
     """The bus cannot be opened as asked; the message says why."""
 
 

@@ -17,6 +17,8 @@ import cantools
 from cantools.autosar.end_to_end import check_profile2_crc, compute_profile2_crc
 from cantools.database.can import Database, Message, Signal
 
+from rigctl.errors import RigctlError
+
 DEFAULT_DBC = Path(__file__).with_name("hst_rig.dbc")
 
 # Physical signals the control loop exchanges with the rig, by DBC message and signal name.
@@ -40,7 +42,7 @@ REQUIRED = {
 }
 
 
-class DbcError(ValueError):
+class DbcError(RigctlError, ValueError):
     """The DBC file lacks what the project needs; the message names the file and key."""
 
 
@@ -98,7 +100,7 @@ def quantiser(message_and_signal: tuple[str, str], path: Path = DEFAULT_DBC) -> 
     return SignalQuantiser(signal(*message_and_signal, path=path))
 
 
-class FrameError(ValueError):
+class FrameError(RigctlError, ValueError):
     """A received frame failed a check; the message names the frame id and the reason.
 
     ``sequence`` marks a frame whose CRC holds but whose alive counter breaks the sender's

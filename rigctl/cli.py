@@ -13,6 +13,7 @@ from pathlib import Path
 
 from rigctl import preflight
 from rigctl.analysis import verify
+from rigctl.errors import RigctlError
 from rigctl.params import ConfigError
 from rigctl.replay import register_replay
 from rigctl.telemetry.sinks import add_telemetry_arguments
@@ -33,7 +34,7 @@ def _sim(args: argparse.Namespace) -> int:
         return preflight.refuse("rigctl", problems)
     try:
         sink, truth = open_sink(args, scenario), open_rig_truth(args)
-    except (ValueError, OSError, RuntimeError) as exc:
+    except (RigctlError, OSError) as exc:
         print(f"rigctl: telemetry: {exc}", file=sys.stderr)
         return 2
     try:
@@ -124,7 +125,7 @@ def _run(args: argparse.Namespace) -> int:
         print(f"rigctl: {realtime_setup(args.cpu)}")
     try:  # after the real-time setup: the telemetry workers inherit it
         sink = open_sink(args, scenario)
-    except (ValueError, OSError, RuntimeError) as exc:
+    except (RigctlError, OSError) as exc:
         bus.shutdown()
         print(f"rigctl: telemetry: {exc}", file=sys.stderr)
         return 2

@@ -30,13 +30,14 @@ import numpy as np
 
 from drivers.codec import DP_SIGNAL, OMEGA_M_SIGNAL, OMEGA_P_SIGNAL, U_M_SIGNAL, U_P_SIGNAL
 from drivers.codec import signal as dbc_signal
+from rigctl.errors import RigctlError
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
 T = TypeVar("T")
 
 
-class ConfigError(ValueError):
+class ConfigError(RigctlError, ValueError):
     """Configuration files or options are malformed: one problem a line, each naming the
     file and key (or the option) and what is allowed."""
 
@@ -176,16 +177,6 @@ class ControllerParams:
     # what double precision can reach)
     dare_tol: float = _bounds(1e-14, 1e-3, "", "riccati")
     dare_max_iter: int = _bounds(1, 1000, "iterations", "riccati")
-    # runtime safety: a sensor counts as lost after stale_ticks (and at most
-    # MAX_BLIND_S, checked with the scenario's T_s); stuck after stuck_frames equal frames
-    # (500 is 5 s at the sensors' 10 ms cycle); u_P returns to neutral at once (0) or
-    # ramped, from the full ±10 V within 2 s
-    stale_ticks: int = _bounds(1, 10, "ticks", "safety")
-    stuck_frames: int = _bounds(2, 500, "frames", "safety")
-    safe_ramp_u_p_v_per_s: float = _bounds(5.0, 1e3, "V/s", "safety", or_zero=True)
-    # arming: frames in a row on its DBC cycle that every sensor must deliver after
-    # warm-up (100 is 1 s at the sensors' 10 ms cycle)
-    arm_cycles: int = _bounds(2, 100, "frames", "safety")
 
     def q_feedback(self) -> np.ndarray:
         """Diagonal of Q in eq. (22)."""
@@ -214,6 +205,22 @@ class ControllerParams:
     def r_observer(self) -> np.ndarray:
         """Diagonal of R_e in eq. (40)."""
         return np.array([self.sigma_meas_dp_pa, self.sigma_meas_omega_m_rad_per_s]) ** 2
+
+
+@dataclass(frozen=True)
+class SafetyParams:
+    """The runtime's safety settings: the [safety] table of the controller's file."""
+
+    # a sensor counts as lost after stale_ticks (and at most MAX_BLIND_S, checked with the
+    # scenario's T_s); stuck after stuck_frames equal frames (500 is 5 s at the sensors'
+    # 10 ms cycle); u_P returns to neutral at once (0) or ramped, from the full ±10 V
+    # within 2 s
+    stale_ticks: int = _bounds(1, 10, "ticks", "safety")
+    stuck_frames: int = _bounds(2, 500, "frames", "safety")
+    safe_ramp_u_p_v_per_s: float = _bounds(5.0, 1e3, "V/s", "safety", or_zero=True)
+    # arming: frames in a row on its DBC cycle that every sensor must deliver after
+    # warm-up (100 is 1 s at the sensors' 10 ms cycle)
+    arm_cycles: int = _bounds(2, 100, "frames", "safety")
 
 
 # A controller blind for longer than this is not watching the rig: five times the servo
@@ -387,6 +394,7 @@ class Scenario:
     model: RigParams  # what the controller is designed with
     plant: RigParams  # what the virtual rig simulates: model plus the scenario's overrides
     controller: ControllerParams
+    safety: SafetyParams
     faults: tuple[Fault, ...] = ()  # injected by the virtual rig (virtual_rig/faults.py)
 
     @property
@@ -575,12 +583,45 @@ def load_rig(path: Path) -> RigParams:
     return rig
 
 
+def _load_controller_file(
+    path: Path, problems: _Problems
+) -> tuple[ControllerParams | None, SafetyParams | None]:
+    """The weights and the [safety] table of a controller file, checked together."""
+    try:
+        data = read_toml(path)
+    except ConfigError as exc:
+        problems.take(exc)
+        return None, None
+    # a key goes to the class that has it (a misplaced one is told where it belongs);
+    # an unknown one in [safety] to SafetyParams, every other to ControllerParams
+    safety_fields = {f.name for f in dataclasses.fields(SafetyParams)}
+    weight_fields = {f.name for f in dataclasses.fields(ControllerParams)}
+    safety, weights = [], []
+    for item in _flatten(data):
+        name, dotted, _ = item
+        table = dotted.split(".")[0]
+        own = name in safety_fields or (table == "safety" and name not in weight_fields)
+        (safety if own else weights).append(item)
+    return (_build(ControllerParams, weights, path, problems),
+            _build(SafetyParams, safety, path, problems))  # fmt: skip
+
+
 def load_controller(path: Path) -> ControllerParams:
+    """The controller file's weights; ConfigError for any problem in the file."""
     problems = _Problems()
-    controller = _load(ControllerParams, path, problems)
+    controller, _ = _load_controller_file(path, problems)
     problems.raise_any()
     assert controller is not None
     return controller
+
+
+def load_safety(path: Path) -> SafetyParams:
+    """The controller file's [safety] table; ConfigError for any problem in the file."""
+    problems = _Problems()
+    _, safety = _load_controller_file(path, problems)
+    problems.raise_any()
+    assert safety is not None
+    return safety
 
 
 def _number_list(value: Any, where: str, what: str, problems: _Problems) -> list[float] | None:
@@ -746,19 +787,30 @@ def load_scenario(path: Path | str) -> Scenario:
                           for key, default in (("rig", "../rig.toml"),
                                                ("controller", "../controller.toml")))  # fmt: skip
     model = _load(RigParams, path.parent / rig_path, problems) if rig_path else None
-    controller = _load(ControllerParams, path.parent / ctl_path, problems) if ctl_path else None
+    controller, safety = (
+        _load_controller_file(path.parent / ctl_path, problems) if ctl_path else (None, None)
+    )
     alpha, tau, omega_p = _references(section["reference"], path, problems)
     plant = _plant(section["plant"] or {}, model, path, problems)
     faults = tuple(_fault(f, f"{path}:fault[{i}]", duration, problems)
                    for i, f in enumerate(section["fault"] or []))  # fmt: skip
-    if controller is not None and t_s is not None:
-        _check_blind_time(controller, t_s, f"{path.parent / str(ctl_path)}:safety.", problems)
+    if safety is not None and t_s is not None:
+        _check_blind_time(safety, t_s, f"{path.parent / str(ctl_path)}:safety.", problems)
     if model is not None:
         if t_s is not None:
             _check_sampling(model, t_s, where, problems)
         _check_references(model, alpha, tau, omega_p, duration, path, problems)
     problems.raise_any()
-    assert model and plant and controller and alpha and tau and omega_p and isinstance(seed, int)
+    assert (
+        model
+        and plant
+        and controller
+        and safety
+        and alpha
+        and tau
+        and omega_p
+        and isinstance(seed, int)
+    )
     assert duration is not None and t_s is not None
     return Scenario(
         name=str(name),
@@ -772,17 +824,18 @@ def load_scenario(path: Path | str) -> Scenario:
         model=model,
         plant=plant,
         controller=controller,
+        safety=safety,
         faults=faults,
     )
 
 
-def _check_blind_time(controller: ControllerParams, t_s: float, where: str,
+def _check_blind_time(safety: SafetyParams, t_s: float, where: str,
                       problems: _Problems) -> None:  # fmt: skip
     """stale_ticks ticks of T_s at most MAX_BLIND_S (``where`` is file:safety.)."""
-    blind = controller.stale_ticks * t_s
+    blind = safety.stale_ticks * t_s
     if blind > MAX_BLIND_S + 1e-12:
         problems.add(f"{where}stale_ticks",
-                     f"{controller.stale_ticks} ticks of {t_s:g} s leave the rig unwatched "
+                     f"{safety.stale_ticks} ticks of {t_s:g} s leave the rig unwatched "
                      f"for {blind:g} s; at most {MAX_BLIND_S:g} s "
                      f"(stale_ticks <= {math.floor(MAX_BLIND_S / t_s + 1e-9)})")  # fmt: skip
 

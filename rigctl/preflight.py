@@ -110,7 +110,7 @@ def outputs(
 
         try:
             mode = parse_rerun_mode(args.rerun)
-        except ValueError as exc:
+        except ConfigError as exc:
             problems.append(str(exc))
         else:
             if mode.path is not None:

@@ -48,6 +48,7 @@ from rigctl.params import (
     ConfigError,
     ControllerParams,
     RigParams,
+    SafetyParams,
     load_scenario,
 )
 from rigctl.runtime.safety import Cause
@@ -64,8 +65,9 @@ SHIPPED = {
     "controller": tomllib.loads((CONFIG_DIR / "controller.toml").read_text()),
     "scenario": tomllib.loads((CONFIG_DIR / "scenarios" / "paper.toml").read_text()),
 }
-CLASSES = {"rig": RigParams, "controller": ControllerParams}
-FIELDS = {which: {f.name: f for f in dataclasses.fields(cls)} for which, cls in CLASSES.items()}
+CLASSES = {"rig": (RigParams,), "controller": (ControllerParams, SafetyParams)}
+FIELDS = {which: {f.name: f for cls in classes for f in dataclasses.fields(cls)}
+          for which, classes in CLASSES.items()}  # fmt: skip
 # Parameters whose valid values interact with others at load (envelope, references, T_s):
 # a value in their own range may still be refused, so no outcome is predicted for them.
 COUPLED = {
@@ -346,6 +348,8 @@ def load_or_problems(example: Example) -> list[str] | None:
         return list(exc.problems)
     for (which, name), value in example.values.items():
         params = {"rig": scenario.model, "controller": scenario.controller}.get(which, scenario)
+        if which == "controller" and not hasattr(params, name):  # the [safety] table's
+            params = scenario.safety
         assert getattr(params, name) == value, (which, name, value)
     return None
 

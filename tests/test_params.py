@@ -12,8 +12,10 @@ from rigctl.params import (
     ConfigError,
     ControllerParams,
     RigParams,
+    SafetyParams,
     load_controller,
     load_rig,
+    load_safety,
     load_scenario,
 )
 
@@ -365,7 +367,11 @@ def cases(cls):
         yield f.name, meta["table"], outside, [first, hi]
 
 
-FILES = {RigParams: ("rig.toml", load_rig), ControllerParams: ("controller.toml", load_controller)}
+FILES = {
+    RigParams: ("rig.toml", load_rig),
+    ControllerParams: ("controller.toml", load_controller),
+    SafetyParams: ("controller.toml", load_safety),
+}
 CROSS = {
     "omega_p_min_rad_per_s",
     "omega_p_max_rad_per_s",
@@ -381,7 +387,7 @@ def set_value(path, name, value):
     path.write_text("\n".join(lines) + "\n")
 
 
-@pytest.mark.parametrize("cls", [RigParams, ControllerParams], ids=lambda c: c.__name__)
+@pytest.mark.parametrize("cls", list(FILES), ids=lambda c: c.__name__)
 def test_every_range_is_enforced_and_named_with_its_unit(tmp_configs, cls):
     """Sweep: for every parameter, values just outside its range are refused naming
     file:table.key and the range with its unit; its range's ends are accepted."""
@@ -404,15 +410,12 @@ def test_every_range_is_enforced_and_named_with_its_unit(tmp_configs, cls):
             path.write_text(shipped)
 
 
-@pytest.mark.parametrize("cls", [RigParams, ControllerParams], ids=lambda c: c.__name__)
+@pytest.mark.parametrize("cls", list(FILES), ids=lambda c: c.__name__)
 def test_shipped_values_lie_inside_their_ranges(cls):
     """No shipped value had to change for the ranges: each is inside its range (or the
     documented 0 of an or_zero range)."""
-    params = (
-        load_rig(SCENARIOS.parent / "rig.toml")
-        if cls is RigParams
-        else load_controller(SCENARIOS.parent / "controller.toml")
-    )
+    name_of_file, load = FILES[cls]
+    params = load(SCENARIOS.parent / name_of_file)
     for name, _, _, inside in cases(cls):
         value = getattr(params, name)
         meta = {f.name: f.metadata for f in dataclasses.fields(cls)}[name]

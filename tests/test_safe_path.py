@@ -31,7 +31,7 @@ TOLERANT_STALE_TICKS = 10
 def tolerant(scenario, duration_s):
     sc = short(scenario, duration_s)
     return dataclasses.replace(
-        sc, controller=dataclasses.replace(sc.controller, stale_ticks=TOLERANT_STALE_TICKS)
+        sc, safety=dataclasses.replace(sc.safety, stale_ticks=TOLERANT_STALE_TICKS)
     )
 
 

@@ -12,7 +12,8 @@ from pathlib import Path
 
 from drivers.bus import BusConfigError, open_bus
 from rigctl import preflight
-from rigctl.params import MAX_DURATION_S, Fault, Scenario
+from rigctl.errors import RigctlError
+from rigctl.params import MAX_DURATION_S, ConfigError, Fault, Scenario
 from rigctl.runtime.signals import StopRequest
 from rigctl.telemetry.queue import TelemetryError
 from rigctl.telemetry.sinks import add_rerun_arguments, open_rig_truth
@@ -55,11 +56,9 @@ def main(argv: list[str] | None = None) -> int:
     stop = StopRequest()
     truth = None
     if args.rerun:  # Rerun is imported only when asked for (seconds in the vcan guest)
-        from rigctl.telemetry.rerun_sink import RerunError
-
         try:
             truth = open_rig_truth(args)
-        except (ValueError, RerunError) as exc:
+        except RigctlError as exc:
             print(f"virtual-rig: --rerun: {exc}", file=sys.stderr)
             bus.shutdown()
             return 2
@@ -108,7 +107,7 @@ def _faults(specs: list[str], scenario: Scenario | None, duration_s: float | Non
     for text in specs:
         try:
             fault = parse_fault(text)
-        except ValueError as exc:
+        except ConfigError as exc:
             problems.extend(str(exc).splitlines())
             continue
         end_s = max(scenario.duration_s if scenario else math.inf, duration_s or 0.0)
@@ -119,7 +118,7 @@ def _faults(specs: list[str], scenario: Scenario | None, duration_s: float | Non
     return tuple(faults)
 
 
-class LinkError(RuntimeError):
+class LinkError(RigctlError, RuntimeError):
     """bus_loss could not take the interface down or bring it back up."""
 
 

@@ -39,7 +39,7 @@ import can
 
 from drivers.codec import FrameCodec
 from rigctl.params import FAULT_TARGETS as TARGETS
-from rigctl.params import FAULTS, Fault, fault_problems
+from rigctl.params import FAULTS, ConfigError, Fault, fault_problems
 
 log = logging.getLogger("virtual_rig")
 
@@ -59,15 +59,15 @@ def _float(text: str | None) -> float | str | None:
 
 def parse_fault(text: str) -> Fault:
     """``NAME:TARGET@START+DURATION[=PARAM]`` (TARGET may be left out for bus_loss); a
-    ValueError names the spec, the field and the allowed range."""
+    ConfigError names the spec, the field and the allowed range."""
     m = _SPEC.match(text)
     if m is None:
-        raise ValueError(f"--fault '{text}': expected NAME:TARGET@START+DURATION[=PARAM]")
+        raise ConfigError(f"--fault '{text}': expected NAME:TARGET@START+DURATION[=PARAM]")
     fields = (m["name"], m["target"] or "", _float(m["start"]), _float(m["dur"]),
               _float(m["param"]))  # fmt: skip
     problems = fault_problems(*fields)
     if problems:
-        raise ValueError("\n".join(f"--fault '{text}': {key}: {why}" for key, why in problems))
+        raise ConfigError(*(f"--fault '{text}': {key}: {why}" for key, why in problems))
     return Fault(*fields)  # type: ignore[arg-type]
 
 

@@ -22,8 +22,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rigctl.errors import RigctlError
 
-class DareError(ArithmeticError):
+
+class DareError(RigctlError, ArithmeticError):
     """The Riccati equation has no stabilising solution the solver could find."""
 
 

@@ -41,7 +41,7 @@ from rigctl.control.tick import (
 from rigctl.names import ALPHA_M, CONTROL_COLUMNS, Measurements
 from rigctl.params import Scenario
 from rigctl.runtime.monitor import MonitorLimits, SensorMonitor
-from rigctl.runtime.rig_io import SENSORS, RigInterface, sensor_specs
+from rigctl.runtime.rig_io import SENSORS, BusError, RigInterface, sensor_specs
 from rigctl.runtime.safety import Cause, SafetyFault, SafetyState, plausibility_error
 from rigctl.telemetry.record import StateChange, TickRecord
 
@@ -161,9 +161,9 @@ class ControlLoop:
         self.keep_trace = keep_trace  # the per-tick trace in memory, for save_trace
         self.rig_timeout_s = rig_timeout_s
         self.clock = clock
-        self.safety = scenario.controller
+        self.safety = scenario.safety
         self.monitor = SensorMonitor(
-            sensor_specs(rig.codec), MonitorLimits.of(scenario.t_s_s, scenario.controller)
+            sensor_specs(rig.codec), MonitorLimits.of(scenario.t_s_s, scenario.safety)
         )
         rig.monitor = self.monitor
         self.controller = scenario_controller(scenario)
@@ -196,8 +196,9 @@ class ControlLoop:
             t0 = self._arm(stop)
         except _Stopped:
             return self._finish(Cause.NONE, "stopped on request before arming", 0)
-        except SafetyFault as exc:
-            return self._finish(exc.cause, f"no start: {exc}", 0)
+        except (SafetyFault, BusError) as exc:
+            fault = as_fault(exc)
+            return self._finish(fault.cause, f"no start: {fault}", 0)
         self._set_state(SafetyState.ARMED, "every sensor on cycle", 0)
         self._set_state(SafetyState.RUNNING, "scenario start", 0)
         for k in range(sc.ticks):
@@ -448,7 +449,10 @@ CONTROLLER_ERRORS = (DareError, np.linalg.LinAlgError, ArithmeticError, ValueErr
 
 
 def as_fault(exc: Exception) -> SafetyFault:
-    """A tick's failure as a cause: its own, or INTERNAL for a defect of rigctl."""
+    """A tick's failure as a cause: its own, BUS_ERROR for the bus, or INTERNAL for a
+    defect of rigctl."""
     if isinstance(exc, SafetyFault):
         return exc
+    if isinstance(exc, BusError):
+        return SafetyFault(Cause.BUS_ERROR, str(exc))
     return SafetyFault(Cause.INTERNAL, f"internal error: {type(exc).__name__}: {exc}")

@@ -10,20 +10,15 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING
 
 from rigctl.runtime.safety import Cause, SafetyFault
 
+if TYPE_CHECKING:
+    from rigctl.params import SafetyParams
+
 # a gap of up to 1.5 sensor cycles still counts as "on cycle" (one frame's jitter, no loss)
 ON_CYCLE_GAP = 1.5
-
-
-class SafetyLimits(Protocol):
-    """The safety settings of the controller configuration ([safety] in its TOML)."""
-
-    stale_ticks: int
-    stuck_frames: int
-    arm_cycles: int
 
 
 @dataclass(frozen=True)
@@ -67,7 +62,7 @@ class MonitorLimits:
         return cls(1.0, 2**31, 2**31, 1, 2**31)
 
     @classmethod
-    def of(cls, t_s_s: float, safety: SafetyLimits) -> MonitorLimits:
+    def of(cls, t_s_s: float, safety: SafetyParams) -> MonitorLimits:
         return cls(t_s_s, safety.stale_ticks, safety.stuck_frames, safety.arm_cycles)
 
 

@@ -12,8 +12,8 @@ from collections.abc import Callable
 import can
 
 from drivers.codec import FrameCodec, FrameError
+from rigctl.errors import RigctlError
 from rigctl.runtime.monitor import MonitorLimits, Sample, SensorMonitor, SensorSpec
-from rigctl.runtime.safety import Cause, SafetyFault
 from rigctl.telemetry.record import NullSink, Sink
 
 # sensor frame -> its signal, in the order of rigctl.names.Measurements
@@ -30,11 +30,9 @@ DRAIN_LIMIT = 4000
 ECHOES_KEPT = 64  # own frames remembered to tell their echoes from a second sender's
 
 
-class BusError(SafetyFault):
-    """The bus refused a frame or reported an error (interface down, bus-off)."""
-
-    def __init__(self, message: str) -> None:
-        super().__init__(Cause.BUS_ERROR, message)
+class BusError(RigctlError, RuntimeError):
+    """The bus refused a frame or reported an error (interface down, bus-off); the loop
+    turns it into the safe stop with Cause.BUS_ERROR."""
 
 
 def sensor_specs(codec: FrameCodec) -> dict[str, SensorSpec]:

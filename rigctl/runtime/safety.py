@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from rigctl.errors import RigctlError
 from rigctl.names import ALPHA_M, ALPHA_P, DP, OMEGA_M
 
 if TYPE_CHECKING:
@@ -35,7 +36,9 @@ class Cause(enum.IntEnum):
     INTERNAL = 70  # a defect of rigctl itself (sysexits' EX_SOFTWARE), caught in the loop
 
 
-class SafetyFault(RuntimeError):
+class SafetyFault(RigctlError, RuntimeError):
+    """A reason to leave RUNNING for the safe state, with its cause (the exit code)."""
+
     def __init__(self, cause: Cause, message: str) -> None:
         super().__init__(message)
         self.cause = cause

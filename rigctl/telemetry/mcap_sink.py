@@ -54,6 +54,7 @@ from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from drivers.codec import load_database
 from rigctl.control.tick import ControlTick
+from rigctl.errors import RigctlError
 from rigctl.names import X_HAT_NAMES
 from rigctl.params import Scenario, load_scenario, read_toml
 from rigctl.telemetry.queue import TelemetryQueue
@@ -492,7 +493,7 @@ class McapSink:
 # --------------------------------------------------------------------------- reading
 
 
-class RecordingError(ValueError):
+class RecordingError(RigctlError, ValueError):
     """A recording cannot be used as asked; the message names the file and what is wrong."""
 
 

@@ -16,11 +16,13 @@ from collections import Counter, deque
 from collections.abc import Mapping
 from typing import Generic, Protocol, TypeVar
 
+from rigctl.errors import RigctlError
+
 T = TypeVar("T")
 T_contra = TypeVar("T_contra", contravariant=True)
 
 
-class TelemetryError(RuntimeError):
+class TelemetryError(RigctlError, RuntimeError):
     """A telemetry worker failed; the message names the sink and the cause."""
 
 

@@ -25,13 +25,14 @@ sends each entity's scalars gathered over up to ``flush_s`` with one ``send_colu
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import socket
 import subprocess
 import tempfile
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,8 +42,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 import rerun_cli
 
+from rigctl.errors import RigctlError
 from rigctl.names import ALPHA_M, ALPHA_P, DP, OMEGA_M, Q_U, TAU_U
-from rigctl.params import Scenario
+from rigctl.params import ConfigError, Scenario
 from rigctl.telemetry import blueprint as bp
 from rigctl.telemetry.queue import TelemetryQueue
 from rigctl.telemetry.record import StateChange, TickRecord, state_name
@@ -53,7 +55,7 @@ LOOPBACK = "127.0.0.1"
 _WARNING_STATES = frozenset({"SAFE_STOP", "FAULT"})
 
 
-class RerunError(RuntimeError):
+class RerunError(RigctlError):
     """Rerun could not be set up as asked; the message says why."""
 
 
@@ -73,19 +75,19 @@ class RerunMode:
 
 
 def parse_rerun_mode(text: str) -> RerunMode:
-    """``spawn[:PORT]``, ``serve[:PORT]`` or ``save:FILE.rrd``; raises ValueError."""
+    """``spawn[:PORT]``, ``serve[:PORT]`` or ``save:FILE.rrd``; raises ConfigError."""
     kind, sep, arg = text.partition(":")
     if kind == "save":
         if not arg:
-            raise ValueError(f"--rerun '{text}': give the file, e.g. save:run.rrd")
+            raise ConfigError(f"--rerun '{text}': give the file, e.g. save:run.rrd")
         return RerunMode("save", path=Path(arg))
     if kind in ("spawn", "serve"):
         if not sep:
             return RerunMode(kind)
         if not arg.isdigit() or not 0 < int(arg) < 65536:
-            raise ValueError(f"--rerun '{text}': the port must be a number in 1..65535")
+            raise ConfigError(f"--rerun '{text}': the port must be a number in 1..65535")
         return RerunMode(kind, port=int(arg))
-    raise ValueError(f"--rerun '{text}': expected spawn[:PORT], serve[:PORT] or save:FILE.rrd")
+    raise ConfigError(f"--rerun '{text}': expected spawn[:PORT], serve[:PORT] or save:FILE.rrd")
 
 
 def rerun_executable() -> Path:
@@ -152,6 +154,15 @@ def _serve(rec: rr.RecordingStream, port: int, layout: rrb.Blueprint) -> None:
     rec.set_sinks(rr.GrpcServerSink(bind_ip=LOOPBACK, port=port), default_blueprint=layout)
     if not _await_listening(port, 5.0, lambda: True):
         raise RerunError(f"Rerun's gRPC proxy did not start listening on {LOOPBACK}:{port}")
+
+
+@contextlib.contextmanager
+def _sdk_errors(mode: RerunMode) -> Iterator[None]:
+    """The Rerun SDK's own failures to open a sink (RuntimeError) as RerunError."""
+    try:
+        yield
+    except RuntimeError as exc:
+        raise RerunError(f"--rerun {mode}: {exc}") from exc
 
 
 def _style(rec: rr.RecordingStream, series: Sequence[bp.Series]) -> None:
@@ -301,15 +312,16 @@ class RerunSink:
         self.recording_id = recording_id
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
         layout = bp.blueprint()
-        if mode.kind == "save":
-            assert mode.path is not None
-            mode.path.parent.mkdir(parents=True, exist_ok=True)
-            rec.save(mode.path, default_blueprint=layout)
-        elif mode.kind == "serve":
-            _serve(rec, mode.port, layout)
-        else:
-            _spawn_viewer(mode.port)
-            rec.connect_grpc(mode.url, default_blueprint=layout)
+        with _sdk_errors(mode):
+            if mode.kind == "save":
+                assert mode.path is not None
+                mode.path.parent.mkdir(parents=True, exist_ok=True)
+                rec.save(mode.path, default_blueprint=layout)
+            elif mode.kind == "serve":
+                _serve(rec, mode.port, layout)
+            else:
+                _spawn_viewer(mode.port)
+                rec.connect_grpc(mode.url, default_blueprint=layout)
         rec.send_recording_name(f"{scenario.name} ({recording_id})")
         _style(rec, bp.CONTROLLER_SERIES)
         self._queue = TelemetryQueue(
@@ -360,7 +372,8 @@ class RigTruthLogger:
             assert mode.path is not None
             self.path: Path | None = truth_path(mode.path)
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            rec.save(self.path)
+            with _sdk_errors(mode):
+                rec.save(self.path)
         else:
             self.path = None
         _style(rec, tuple(bp.TRUTH_SERIES.values()))

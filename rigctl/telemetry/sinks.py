@@ -88,7 +88,7 @@ def add_telemetry_arguments(parser: argparse.ArgumentParser) -> None:
 
 def open_sink(args: argparse.Namespace, scenario: Scenario) -> Sink:
     """The sinks ``args`` ask for (NullSink if none); close it after the run. Raises
-    ValueError for a malformed ``--rerun``, RerunError/OSError if a sink cannot open."""
+    ConfigError for a malformed ``--rerun``, RerunError/OSError if a sink cannot open."""
     sinks: list[Sink] = []
     rerun_mode = None
     if getattr(args, "rerun", None):
