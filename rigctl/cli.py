@@ -135,7 +135,7 @@ def _run(args: argparse.Namespace) -> int:
             from rigctl.telemetry.rerun_sink import parse_rerun_mode
 
             print(f"rigctl: connect a viewer: .venv/bin/rerun {parse_rerun_mode(args.rerun).url}")
-    loop = ControlLoop(RigInterface(bus, codec, sink), scenario, lockstep=args.lockstep,
+    loop = ControlLoop(RigInterface(bus, codec), scenario, sink=sink, lockstep=args.lockstep,
                        wait_rearm=args.wait_rearm, keep_trace=args.trace is not None,
                        rig_timeout_s=args.rig_timeout)  # fmt: skip
     if args.wait_rearm:

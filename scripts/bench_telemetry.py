@@ -61,7 +61,7 @@ def run(scenario: Scenario, telemetry: Sink | None) -> dict[str, float | int | s
     thread.start()
     timing = Timing()
     sink = timing if telemetry is None else FanOut([timing, telemetry])
-    loop = ControlLoop(RigInterface(ctl_bus, sink=sink), scenario)
+    loop = ControlLoop(RigInterface(ctl_bus), scenario, sink=sink)
     outcome = loop.run()
     stop.set()
     thread.join(5)

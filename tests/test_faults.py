@@ -86,7 +86,7 @@ def test_fault_leads_to_safe_stop(paper, spec, cause, max_ticks):
         ticks = ticks_to_safe_stop(loop, rig, name)
         assert 0 < ticks <= max_ticks + 0.5  # +0.5: the tick's phase against the fault's start
     assert loop.rig.write  # safe values went out: checked on the bus in the vcan tests
-    assert loop.safe_commands()[0] == 0.0
+    assert loop.safe_stop.at_zero
 
 
 def test_babbling_node_is_survived(paper):

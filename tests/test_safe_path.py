@@ -82,7 +82,7 @@ INJECTIONS = {
     "nan_dp_measurement": ("controller", "step", nan_argument(0), Cause.NUMERICAL),
     "write_raises": ("rig", "write", raise_(Injected("write")), Cause.INTERNAL),
     "heartbeat_raises": ("rig", "heartbeat", raise_(Injected("hb")), Cause.INTERNAL),
-    "sink_tick_raises": ("rig.sink", "tick", raise_(Injected("sink")), Cause.INTERNAL),
+    "sink_tick_raises": ("sink", "tick", raise_(Injected("sink")), Cause.INTERNAL),
 }
 
 

@@ -139,7 +139,7 @@ rig = VirtualRig(rig_bus, scenario)
 threading.Thread(target=rig.run_realtime, daemon=True).start()
 sink = McapSink(sys.argv[2], scenario)
 print("recording", flush=True)
-ControlLoop(RigInterface(ctl_bus, sink=sink), scenario).run()
+ControlLoop(RigInterface(ctl_bus), scenario, sink=sink).run()
 """
 
 

@@ -78,7 +78,7 @@ def run_over_virtual_bus(
 
     thread = threading.Thread(target=rig_life, daemon=True)
     thread.start()
-    loop = ControlLoop(RigInterface(ctl_bus, sink=sink), scenario, lockstep=lockstep,
+    loop = ControlLoop(RigInterface(ctl_bus), scenario, sink=sink, lockstep=lockstep,
                        wait_rearm=wait_rearm or rearm is not None,
                        rig_timeout_s=rig_timeout_s)  # fmt: skip
     if loop_hook is not None:

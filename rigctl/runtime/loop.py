@@ -34,7 +34,6 @@ from drivers.codec import SYNC_HELLO
 from rigctl.control.dare import DareError
 from rigctl.control.tick import (
     control_tick,
-    quantised_u_m,
     rearm_estimate,
     scenario_controller,
 )
@@ -42,8 +41,15 @@ from rigctl.names import ALPHA_M, CONTROL_COLUMNS, Measurements
 from rigctl.params import Scenario
 from rigctl.runtime.monitor import MonitorLimits, SensorMonitor
 from rigctl.runtime.rig_io import SENSORS, BusError, RigInterface, sensor_specs
-from rigctl.runtime.safety import Cause, SafetyFault, SafetyState, plausibility_error
-from rigctl.telemetry.record import StateChange, TickRecord
+from rigctl.runtime.safety import (
+    Cause,
+    SafeStop,
+    SafetyFault,
+    SafetyState,
+    check_transition,
+    numerical_error,
+)
+from rigctl.telemetry.record import NullSink, Sink, StateChange, TickRecord
 
 
 class Histogram:
@@ -150,7 +156,7 @@ class ControlLoop:
         wait_rearm: bool = False,
         keep_trace: bool = True,
         rig_timeout_s: float = 10.0,
-        clock: Callable[[], float] = time.monotonic,
+        sink: Sink | None = None,
     ) -> None:
         if not (math.isfinite(rig_timeout_s) and rig_timeout_s > 0.0):
             raise ValueError(f"rig timeout {rig_timeout_s!r} s: must be finite and > 0")
@@ -160,8 +166,9 @@ class ControlLoop:
         self.wait_rearm = wait_rearm and not lockstep  # a lockstep rig waits for our sync
         self.keep_trace = keep_trace  # the per-tick trace in memory, for save_trace
         self.rig_timeout_s = rig_timeout_s
-        self.clock = clock
-        self.safety = scenario.safety
+        self.clock = rig.clock  # one clock: the rig interface's, that times the frames
+        self.sink: Sink = NullSink() if sink is None else sink
+        rig.on_frame = self.sink.frame
         self.monitor = SensorMonitor(
             sensor_specs(rig.codec), MonitorLimits.of(scenario.t_s_s, scenario.safety)
         )
@@ -174,10 +181,8 @@ class ControlLoop:
         self.a_closed_loop: list[np.ndarray] = []
         self.a_observer_error: list[np.ndarray] = []
         self.transitions: list[StateChange] = []
-        self._u_p_safe = 0.0  # the ramping safe u_P, from the last u_P sent
-        # the last estimate of α_M that passed the plausibility check: u_M's safe hold
-        self._alpha_m_good = scenario.alpha_m_ref(0.0)
-        self._last_safe: tuple[int, float] | None = None  # (tick, u_P) of the last safe frames
+        self.safe_stop = SafeStop(scenario.safety.safe_ramp_u_p_v_per_s, scenario.t_s_s,
+                                  scenario.model.k_m_per_v, scenario.alpha_m_ref(0.0))  # fmt: skip
         # what failed on the way to the safe state (a bus that refused the safe frames, a
         # telemetry sink that raised): reported in the outcome, never raised
         self.safe_path_errors: list[str] = []
@@ -216,7 +221,7 @@ class ControlLoop:
                 if not self.lockstep and done > t0 + (k + 1) * sc.t_s_s:
                     self.stats.misses += 1
                 if record is not None:  # SAFE_STOP ticks compute nothing to record
-                    self.rig.sink.tick(record(wall, lateness, done - wake))
+                    self.sink.tick(record(wall, lateness, done - wake))
             except Exception as exc:  # every failure ends in the safe state
                 fault = as_fault(exc)
                 self._enter_safe_stop(fault, k)
@@ -282,18 +287,15 @@ class ControlLoop:
         except CONTROLLER_ERRORS as exc:
             raise SafetyFault(Cause.NUMERICAL, f"controller failed: {exc}") from exc
         out = tick.output
-        error = plausibility_error(out.x_hat, sc.model)
-        if error is None and not (np.isfinite([out.u_p_v, out.u_m_v]).all()
-                                  and np.isfinite(out.k_w).all()):  # fmt: skip
-            error = f"non-finite command or gain: u_P {out.u_p_v}, u_M {out.u_m_v}, k_w {out.k_w}"
+        error = numerical_error(out, sc.model)
         if error is not None:
             raise SafetyFault(Cause.NUMERICAL, error)
-        self._alpha_m_good = float(out.x_hat[ALPHA_M])
+        self.safe_stop.plausible(float(out.x_hat[ALPHA_M]))
         self.rig.write(out.u_p_v, out.u_m_v)
         self.rig.heartbeat(self.state, Cause.NONE, k)
         if self.lockstep:
             self.rig.sync(k)
-        self._u_p_safe = tick.u_p_sent_v  # what went on the bus, as the DBC quantised it
+        self.safe_stop.sent(tick.u_p_sent_v)  # what went on the bus, as the DBC quantised it
         if self.keep_trace:
             self.rows.append(tick.row())
             self.a_closed_loop.append(out.a_closed_loop)
@@ -307,19 +309,10 @@ class ControlLoop:
 
     # ----------------------------------------------------------------- safe stop
 
-    def safe_commands(self) -> tuple[float, float]:
-        """This tick's safe values, finite by construction: u_P toward 0 V at the configured
-        ramp (at once if 0) from the last u_P sent, u_M holding the last plausible estimate
-        of the bent-axis angle."""
-        step = self.safety.safe_ramp_u_p_v_per_s * self.scenario.t_s_s
-        u_p = self._u_p_safe
-        self._u_p_safe = 0.0 if step == 0.0 or abs(u_p) <= step else u_p - step * np.sign(u_p)
-        return self._u_p_safe, quantised_u_m(self._alpha_m_good / self.scenario.model.k_m_per_v)
-
     def _leave_after_fault(self) -> bool:
         """Without re-arm, the loop ends once u_P is at 0 V; in lockstep at once (the rig
         advances only on our sync)."""
-        return not self.wait_rearm and (self._u_p_safe == 0.0 or self.lockstep)
+        return not self.wait_rearm and (self.safe_stop.at_zero or self.lockstep)
 
     def _enter_safe_stop(self, fault: SafetyFault, k: int) -> None:
         if self.state != SafetyState.SAFE_STOP:
@@ -329,14 +322,10 @@ class ControlLoop:
 
     def _send_safe(self, k: int) -> None:
         """The safe commands and a heartbeat, once per tick (again only to reach 0 V)."""
-        if (
-            self._last_safe is not None
-            and self._last_safe[0] == k
-            and (self._last_safe[1] == 0.0 or self._u_p_safe != 0.0)
-        ):
+        commands = self.safe_stop.commands(k)
+        if commands is None:
             return
-        u_p, u_m = self.safe_commands()
-        self._last_safe = (k, u_p)
+        u_p, u_m = commands
         try:
             self.rig.write(u_p, u_m)
             self.rig.heartbeat(self.state, self.cause, k)
@@ -364,7 +353,7 @@ class ControlLoop:
 
     def _rearm(self, k: int, measured: Measurements) -> None:
         """A new controller from the measurements, at the scenario's present reference."""
-        x_hat0 = rearm_estimate(self._alpha_m_good, measured)
+        x_hat0 = rearm_estimate(self.safe_stop.alpha_m, measured)
         self.controller = scenario_controller(self.scenario, k, x_hat0)
         self.cause = Cause.NONE
         self._set_state(SafetyState.ARMED, "re-arm requested, sensors fresh", k)
@@ -423,11 +412,12 @@ class ControlLoop:
     # ----------------------------------------------------------------- state
 
     def _set_state(self, new: SafetyState, cause: str, tick: int) -> None:
+        check_transition(self.state, new)
         change = StateChange(tick, time.time(), self.state, new, cause)
         self.transitions.append(change)
         self.state = new
         try:
-            self.rig.sink.state(change)
+            self.sink.state(change)
         except Exception as exc:  # telemetry must not stand between us and the safe state
             self.safe_path_errors.append(f"tick {tick}: telemetry: {exc}")
 
@@ -437,7 +427,7 @@ class ControlLoop:
             self.cause = cause  # the last heartbeat says why the loop ended
         if self.state != SafetyState.SAFE_STOP:
             self._set_state(SafetyState.SAFE_STOP, message, ticks)
-        self._u_p_safe = 0.0  # leaving: the amplifier holds what we send last
+        self.safe_stop.release()
         self._send_safe(ticks)
         if self.safe_path_errors:
             message += f" (on the way: {self.safe_path_errors[-1]})"

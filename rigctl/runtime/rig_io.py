@@ -14,7 +14,6 @@ import can
 from drivers.codec import FrameCodec, FrameError
 from rigctl.errors import RigctlError
 from rigctl.runtime.monitor import MonitorLimits, Sample, SensorMonitor, SensorSpec
-from rigctl.telemetry.record import NullSink, Sink
 
 # sensor frame -> its signal, in the order of rigctl.names.Measurements
 SENSORS = {
@@ -40,13 +39,17 @@ def sensor_specs(codec: FrameCodec) -> dict[str, SensorSpec]:
             for name in SENSORS}  # fmt: skip
 
 
-def reception_s(msg: can.Message) -> float:
-    """The frame's reception time on CLOCK_MONOTONIC. python-can stamps frames with the
-    kernel's wall-clock reception time (SocketCAN, UDP) or the send time (virtual bus);
-    a frame read late is as old as that says, not as old as the moment it was read."""
-    now_mono, now_wall = time.monotonic(), time.time()
-    age_s = now_wall - msg.timestamp if msg.timestamp > 0.0 else 0.0
-    return now_mono - min(max(age_s, 0.0), 3600.0)
+def reception_s(msg: can.Message, now_s: float) -> float:
+    """The frame's reception time on the clock that reads ``now_s`` now. python-can stamps
+    frames with the kernel's wall-clock reception time (SocketCAN, UDP) or the send time
+    (virtual bus); a frame read late is as old as that says, not as old as the moment it
+    was read."""
+    age_s = time.time() - msg.timestamp if msg.timestamp > 0.0 else 0.0
+    return now_s - min(max(age_s, 0.0), 3600.0)
+
+
+def _ignore(direction: str, msg: can.Message) -> None:
+    """No telemetry of frames."""
 
 
 class RigInterface:
@@ -62,11 +65,15 @@ class RigInterface:
         self,
         bus: can.BusABC,
         codec: FrameCodec | None = None,
-        sink: Sink | None = None,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        on_frame: Callable[[str, can.Message], None] | None = None,
     ) -> None:
         self.bus = bus
         self.codec = FrameCodec() if codec is None else codec
-        self.sink: Sink = NullSink() if sink is None else sink
+        self.clock = clock
+        # every frame received ("rx") or sent ("tx"), for telemetry
+        self.on_frame: Callable[[str, can.Message], None] = on_frame or _ignore
         # the loop's monitor, which gets every valid sample and every integrity finding
         self.monitor = SensorMonitor(sensor_specs(self.codec), MonitorLimits.unchecked())
         self.rig_tick: int | None = None  # the newest RIG_STATUS tick
@@ -83,7 +90,7 @@ class RigInterface:
         """Receive and check frames until the monotonic time ``until_s`` or until ``done()``
         holds after a frame; then take every frame already queued (at most DRAIN_LIMIT)."""
         while not done():
-            remaining = until_s - time.monotonic()
+            remaining = until_s - self.clock()
             if remaining <= 0.0:
                 break
             if (msg := self._recv(remaining)) is None:
@@ -108,10 +115,10 @@ class RigInterface:
             if key in self._sent:
                 self._sent.remove(key)  # our own frame, echoed by the bus
             else:
-                self.sink.frame("rx", msg)
+                self.on_frame("rx", msg)
                 self.monitor.foreign_frame(f"{self.codec.name(fid)} (0x{fid:03X})")
             return
-        self.sink.frame("rx", msg)
+        self.on_frame("rx", msg)
         if msg.is_error_frame:
             raise BusError(f"error frame on {self.bus.channel_info}")
         if fid not in self._inbound:
@@ -122,10 +129,12 @@ class RigInterface:
             self.frame_errors += 1
             self.last_error = str(exc)
             if exc.sequence and fid != self.codec.frame_id("RIG_STATUS"):
-                self.monitor.sequence_break(self.codec.name(fid), reception_s(msg))
+                self.monitor.sequence_break(self.codec.name(fid), reception_s(msg, self.clock()))
             return
         if frame.name in SENSORS:
-            self.monitor.observe(frame.name, frame.values[SENSORS[frame.name]], reception_s(msg))
+            self.monitor.observe(
+                frame.name, frame.values[SENSORS[frame.name]], reception_s(msg, self.clock())
+            )
         elif frame.name == "RIG_STATUS":
             self.rig_tick = int(frame.values["RIG_TICK"])
 
@@ -138,7 +147,7 @@ class RigInterface:
         except can.CanError as exc:
             raise BusError(f"send of {name} failed: {exc}") from exc
         self._sent.append((msg.arbitration_id, bytes(msg.data)))
-        self.sink.frame("tx", msg)
+        self.on_frame("tx", msg)
 
     def write(self, u_p_v: float, u_m_v: float) -> None:
         self._send("SERVO_P_CMD", {"U_P_V": u_p_v})

@@ -52,7 +52,7 @@ from rigctl.telemetry.record import StateChange, TickRecord, state_name
 APPLICATION_ID = "rigctl"
 DEFAULT_PORT = 9876
 LOOPBACK = "127.0.0.1"
-_WARNING_STATES = frozenset({"SAFE_STOP", "FAULT"})
+_WARNING_STATES = frozenset({"SAFE_STOP"})
 
 
 class RerunError(RigctlError):
