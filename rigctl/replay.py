@@ -3,7 +3,7 @@
 The scenario is rebuilt from the TOML texts in the recording's metadata; each recorded
 tick's measured samples go through a fresh :class:`HstController`, built as the loop
 builds it, with the references the scenario gives at k·T_s; the replayed tick message
-(:func:`~rigctl.telemetry.mcap_sink.tick_message`: references, x̂, w, k_w, k_V, u_FB,
+(:func:`~rigctl.recording.schema.tick_message`: references, x̂, w, k_w, k_V, u_FB,
 u_DC, u, the DBC-quantised commands, torque estimate, H) must equal the recorded one to
 the last bit, and so must the SERVO_P_CMD / SERVO_M_CMD frames sent in that tick.
 
@@ -36,14 +36,9 @@ from rigctl.control.controller import HstController
 from rigctl.control.tick import control_tick, scenario_controller
 from rigctl.names import X_HAT_NAMES, Measurements
 from rigctl.params import ControllerParams, Scenario, load_controller
-from rigctl.telemetry.mcap_sink import (
-    Recording,
-    RecordingError,
-    git_revision,
-    read_recording,
-    recorded_scenario,
-    tick_message,
-)
+from rigctl.recording.provenance import git_revision
+from rigctl.recording.reader import Recording, RecordingError, read_recording, recorded_scenario
+from rigctl.recording.schema import tick_message
 from rigctl.telemetry.record import state_name
 
 # the commands on the bus, against the replayed tick message's quantised commands

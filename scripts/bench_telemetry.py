@@ -28,9 +28,9 @@ import can
 import numpy as np
 
 from rigctl.params import CONFIG_DIR, Scenario, load_scenario
+from rigctl.recording.writer import McapSink
 from rigctl.runtime.loop import ControlLoop, realtime_setup
 from rigctl.runtime.rig_io import RigInterface
-from rigctl.telemetry.mcap_sink import McapSink
 from rigctl.telemetry.record import NullSink, Sink, TickRecord
 from rigctl.telemetry.rerun_sink import RerunSink, parse_rerun_mode
 from rigctl.telemetry.sinks import FanOut

@@ -84,7 +84,7 @@ GRAPH = {m: imported(m, p, MODULES) for m, p in MODULES.items()}
 
 def test_the_walk_sees_imports_in_functions_and_under_type_checking():
     # known edges of each kind, so a walk that missed a kind would fail here
-    assert "rigctl.telemetry.mcap_sink" in GRAPH["rigctl.telemetry.sinks"]  # in a function
+    assert "rigctl.recording.writer" in GRAPH["rigctl.telemetry.sinks"]  # in a function
     assert "rigctl.telemetry.rerun_sink" in GRAPH["rigctl.sim"]  # under TYPE_CHECKING
     assert "drivers.codec" in GRAPH["rigctl.params"]  # at module level
 

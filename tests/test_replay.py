@@ -13,8 +13,9 @@ import pytest
 from drivers.codec import DEFAULT_DBC
 from rigctl.cli import main
 from rigctl.params import load_scenario
+from rigctl.recording.reader import RecordingError, read_recording, recorded_scenario
+from rigctl.recording.writer import McapSink
 from rigctl.replay import replay
-from rigctl.telemetry.mcap_sink import McapSink, RecordingError, read_recording, recorded_scenario
 
 from .test_telemetry_mcap import ROOT, short_scenario
 from .virtual_bus import run_over_virtual_bus

@@ -18,8 +18,9 @@ from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 
 from rigctl.params import CONFIG_DIR, load_scenario
+from rigctl.recording.reader import read_recording
+from rigctl.recording.writer import McapSink
 from rigctl.replay import replay
-from rigctl.telemetry.mcap_sink import McapSink, read_recording
 from rigctl.telemetry.queue import TelemetryQueue
 
 from .virtual_bus import run_over_virtual_bus
@@ -130,7 +131,7 @@ import sys, threading, time, can
 from rigctl.params import load_scenario
 from rigctl.runtime.loop import ControlLoop
 from rigctl.runtime.rig_io import RigInterface
-from rigctl.telemetry.mcap_sink import McapSink
+from rigctl.recording.writer import McapSink
 from virtual_rig.nodes import VirtualRig
 
 scenario = load_scenario(sys.argv[1])

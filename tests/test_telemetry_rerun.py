@@ -18,9 +18,10 @@ import pytest
 from rerun.chunk import RrdReader
 
 from rigctl.params import load_scenario
+from rigctl.recording.reader import read_recording
+from rigctl.recording.writer import McapSink
 from rigctl.sim import PLANT_COLUMNS
 from rigctl.telemetry import blueprint as bp
-from rigctl.telemetry.mcap_sink import McapSink, read_recording
 from rigctl.telemetry.record import NullSink
 from rigctl.telemetry.rerun_sink import (
     APPLICATION_ID,

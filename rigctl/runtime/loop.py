@@ -28,6 +28,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import can
 import numpy as np
 
 from drivers.codec import SYNC_HELLO
@@ -168,7 +169,8 @@ class ControlLoop:
         self.rig_timeout_s = rig_timeout_s
         self.clock = rig.clock  # one clock: the rig interface's, that times the frames
         self.sink: Sink = NullSink() if sink is None else sink
-        rig.on_frame = self.sink.frame
+        rig.on_frame = self._frame
+        self._frame_tick = 0  # the tick the frames now received or sent belong to
         self.monitor = SensorMonitor(
             sensor_specs(rig.codec), MonitorLimits.of(scenario.t_s_s, scenario.safety)
         )
@@ -207,6 +209,7 @@ class ControlLoop:
         self._set_state(SafetyState.ARMED, "every sensor on cycle", 0)
         self._set_state(SafetyState.RUNNING, "scenario start", 0)
         for k in range(sc.ticks):
+            self._frame_tick = k
             try:
                 wake, lateness = self._await_tick(k, t0, stop)
                 if stop():
@@ -411,6 +414,10 @@ class ControlLoop:
 
     # ----------------------------------------------------------------- state
 
+    def _frame(self, direction: str, msg: can.Message) -> None:
+        """The rig interface's frame hook: to the sink, with the tick it belongs to."""
+        self.sink.frame(direction, msg, self._frame_tick)
+
     def _set_state(self, new: SafetyState, cause: str, tick: int) -> None:
         check_transition(self.state, new)
         change = StateChange(tick, time.time(), self.state, new, cause)
@@ -423,6 +430,7 @@ class ControlLoop:
 
     def _finish(self, cause: Cause, message: str, ticks: int) -> Outcome:
         """Safe values on the bus, then the outcome; the exit code is the cause."""
+        self._frame_tick = ticks
         if self.cause == Cause.NONE:
             self.cause = cause  # the last heartbeat says why the loop ended
         if self.state != SafetyState.SAFE_STOP:

@@ -49,7 +49,7 @@ class StateChange:
 class NullSink:
     """No telemetry."""
 
-    def frame(self, direction: str, msg: can.Message) -> None:
+    def frame(self, direction: str, msg: can.Message, tick: int) -> None:
         pass
 
     def tick(self, record: TickRecord) -> None:
@@ -65,8 +65,9 @@ class NullSink:
 class Sink(Protocol):
     """Takes records without blocking the caller."""
 
-    def frame(self, direction: str, msg: can.Message) -> None:
-        """A frame that the runtime received ("rx") or sent ("tx")."""
+    def frame(self, direction: str, msg: can.Message, tick: int) -> None:
+        """A frame that the runtime received ("rx") or sent ("tx"), in loop tick ``tick``
+        (received before that tick's commands, or sent during it)."""
 
     def tick(self, record: TickRecord) -> None: ...
 

@@ -332,7 +332,7 @@ class RerunSink:
     def dropped(self) -> Mapping[str, int]:
         return self._queue.dropped
 
-    def frame(self, direction: str, msg: can.Message) -> None:
+    def frame(self, direction: str, msg: can.Message, tick: int) -> None:
         pass
 
     def tick(self, record: TickRecord | None) -> None:

@@ -1,7 +1,7 @@
 """The telemetry a run asks for on its command line, as one :class:`Sink`.
 
 ``--rerun MODE`` (live traces, :mod:`rigctl.telemetry.rerun_sink`), ``--record FILE.mcap``
-(every frame and tick, :mod:`rigctl.telemetry.mcap_sink`) and ``--rerun-recording-id ID``,
+(every frame and tick, :mod:`rigctl.recording`) and ``--rerun-recording-id ID``,
 the Rerun recording that the controller and the virtual rig share. The id defaults to
 ``$RIGCTL_RERUN_RECORDING_ID`` (so a launcher can hand one id to both processes it
 starts), else a new one; ``args.rerun_recording_id`` holds the id in use.
@@ -32,9 +32,9 @@ class FanOut:
     def __init__(self, sinks: Sequence[Sink]) -> None:
         self.sinks = tuple(sinks)
 
-    def frame(self, direction: str, msg: can.Message) -> None:
+    def frame(self, direction: str, msg: can.Message, tick: int) -> None:
         for s in self.sinks:
-            s.frame(direction, msg)
+            s.frame(direction, msg, tick)
 
     def tick(self, record: TickRecord) -> None:
         for s in self.sinks:
@@ -96,7 +96,7 @@ def open_sink(args: argparse.Namespace, scenario: Scenario) -> Sink:
 
         rerun_mode = parse_rerun_mode(args.rerun)  # before anything opens
     if getattr(args, "record", None):
-        from rigctl.telemetry.mcap_sink import McapSink
+        from rigctl.recording.writer import McapSink
 
         # rigctl sim runs in virtual time: no deadlines, as in lockstep
         simulated = getattr(args, "command", None) == "sim"
