@@ -606,22 +606,19 @@ def _load_controller_file(
             _build(SafetyParams, safety, path, problems))  # fmt: skip
 
 
+def load_controller_file(path: Path) -> tuple[ControllerParams, SafetyParams]:
+    """The controller file's weights and its [safety] table; ConfigError for any problem
+    in the file."""
+    problems = _Problems()
+    controller, safety = _load_controller_file(path, problems)
+    problems.raise_any()
+    assert controller is not None and safety is not None
+    return controller, safety
+
+
 def load_controller(path: Path) -> ControllerParams:
-    """The controller file's weights; ConfigError for any problem in the file."""
-    problems = _Problems()
-    controller, _ = _load_controller_file(path, problems)
-    problems.raise_any()
-    assert controller is not None
-    return controller
-
-
-def load_safety(path: Path) -> SafetyParams:
-    """The controller file's [safety] table; ConfigError for any problem in the file."""
-    problems = _Problems()
-    _, safety = _load_controller_file(path, problems)
-    problems.raise_any()
-    assert safety is not None
-    return safety
+    """The controller file's weights (its [safety] table is checked too)."""
+    return load_controller_file(path)[0]
 
 
 def _number_list(value: Any, where: str, what: str, problems: _Problems) -> list[float] | None:

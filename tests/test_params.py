@@ -14,8 +14,8 @@ from rigctl.params import (
     RigParams,
     SafetyParams,
     load_controller,
+    load_controller_file,
     load_rig,
-    load_safety,
     load_scenario,
 )
 
@@ -370,7 +370,7 @@ def cases(cls):
 FILES = {
     RigParams: ("rig.toml", load_rig),
     ControllerParams: ("controller.toml", load_controller),
-    SafetyParams: ("controller.toml", load_safety),
+    SafetyParams: ("controller.toml", lambda path: load_controller_file(path)[1]),
 }
 CROSS = {
     "omega_p_min_rad_per_s",
