@@ -141,6 +141,36 @@ class RigLog:
 
 
 class VirtualRig:
+    """The emulated rig as a node of its own on the bus: the plant (virtual_rig/plant.py),
+    its Δp and ω_M transducers, the pump drive and the two servo amplifiers. The
+    controller reaches it only through frames.
+
+    Parameters
+    ----------
+    bus : can.BusABC
+        The rig's bus handle: it receives SERVO_P_CMD, SERVO_M_CMD, RIGCTL_HEARTBEAT and
+        LOCKSTEP_SYNC, and sends DP_SENSOR, OMEGA_M_SENSOR, PUMP_DRIVE_SPEED and
+        RIG_STATUS.
+    scenario : Scenario
+        The plant (``scenario.plant``: the model with the scenario's overrides), the pump
+        speed ω_P(t) [rad/s], the noise seed, T_s [s] (lockstep) and the scenario's faults.
+    codec : FrameCodec, optional
+        Frames <-> values by the DBC; a fresh one by default.
+    faults : tuple of Fault
+        Injected besides the scenario's (virtual_rig/faults.py).
+    set_link : callable(bool), optional
+        Takes the bus interface down (False) or up (True), for the bus_loss fault.
+    truth : TruthLogger, optional
+        Gets the plant's true state (PLANT_COLUMNS) once per controller tick.
+
+    Notes
+    -----
+    :meth:`run_realtime` and :meth:`run_lockstep` change ``plant``, the amplifiers,
+    ``log`` (the truth per controller tick) and ``frame_errors``; a bad command frame is
+    counted, not raised. run_lockstep raises TimeoutError when no frame comes for
+    ``timeout_s``.
+    """
+
     def __init__(
         self,
         bus: can.BusABC,

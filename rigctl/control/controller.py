@@ -97,6 +97,41 @@ class HstController:
         torque_ref_nm: float,
         alpha_m_ref: float,
     ) -> ControlOutput:
+        """Tick k of Fig. 6 on x̂(k): the commands, then the integral (17) and the observer
+        update (39) with this tick's command and measurement.
+
+        Parameters
+        ----------
+        dp_pa : float
+            Measured Δp(k) [Pa].
+        omega_m_rad_per_s : float
+            Measured ω_M(k) [rad/s].
+        omega_p_rad_per_s : float
+            Measured pump speed ω_P(k) [rad/s], a known input.
+        torque_ref_nm : float
+            The torque reference r(k) [N·m].
+        alpha_m_ref : float
+            The bent-axis reference α_M,d(k) (normalised, ε_M to 1).
+
+        Returns
+        -------
+        ControlOutput
+            u_P and u_M [V], clipped to the servo inputs, and the internals; its
+            ``x_hat`` is x̂(k), the estimate the laws used (layout: rigctl.names).
+
+        Raises
+        ------
+        DareError
+            A Riccati equation (23) or (41) the solver cannot solve.
+        numpy.linalg.LinAlgError, ArithmeticError, ValueError
+            From the linear algebra on inputs it cannot use.
+
+        Notes
+        -----
+        Changes the controller by one tick: x̂ becomes x̂(k+1), and the integral w, the
+        compensator's v(k-1), the feedforward's α_M,d(k-1) and the reference generator
+        advance. No I/O, no clock: the same inputs give the same numbers.
+        """
         p = self._p
         x = self.observer.x_hat
         alpha_p, alpha_m, dp, omega_m, q_u = x[ALPHA_P], x[ALPHA_M], x[DP], x[OMEGA_M], x[Q_U]

@@ -134,8 +134,39 @@ class _Stopped(Exception):
 
 
 class ControlLoop:
-    """Schedules the ticks; the sensor monitor and the safety state decide.
+    """Schedules the ticks; plain objects decide: the sensor monitor (armed, stale, stuck,
+    second sender), :func:`~rigctl.runtime.safety.numerical_error`, the
+    :class:`~rigctl.runtime.safety.SafeStop` commands and the transition table; the tick's
+    work is :func:`~rigctl.control.tick.control_tick`, as in ``rigctl sim`` and replay.
 
+    Parameters
+    ----------
+    rig : RigInterface
+        The bus as the controller sees it; its clock is the loop's clock, and the loop
+        installs its frame hook and its sensor monitor.
+    scenario : Scenario
+        References, T_s [s], the ticks to run, the controller's weights, the safety
+        settings (``scenario.safety``) and the rig model.
+    lockstep : bool
+        Tick k starts on RIG_STATUS(k) and ends with LOCKSTEP_SYNC(k), instead of on
+        deadlines; no re-arm (the rig waits for our sync).
+    wait_rearm : bool
+        After a fault keep ticking in SAFE_STOP until ``rearm()`` is granted, instead of
+        ending once u_P is at 0 V.
+    keep_trace : bool
+        Keep every tick's CONTROL_COLUMNS row and matrices in memory (for save_trace).
+    rig_timeout_s : float
+        How long [s] arming, or a lockstep tick, waits for the rig before RIG_LOST.
+    sink : Sink, optional
+        Gets every frame (with its tick), tick record and state change; never blocks.
+
+    Raises
+    ------
+    ValueError
+        A ``rig_timeout_s`` that is not finite and > 0.
+
+    Notes
+    -----
     Start-up (the arming handshake, README "Safety"): a warm-up step of a throwaway
     controller copy pays the cold Riccati solves and first-call costs; then everything
     received so far is drained and forgotten, and INIT -> ARMED only once every sensor has
@@ -194,9 +225,31 @@ class ControlLoop:
     def run(
         self, stop: Callable[[], bool] = lambda: False, rearm: Callable[[], bool] = lambda: False
     ) -> Outcome:
-        """Run the scenario. ``stop()`` ends it before the next command (safe values first);
-        ``rearm()`` is asked in SAFE_STOP whether an operator requested a re-arm (consumed
-        when granted)."""
+        """Run the scenario to its end, a stop request or a fault, with the safe values
+        on the bus last.
+
+        Parameters
+        ----------
+        stop : callable() -> bool
+            Asked while waiting and before each tick's commands; True ends the run
+            (safe values first).
+        rearm : callable() -> bool
+            Asked in SAFE_STOP (with ``wait_rearm``) whether an operator requested a
+            re-arm; it is granted when every sensor is fresh again.
+
+        Returns
+        -------
+        Outcome
+            The exit code (0, or the fault's :class:`~rigctl.runtime.safety.Cause`), a
+            message and the ticks run. ``state``, ``cause``, ``transitions``, ``stats``
+            and the trace rows are left for the caller to read.
+
+        Notes
+        -----
+        Never raises for a failure in a tick: every exception ends in the safe state,
+        as its cause (INTERNAL for a defect of rigctl); what failed on the way there is
+        in ``safe_path_errors``.
+        """
         sc = self.scenario
         try:
             self._warm_up()

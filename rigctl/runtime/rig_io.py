@@ -55,10 +55,30 @@ def _ignore(direction: str, msg: can.Message) -> None:
 class RigInterface:
     """Frames in, checked and handed to the sensor monitor; commands out.
 
-    ``poll`` receives until a monotonic time and then drains whatever is still queued, so
-    a late tick works on the newest samples. The controller's own frames come back on some
-    buses (UDP multicast): those it sent are dropped as echoes; any other frame with its ids
-    is a second sender's, reported to the monitor.
+    ``poll`` receives until a time on ``clock`` and then drains whatever is still queued,
+    so a late tick works on the newest samples. The controller's own frames come back on
+    some buses (UDP multicast): those it sent are dropped as echoes; any other frame with
+    its ids is a second sender's, reported to the monitor. Like a ros2_control hardware
+    interface it only reads and writes; the loop decides when.
+
+    Parameters
+    ----------
+    bus : can.BusABC
+        The controller's bus handle.
+    codec : FrameCodec, optional
+        Frames <-> values by the DBC, with the E2E checks; a fresh one by default.
+    clock : callable() -> float
+        The monotonic time [s] that ``poll``'s deadlines and the samples' reception
+        times are on (CLOCK_MONOTONIC by default); the loop reads the same clock.
+    on_frame : callable(direction, msg), optional
+        Gets every frame received ("rx") or sent ("tx"); the loop sets it.
+
+    Notes
+    -----
+    ``poll`` changes ``monitor`` (samples, integrity findings), ``rig_tick``,
+    ``frame_errors`` and ``last_error``; ``write``, ``heartbeat`` and ``sync`` send one
+    frame each (two for write). All of them raise :class:`BusError` when the bus refuses
+    a frame or reports an error frame.
     """
 
     def __init__(
@@ -150,11 +170,15 @@ class RigInterface:
         self.on_frame("tx", msg)
 
     def write(self, u_p_v: float, u_m_v: float) -> None:
+        """The servo commands: u_P [V] in SERVO_P_CMD, then u_M [V] in SERVO_M_CMD (the
+        DBC quantises them); raises BusError."""
         self._send("SERVO_P_CMD", {"U_P_V": u_p_v})
         self._send("SERVO_M_CMD", {"U_M_V": u_m_v})
 
     def heartbeat(self, state: int, fault: int, tick: int) -> None:
+        """RIGCTL_HEARTBEAT: the SafetyState, the Cause and the tick; raises BusError."""
         self._send("RIGCTL_HEARTBEAT", {"HB_STATE": state, "HB_FAULT": fault, "HB_TICK": tick})
 
     def sync(self, tick: int) -> None:
+        """LOCKSTEP_SYNC(tick): the virtual rig advances by T_s; raises BusError."""
         self._send("LOCKSTEP_SYNC", {"SYNC_TICK": tick})
