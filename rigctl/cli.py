@@ -26,7 +26,8 @@ def _sim(args: argparse.Namespace) -> int:
     from rigctl.control.dare import DareError
     from rigctl.runtime.safety import Cause
     from rigctl.sim import report, simulate
-    from rigctl.telemetry.sinks import open_rig_truth, open_sink
+    from rigctl.telemetry.rerun_options import open_rig_truth
+    from rigctl.telemetry.sinks import open_sink
 
     problems = preflight.outputs(args)
     scenario = preflight.scenario(args.scenario, problems)
@@ -132,7 +133,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.rerun:
         print(f"rigctl: Rerun recording {args.rerun_recording_id} ({args.rerun})")
         if args.rerun.startswith("serve"):
-            from rigctl.telemetry.rerun_sink import parse_rerun_mode
+            from rigctl.telemetry.rerun_link import parse_rerun_mode
 
             print(f"rigctl: connect a viewer: .venv/bin/rerun {parse_rerun_mode(args.rerun).url}")
     loop = ControlLoop(RigInterface(bus, codec), scenario, sink=sink, lockstep=args.lockstep,
@@ -186,7 +187,7 @@ def _demo(args: argparse.Namespace) -> int:
     import os
 
     from drivers.bus import in_private_netns, private_netns_argv
-    from rigctl.telemetry.sinks import RECORDING_ID_ENV
+    from rigctl.telemetry.rerun_options import RECORDING_ID_ENV
 
     # before the namespace or the rig starts
     problems: list[str] = []
@@ -207,7 +208,7 @@ def _demo(args: argparse.Namespace) -> int:
     if problems:
         return preflight.refuse("rigctl", problems)
     if args.rerun.startswith("save:") and not in_private_netns():  # said once, outside
-        from rigctl.telemetry.rerun_sink import truth_path
+        from rigctl.telemetry.rerun_link import truth_path
 
         rrd = Path(args.rerun.partition(":")[2])
         print(f"rigctl: live traces to {rrd} and {truth_path(rrd)}; view them with: "

@@ -106,7 +106,7 @@ def outputs(
     if getattr(args, "record", None):
         problems.append(_writable_file("--record", Path(args.record)))
     if getattr(args, "rerun", None):
-        from rigctl.telemetry.rerun_sink import parse_rerun_mode, truth_path
+        from rigctl.telemetry.rerun_link import parse_rerun_mode, truth_path
 
         try:
             mode = parse_rerun_mode(args.rerun)

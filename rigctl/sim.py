@@ -28,7 +28,7 @@ from virtual_rig.plant import HstPlant, initial_plant_state, plant_row
 __all__ = ["COL", "CONTROL_COLUMNS", "PLANT_COLUMNS", "TRACE_COLUMNS"]  # the trace's schema
 
 if TYPE_CHECKING:
-    from rigctl.telemetry.rerun_sink import RigTruthLogger
+    from rigctl.telemetry.rerun_link import RigTruthLogger
 
 SETTLE_S = 2.0  # the start-up transient left out of the error metrics
 

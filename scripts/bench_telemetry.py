@@ -32,7 +32,8 @@ from rigctl.recording.writer import McapSink
 from rigctl.runtime.loop import ControlLoop, realtime_setup
 from rigctl.runtime.rig_io import RigInterface
 from rigctl.telemetry.record import NullSink, Sink, TickRecord
-from rigctl.telemetry.rerun_sink import RerunSink, parse_rerun_mode
+from rigctl.telemetry.rerun_link import parse_rerun_mode
+from rigctl.telemetry.rerun_sink import RerunSink
 from rigctl.telemetry.sinks import FanOut
 from virtual_rig.nodes import VirtualRig
 

@@ -85,7 +85,7 @@ GRAPH = {m: imported(m, p, MODULES) for m, p in MODULES.items()}
 def test_the_walk_sees_imports_in_functions_and_under_type_checking():
     # known edges of each kind, so a walk that missed a kind would fail here
     assert "rigctl.recording.writer" in GRAPH["rigctl.telemetry.sinks"]  # in a function
-    assert "rigctl.telemetry.rerun_sink" in GRAPH["rigctl.sim"]  # under TYPE_CHECKING
+    assert "rigctl.telemetry.rerun_link" in GRAPH["rigctl.sim"]  # under TYPE_CHECKING
     assert "drivers.codec" in GRAPH["rigctl.params"]  # at module level
 
 
@@ -121,3 +121,21 @@ def test_no_import_cycle():
     for module in sorted(GRAPH):
         visit(module, [])
     assert not cycles
+
+
+def closure(module: str) -> set[str]:
+    """Every project module ``module`` imports, directly or through others."""
+    seen, todo = set(), [module]
+    while todo:
+        for dep in GRAPH[todo.pop()] - seen:
+            seen.add(dep)
+            todo.append(dep)
+    return seen
+
+
+def test_the_rig_process_never_imports_the_controller():
+    # the virtual rig runs as a process of its own: its entry point, and all it imports
+    # (lazily too), reach neither the laws, the runtime's loop nor the controller's records
+    reached = closure("virtual_rig.cli")
+    assert {m for m in reached if layer(m) == "control"} == set()
+    assert {"rigctl.runtime.loop", "rigctl.telemetry.record", "rigctl.sim"} & reached == set()

@@ -23,14 +23,10 @@ from rigctl.recording.writer import McapSink
 from rigctl.sim import PLANT_COLUMNS
 from rigctl.telemetry import blueprint as bp
 from rigctl.telemetry.record import NullSink
-from rigctl.telemetry.rerun_sink import (
-    APPLICATION_ID,
-    RerunError,
-    RerunSink,
-    RigTruthLogger,
-    parse_rerun_mode,
-)
-from rigctl.telemetry.sinks import RECORDING_ID_ENV, add_telemetry_arguments, open_sink
+from rigctl.telemetry.rerun_link import APPLICATION_ID, RerunError, RigTruthLogger, parse_rerun_mode
+from rigctl.telemetry.rerun_options import RECORDING_ID_ENV
+from rigctl.telemetry.rerun_sink import RerunSink
+from rigctl.telemetry.sinks import add_telemetry_arguments, open_sink
 
 from .test_telemetry_mcap import RERUN, ROOT, short_scenario
 from .virtual_bus import run_over_virtual_bus
@@ -148,7 +144,8 @@ def listening_addresses(port):
 SERVING_RUN = """
 import sys, uuid
 from rigctl.params import load_scenario
-from rigctl.telemetry.rerun_sink import RerunSink, RigTruthLogger, parse_rerun_mode
+from rigctl.telemetry.rerun_link import RigTruthLogger, parse_rerun_mode
+from rigctl.telemetry.rerun_sink import RerunSink
 from tests.virtual_bus import run_over_virtual_bus
 from tests.test_telemetry_rerun import tee_truth
 
@@ -212,7 +209,8 @@ def test_analytics_are_off_before_rerun_starts(tmp_path):
            "XDG_DATA_HOME": str(tmp_path / "data")}  # fmt: skip
     script = (
         "import sys; from rigctl.params import load_scenario; "
-        "from rigctl.telemetry.rerun_sink import RerunSink, parse_rerun_mode; "
+        "from rigctl.telemetry.rerun_sink import RerunSink; "
+        "from rigctl.telemetry.rerun_link import parse_rerun_mode; "
         "RerunSink(parse_rerun_mode('save:' + sys.argv[2]), 'r', load_scenario(sys.argv[1])).close()"
     )
     scenario = short_scenario(tmp_path, 1.0)

@@ -16,7 +16,7 @@ from rigctl.errors import RigctlError
 from rigctl.params import MAX_DURATION_S, ConfigError, Fault, Scenario
 from rigctl.runtime.signals import StopRequest
 from rigctl.telemetry.queue import TelemetryError
-from rigctl.telemetry.sinks import add_rerun_arguments, open_rig_truth
+from rigctl.telemetry.rerun_options import add_rerun_arguments, open_rig_truth
 from virtual_rig.faults import parse_fault
 from virtual_rig.nodes import VirtualRig
 

@@ -10,20 +10,16 @@ starts), else a new one; ``args.rerun_recording_id`` holds the id in use.
 from __future__ import annotations
 
 import argparse
-import os
-import uuid
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import can
 
 from rigctl.telemetry.record import NullSink, Sink, StateChange, TickRecord
+from rigctl.telemetry.rerun_options import add_rerun_arguments
 
 if TYPE_CHECKING:
     from rigctl.params import Scenario
-    from rigctl.telemetry.rerun_sink import RigTruthLogger
-
-RECORDING_ID_ENV = "RIGCTL_RERUN_RECORDING_ID"
 
 
 class FanOut:
@@ -56,26 +52,6 @@ class FanOut:
             raise failure
 
 
-def _recording_id_default() -> str:
-    return os.environ.get(RECORDING_ID_ENV) or uuid.uuid4().hex
-
-
-def add_rerun_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--rerun`` and ``--rerun-recording-id``: for the controller and the virtual rig."""
-    parser.add_argument(
-        "--rerun",
-        metavar="MODE",
-        help="live traces in Rerun: spawn[:PORT] | serve[:PORT] | save:FILE.rrd (loopback only)",
-    )
-    parser.add_argument(
-        "--rerun-recording-id",
-        metavar="ID",
-        default=_recording_id_default(),
-        help=f"the Rerun recording the controller and the rig share (default: ${RECORDING_ID_ENV}"
-        " or a new one)",
-    )
-
-
 def add_telemetry_arguments(parser: argparse.ArgumentParser) -> None:
     """``--rerun``, ``--rerun-recording-id`` and ``--record`` for ``rigctl run`` / ``sim``."""
     add_rerun_arguments(parser)
@@ -92,7 +68,8 @@ def open_sink(args: argparse.Namespace, scenario: Scenario) -> Sink:
     sinks: list[Sink] = []
     rerun_mode = None
     if getattr(args, "rerun", None):
-        from rigctl.telemetry.rerun_sink import RerunSink, parse_rerun_mode
+        from rigctl.telemetry.rerun_link import parse_rerun_mode
+        from rigctl.telemetry.rerun_sink import RerunSink
 
         rerun_mode = parse_rerun_mode(args.rerun)  # before anything opens
     if getattr(args, "record", None):
@@ -114,13 +91,3 @@ def open_sink(args: argparse.Namespace, scenario: Scenario) -> Sink:
     if not sinks:
         return NullSink()
     return sinks[0] if len(sinks) == 1 else FanOut(sinks)
-
-
-def open_rig_truth(args: argparse.Namespace) -> RigTruthLogger | None:
-    """The virtual rig's truth logger for ``--rerun`` / ``--rerun-recording-id`` (from
-    :func:`add_rerun_arguments`), or None without ``--rerun``."""
-    if not getattr(args, "rerun", None):
-        return None
-    from rigctl.telemetry.rerun_sink import RigTruthLogger, parse_rerun_mode
-
-    return RigTruthLogger(args.rerun_recording_id, parse_rerun_mode(args.rerun))
