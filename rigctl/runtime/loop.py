@@ -28,17 +28,29 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import can
 import numpy as np
 
-from drivers.codec import SYNC_HELLO, U_M_SIGNAL, U_P_SIGNAL, quantiser
-from rigctl.control.controller import HstController
+from drivers.codec import SYNC_HELLO
 from rigctl.control.dare import DareError
+from rigctl.control.tick import (
+    control_tick,
+    rearm_estimate,
+    scenario_controller,
+)
+from rigctl.names import ALPHA_M, CONTROL_COLUMNS, Measurements
 from rigctl.params import Scenario
 from rigctl.runtime.monitor import MonitorLimits, SensorMonitor
-from rigctl.runtime.rig_io import SENSORS, RigInterface, sensor_specs
-from rigctl.runtime.safety import Cause, SafetyFault, SafetyState, plausibility_error
-from rigctl.sim import CONTROL_COLUMNS, control_row
-from rigctl.telemetry.record import StateChange, TickRecord
+from rigctl.runtime.rig_io import SENSORS, BusError, RigInterface, sensor_specs
+from rigctl.runtime.safety import (
+    Cause,
+    SafeStop,
+    SafetyFault,
+    SafetyState,
+    check_transition,
+    numerical_error,
+)
+from rigctl.telemetry.record import NullSink, Sink, StateChange, TickRecord
 
 
 class Histogram:
@@ -122,8 +134,39 @@ class _Stopped(Exception):
 
 
 class ControlLoop:
-    """Schedules the ticks; the sensor monitor and the safety state decide.
+    """Schedules the ticks; plain objects decide: the sensor monitor (armed, stale, stuck,
+    second sender), :func:`~rigctl.runtime.safety.numerical_error`, the
+    :class:`~rigctl.runtime.safety.SafeStop` commands and the transition table; the tick's
+    work is :func:`~rigctl.control.tick.control_tick`, as in ``rigctl sim`` and replay.
 
+    Parameters
+    ----------
+    rig : RigInterface
+        The bus as the controller sees it; its clock is the loop's clock, and the loop
+        installs its frame hook and its sensor monitor.
+    scenario : Scenario
+        References, T_s [s], the ticks to run, the controller's weights, the safety
+        settings (``scenario.safety``) and the rig model.
+    lockstep : bool
+        Tick k starts on RIG_STATUS(k) and ends with LOCKSTEP_SYNC(k), instead of on
+        deadlines; no re-arm (the rig waits for our sync).
+    wait_rearm : bool
+        After a fault keep ticking in SAFE_STOP until ``rearm()`` is granted, instead of
+        ending once u_P is at 0 V.
+    keep_trace : bool
+        Keep every tick's CONTROL_COLUMNS row and matrices in memory (for save_trace).
+    rig_timeout_s : float
+        How long [s] arming, or a lockstep tick, waits for the rig before RIG_LOST.
+    sink : Sink, optional
+        Gets every frame (with its tick), tick record and state change; never blocks.
+
+    Raises
+    ------
+    ValueError
+        A ``rig_timeout_s`` that is not finite and > 0.
+
+    Notes
+    -----
     Start-up (the arming handshake, README "Safety"): a warm-up step of a throwaway
     controller copy pays the cold Riccati solves and first-call costs; then everything
     received so far is drained and forgotten, and INIT -> ARMED only once every sensor has
@@ -145,7 +188,7 @@ class ControlLoop:
         wait_rearm: bool = False,
         keep_trace: bool = True,
         rig_timeout_s: float = 10.0,
-        clock: Callable[[], float] = time.monotonic,
+        sink: Sink | None = None,
     ) -> None:
         if not (math.isfinite(rig_timeout_s) and rig_timeout_s > 0.0):
             raise ValueError(f"rig timeout {rig_timeout_s!r} s: must be finite and > 0")
@@ -155,14 +198,15 @@ class ControlLoop:
         self.wait_rearm = wait_rearm and not lockstep  # a lockstep rig waits for our sync
         self.keep_trace = keep_trace  # the per-tick trace in memory, for save_trace
         self.rig_timeout_s = rig_timeout_s
-        self.clock = clock
-        self.safety = scenario.controller
+        self.clock = rig.clock  # one clock: the rig interface's, that times the frames
+        self.sink: Sink = NullSink() if sink is None else sink
+        rig.on_frame = self._frame
+        self._frame_tick = 0  # the tick the frames now received or sent belong to
         self.monitor = SensorMonitor(
-            sensor_specs(rig.codec), MonitorLimits.of(scenario.t_s_s, scenario.controller)
+            sensor_specs(rig.codec), MonitorLimits.of(scenario.t_s_s, scenario.safety)
         )
         rig.monitor = self.monitor
-        self.controller = self._new_controller(scenario.alpha_m_ref(0.0))
-        self._q_u_p, self._q_u_m = quantiser(U_P_SIGNAL), quantiser(U_M_SIGNAL)
+        self.controller = scenario_controller(scenario)
         self.state = SafetyState.INIT
         self.cause = Cause.NONE
         self.stats = TickStats()
@@ -170,37 +214,55 @@ class ControlLoop:
         self.a_closed_loop: list[np.ndarray] = []
         self.a_observer_error: list[np.ndarray] = []
         self.transitions: list[StateChange] = []
-        self._u_p_safe = 0.0  # the ramping safe u_P, from the last u_P sent
-        # the last estimate of α_M that passed the plausibility check: u_M's safe hold
-        self._alpha_m_good = scenario.alpha_m_ref(0.0)
-        self._last_safe: tuple[int, float] | None = None  # (tick, u_P) of the last safe frames
+        self.safe_stop = SafeStop(scenario.safety.safe_ramp_u_p_v_per_s, scenario.t_s_s,
+                                  scenario.model.k_m_per_v, scenario.alpha_m_ref(0.0))  # fmt: skip
         # what failed on the way to the safe state (a bus that refused the safe frames, a
         # telemetry sink that raised): reported in the outcome, never raised
         self.safe_path_errors: list[str] = []
-
-    def _new_controller(self, alpha_m_ref: float, x_hat0: np.ndarray | None = None):
-        sc = self.scenario
-        return HstController(sc.model, sc.controller, sc.t_s_s, alpha_m_ref, x_hat0)
 
     # ----------------------------------------------------------------- public
 
     def run(
         self, stop: Callable[[], bool] = lambda: False, rearm: Callable[[], bool] = lambda: False
     ) -> Outcome:
-        """Run the scenario. ``stop()`` ends it before the next command (safe values first);
-        ``rearm()`` is asked in SAFE_STOP whether an operator requested a re-arm (consumed
-        when granted)."""
+        """Run the scenario to its end, a stop request or a fault, with the safe values
+        on the bus last.
+
+        Parameters
+        ----------
+        stop : callable() -> bool
+            Asked while waiting and before each tick's commands; True ends the run
+            (safe values first).
+        rearm : callable() -> bool
+            Asked in SAFE_STOP (with ``wait_rearm``) whether an operator requested a
+            re-arm; it is granted when every sensor is fresh again.
+
+        Returns
+        -------
+        Outcome
+            The exit code (0, or the fault's :class:`~rigctl.runtime.safety.Cause`), a
+            message and the ticks run. ``state``, ``cause``, ``transitions``, ``stats``
+            and the trace rows are left for the caller to read.
+
+        Notes
+        -----
+        Never raises for a failure in a tick: every exception ends in the safe state,
+        as its cause (INTERNAL for a defect of rigctl); what failed on the way there is
+        in ``safe_path_errors``.
+        """
         sc = self.scenario
         try:
             self._warm_up()
             t0 = self._arm(stop)
         except _Stopped:
             return self._finish(Cause.NONE, "stopped on request before arming", 0)
-        except SafetyFault as exc:
-            return self._finish(exc.cause, f"no start: {exc}", 0)
+        except (SafetyFault, BusError) as exc:
+            fault = as_fault(exc)
+            return self._finish(fault.cause, f"no start: {fault}", 0)
         self._set_state(SafetyState.ARMED, "every sensor on cycle", 0)
         self._set_state(SafetyState.RUNNING, "scenario start", 0)
         for k in range(sc.ticks):
+            self._frame_tick = k
             try:
                 wake, lateness = self._await_tick(k, t0, stop)
                 if stop():
@@ -215,7 +277,7 @@ class ControlLoop:
                 if not self.lockstep and done > t0 + (k + 1) * sc.t_s_s:
                     self.stats.misses += 1
                 if record is not None:  # SAFE_STOP ticks compute nothing to record
-                    self.rig.sink.tick(record(wall, lateness, done - wake))
+                    self.sink.tick(record(wall, lateness, done - wake))
             except Exception as exc:  # every failure ends in the safe state
                 fault = as_fault(exc)
                 self._enter_safe_stop(fault, k)
@@ -243,9 +305,9 @@ class ControlLoop:
         arming. A configuration the laws cannot solve fails here, as NUMERICAL."""
         sc = self.scenario
         try:
-            copy.deepcopy(self.controller).step(
-                0.0, 0.0, sc.omega_p_rad_per_s(0.0), sc.tau_m_ref_nm(0.0), sc.alpha_m_ref(0.0)
-            )
+            tick = control_tick(copy.deepcopy(self.controller), sc, 0,
+                                Measurements(0.0, 0.0, sc.omega_p_rad_per_s(0.0)))  # fmt: skip
+            _ = tick.u_p_sent_v, tick.u_m_sent_v  # the quantisers' first calls, too
         except CONTROLLER_ERRORS as exc:
             raise SafetyFault(Cause.NUMERICAL, f"warm-up step failed: {exc}") from exc
 
@@ -270,61 +332,43 @@ class ControlLoop:
         return wake, lateness
 
     def _tick(
-        self, k: int, now: float, measured: tuple[float, float, float] | None = None
+        self, k: int, now: float, measured: Measurements | None = None
     ) -> Callable[[float, float, float], TickRecord]:
         """Read -> update -> write; returns the tick's telemetry record, less its timing."""
         sc = self.scenario
         if measured is None:
-            measured = self._read(now)  # (ω_P, Δp, ω_M)
-        t = k * sc.t_s_s
-        tau_ref, alpha_ref = sc.tau_m_ref_nm(t), sc.alpha_m_ref(t)
+            measured = self._read(now)
         try:
-            out = self.controller.step(measured[1], measured[2], measured[0], tau_ref, alpha_ref)
+            tick = control_tick(self.controller, sc, k, measured)
         except CONTROLLER_ERRORS as exc:
             raise SafetyFault(Cause.NUMERICAL, f"controller failed: {exc}") from exc
-        error = plausibility_error(out.x_hat, sc.model)
-        if error is None and not (np.isfinite([out.u_p_v, out.u_m_v]).all()
-                                  and np.isfinite(out.k_w).all()):  # fmt: skip
-            error = f"non-finite command or gain: u_P {out.u_p_v}, u_M {out.u_m_v}, k_w {out.k_w}"
+        out = tick.output
+        error = numerical_error(out, sc.model)
         if error is not None:
             raise SafetyFault(Cause.NUMERICAL, error)
-        self._alpha_m_good = float(out.x_hat[1])
+        self.safe_stop.plausible(float(out.x_hat[ALPHA_M]))
         self.rig.write(out.u_p_v, out.u_m_v)
         self.rig.heartbeat(self.state, Cause.NONE, k)
         if self.lockstep:
             self.rig.sync(k)
-        # what went on the bus: the commands as the DBC quantised them
-        u_p, u_m = self._q_u_p(out.u_p_v), self._q_u_m(out.u_m_v)
-        self._u_p_safe = u_p
+        self.safe_stop.sent(tick.u_p_sent_v)  # what went on the bus, as the DBC quantised it
         if self.keep_trace:
-            self.rows.append(control_row(t, tau_ref, alpha_ref, measured, out, u_p, u_m))
+            self.rows.append(tick.row())
             self.a_closed_loop.append(out.a_closed_loop)
             self.a_observer_error.append(out.a_observer_error)
-        return lambda wall, lateness, compute: TickRecord(
-            k, t, wall, tau_ref, alpha_ref, *measured, out, u_p, u_m, lateness, compute,
-            self.state,
-        )  # fmt: skip
+        return lambda wall, lateness, compute: TickRecord(tick, wall, lateness, compute,
+                                                          self.state)  # fmt: skip
 
-    def _read(self, now: float) -> tuple[float, float, float]:
-        """(ω_P, Δp, ω_M), the newest valid samples; SafetyFault from the monitor."""
-        dp, omega_m, omega_p = self.monitor.check(now, by_ticks=self.lockstep)
-        return omega_p, dp, omega_m
+    def _read(self, now: float) -> Measurements:
+        """The newest valid samples; SafetyFault from the monitor."""
+        return Measurements(*self.monitor.check(now, by_ticks=self.lockstep))
 
     # ----------------------------------------------------------------- safe stop
-
-    def safe_commands(self) -> tuple[float, float]:
-        """This tick's safe values, finite by construction: u_P toward 0 V at the configured
-        ramp (at once if 0) from the last u_P sent, u_M holding the last plausible estimate
-        of the bent-axis angle."""
-        step = self.safety.safe_ramp_u_p_v_per_s * self.scenario.t_s_s
-        u_p = self._u_p_safe
-        self._u_p_safe = 0.0 if step == 0.0 or abs(u_p) <= step else u_p - step * np.sign(u_p)
-        return self._u_p_safe, self._q_u_m(self._alpha_m_good / self.scenario.model.k_m_per_v)
 
     def _leave_after_fault(self) -> bool:
         """Without re-arm, the loop ends once u_P is at 0 V; in lockstep at once (the rig
         advances only on our sync)."""
-        return not self.wait_rearm and (self._u_p_safe == 0.0 or self.lockstep)
+        return not self.wait_rearm and (self.safe_stop.at_zero or self.lockstep)
 
     def _enter_safe_stop(self, fault: SafetyFault, k: int) -> None:
         if self.state != SafetyState.SAFE_STOP:
@@ -334,14 +378,10 @@ class ControlLoop:
 
     def _send_safe(self, k: int) -> None:
         """The safe commands and a heartbeat, once per tick (again only to reach 0 V)."""
-        if (
-            self._last_safe is not None
-            and self._last_safe[0] == k
-            and (self._last_safe[1] == 0.0 or self._u_p_safe != 0.0)
-        ):
+        commands = self.safe_stop.commands(k)
+        if commands is None:
             return
-        u_p, u_m = self.safe_commands()
-        self._last_safe = (k, u_p)
+        u_p, u_m = commands
         try:
             self.rig.write(u_p, u_m)
             self.rig.heartbeat(self.state, self.cause, k)
@@ -367,11 +407,10 @@ class ControlLoop:
         self._send_safe(k)
         return None
 
-    def _rearm(self, k: int, measured: tuple[float, float, float]) -> None:
+    def _rearm(self, k: int, measured: Measurements) -> None:
         """A new controller from the measurements, at the scenario's present reference."""
-        alpha_ref = self.scenario.alpha_m_ref(k * self.scenario.t_s_s)
-        x_hat0 = np.array([0.0, self._alpha_m_good, measured[1], measured[2], 0.0, 0.0])
-        self.controller = self._new_controller(alpha_ref, x_hat0)
+        x_hat0 = rearm_estimate(self.safe_stop.alpha_m, measured)
+        self.controller = scenario_controller(self.scenario, k, x_hat0)
         self.cause = Cause.NONE
         self._set_state(SafetyState.ARMED, "re-arm requested, sensors fresh", k)
         self._set_state(SafetyState.RUNNING, "re-armed", k)
@@ -428,22 +467,28 @@ class ControlLoop:
 
     # ----------------------------------------------------------------- state
 
+    def _frame(self, direction: str, msg: can.Message) -> None:
+        """The rig interface's frame hook: to the sink, with the tick it belongs to."""
+        self.sink.frame(direction, msg, self._frame_tick)
+
     def _set_state(self, new: SafetyState, cause: str, tick: int) -> None:
+        check_transition(self.state, new)
         change = StateChange(tick, time.time(), self.state, new, cause)
         self.transitions.append(change)
         self.state = new
         try:
-            self.rig.sink.state(change)
+            self.sink.state(change)
         except Exception as exc:  # telemetry must not stand between us and the safe state
             self.safe_path_errors.append(f"tick {tick}: telemetry: {exc}")
 
     def _finish(self, cause: Cause, message: str, ticks: int) -> Outcome:
         """Safe values on the bus, then the outcome; the exit code is the cause."""
+        self._frame_tick = ticks
         if self.cause == Cause.NONE:
             self.cause = cause  # the last heartbeat says why the loop ended
         if self.state != SafetyState.SAFE_STOP:
             self._set_state(SafetyState.SAFE_STOP, message, ticks)
-        self._u_p_safe = 0.0  # leaving: the amplifier holds what we send last
+        self.safe_stop.release()
         self._send_safe(ticks)
         if self.safe_path_errors:
             message += f" (on the way: {self.safe_path_errors[-1]})"
@@ -455,7 +500,10 @@ CONTROLLER_ERRORS = (DareError, np.linalg.LinAlgError, ArithmeticError, ValueErr
 
 
 def as_fault(exc: Exception) -> SafetyFault:
-    """A tick's failure as a cause: its own, or INTERNAL for a defect of rigctl."""
+    """A tick's failure as a cause: its own, BUS_ERROR for the bus, or INTERNAL for a
+    defect of rigctl."""
     if isinstance(exc, SafetyFault):
         return exc
+    if isinstance(exc, BusError):
+        return SafetyFault(Cause.BUS_ERROR, str(exc))
     return SafetyFault(Cause.INTERNAL, f"internal error: {type(exc).__name__}: {exc}")

@@ -3,28 +3,33 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 from typing import Protocol
 
 import can
 
-from rigctl.control.controller import ControlOutput
+from drivers.codec import signal
+from rigctl.control.tick import ControlTick
+
+
+@cache
+def _state_names() -> dict[int, str]:
+    choices = signal("RIGCTL_HEARTBEAT", "HB_STATE").choices or {}
+    return {int(value): str(name) for value, name in choices.items()}
+
+
+def state_name(state: int) -> str:
+    """A safety state's name as the heartbeat's HB_STATE value table in the DBC gives it."""
+    return _state_names().get(int(state), f"state {int(state)}")
 
 
 @dataclass(frozen=True)
 class TickRecord:
-    """One tick of the loop: its inputs, the controller's internals and its timing."""
+    """One tick of the loop: the controller's tick (inputs, internals, commands) and its
+    timing."""
 
-    tick: int
-    t_s: float  # tick time k·T_s (the scenario's clock)
+    control: ControlTick
     wall_s: float  # time.time() at the tick's start
-    tau_ref_nm: float
-    alpha_m_ref: float
-    omega_p_rad_per_s: float  # as measured (quantised)
-    dp_pa: float
-    omega_m_rad_per_s: float
-    output: ControlOutput
-    u_p_sent_v: float  # the commands as they went on the bus (DBC-quantised)
-    u_m_sent_v: float
     lateness_s: float  # real time: wake-up after the deadline; lockstep: 0
     compute_s: float  # read -> write of this tick
     state: int  # SafetyState
@@ -44,7 +49,7 @@ class StateChange:
 class NullSink:
     """No telemetry."""
 
-    def frame(self, direction: str, msg: can.Message) -> None:
+    def frame(self, direction: str, msg: can.Message, tick: int) -> None:
         pass
 
     def tick(self, record: TickRecord) -> None:
@@ -60,8 +65,9 @@ class NullSink:
 class Sink(Protocol):
     """Takes records without blocking the caller."""
 
-    def frame(self, direction: str, msg: can.Message) -> None:
-        """A frame that the runtime received ("rx") or sent ("tx")."""
+    def frame(self, direction: str, msg: can.Message, tick: int) -> None:
+        """A frame that the runtime received ("rx") or sent ("tx"), in loop tick ``tick``
+        (received before that tick's commands, or sent during it)."""
 
     def tick(self, record: TickRecord) -> None: ...
 

@@ -1,7 +1,7 @@
 """The telemetry a run asks for on its command line, as one :class:`Sink`.
 
 ``--rerun MODE`` (live traces, :mod:`rigctl.telemetry.rerun_sink`), ``--record FILE.mcap``
-(every frame and tick, :mod:`rigctl.telemetry.mcap_sink`) and ``--rerun-recording-id ID``,
+(every frame and tick, :mod:`rigctl.recording`) and ``--rerun-recording-id ID``,
 the Rerun recording that the controller and the virtual rig share. The id defaults to
 ``$RIGCTL_RERUN_RECORDING_ID`` (so a launcher can hand one id to both processes it
 starts), else a new one; ``args.rerun_recording_id`` holds the id in use.
@@ -10,33 +10,16 @@ starts), else a new one; ``args.rerun_recording_id`` holds the id in use.
 from __future__ import annotations
 
 import argparse
-import os
-import uuid
 from collections.abc import Sequence
-from functools import cache
 from typing import TYPE_CHECKING
 
 import can
 
-from drivers.codec import signal
 from rigctl.telemetry.record import NullSink, Sink, StateChange, TickRecord
+from rigctl.telemetry.rerun_options import add_rerun_arguments
 
 if TYPE_CHECKING:
     from rigctl.params import Scenario
-    from rigctl.telemetry.rerun_sink import RigTruthLogger
-
-RECORDING_ID_ENV = "RIGCTL_RERUN_RECORDING_ID"
-
-
-@cache
-def _state_names() -> dict[int, str]:
-    choices = signal("RIGCTL_HEARTBEAT", "HB_STATE").choices or {}
-    return {int(value): str(name) for value, name in choices.items()}
-
-
-def state_name(state: int) -> str:
-    """A safety state's name as the heartbeat's HB_STATE value table in the DBC gives it."""
-    return _state_names().get(int(state), f"state {int(state)}")
 
 
 class FanOut:
@@ -45,9 +28,9 @@ class FanOut:
     def __init__(self, sinks: Sequence[Sink]) -> None:
         self.sinks = tuple(sinks)
 
-    def frame(self, direction: str, msg: can.Message) -> None:
+    def frame(self, direction: str, msg: can.Message, tick: int) -> None:
         for s in self.sinks:
-            s.frame(direction, msg)
+            s.frame(direction, msg, tick)
 
     def tick(self, record: TickRecord) -> None:
         for s in self.sinks:
@@ -69,26 +52,6 @@ class FanOut:
             raise failure
 
 
-def _recording_id_default() -> str:
-    return os.environ.get(RECORDING_ID_ENV) or uuid.uuid4().hex
-
-
-def add_rerun_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--rerun`` and ``--rerun-recording-id``: for the controller and the virtual rig."""
-    parser.add_argument(
-        "--rerun",
-        metavar="MODE",
-        help="live traces in Rerun: spawn[:PORT] | serve[:PORT] | save:FILE.rrd (loopback only)",
-    )
-    parser.add_argument(
-        "--rerun-recording-id",
-        metavar="ID",
-        default=_recording_id_default(),
-        help=f"the Rerun recording the controller and the rig share (default: ${RECORDING_ID_ENV}"
-        " or a new one)",
-    )
-
-
 def add_telemetry_arguments(parser: argparse.ArgumentParser) -> None:
     """``--rerun``, ``--rerun-recording-id`` and ``--record`` for ``rigctl run`` / ``sim``."""
     add_rerun_arguments(parser)
@@ -101,15 +64,16 @@ def add_telemetry_arguments(parser: argparse.ArgumentParser) -> None:
 
 def open_sink(args: argparse.Namespace, scenario: Scenario) -> Sink:
     """The sinks ``args`` ask for (NullSink if none); close it after the run. Raises
-    ValueError for a malformed ``--rerun``, RerunError/OSError if a sink cannot open."""
+    ConfigError for a malformed ``--rerun``, RerunError/OSError if a sink cannot open."""
     sinks: list[Sink] = []
     rerun_mode = None
     if getattr(args, "rerun", None):
-        from rigctl.telemetry.rerun_sink import RerunSink, parse_rerun_mode
+        from rigctl.telemetry.rerun_link import parse_rerun_mode
+        from rigctl.telemetry.rerun_sink import RerunSink
 
         rerun_mode = parse_rerun_mode(args.rerun)  # before anything opens
     if getattr(args, "record", None):
-        from rigctl.telemetry.mcap_sink import McapSink
+        from rigctl.recording.writer import McapSink
 
         # rigctl sim runs in virtual time: no deadlines, as in lockstep
         simulated = getattr(args, "command", None) == "sim"
@@ -127,13 +91,3 @@ def open_sink(args: argparse.Namespace, scenario: Scenario) -> Sink:
     if not sinks:
         return NullSink()
     return sinks[0] if len(sinks) == 1 else FanOut(sinks)
-
-
-def open_rig_truth(args: argparse.Namespace) -> RigTruthLogger | None:
-    """The virtual rig's truth logger for ``--rerun`` / ``--rerun-recording-id`` (from
-    :func:`add_rerun_arguments`), or None without ``--rerun``."""
-    if not getattr(args, "rerun", None):
-        return None
-    from rigctl.telemetry.rerun_sink import RigTruthLogger, parse_rerun_mode
-
-    return RigTruthLogger(args.rerun_recording_id, parse_rerun_mode(args.rerun))
