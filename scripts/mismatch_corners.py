@@ -23,14 +23,6 @@ from rigctl.analysis import full_loop  # noqa: E402
 from rigctl.params import load_scenario  # noqa: E402
 
 
-def corner(signs: tuple[float, ...]) -> full_loop.Mismatch:
-    groups = full_loop.PARAMETER_GROUPS
-    factors = tuple((p, 1.0 + s * full_loop.MISMATCH)
-                    for g, s in zip(groups, signs, strict=True) for p in groups[g])  # fmt: skip
-    name = " ".join(f"{g}{'+' if s > 0 else '-'}" for g, s in zip(groups, signs, strict=True))
-    return full_loop.Mismatch(name, factors)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="mismatch_corners", description=__doc__)
     parser.add_argument("--nodes", type=int, default=3, help="grid nodes per axis (≥ 2)")
@@ -41,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     rows = []
     for signs in itertools.product((-1.0, 1.0), repeat=len(full_loop.PARAMETER_GROUPS)):
-        m = full_loop.case_map(corner(signs), sc.model, sc.controller, sc.t_s_s, nodes)
+        m = full_loop.case_map(full_loop.corner(signs), sc.model, sc.controller, sc.t_s_s, nodes)
         i = int(np.argmax(m.rho_controlled))
         rows.append((float(m.rho_controlled[i]), m.case.name, m.points[i]))
     rows.sort(key=lambda r: -r[0])

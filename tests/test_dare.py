@@ -35,15 +35,20 @@ def test_feedback_gain_equals_dlqr(rig, paper):
 
 
 def test_observer_gain_equals_dual_dlqr(rig, paper):
-    """H of eq. (42), predictor form: dlqr on (A_ed', C_m') gives K = H'."""
+    """H of eq. (42), predictor form: dlqr on (A_ed', C_m') gives K = H' and P_e, and the
+    filter gain of the corrected estimate is M = P_e C'(R_e + C P_e C')^-1."""
     w = paper.controller
     x0 = np.zeros(6)
     obs = SdreObserver(rig, w, T_S, x0)
+    r_e = np.diag(w.r_observer())
     for ap, am, dp, om, wp in operating_points(rig):
         a_ed, _ = observer_model(np.array([ap, am, dp, om, 0, 0]), wp, T_S, rig)
-        h = obs.gain(a_ed)
-        k_ref, _, _ = control.dlqr(a_ed.T, C_M.T, np.diag(w.q_observer()), np.diag(w.r_observer()))
+        h, m = obs.gains(a_ed)
+        k_ref, p_e, _ = control.dlqr(a_ed.T, C_M.T, np.diag(w.q_observer()), r_e)
         np.testing.assert_allclose(h, k_ref.T, rtol=1e-6, atol=1e-14)
+        m_ref = p_e @ C_M.T @ np.linalg.inv(r_e + C_M @ p_e @ C_M.T)
+        np.testing.assert_allclose(m, m_ref, rtol=1e-6, atol=1e-14)
+        np.testing.assert_allclose(a_ed @ m, h, rtol=1e-9, atol=1e-14)
         assert np.abs(np.linalg.eigvals(a_ed - h @ C_M)).max() < 1.0
 
 

@@ -10,10 +10,13 @@ from hypothesis import strategies as st
 import rigctl.analysis.full_loop
 import rigctl.control.observer
 from rigctl.analysis.full_loop import (
+    BOX_CORNERS,
     MISMATCHES,
     PARAMETER_GROUPS,
     RHO_MAX,
     Mismatch,
+    corner_named,
+    envelope_points,
     linearise,
     load_eigenvalue,
     set_controller_state,
@@ -21,6 +24,7 @@ from rigctl.analysis.full_loop import (
     top_torque,
 )
 from rigctl.control.controller import HstController
+from rigctl.control.observer import SdreObserver
 from rigctl.control.sdc import f_2, f_3, f_pump
 from rigctl.params import load_scenario
 from rigctl.sim import simulate
@@ -50,13 +54,25 @@ def euler_observer_model(x_e, omega_p, t_s, p):
     return a, b
 
 
+def prediction_to_the_laws(monkeypatch):
+    """Fig. 6 as printed: the laws get the observer's prediction x̂(k) of eq. (39), not the
+    estimate x̂(k|k) corrected by this tick's measurement; the observer itself unchanged."""
+    correct = SdreObserver.correct
+
+    def predicted(self, y_m, omega_p):
+        return correct(self, y_m, omega_p)._replace(x_hat=self.x_hat)
+
+    monkeypatch.setattr(SdreObserver, "correct", predicted)
+
+
 @pytest.fixture
 def euler_observer(monkeypatch):
-    """The observer as eq. (38) and (33) print it: Euler throughout, q_U a pure random
-    walk (no known leakage input)."""
+    """The observer before issue 11, as eq. (38), (33) and Fig. 6 print it: Euler
+    throughout, q_U a pure random walk (no known leakage input), the laws on x̂(k)."""
     for module in (rigctl.control.observer, rigctl.analysis.full_loop):
         monkeypatch.setattr(module, "observer_model", euler_observer_model)
     monkeypatch.setattr(rigctl.control.observer, "leakage_change", lambda *_: 0.0)
+    prediction_to_the_laws(monkeypatch)
 
 
 def kicked_run(plant, model, weights, lin, kick, ticks):
@@ -94,6 +110,7 @@ def modal_amplitude(lin, deviations):
         ("nominal", (0.25, 100.0, 20.0)),
         ("C_H, J_V, leakage, friction -25%", (0.6, 160.0, 50.0)),
         ("T_uP -25%", (1.0, 190.0, 70.0)),
+        (BOX_CORNERS[1], (1.0, 190.0, 60.0)),
     ],
 )
 def test_linearisation_predicts_a_small_kick_of_the_nonlinear_loop(paper, case, point):
@@ -125,19 +142,28 @@ def test_linearisation_predicts_a_small_kick_of_the_nonlinear_loop(paper, case, 
 def test_the_load_mode_is_the_speed_left_to_the_load(paper):
     """With the torque held the speed follows (1.1 J_V) dω/dt = τ - d_V ω - τ_f(ω): the
     eigenvalue of that ODE is one of the loop's, for every plant, and along its eigenvector
-    the speed moves while Δp, with α_M the torque, does not."""
+    the speed moves while the torque barely does. With a servo gain mismatched the loop
+    holds the estimated torque, and the true one drifts with the speed by dτ/dω along the
+    mode; linearised, (1.1 J_V) dδω/dt = (dτ/dω - d_V - τ_f') δω, which is the eigenvalue."""
     model = paper.model
     for case in MISMATCHES:
         plant = case.apply(model)
         lin = linearise(plant, model, paper.controller, T_S, (0.8, 150.0, 35.0))
         assert lin.load_index >= 0
-        predicted = load_eigenvalue(plant, lin.z[3], T_S)
-        # within 5 % of its rate: with the servo gains mismatched the loop holds the
-        # estimated torque, whose error drifts a little with the speed
-        assert abs(lin.eigenvalues[lin.load_index] - predicted) <= 0.05 * (1.0 - predicted)
-        v = np.linalg.eig(lin.jacobian)[1][:, lin.load_index]
-        torque = plant.v_m_m3_per_rad * np.sin(plant.alpha_m_max_rad * lin.z[1]) * abs(v[2])
-        assert torque <= 0.05 * plant.d_v_nm_s_per_rad * abs(v[3])  # τ stays, ω_M moves
+        inertia = (1.0 + plant.tau_u_inertia_ratio) * plant.j_v_kg_m2
+        damping = -np.log(load_eigenvalue(plant, lin.z[3], T_S)) / T_S * inertia  # d_V + τ_f'
+        v = np.linalg.eig(lin.jacobian)[1][:, lin.load_index].real
+        v = v / v[3]  # per rad/s of ω_M
+        x = plant.alpha_m_max_rad * lin.z[1]
+        drift = plant.v_m_m3_per_rad * (
+            np.sin(x) * v[2] + np.cos(x) * plant.alpha_m_max_rad * lin.z[2] * v[1]
+        )  # dτ/dω along the mode
+        rate = -np.log(lin.eigenvalues[lin.load_index].real) / T_S * inertia
+        assert rate == pytest.approx(damping - drift, rel=1e-3)
+        # τ stays, ω_M moves: the drift within 5 % of the load's damping (0.9 % at most on
+        # the one-sign plants); 10 % on the box corners, of which one (k_M +25 %, k_P -25 %)
+        # holds α_M on its stop 25 % beyond the model's angle, unmeasured: 8.2 %
+        assert abs(drift) <= (0.1 if case.name in BOX_CORNERS else 0.05) * damping
 
 
 def test_the_euler_observer_of_eq_38_makes_the_corner_oscillate_at_5_6_hz(paper, euler_observer):
@@ -155,6 +181,32 @@ def test_the_euler_observer_of_eq_38_makes_the_corner_oscillate_at_5_6_hz(paper,
     eta = modal_amplitude(lin, kicked_run(model, model, weights, lin, kick, 100))
     assert np.abs(eta[-1] / eta[39]) ** (1 / 60) == pytest.approx(abs(mode), abs=2e-3)
     assert np.abs(eta[-1]) > np.abs(eta[39])
+
+
+def test_the_stiff_pump_path_corner_holds_and_fails_with_the_laws_on_the_prediction(
+    paper, monkeypatch
+):
+    """The box corner with the pump path stiffer, faster and stronger than the model
+    (C_H -25 %, T_uP -25 %, k_P +25 %, ~1.7x the loop gain; the rest at the signs the scan
+    found worst), which the one-sign cases miss: within the bound on a coarse grid of the
+    envelope's upper half. With the laws on the prediction x̂(k) of eq. (39), as Fig. 6
+    prints it, the same corner has a 4.2 Hz mode outside the unit circle: the test would
+    see the mechanism come back."""
+    model, weights = paper.model, paper.controller
+    case = corner_named(BOX_CORNERS[1])
+    assert {"C_H-", "T_uP-", "k_P+"} <= set(case.name.split())
+    plant = case.apply(model)
+    points = [p for p in envelope_points(plant, model, (3, 2, 3)) if p[0] > 0.5]
+    assert len(points) == 12 and max(p[2] for p in points) > 60.0
+    for point in points:
+        lin = linearise(plant, model, weights, T_S, tuple(point))
+        assert lin.residual <= 1e-9
+        assert lin.rho_controlled <= RHO_MAX, point
+    prediction_to_the_laws(monkeypatch)
+    lin = linearise(plant, model, weights, T_S, tuple(points[-1]))
+    assert tuple(points[-1][:2]) == (1.0, model.omega_p_max_rad_per_s)
+    assert abs(lin.dominant) > 1.05
+    assert abs(np.angle(lin.dominant)) / (2 * np.pi * T_S) == pytest.approx(4.2, abs=0.3)
 
 
 def test_a_trim_beyond_the_pumps_flow_is_refused(paper):

@@ -15,13 +15,16 @@ def test_converges_from_wrong_initial_state(paper):
     # every state wrong, the unmeasured ones grossly: α_P off by 0.3, α_M by 0.15
     wrong = np.array([0.05, 0.95, 4.0e6, 40.0, 0.0, 0.0])
     obs = SdreObserver(rig, paper.controller, T_S, wrong)
-    errors = []
+    errors, corrected = [], []
     for k in range(300):  # 15 s, with slowly moving open-loop inputs
         u = np.array([3.5 + 0.5 * np.sin(0.3 * k * T_S), 8.0])
         dp, om = plant.measure()
         q_u, tau_u = plant.disturbances(150.0)
-        errors.append(obs.x_hat - np.array([*plant.x, q_u, tau_u]))
-        obs.update(u, np.array([dp, om]), 150.0)
+        truth = np.array([*plant.x, q_u, tau_u])
+        correction = obs.correct(np.array([dp, om]), 150.0)
+        errors.append(obs.x_hat - truth)
+        corrected.append(correction.x_hat - truth)
+        obs.predict(correction, u)
         plant.step(*u, 150.0, T_S)
     e0, late = np.abs(errors[0]), np.abs(np.array(errors[200:])).max(axis=0)
     assert e0[0] > 0.25 and e0[1] > 0.1
@@ -32,6 +35,10 @@ def test_converges_from_wrong_initial_state(paper):
     q_u_tol = 2 * rig.v_p_m3_per_rad * 150.0 * rig.alpha_p_max_rad * 1e-3
     limits = np.array([0.01, 0.01, 1e5, 0.3, q_u_tol, 1.0])
     assert (late < limits).all(), late / limits
+    # the corrected estimate x̂(k|k) the laws use: as close, and Δp within the sensor noise
+    late_corrected = np.abs(np.array(corrected[200:])).max(axis=0)
+    assert (late_corrected < limits).all(), late_corrected / limits
+    assert late_corrected[2] < 5.0 * paper.plant.dp_noise_pa
 
 
 def test_one_step_prediction_sees_a_command_move_the_pressure_within_its_step(paper):

@@ -60,7 +60,7 @@ RHO_MAX = 0.97  # the certified bound on the controlled modes' spectral radius
 ALPHA_P_HEADROOM = 0.95  # the top torque leaves the loop 5 % of the swashplate (or of u_P)
 MISMATCH = 0.25  # ±25 % on each parameter of PARAMETER_GROUPS
 # Default grid: α_M,d from ε_M to 1, ω_P over [envelope], τ_d from 0 to the top torque
-# at each (α_M,d, ω_P); endpoints included. 4 x 4 x 4 = 64 trims per plant, 23 plants.
+# at each (α_M,d, ω_P); endpoints included. 4 x 4 x 4 = 64 trims per plant, 25 plants.
 NODES = (4, 4, 4)
 # The plant parameters that the ±25 % mismatch moves, in groups moved together.
 PARAMETER_GROUPS: dict[str, tuple[str, ...]] = {
@@ -75,6 +75,15 @@ PARAMETER_GROUPS: dict[str, tuple[str, ...]] = {
     "k_M": ("k_m_per_v",),
 }
 ISSUE_GROUPS = ("C_H", "J_V", "leakage", "friction")  # the combination found worst in issue 11
+# Corners of the ±25 % box, every group at one sign, that scripts/mismatch_corners.py found
+# worst over all 2^9 (the scan is offline: 512 plants take minutes): the worst with the
+# shipped design, and the worst before the laws got the corrected estimate x̂(k|k)
+# (rigctl/control/observer.py), the pump path stiffer, faster and stronger than the model,
+# unstable then at ρ 1.118 (4.2 Hz). The one-sign cases above let such groups cancel.
+BOX_CORNERS = (
+    "C_H+ J_V- leakage- friction- d_V+ T_uP- T_uM- k_P- k_M+",
+    "C_H- J_V- leakage- friction+ d_V- T_uP- T_uM- k_P+ k_M+",
+)
 
 _NEWTON_TOL = 1e-11  # |F(z) - z| per state scale at the trim
 _NEWTON_MAX = 12
@@ -99,8 +108,25 @@ def _case(name: str, groups: tuple[str, ...], sign: float) -> Mismatch:
     return Mismatch(name, factors)
 
 
+def corner(signs: tuple[float, ...]) -> Mismatch:
+    """The corner of the ±25 % box with each group of PARAMETER_GROUPS at its sign (±1),
+    named as BOX_CORNERS are: "C_H- J_V+ ..."."""
+    pairs = tuple(zip(PARAMETER_GROUPS, signs, strict=True))
+    factors = tuple((p, 1.0 + s * MISMATCH) for g, s in pairs for p in PARAMETER_GROUPS[g])
+    return Mismatch(" ".join(f"{g}{'+' if s > 0 else '-'}" for g, s in pairs), factors)
+
+
+def corner_named(name: str) -> Mismatch:
+    """The corner that ``corner`` names ``name``."""
+    tokens = name.split()
+    if [t[:-1] for t in tokens] != list(PARAMETER_GROUPS) or any(t[-1] not in "+-" for t in tokens):
+        raise ValueError(f"{name!r}: not each of {' '.join(PARAMETER_GROUPS)} with + or -")
+    return corner(tuple(1.0 if t[-1] == "+" else -1.0 for t in tokens))
+
+
 def _cases() -> tuple[Mismatch, ...]:
-    """Nominal; each group at -25 % and +25 %; the issue's four together; all together."""
+    """Nominal; each group at -25 % and +25 %; the issue's four together; all together;
+    the BOX_CORNERS."""
     cases = [Mismatch("nominal", ())]
     for groups, label in (
         *(((g,), g) for g in PARAMETER_GROUPS),
@@ -108,7 +134,7 @@ def _cases() -> tuple[Mismatch, ...]:
         (tuple(PARAMETER_GROUPS), "all"),
     ):
         cases += [_case(f"{label} {sign * MISMATCH:+.0%}", groups, sign) for sign in (-1.0, 1.0)]
-    return tuple(cases)
+    return (*cases, *(corner_named(name) for name in BOX_CORNERS))
 
 
 MISMATCHES = _cases()
@@ -363,8 +389,13 @@ def linearise(
         residual = float(np.abs(r / scale).max())
         if residual <= _NEWTON_TOL:
             break
-        # lstsq: a loop with a mode at exactly 1 (an integrator cut off) has no unique trim
-        dz = np.linalg.lstsq(jac - np.eye(len(z)), -r, rcond=None)[0]
+        # lstsq: a loop with a mode at exactly 1 (an integrator cut off) has no unique trim.
+        # In the states' scales: in SI units (Pa beside rad) J - I has a condition number
+        # near 1e22, and lstsq's cut-off dropped real directions (a trim of the box corner
+        # C_H-, T_uP-, k_P+ stalled at a residual 1e-7 in v(k-1))
+        a = (jac - np.eye(len(z))) * scale / scale[:, None]
+        step = np.linalg.lstsq(a, -r / scale, rcond=None)
+        dz = scale * step[0]
         z, moved = z + dz, moved + dz
         if np.abs(moved / scale).max() > 1e-5:  # the chord has gone far: a new Jacobian
             jac, moved = loop.jacobian(z, scale), np.zeros_like(z)

@@ -179,7 +179,7 @@ def observer_error_matrices(
     for alpha_p, omega_p, alpha_m, omega_m in points:
         x_e = np.array([alpha_p, alpha_m, 0.0, omega_m, 0.0, 0.0])
         a_ed, _ = observer_model(x_e, omega_p, t_s_s, model)
-        a_e.append(a_ed - observer.gain(a_ed) @ C_M)
+        a_e.append(a_ed - observer.gains(a_ed)[0] @ C_M)
         theta.append(
             (f_pump(alpha_p, omega_p, model), f_2(alpha_m, omega_m, model), f_3(alpha_m, model))
         )

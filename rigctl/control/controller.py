@@ -1,11 +1,12 @@
 """The control structure of Fig. 6 as one step per tick: measurements and references in,
 servo commands and the internals out. No block reads the plant's truth.
 
-Order within tick k, all from the observer's prediction x̂(k) of eq. (39):
-feedforward (13) -> torque reference generator (reference.py) -> SDRE PI feedback
-(24)-(25) about its reference state -> compensation (31), led by the motor flow the shaped
-torque will draw -> u_P (32), then the integrator (17) with its anti-windup (conditional
-integration) and the observer update (39) with this tick's command and measurement.
+Order within tick k, all from the observer's estimate x̂(k|k), its prediction x̂(k) of
+eq. (39) corrected by this tick's measurement (a departure; observer.py says why):
+feedforward (13) -> torque reference generator (reference.py) -> SDRE PI feedback (24)-(25)
+about its reference state -> compensation (31), led by the motor flow the shaped torque
+will draw -> u_P (32), then the integrator (17) with its anti-windup (conditional
+integration) and the observer's prediction (39) with this tick's command.
 """
 
 from __future__ import annotations
@@ -43,8 +44,8 @@ class ControlOutput:
     u_m_v: float  # eq. (13), clipped likewise
     u_fb_v: float  # eq. (25), with the reference feedforward (reference.py)
     u_dc_v: float  # eq. (31)
-    x_hat: np.ndarray  # x̂(k) = [α_P, α_M, Δp, ω_M, q_U, τ_U], the estimate the laws used
-    torque_est_nm: float  # f_c(α̂_M) Δp̂, the output y of eq. (15)
+    x_hat: np.ndarray  # x̂(k) = [α_P, α_M, Δp, ω_M, q_U, τ_U] of eq. (39), the prediction
+    torque_est_nm: float  # f_c(α̂_M) Δp̂ of x̂(k|k), the output y of eq. (15) the laws used
     w_nm_s: float  # the integral state of eq. (17) used in this tick's law
     k_w: np.ndarray  # eq. (24)
     k_v: tuple[float, float]  # (k_V1, k_V0) of eq. (31)
@@ -95,7 +96,9 @@ class HstController:
         alpha_m_ref: float,
     ) -> ControlOutput:
         p = self._p
-        x = self.observer.x_hat
+        x_pred = self.observer.x_hat
+        corrected = self.observer.correct(np.array([dp_pa, omega_m_rad_per_s]), omega_p_rad_per_s)
+        x = corrected.x_hat
         alpha_p, alpha_m, dp, omega_m, q_u = x[0], x[1], x[2], x[3], x[4]
 
         u_m = self.feedforward.step(alpha_m_ref)
@@ -119,20 +122,18 @@ class HstController:
         torque = torque_per_pa * dp
         saturation = int(u_p_wanted > p.u_p_limit_v) - int(u_p_wanted < -p.u_p_limit_v)
         integrated = self.feedback.integrate(tau_ref, torque, saturation, float(k_w[2]))
-        h, a_err = self.observer.update(
-            np.array([u_p, u_m]), np.array([dp_pa, omega_m_rad_per_s]), omega_p_rad_per_s
-        )
+        a_err = self.observer.predict(corrected, np.array([u_p, u_m]))
         return ControlOutput(
             u_p_v=u_p,
             u_m_v=u_m,
             u_fb_v=u_fb,
             u_dc_v=u_dc,
-            x_hat=x,
+            x_hat=x_pred,
             torque_est_nm=torque,
             w_nm_s=w,
             k_w=k_w,
             k_v=(k_v1, k_v0),
-            h=h,
+            h=corrected.h,
             a_closed_loop=m.a_wd - np.outer(m.b_wd, k_w),
             a_observer_error=a_err,
             tau_ref_shaped_nm=tau_ref,

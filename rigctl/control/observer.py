@@ -9,6 +9,18 @@ the observer is (39) in predictor form; its gain H solves the dual (filter) Ricc
 equation (41)-(42) per ERRATA 4:  P_e = A P_e A' - A P_e C'(R_e + C P_e C')^-1 C P_e A' + Q_e,
 H = A P_e C'(R_e + C P_e C')^-1, with A = A_ed, C = C_m.
 
+The laws get the estimate corrected by this tick's measurement (a departure from Fig. 6,
+which feeds them the prediction x̂(k) of eq. (39)): x̂(k|k) = x̂(k) + M (y_m(k) - C_m x̂(k))
+with the filter gain M = P_e C'(R_e + C P_e C')^-1 of the same Riccati solution (H = A_ed M);
+the observer's own recursion, the prediction x̂(k+1), is eq. (39) unchanged.
+Why: the prediction carries the last command's effect on Δp through the model's pump path
+(k_P, T_uP, C_H); the measurement reaches the laws only a tick later, through H. With the
+pump path 1.7x stronger and faster than the model (C_H -25 %, T_uP -25 %, k_P +25 %), the
+integral (17) and the feedback (25), closed through that prediction, formed a 4.2 Hz mode
+at ρ 1.10 at α_M = 1, ω_P = 190 rad/s (rigctl.analysis.full_loop; an observer that knew
+T_uP alone brought it to 0.93). On x̂(k|k) they act on the measured Δp of this tick, and
+the loop's margin is the feedback's own (scripts/mismatch_corners.py).
+
 One known input is added to the disturbance model (a departure from eq. 33, which holds
 q_U constant): the leakage of eq. (43), q_U = λ Δp with the model's λ, moves with Δp, so
 each step adds λ (Δp̂(k+1) - Δp̂(k)) to q̂_U and the random walk carries only what λ
@@ -20,7 +32,7 @@ overshoot it returns took 1.3 s to settle at ω_P = 100 rad/s (α_M = 0.3, 5 -> 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -77,14 +89,26 @@ def leakage_change(dp_change_pa: float, p: RigParams) -> float:
     return p.leak_m3_per_s_pa * dp_change_pa
 
 
-class SdreObserver:
-    """Eq. (39): x̂(k+1) = A_ed x̂(k) + B_ed u(k) + H (y_m(k) - C_m x̂(k)), and the
-    leakage's known change λ (Δp̂(k+1) - Δp̂(k)) added to q̂_U (module docstring).
+class Correction(NamedTuple):
+    """One tick's measurement update: the corrected estimate and the step it was made in."""
 
-    ``x_hat`` is the prediction of the current tick's state from the data up to the last
-    tick; ``update`` consumes this tick's command and measurement. The DARE is solved in
-    coordinates scaled by the process and measurement standard deviations (Q_e = I,
-    R_e = I there), which leaves H unchanged.
+    x_hat: np.ndarray  # x̂(k|k) = x̂(k) + M (y_m(k) - C_m x̂(k)), the estimate the laws use
+    innovation: np.ndarray  # y_m(k) - C_m x̂(k)
+    a_ed: np.ndarray  # A_ed at the prediction x̂(k), eq. (38)
+    b_ed: np.ndarray  # B_ed likewise
+    h: np.ndarray  # H = A_ed M of eq. (42)
+
+
+class SdreObserver:
+    """Eq. (39) in two calls a tick: ``correct`` takes the measurement and gives the laws
+    x̂(k|k) (module docstring); ``predict`` takes the command and advances the prediction,
+    x̂(k+1) = A_ed x̂(k) + B_ed u(k) + H (y_m(k) - C_m x̂(k)), and adds the leakage's known
+    change λ (Δp̂(k+1) - Δp̂(k)) to q̂_U.
+
+    ``x_hat`` is the prediction x̂(k) of the current tick's state from the data up to the
+    last tick: the observer's memory. The DARE is solved in coordinates scaled by the
+    process and measurement standard deviations (Q_e = I, R_e = I there), which leaves H
+    and M unchanged.
     """
 
     def __init__(
@@ -96,7 +120,7 @@ class SdreObserver:
         t = np.sqrt(weights.r_observer())  # y = T y_s, T = diag(σ_meas)
         self._similarity = s[None, :] / s[:, None]  # S^-1 A S element-wise
         self._c_scaled = (C_M * s[None, :] / t[:, None]).T  # (T^-1 C S)'
-        self._h_scale = s[:, None] / t[None, :]  # H = S H_s T^-1
+        self._h_scale = s[:, None] / t[None, :]  # H = S H_s T^-1, M = S M_s T^-1
         self._eye6 = np.eye(6)
         self._eye2 = np.eye(2)
         self._tol = weights.dare_tol
@@ -104,8 +128,9 @@ class SdreObserver:
         self._p_scaled: np.ndarray | None = None
         self.x_hat = np.array(x_hat0, dtype=float)
 
-    def gain(self, a_ed: np.ndarray) -> np.ndarray:
-        """H of eq. (42) (predictor form, ERRATA 4), from the warm-started dual DARE (41)."""
+    def gains(self, a_ed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """H of eq. (42) (predictor form, ERRATA 4) and the filter gain
+        M = P_e C'(R_e + C P_e C')^-1, H = A_ed M, from the warm-started dual DARE (41)."""
         sol = solve_dare(
             (a_ed * self._similarity).T,
             self._c_scaled,
@@ -116,16 +141,20 @@ class SdreObserver:
             max_iter=self._max_iter,
         )
         self._p_scaled = sol.p
-        return sol.k.T * self._h_scale
+        p_c = sol.p @ self._c_scaled  # P_s C_s'
+        m_s = np.linalg.solve(self._eye2 + self._c_scaled.T @ p_c, p_c.T).T
+        return sol.k.T * self._h_scale, m_s * self._h_scale
 
-    def update(
-        self, u: np.ndarray, y_m: np.ndarray, omega_p: float
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Advance the estimate by eq. (39); returns (H, A_ed - H C_m) of this step."""
+    def correct(self, y_m: np.ndarray, omega_p: float) -> Correction:
+        """x̂(k|k) from the prediction x̂(k) and this tick's measurement y_m(k)."""
         a_ed, b_ed = observer_model(self.x_hat, omega_p, self._t_s, self._p)
-        h = self.gain(a_ed)
-        x = self.x_hat
-        x_next = a_ed @ x + b_ed @ u + h @ (y_m - x[2:4])
-        x_next[4] += leakage_change(x_next[2] - x[2], self._p)
+        h, m = self.gains(a_ed)
+        innovation = y_m - self.x_hat[2:4]
+        return Correction(self.x_hat + m @ innovation, innovation, a_ed, b_ed, h)
+
+    def predict(self, c: Correction, u: np.ndarray) -> np.ndarray:
+        """Advance the estimate to x̂(k+1) by eq. (39); returns A_ed - H C_m of this step."""
+        x_next = c.a_ed @ self.x_hat + c.b_ed @ u + c.h @ c.innovation
+        x_next[4] += leakage_change(x_next[2] - self.x_hat[2], self._p)
         self.x_hat = x_next
-        return h, a_ed - h @ C_M
+        return c.a_ed - c.h @ C_M
