@@ -195,10 +195,10 @@ class StepResponse:
     at the hold's last tick, the hold's length, with settled false. The band is 2 % of the
     step's size, but not below NOISE_FLOOR_SIGMAS σ of the Δp sensor's noise in torque,
     σ_Δp f_c(α_M,d). Both for the same reason: the loop fed by that sensor jitters by about
-    its σ (0.07-0.1 N·m for α_M 0.8-1), and a 2 % band of a small step (0.1 N·m for
+    its σ (0.06-0.09 N·m for α_M 0.8-1), and a 2 % band of a small step (0.1 N·m for
     5 N·m) is left now and then by that jitter alone, long after the step has settled. A
     hold has ~100 ticks: a Gaussian jitter leaves ±3σ in one of them with a probability
-    of ~25 %, ±4.5σ with ~0.1 %, so the floor is 4.5σ (measured peaks: 3.1-3.7σ in 20 s).
+    of ~25 %, ±4.5σ with ~0.1 %, so the floor is 4.5σ (measured peaks: 2.4-3.0σ in 20 s).
     The mean of 3 ticks passes a third of a 5 Hz ring: ringing shows in the overshoot
     (raw ticks) and in the high-passed error of the report, not in the settling time.
     """

@@ -7,22 +7,23 @@ tests/test_envelope.py, against the issue's numbers:
     settled RMS ≤ 1 % of the range, step overshoot ≤ 10 %, 2 % settling ≤ 1 s on the
     nominal plant, S-ramps within 1 N·m, no growing oscillation,
 
-and the full loop's spectral radius (rigctl.analysis.full_loop) over the 23 plants of
-`rigctl verify` and the two plants of the mismatch25_* scenarios, which move C_H, J_V, d_V,
-leakage, friction and the servo lags together. The rule: the numbers are constraints, the
-robustness is the objective. Of the candidates inside every number by --min-margin (15 %)
-or more, the one with the smallest full-loop ρ (at most 0.97); the paper scenario's RMS
-(≤ 0.128 N·m) is printed beside it.
+and the full loop's spectral radius (rigctl.analysis.full_loop) over the 25 plants of
+`rigctl verify` (with the ±25 % box's worst corners) and the two plants of the
+mismatch25_* scenarios, which move C_H, J_V, d_V, leakage, friction and the servo lags
+together. The rule: the numbers are constraints, the robustness is the objective. Of the
+candidates inside every number by --min-margin (15 %) or more, the one with the smallest
+full-loop ρ (at most 0.97); the paper scenario's RMS (≤ 0.128 N·m) is printed beside it.
 
     .venv/bin/python scripts/tune_weights.py --noise-floor-sigmas 4   # ~8 min, 2 jobs
     .venv/bin/python scripts/tune_weights.py --quick    # ω_P = 100 rad/s grid only
 
 The shipped weights are the choice with the settling band's floor at 4 σ of the Δp sensor
-noise instead of rigctl/sim.py's 3: at α_M = 1 the loop's torque jitter (the 3-tick mean of
-the true torque on a held reference, no step) has σ 0.092-0.099 N·m = 1.04-1.11 σ_Δp f_c
-and reaches 0.28-0.33 N·m = 3.1-3.7 σ within 20 s, so a 3 σ band (0.267 N·m) is left by
-noise alone, and with it a candidate passes or fails the 1 s settling by where one noise
-spike falls (seed 3: 4.3 s, 1.25 s after a step that was in its band at 0.55 s).
+noise (rigctl/sim.py's is 4.5), not 3: at α_M = 1 the loop's torque jitter (the 3-tick mean
+of the true torque on a held 30 N·m at ω_P 100-190 rad/s, seed 3, 20 s, no step) has
+σ 0.084-0.090 N·m = 0.94-1.01 σ_Δp f_c and reaches 0.25-0.27 N·m = 2.8-3.0 σ, so a 3 σ
+band (0.267 N·m) is left by noise alone, and with it a candidate passes or fails the 1 s
+settling by where one noise spike falls (with the laws still on the prediction x̂(k),
+seed 3: 4.3 s, 1.25 s after a step that was in its band at 0.55 s).
 """
 
 from __future__ import annotations
@@ -109,7 +110,7 @@ def margins(weights: dict[str, float], omega_ps: tuple[float, ...]) -> dict[str,
 def scenario_mismatch(name: str) -> Mismatch:
     """The plant of an envelope scenario as a Mismatch of the full-loop map. The scenarios
     move C_H, J_V, d_V, leakage, friction and the servo lags together, without the servo
-    gains: a combination the 23 plants of `rigctl verify` do not hold."""
+    gains: a combination the plants of `rigctl verify` do not hold."""
     sc = load_scenario(SCENARIOS / f"{name}.toml")
     factors = tuple(
         (f.name, getattr(sc.plant, f.name) / getattr(sc.model, f.name))
@@ -155,7 +156,7 @@ def main() -> None:
     with multiprocessing.Pool(args.jobs) as pool:
         rhos = pool.map(loop_rho, [with_weights(paper, w).controller for _, w, _ in kept])
     print(f"\nwithin every number by {args.min_margin:.0%} or more; the full loop's worst")
-    print("controlled-mode ρ over the 23 plants of `rigctl verify` and the mismatch25_* plants:")
+    print("controlled-mode ρ over the 25 plants of `rigctl verify` and the mismatch25_* plants:")
     for (worst, weights, m), (verify, scen) in zip(kept, rhos, strict=True):
         rms = 0.128 * (1.0 - m["paper_rms"])
         print(f"{worst:+.3f} {weights} rho_verify={verify:.4f} rho_scenarios={scen:.4f} "

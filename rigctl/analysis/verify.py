@@ -70,14 +70,17 @@ FULL_LOOP_COVERED = (
     "with its integrator, feedforward), linearised at the trim of every grid point: "
     "locally exponentially stable there if its controlled modes have ρ <= rho_max",
     "the nominal plant and each ±25 % mismatch of the plant against the controller's model "
-    "(cases), the model's gains evaluated where the loop actually settles",
+    "(cases: one-sign groups, and the box corners that scripts/mismatch_corners.py found "
+    "worst), the model's gains evaluated where the loop actually settles",
 )
 FULL_LOOP_NOT_COVERED = (
     "operating points between the grid's trims, and the load's own mode (a zero of the "
     "torque path, exp(-T_s (d_V + τ_f') / (1.1 J_V)): reported, not the controller's)",
     "large signals: moving references, transitions between trims, saturation of u_P, u_M "
     "and the end stops (a trim keeps ALPHA_P_HEADROOM of the swashplate in reserve)",
-    "sensor noise and quantisation (off), and mismatches other than the cases",
+    "sensor noise and quantisation (off), and mismatches other than the cases: the other "
+    "corners of the ±25 % box (scripts/mismatch_corners.py scans all 512 offline: evidence, "
+    "not this certificate) and its inside (ρ is not convex in the parameters)",
 )
 COVERED = (
     "design model, true states: the controller loop x_w(k+1) = A_c(θ(k)) x_w(k) of the "
@@ -841,7 +844,7 @@ def register(subparsers: Any) -> None:
         "--full-loop-nodes", type=int, nargs=3, default=full_loop.NODES,
         metavar=("N_ALPHA_M", "N_OMEGA_P", "N_TAU"),
         help="trims of the full loop per plant: α_M,d from ε_M to 1, ω_P over the envelope, "
-        "τ_d from 0 to the top torque (default 4 4 4, for each of the 23 plants)",
+        "τ_d from 0 to the top torque (default 4 4 4, for each of the 25 plants)",
     )  # fmt: skip
     p.add_argument("--samples", type=int, default=1000, help="random off-grid points per loop")
     p.add_argument("--report", type=Path, help="write the JSON report here")

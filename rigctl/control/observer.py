@@ -16,10 +16,12 @@ the observer's own recursion, the prediction x̂(k+1), is eq. (39) unchanged.
 Why: the prediction carries the last command's effect on Δp through the model's pump path
 (k_P, T_uP, C_H); the measurement reaches the laws only a tick later, through H. With the
 pump path 1.7x stronger and faster than the model (C_H -25 %, T_uP -25 %, k_P +25 %), the
-integral (17) and the feedback (25), closed through that prediction, formed a 4.2 Hz mode
-at ρ 1.10 at α_M = 1, ω_P = 190 rad/s (rigctl.analysis.full_loop; an observer that knew
-T_uP alone brought it to 0.93). On x̂(k|k) they act on the measured Δp of this tick, and
-the loop's margin is the feedback's own (scripts/mismatch_corners.py).
+integral (17) and the feedback (25), closed through that prediction, formed a 4.2 Hz mode,
+ρ up to 1.12 at α_M = 1, ω_P = 190 rad/s (rigctl.analysis.full_loop: at one such corner's
+top torque, ρ 1.10, an observer that knew T_uP alone brought it to 0.93; the design model
+and the compensation given the whole plant, only to 1.007). On x̂(k|k) they act on this
+tick's measured Δp, and all 512 corners of the ±25 % box keep ρ <= 0.97
+(scripts/mismatch_corners.py).
 
 One known input is added to the disturbance model (a departure from eq. 33, which holds
 q_U constant): the leakage of eq. (43), q_U = λ Δp with the model's λ, moves with Δp, so
