@@ -14,7 +14,14 @@ import pytest
 from rigctl.analysis import full_loop as full_loop_module
 from rigctl.analysis import lmi
 from rigctl.analysis import verify as verify_module
-from rigctl.analysis.full_loop import ISSUE_GROUPS, MISMATCHES, NODES, PARAMETER_GROUPS, RHO_MAX
+from rigctl.analysis.full_loop import (
+    BOX_CORNERS,
+    ISSUE_GROUPS,
+    MISMATCHES,
+    NODES,
+    PARAMETER_GROUPS,
+    RHO_MAX,
+)
 from rigctl.analysis.lmi import check_lyapunov, lyapunov_lmi
 from rigctl.analysis.verify import (
     CONTROLLER_NODES,
@@ -148,7 +155,9 @@ def test_shipped_configuration_is_certified(shipped):
 
 def test_shipped_full_loop_is_within_the_bound_nominal_and_mismatched(shipped):
     """Issue 11's target: ρ <= 0.97 at every trim of the grid, for the nominal plant, each
-    parameter alone at ±25 %, the issue's four together and all together at ±25 %."""
+    parameter alone at ±25 %, the issue's four together and all together at ±25 %, and the
+    box corners that scripts/mismatch_corners.py found worst, one of them unstable (ρ 1.118)
+    with the laws on the observer's prediction."""
     m = shipped.full_loop
     assert m.certified and shipped.design_model_certified
     names = {c.case.name for c in m.cases}
@@ -156,6 +165,7 @@ def test_shipped_full_loop_is_within_the_bound_nominal_and_mismatched(shipped):
         assert {f"{group} -25%", f"{group} +25%"} <= names
     issue = ", ".join(ISSUE_GROUPS)
     assert {"nominal", f"{issue} -25%", f"{issue} +25%", "all -25%", "all +25%"} <= names
+    assert set(BOX_CORNERS) <= names
     for c in m.cases:
         assert len(c.points) == np.prod(NODES)
         assert c.rho_controlled.max() <= RHO_MAX, c.case.name
@@ -167,8 +177,14 @@ def test_shipped_full_loop_is_within_the_bound_nominal_and_mismatched(shipped):
         assert c.points[:, 2].min() == 0.0
         # what is above the bound is the load's own mode, never a controlled one
         above = c.rho > RHO_MAX
-        assert np.isfinite(c.load_eigenvalue[above]).all()
-        assert np.allclose(c.rho[above], c.load_eigenvalue[above], atol=0.05 * (1 - RHO_MAX))
+        lam = c.load_eigenvalue[above]
+        assert np.isfinite(lam).all()
+        if c.case.name in BOX_CORNERS:
+            # the held torque drifts with the speed along the mode by up to 10 % of the
+            # load's damping (test_full_loop's load-mode test), and moves its rate as much
+            assert (np.abs(c.rho[above] - lam) <= 0.1 * (1.0 - lam)).all()
+        else:
+            assert np.allclose(c.rho[above], lam, atol=0.05 * (1 - RHO_MAX))
 
 
 def test_the_euler_observer_passes_the_lmis_but_not_the_full_loop(paper, monkeypatch):
