@@ -114,7 +114,8 @@ TICK_SCHEMA = _schema(
         "omega_m_rad_per_s": {"type": "number", "description": "measured"},
         "x_hat": {
             "type": "object",
-            "description": "x̂(k), the estimate the laws used",
+            "description": "x̂(k), the observer's prediction (eq. 39); the laws use it corrected "
+            "by this tick's measurement, x̂(k|k)",
             "properties": dict.fromkeys(X_HAT, _NUMBER),
         },
         "w_nm_s": {"type": "number", "description": "integral state, eq. (17)"},
