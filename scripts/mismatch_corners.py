@@ -31,11 +31,12 @@ def main(argv: list[str] | None = None) -> int:
     sc = load_scenario(ROOT / "configs" / "scenarios" / "paper.toml")
     nodes = (args.nodes,) * 3
     start = time.perf_counter()
-    rows = []
+    rows, residual = [], 0.0
     for signs in itertools.product((-1.0, 1.0), repeat=len(full_loop.PARAMETER_GROUPS)):
         m = full_loop.case_map(full_loop.corner(signs), sc.model, sc.controller, sc.t_s_s, nodes)
         i = int(np.argmax(m.rho_controlled))
         rows.append((float(m.rho_controlled[i]), m.case.name, m.points[i]))
+        residual = max(residual, float(m.residual.max()))
     rows.sort(key=lambda r: -r[0])
     print(f"{len(rows)} corners x {np.prod(nodes)} trims in {time.perf_counter() - start:.0f} s")
     for rho, name, (alpha_m, omega_p, tau) in rows[: args.worst]:
@@ -43,7 +44,8 @@ def main(argv: list[str] | None = None) -> int:
               f"N·m: {name}")  # fmt: skip
     over = [r for r in rows if r[0] > full_loop.RHO_MAX]
     print(f"above {full_loop.RHO_MAX}: {len(over)}; above 1: {sum(r[0] > 1 for r in rows)}")
-    return 1 if over else 0
+    print(f"largest trim residual {residual:.1e} (verify asks <= 1e-8)")
+    return 1 if over or residual > 1e-8 else 0
 
 
 if __name__ == "__main__":
