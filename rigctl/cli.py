@@ -29,6 +29,8 @@ def _sim(args: argparse.Namespace) -> int:
 
     problems = preflight.outputs(args)
     scenario = preflight.scenario(args.scenario, problems)
+    if scenario is not None:
+        scenario = preflight.controller(scenario, args.controller, problems)
     if scenario is None or problems:
         return preflight.refuse("rigctl", problems)
     try:
@@ -48,9 +50,10 @@ def _sim(args: argparse.Namespace) -> int:
             _close_sink(truth)
     rep = report(result)
     print(
-        f"{rep['scenario']}: {rep['ticks']} ticks, torque RMS error after 2 s "
-        f"{rep['torque_rms_error_nm']:.3f} N·m ({rep['torque_rms_error_percent_of_range']:.2f} % "
-        f"of {rep['torque_range_nm']:.1f} N·m), max {rep['torque_max_error_nm']:.3f} N·m, "
+        f"{rep['scenario']} ({scenario.controller_name}): {rep['ticks']} ticks, torque RMS "
+        f"error after 2 s {rep['torque_rms_error_nm']:.3f} N·m "
+        f"({rep['torque_rms_error_percent_of_range']:.2f} % of {rep['torque_range_nm']:.1f} N·m), "
+        f"max {rep['torque_max_error_nm']:.3f} N·m, "
         f"α_M RMS error {rep['alpha_m_rms_error']:.4f}, "
         f"ρ_max {rep['max_closed_loop_spectral_radius']:.3f}, "
         f"{rep['realtime_factor']:.0f}× real time"
@@ -93,6 +96,8 @@ def _run(args: argparse.Namespace) -> int:
     spec = preflight.bus(args.bus, problems)
     db = preflight.dbc(args.dbc, problems)
     scenario = preflight.scenario(args.scenario, problems)
+    if scenario is not None:
+        scenario = preflight.controller(scenario, getattr(args, "controller", None), problems)
     if scenario is None or spec is None or db is None or problems:
         return preflight.refuse("rigctl", problems)
     # before anything goes on the bus: a real rig runs only a certified configuration
@@ -259,6 +264,15 @@ def _supervise(child: subprocess.Popen) -> int:
     return 128 - code if code < 0 else code
 
 
+def add_controller_argument(parser: argparse.ArgumentParser) -> None:
+    from rigctl.control.registry import CONTROLLERS
+
+    names = ", ".join(f"{name} ({text})" for name, (_, text) in CONTROLLERS.items())
+    parser.add_argument("--controller", metavar="NAME",
+                        help=f"the controller (default: the scenario's [controller] name, "
+                             f"else full): {names}")  # fmt: skip
+
+
 MAX_RIG_TIMEOUT_S = 3600.0  # longer, and a lost rig is not noticed for an hour
 
 
@@ -269,6 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("scenario", type=Path, help="a scenario TOML (configs/scenarios/*.toml)")
     sim.add_argument("--report", type=Path, help="write the JSON report here")
     sim.add_argument("--plot", type=Path, metavar="DIR", help="write PNGs like Figs. 7-13 here")
+    add_controller_argument(sim)
     add_telemetry_arguments(sim)
     sim.set_defaults(func=_sim)
     verify.register(sub)
@@ -294,6 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="arm even if the configuration is not certified")  # fmt: skip
     run.add_argument("--trace", type=Path, help="write the controller's trace here (.npz)")
     run.add_argument("--report", type=Path, help="write the run's statistics here (.json)")
+    add_controller_argument(run)
     add_telemetry_arguments(run)
     run.set_defaults(func=_run)
 

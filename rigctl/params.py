@@ -388,6 +388,8 @@ class Scenario:
     plant: RigParams  # what the virtual rig simulates: model plus the scenario's overrides
     controller: ControllerParams
     faults: tuple[Fault, ...] = ()  # injected by the virtual rig (virtual_rig/faults.py)
+    # [controller] name: one of rigctl.control.registry.CONTROLLERS (checked by preflight)
+    controller_name: str = "full"
 
     @property
     def ticks(self) -> int:
@@ -648,7 +650,7 @@ def _check_torque(alpha: Reference, tau: Reference, model: RigParams, end_s: flo
 
 
 _SCENARIO_KEYS = {"name", "duration_s", "t_s_s", "seed", "rig", "controller", "base"}
-_SECTIONS = {"scenario": dict, "reference": dict, "plant": dict, "fault": list}
+_SECTIONS = {"scenario": dict, "reference": dict, "plant": dict, "fault": list, "controller": dict}
 _REFERENCES = {"alpha_m": "", "tau_m_nm": "N·m", "omega_p_rad_per_s": "rad/s"}
 
 
@@ -732,7 +734,8 @@ def load_scenario(path: Path | str) -> Scenario:
     for section, value in data.items():
         if section not in _SECTIONS:
             problems.add(
-                f"{path}:{_key(section)}", "unknown section (scenario, reference, plant, fault)"
+                f"{path}:{_key(section)}",
+                "unknown section (scenario, reference, plant, fault, controller)",
             )
         elif not isinstance(value, _SECTIONS[section]):
             shape = "[[fault]] tables" if section == "fault" else f"a [{section}] table"
@@ -751,6 +754,7 @@ def load_scenario(path: Path | str) -> Scenario:
     plant = _plant(section["plant"] or {}, model, path, problems)
     faults = tuple(_fault(f, f"{path}:fault[{i}]", duration, problems)
                    for i, f in enumerate(section["fault"] or []))  # fmt: skip
+    controller_name = _controller_name(section["controller"] or {}, path, problems)
     if controller is not None and t_s is not None:
         _check_blind_time(controller, t_s, f"{path.parent / str(ctl_path)}:safety.", problems)
     if model is not None:
@@ -773,7 +777,20 @@ def load_scenario(path: Path | str) -> Scenario:
         plant=plant,
         controller=controller,
         faults=faults,
+        controller_name=controller_name,
     )
+
+
+def _controller_name(table: dict[str, Any], path: Path, problems: _Problems) -> str:
+    """``[controller] name`` of a scenario (default "full"); whether it names a controller
+    is checked against the registry by rigctl.preflight."""
+    for key in sorted(table.keys() - {"name"}):
+        problems.add(f"{path}:controller.{_key(key)}", "unknown key (the table holds name)")
+    name = table.get("name", "full")
+    if not isinstance(name, str) or not name:
+        problems.add(f"{path}:controller.name", f"expected a controller name, got {_show(name)}")
+        return "full"
+    return name
 
 
 def _check_blind_time(controller: ControllerParams, t_s: float, where: str,

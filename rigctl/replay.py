@@ -1,7 +1,7 @@
 """``rigctl replay FILE.mcap``: a recorded run's samples through the controller again.
 
 The scenario is rebuilt from the TOML texts in the recording's metadata; each recorded
-tick's measured samples go through a fresh :class:`HstController`, built as the loop
+tick's measured samples go through a fresh controller (the recorded one), built as the loop
 builds it, with the references the scenario gives at k·T_s; the replayed tick message
 (:func:`~rigctl.telemetry.mcap_sink.tick_message`: references, x̂, w, k_w, k_V, u_FB,
 u_DC, u, the DBC-quantised commands, torque estimate, H) must equal the recorded one to
@@ -32,7 +32,7 @@ import can
 import numpy as np
 
 from drivers.codec import U_M_SIGNAL, U_P_SIGNAL, load_database, quantiser
-from rigctl.control.controller import HstController
+from rigctl.control.registry import Controller, make_controller
 from rigctl.params import ControllerParams, Scenario, load_controller
 from rigctl.telemetry.mcap_sink import (
     X_HAT,
@@ -135,14 +135,15 @@ def _command_frames(rec: Recording) -> dict[tuple[int, str], float]:
     return values
 
 
-def _controller(sc: Scenario, recorded: dict[str, Any], restart: bool) -> HstController:
+def _controller(sc: Scenario, recorded: dict[str, Any], restart: bool) -> Controller:
     """As the loop builds it: at the start from the scenario; at a re-arm from x̂ then."""
     k = recorded["tick"]
     x_hat0 = np.array([recorded["x_hat"][n] for n in X_HAT]) if restart else None
-    return HstController(sc.model, sc.controller, sc.t_s_s, sc.alpha_m_ref(k * sc.t_s_s), x_hat0)
+    return make_controller(sc.controller_name, sc.model, sc.controller, sc.t_s_s,
+                           sc.alpha_m_ref(k * sc.t_s_s), x_hat0)  # fmt: skip
 
 
-def _step(ctl: HstController, sc: Scenario, recorded: dict[str, Any]) -> dict[str, Any]:
+def _step(ctl: Controller, sc: Scenario, recorded: dict[str, Any]) -> dict[str, Any]:
     """One tick as the loop runs it, on the recorded samples; its tick message."""
     k = recorded["tick"]
     t = k * sc.t_s_s
@@ -202,7 +203,7 @@ def replay(
     result = ReplayResult(rec.path, sc.name, mode, notes=_notes(rec, controller_file))
     commands = _command_frames(rec)
     restarts = {s["tick"] for s in rec.states if state_name(s["new"]) == "RUNNING"}
-    ctl: HstController | None = None
+    ctl: Controller | None = None
     previous: int | None = None
     for recorded in rec.ticks:
         k = recorded["tick"]

@@ -24,7 +24,8 @@ from drivers.codec import (
     U_P_SIGNAL,
     quantiser,
 )
-from rigctl.control.controller import ControlOutput, HstController
+from rigctl.control.controller import ControlOutput
+from rigctl.control.registry import make_controller
 from rigctl.control.sdc import f_c
 from rigctl.params import RigParams, Scenario
 from rigctl.runtime.safety import SafetyState
@@ -116,7 +117,7 @@ def simulate(
 
     alpha_m0 = sc.alpha_m_ref(0.0)
     plant = HstPlant(sc.plant, initial_plant_state(alpha_m0), seed=sc.seed)
-    ctrl = HstController(sc.model, sc.controller, t_s, alpha_m0)
+    ctrl = make_controller(sc.controller_name, sc.model, sc.controller, t_s, alpha_m0)
     trace = np.empty((sc.ticks, len(TRACE_COLUMNS)))
     a_cl = np.empty((sc.ticks, 3, 3))
     a_err = np.empty((sc.ticks, 6, 6))

@@ -69,13 +69,19 @@ class HstController:
         t_s_s: float,
         alpha_m_ref0: float,
         x_hat0: np.ndarray | None = None,
+        *,
+        compensation: bool = True,
+        feedback: SdrePiFeedback | None = None,
     ) -> None:
+        """``compensation`` False drops eq. (31) and its lead (k_V = 0); ``feedback`` another
+        gain law for eq. (25) (rigctl/control/lqr_pi.py); both for the baselines."""
         self._p = model
         self._t_s = t_s_s
         self._reference_state = weights.reference_state_feedforward
         self._weights = weights
         self.feedforward = BentAxisFeedforward(model, t_s_s, alpha_m_ref0)
-        self.feedback = SdrePiFeedback(weights, t_s_s)
+        self.feedback = SdrePiFeedback(weights, t_s_s) if feedback is None else feedback
+        self.compensation = compensation
         self.compensator = DisturbanceCompensator()
         x0 = initial_estimate(alpha_m_ref0) if x_hat0 is None else x_hat0
         self.observer = SdreObserver(model, weights, t_s_s, x0)
@@ -105,7 +111,8 @@ class HstController:
         torque_per_pa = f_c(alpha_m, p)
         tau_ref, ref = self._reference(torque_ref_nm, x, omega_p_rad_per_s)
         u_fb = self.feedback.control(k_w, alpha_p, dp, ref.dp_pa, ref.alpha_p, ref.u_v)
-        k_v1, k_v0 = compensation_coefficients(m.a_d, m.b_d, m.e_d, m.c, k_w[:2])
+        k_v1, k_v0 = (compensation_coefficients(m.a_d, m.b_d, m.e_d, m.c, k_w[:2])
+                      if self.compensation else (0.0, 0.0))  # fmt: skip
         v = lumped_disturbance(alpha_m, omega_m, q_u, p)
         u_dc = self.compensator.step(v, k_v1, k_v0)
 

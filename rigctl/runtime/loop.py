@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.codec import SYNC_HELLO, U_M_SIGNAL, U_P_SIGNAL, quantiser
-from rigctl.control.controller import HstController
 from rigctl.control.dare import DareError
+from rigctl.control.registry import make_controller
 from rigctl.params import Scenario
 from rigctl.runtime.monitor import MonitorLimits, SensorMonitor
 from rigctl.runtime.rig_io import SENSORS, RigInterface, sensor_specs
@@ -180,7 +180,8 @@ class ControlLoop:
 
     def _new_controller(self, alpha_m_ref: float, x_hat0: np.ndarray | None = None):
         sc = self.scenario
-        return HstController(sc.model, sc.controller, sc.t_s_s, alpha_m_ref, x_hat0)
+        return make_controller(sc.controller_name, sc.model, sc.controller, sc.t_s_s, alpha_m_ref,
+                               x_hat0)  # fmt: skip
 
     # ----------------------------------------------------------------- public
 

@@ -599,6 +599,9 @@ def recorded_scenario(rec: Recording) -> Scenario:
             target.parent.mkdir(parents=True, exist_ok=True)
             target.write_text(text)
         scenario = load_scenario(Path(tmp, _safe_name(rec.path, run["scenario_file"])))
+    # the controller may have been chosen by --controller, not by the files
+    recorded_name = json.loads(run["resolved_config"]).get("controller_name", "full")
+    scenario = dataclasses.replace(scenario, controller_name=recorded_name)
     rebuilt = resolved_config(scenario)
     if rebuilt != run["resolved_config"]:
         diff = _first_difference(json.loads(rebuilt), json.loads(run["resolved_config"]))
