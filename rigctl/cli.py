@@ -13,6 +13,8 @@ from pathlib import Path
 
 from rigctl import preflight
 from rigctl.analysis import verify
+from rigctl.campaign import register as register_campaign
+from rigctl.compare import register as register_compare
 from rigctl.params import ConfigError
 from rigctl.replay import register_replay
 from rigctl.telemetry.sinks import add_telemetry_arguments
@@ -320,6 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_telemetry_arguments(demo)
     demo.set_defaults(func=_demo, rerun="auto")
     register_replay(sub)
+    register_compare(sub)
+    register_campaign(sub)
     return parser
 
 

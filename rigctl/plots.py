@@ -23,11 +23,7 @@ Line = tuple[str, str, dict[str, Any]]  # column, label, matplotlib style
 
 
 def write_figures(result: SimResult, out_dir: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")  # files only: these machines have no screen
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     out_dir.mkdir(parents=True, exist_ok=True)
     r = result
     t = r.column("t_s")
@@ -173,3 +169,53 @@ def _save(fig: Any, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only: these machines have no screen
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def write_overlay(results: dict[str, SimResult], path: Path) -> Path:
+    """One scenario under several controllers (``rigctl compare``): the true torque of each
+    against the reference, the torque error, and u_P."""
+    plt = _pyplot()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, (ax, ax_err, ax_u) = plt.subplots(
+        3, 1, figsize=(10, 8), sharex=True, gridspec_kw={"height_ratios": [2, 1.5, 1]}
+    )
+    first = next(iter(results.values()))
+    t = first.column("t_s")
+    ax.plot(t, first.column("tau_ref_nm"), color="k", lw=1.2, label="τ_ref")
+    for name, r in results.items():
+        ax.plot(t, r.column("tau_true_nm"), lw=0.9, label=name)
+        ax_err.plot(t, r.column("tau_true_nm") - r.column("tau_ref_nm"), lw=0.8, label=name)
+        ax_u.plot(t, r.column("u_p_v"), lw=0.8, label=name)
+    _axes(ax, f"Controllers compared: {first.scenario.name}", "τ [N·m]", xlabel=False)
+    _axes(ax_err, None, "τ - τ_ref [N·m]", xlabel=False)
+    _axes(ax_u, None, "u_P [V]")
+    return _save(fig, path)
+
+
+def write_histograms(values: dict[str, np.ndarray], title: str, xlabel: str, path: Path) -> Path:
+    """Histograms of one figure per controller on shared log-spaced bins (``rigctl
+    campaign``); non-finite values (failed runs) are left out and counted in the legend."""
+    plt = _pyplot()
+    finite = np.concatenate([v[np.isfinite(v) & (v > 0)] for v in values.values()] or [[]])
+    lo, hi = (finite.min(), finite.max()) if finite.size else (1e-3, 1.0)
+    bins = np.geomspace(lo, hi * 1.0001, 30) if hi > lo else 10
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for name, v in values.items():
+        ok = v[np.isfinite(v) & (v > 0)]
+        missing = len(v) - len(ok)
+        ax.hist(ok, bins=bins, histtype="step", lw=1.4,
+                label=name + (f" ({missing} failed)" if missing else ""))  # fmt: skip
+    if finite.size and hi > lo:
+        ax.set_xscale("log")
+    _axes(ax, title, "runs")
+    ax.set_xlabel(xlabel)
+    return _save(fig, path)

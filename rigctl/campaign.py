@@ -1,0 +1,385 @@
+"""``rigctl campaign SCENARIO... --samples N``: every controller on plants drawn from the
+parameter uncertainty of configs/uncertainty.toml, on Dask.
+
+Draws. ``np.random.SeedSequence(seed).spawn(N)`` gives draw i its own generator: it draws
+δ uniform in [-r, r] for every parameter of ``[relative]`` (in sorted order) and the plant
+runs with the scenario plant's value × (1 + δ), and the seed of its sensor noise. The
+controllers keep the nominal design model. Every controller runs on every draw (the same
+plant, the same noise), each run one ``rigctl sim`` of the scenario, judged by the figures
+of ``rigctl compare`` (rigctl.compare.run_metrics, i.e. sim's report).
+
+A run is *stable* when it finished with finite values and the torque error high-passed
+at 2 Hz (sim's oscillation indicator) has an RMS of at most STABLE_OSCILLATION_NM over the
+last 2 s; *out of saturation* when u_P was never clipped. A run that raises (a Riccati
+equation without a solution, a worker lost) is a row with status ``failed`` and its error,
+and counts as neither.
+
+Execution. Each run is one Dask task, a pure function of (scenario, controller, draw): the
+table is the same for a given seed whatever the number of workers (its rows are in task
+order, not completion order, and hold no timing). A LocalCluster of ``--workers``
+single-threaded worker processes, on 127.0.0.1 only and without a dashboard, unless
+``--scheduler ADDRESS`` names a running one (its workers need rigctl installed).
+
+Outputs in ``--out DIR``: ``runs.csv`` (one row a run: the draw's factors and plant
+values, the noise seed, status, error and figures), ``summary.json`` (per scenario and
+controller: runs, failed, median / p95 / worst torque RMS error after 2 s, fraction stable,
+fraction out of saturation; the ratios of the full structure's median and p95 to the
+gain-scheduled PI's) and ``hist_SCENARIO.png`` (the torque RMS error of each controller).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import dataclasses
+import json
+import logging
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from rigctl import preflight
+from rigctl.params import CONFIG_DIR, ConfigError, RigParams, read_toml
+
+if TYPE_CHECKING:
+    from rigctl.params import Scenario
+
+UNCERTAINTY_FILE = CONFIG_DIR / "uncertainty.toml"
+MAX_RELATIVE = 0.9  # a factor 1 ± 0.9: no parameter reaches zero or changes sign
+STABLE_OSCILLATION_NM = 0.5  # the nominal loops: 0.03-0.1 N·m (rigctl sim, "last 2 s")
+DASK_MISSING = (
+    "rigctl campaign runs on Dask, which is not installed: pip install 'rigctl[campaign]' "
+    "(scripts/bootstrap dev installs it)"
+)
+SUMMARY_METRIC = "torque_rms_error_nm"  # after the first 2 s, sim's headline figure
+
+
+class CampaignError(RuntimeError):
+    """The campaign cannot start: Dask missing, a scheduler that does not answer."""
+
+
+@dataclass(frozen=True)
+class Draw:
+    """One plant of the campaign: its index, sensor-noise seed and parameter factors."""
+
+    index: int
+    noise_seed: int
+    factors: tuple[tuple[str, float], ...]  # (RigParams name, factor 1 + δ), sorted
+
+
+def load_uncertainty(path: Path = UNCERTAINTY_FILE) -> dict[str, float]:
+    """``[relative]`` of an uncertainty file: RigParams name -> r in [0, MAX_RELATIVE];
+    ConfigError naming file:relative.key for every problem."""
+    data = read_toml(path)
+    problems = [f"{path}:{key}: unknown table (the file holds [relative])"
+                for key in sorted(data.keys() - {"relative"})]  # fmt: skip
+    table = data.get("relative")
+    if not isinstance(table, dict) or not table:
+        raise ConfigError(*problems, f"{path}:relative: missing (a table of name = r)")
+    names = {f.name for f in dataclasses.fields(RigParams)}
+    out: dict[str, float] = {}
+    for key, value in table.items():
+        where = f"{path}:relative.{key}"
+        if key not in names:
+            problems.append(f"{where}: unknown plant parameter (a name of rigctl.params.RigParams)")
+        elif (isinstance(value, bool) or not isinstance(value, int | float)
+              or not 0.0 <= value <= MAX_RELATIVE):  # fmt: skip
+            problems.append(f"{where}: expected a number in [0, {MAX_RELATIVE:g}], got {value!r}")
+        else:
+            out[key] = float(value)
+    if problems:
+        raise ConfigError(*problems)
+    return out
+
+
+def draws(uncertainty: dict[str, float], samples: int, seed: int) -> list[Draw]:
+    """The campaign's plants (module docstring): draw i depends on (seed, i) alone."""
+    names = sorted(uncertainty)
+    r = np.array([uncertainty[n] for n in names])
+    out = []
+    for i, child in enumerate(np.random.SeedSequence(seed).spawn(samples)):
+        rng = np.random.default_rng(child)
+        delta = rng.uniform(-1.0, 1.0, len(names)) * r
+        noise_seed = int(rng.integers(2**63))
+        out.append(Draw(i, noise_seed, tuple(zip(names, (1.0 + delta).tolist(), strict=True))))
+    return out
+
+
+def drawn_scenario(sc: Scenario, draw: Draw, controller: str) -> Scenario:
+    """The scenario on draw's plant with its noise seed, run by ``controller``."""
+    plant = dataclasses.replace(sc.plant, **{n: getattr(sc.plant, n) * f for n, f in draw.factors})
+    return dataclasses.replace(sc, plant=plant, seed=draw.noise_seed, controller_name=controller)
+
+
+def _row_head(sc: Scenario, controller: str, draw: Draw) -> dict[str, Any]:
+    row: dict[str, Any] = {"scenario": sc.name, "draw": draw.index, "controller": controller,
+                           "noise_seed": draw.noise_seed}  # fmt: skip
+    for name, factor in draw.factors:
+        row[f"factor_{name}"] = factor
+        row[name] = getattr(sc.plant, name) * factor
+    return row
+
+
+def failed_row(sc: Scenario, controller: str, draw: Draw, exc: BaseException) -> dict[str, Any]:
+    """The row of a run that raised: its error, NaN figures."""
+    from rigctl.compare import METRIC_KEYS
+
+    row = _row_head(sc, controller, draw)
+    row.update(status="failed", error=f"{type(exc).__name__}: {exc}", stable=False,
+               unsaturated=False)  # fmt: skip
+    row.update(dict.fromkeys(METRIC_KEYS, math.nan))
+    return row
+
+
+def run_one(sc: Scenario, controller: str, draw: Draw) -> dict[str, Any]:
+    """One run of the campaign as a table row (a Dask task: pure, no I/O)."""
+    from rigctl.compare import run_metrics
+    from rigctl.sim import simulate
+
+    try:
+        result = simulate(drawn_scenario(sc, draw, controller))
+        metrics = run_metrics(result)
+    except Exception as exc:  # recorded, not fatal (module docstring)
+        return failed_row(sc, controller, draw, exc)
+    row = _row_head(sc, controller, draw)
+    finite = bool(np.isfinite(result.trace).all())
+    row.update(
+        status="ok",
+        error="",
+        stable=finite and metrics["torque_error_highpass_rms_tail_nm"] <= STABLE_OSCILLATION_NM,
+        unsaturated=metrics["ticks_u_p_saturated"] == 0,
+    )
+    row.update(metrics)
+    return row
+
+
+Runner = Callable[["Scenario", str, Draw], dict[str, Any]]
+
+
+@contextlib.contextmanager
+def dask_client(workers: int, scheduler: str | None = None) -> Iterator[Any]:
+    """A Dask client: of a LocalCluster of ``workers`` processes on 127.0.0.1, or of the
+    running scheduler at ``scheduler``."""
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError as exc:
+        raise CampaignError(DASK_MISSING) from exc
+    if scheduler is not None:
+        try:
+            client = Client(scheduler, timeout=10)
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise CampaignError(f"--scheduler {scheduler}: cannot connect: {exc}") from exc
+        with client:
+            yield client
+        return
+    # loopback only, no dashboard; one thread a worker (the runs are CPU-bound numpy)
+    with (
+        LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                     dashboard_address=None, worker_dashboard_address=None,
+                     silence_logs=logging.ERROR) as cluster,
+        Client(cluster) as client,
+    ):  # fmt: skip
+        yield client
+
+
+def run_campaign(
+    client: Any,
+    scenarios: Sequence[Scenario],
+    controllers: Sequence[str],
+    samples: int,
+    seed: int,
+    uncertainty: dict[str, float],
+    runner: Runner = run_one,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Every controller on every draw of every scenario, as rows in task order."""
+    from dask.distributed import as_completed
+    from tqdm import tqdm
+
+    plants = draws(uncertainty, samples, seed)
+    tasks = [(sc, name, d) for sc in scenarios for d in plants for name in controllers]
+    futures = client.map(runner, *zip(*tasks, strict=True), pure=False) if tasks else []
+    with tqdm(total=len(futures), unit="run", disable=None if progress else True) as bar:
+        for _ in as_completed(futures):
+            bar.update()
+    rows = []
+    for (sc, name, d), future in zip(tasks, futures, strict=True):
+        try:
+            rows.append(future.result())
+        except Exception as exc:  # the runner raised, or its worker died: a failed row
+            rows.append(failed_row(sc, name, d, exc))
+    return rows
+
+
+def write_table(rows: list[dict[str, Any]], path: Path) -> None:
+    """runs.csv: floats as repr (round-trip exact), so equal runs give equal bytes."""
+    if not rows:
+        path.write_text("")
+        return
+    columns = list(rows[0])
+    for row in rows[1:]:
+        columns += [k for k in row if k not in columns]
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, columns, lineterminator="\n")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: repr(v) if isinstance(v, float) else v for k, v in row.items()})
+
+
+def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per scenario and controller (module docstring); ratios full / gs_pi."""
+    from rigctl.compare import BASELINE
+    from rigctl.control.registry import DEFAULT_CONTROLLER
+
+    out: dict[str, Any] = {}
+    for sc in dict.fromkeys(r["scenario"] for r in rows):
+        per: dict[str, Any] = {}
+        for name in dict.fromkeys(r["controller"] for r in rows if r["scenario"] == sc):
+            mine = [r for r in rows if r["scenario"] == sc and r["controller"] == name]
+            ok = np.array([r[SUMMARY_METRIC] for r in mine if r["status"] == "ok"])
+            per[name] = {
+                "runs": len(mine),
+                "failed": sum(r["status"] == "failed" for r in mine),
+                "torque_rms_error_median_nm": float(np.median(ok)) if ok.size else math.nan,
+                "torque_rms_error_p95_nm": float(np.percentile(ok, 95)) if ok.size else math.nan,
+                "torque_rms_error_worst_nm": float(ok.max()) if ok.size else math.nan,
+                "fraction_stable": sum(bool(r["stable"]) for r in mine) / len(mine),
+                "fraction_unsaturated": sum(bool(r["unsaturated"]) for r in mine) / len(mine),
+            }
+        if DEFAULT_CONTROLLER in per and BASELINE in per:
+            full, base = per[DEFAULT_CONTROLLER], per[BASELINE]
+            per[f"ratio_{DEFAULT_CONTROLLER}/{BASELINE}"] = {
+                k: full[k] / base[k] if base[k] > 0 else math.nan
+                for k in ("torque_rms_error_median_nm", "torque_rms_error_p95_nm")
+            }
+        out[sc] = per
+    return out
+
+
+def format_summary(doc: dict[str, Any]) -> str:
+    lines = [f"{'scenario':<12} {'controller':<8} {'runs':>5} {'failed':>6} {'median':>8} "
+             f"{'p95':>8} {'worst':>8} {'stable':>7} {'unsat':>6}"]  # fmt: skip
+    for sc, per in doc.items():
+        for name, s in per.items():
+            if name.startswith("ratio_"):
+                lines.append(f"{'':<12} {name[6:]}: median {s['torque_rms_error_median_nm']:.3f}, "
+                             f"p95 {s['torque_rms_error_p95_nm']:.3f}")  # fmt: skip
+                continue
+            lines.append(
+                f"{sc:<12} {name:<8} {s['runs']:5d} {s['failed']:6d} "
+                f"{s['torque_rms_error_median_nm']:8.3f} {s['torque_rms_error_p95_nm']:8.3f} "
+                f"{s['torque_rms_error_worst_nm']:8.3f} {s['fraction_stable']:7.1%} "
+                f"{s['fraction_unsaturated']:6.1%}"
+            )
+    lines.append("(torque RMS error after the first 2 s, N·m)")
+    return "\n".join(lines)
+
+
+def write_outputs(rows: list[dict[str, Any]], out_dir: Path, plot: bool = True) -> dict[str, Any]:
+    """runs.csv, summary.json and (with matplotlib) hist_SCENARIO.png in ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_table(rows, out_dir / "runs.csv")
+    doc = summary(rows)
+    (out_dir / "summary.json").write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    if plot:
+        from rigctl.plots import write_histograms
+
+        for sc, per in doc.items():
+            values = {name: np.array([r[SUMMARY_METRIC] for r in rows
+                                      if r["scenario"] == sc and r["controller"] == name])
+                      for name in per if not name.startswith("ratio_")}  # fmt: skip
+            write_histograms(values, f"Torque RMS error over {len(next(iter(values.values())))} "
+                             f"plants: {sc}", "torque RMS error after 2 s [N·m]",
+                             out_dir / f"hist_{sc}.png")  # fmt: skip
+    return doc
+
+
+def _integer(lo: int) -> Callable[[str], int]:
+    """An argparse type: an integer >= lo."""
+
+    def parse(text: str) -> int:
+        if not text.isdigit() or int(text) < lo:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= {lo}")
+        return int(text)
+
+    return parse
+
+
+def _run(args: argparse.Namespace) -> int:
+    import importlib.util
+
+    from rigctl.compare import controller_list
+
+    problems: list[str] = []
+    names = controller_list(args.controllers, problems)
+    scenarios = [sc for p in args.scenarios if (sc := preflight.scenario(p, problems))]
+    if len({sc.name for sc in scenarios}) != len(scenarios):
+        problems.append("scenarios: two of them have the same [scenario] name")
+    try:
+        uncertainty = load_uncertainty(args.uncertainty)
+    except ConfigError as exc:
+        problems.extend(exc.problems)
+    target = args.out if args.out.exists() else args.out.parent
+    if not target.is_dir() or not os.access(target, os.W_OK):
+        problems.append(f"--out {args.out}: not a writable directory (nor one that can be made)")
+    if importlib.util.find_spec("distributed") is None:
+        problems.append(f"--workers/--scheduler: {DASK_MISSING}")
+    if problems:
+        return preflight.refuse("rigctl", problems)
+    plot = importlib.util.find_spec("matplotlib") is not None
+    start = time.perf_counter()
+    try:
+        with dask_client(args.workers, args.scheduler) as client:
+            where = args.scheduler or f"a LocalCluster of {args.workers} workers on 127.0.0.1"
+            print(f"rigctl: {len(scenarios) * args.samples * len(names)} runs on {where}")
+            rows = run_campaign(client, scenarios, names, args.samples, args.seed, uncertainty)
+    except CampaignError as exc:
+        print(f"rigctl: {exc}", file=sys.stderr)
+        return 2
+    wall = time.perf_counter() - start
+    doc = write_outputs(rows, args.out, plot)
+    print(format_summary(doc))
+    print(f"rigctl: {len(rows)} runs in {wall:.1f} s; wrote {args.out}/runs.csv, summary.json"
+          + (", hist_*.png" if plot else " (no histograms: needs matplotlib)"))  # fmt: skip
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from rigctl.control.registry import CONTROLLERS
+
+    p = subparsers.add_parser(
+        "campaign",
+        help="every controller on plants drawn from the parameter uncertainty (Dask)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("scenarios", type=Path, nargs="+", metavar="SCENARIO", help="scenario TOMLs")
+    p.add_argument("--samples", type=_integer(1), required=True, help="plants drawn")
+    p.add_argument(
+        "--seed", type=_integer(0), default=0, help="of the draws' SeedSequence (default 0)"
+    )
+    p.add_argument("--workers", type=_integer(1), default=os.cpu_count() or 1,
+                   help="LocalCluster worker processes (default: the CPUs)")  # fmt: skip
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="a running Dask scheduler (tcp://HOST:PORT) instead of a LocalCluster",
+    )
+    p.add_argument("--controllers", metavar="A,B,...",
+                   help=f"controllers to run (default: all, {','.join(CONTROLLERS)})")  # fmt: skip
+    p.add_argument(
+        "--uncertainty",
+        type=Path,
+        default=UNCERTAINTY_FILE,
+        help="relative parameter ranges (default: configs/uncertainty.toml)",
+    )
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory")
+    p.set_defaults(func=_run)

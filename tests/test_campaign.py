@@ -1,0 +1,124 @@
+"""rigctl campaign on Dask: its table reproducible from the seed whatever the workers, a
+run that raises recorded, the cluster on loopback only, the uncertainty file checked."""
+
+import dataclasses
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rigctl.campaign import (
+    dask_client,
+    drawn_scenario,
+    draws,
+    load_uncertainty,
+    run_campaign,
+    run_one,
+    write_outputs,
+    write_table,
+)
+from rigctl.params import ConfigError
+
+pytest.importorskip("distributed")
+
+CONTROLLERS = ("full", "gs_pi")
+
+
+@pytest.fixture(scope="module")
+def tiny(paper):
+    return dataclasses.replace(
+        paper, name="tiny", duration_s=2.5
+    )  # 10 ticks past the 2 s the RMS leaves out
+
+
+def raises_on_draw_1(sc, controller, draw):
+    """A runner whose run of draw 1 raises (a module-level function: Dask pickles it)."""
+    if draw.index == 1:
+        raise RuntimeError(f"injected failure on draw 1 ({controller})")
+    return run_one(sc, controller, draw)
+
+
+def test_table_is_the_same_for_one_and_two_workers(tiny, tmp_path):
+    uncertainty = load_uncertainty()
+    tables = []
+    for workers in (1, 2):
+        with dask_client(workers) as client:
+            rows = run_campaign(client, [tiny], CONTROLLERS, 3, 7, uncertainty, progress=False)
+        write_table(rows, tmp_path / f"runs{workers}.csv")
+        tables.append((tmp_path / f"runs{workers}.csv").read_bytes())
+    assert tables[0] == tables[1]
+    assert len(rows) == 3 * len(CONTROLLERS)
+    assert [(r["draw"], r["controller"]) for r in rows] == [
+        (d, c) for d in range(3) for c in CONTROLLERS
+    ]
+    assert all(r["status"] == "ok" for r in rows)
+    # the draws differ from one another, and each controller of a draw saw the same plant
+    assert len({r["c_h_m3_per_pa"] for r in rows}) == 3
+    assert rows[0]["c_h_m3_per_pa"] == rows[1]["c_h_m3_per_pa"]
+
+
+def test_a_run_that_raises_is_a_failed_row_not_a_crashed_campaign(tiny, tmp_path):
+    with dask_client(2) as client:
+        rows = run_campaign(client, [tiny], CONTROLLERS, 3, 7, load_uncertainty(),
+                            runner=raises_on_draw_1, progress=False)  # fmt: skip
+    failed = [r for r in rows if r["status"] == "failed"]
+    assert [(r["draw"], r["controller"]) for r in failed] == [(1, c) for c in CONTROLLERS]
+    assert "RuntimeError: injected failure on draw 1" in failed[0]["error"]
+    assert np.isnan(failed[0]["torque_rms_error_nm"]) and not failed[0]["stable"]
+    assert all(r["status"] == "ok" for r in rows if r["draw"] != 1)
+    doc = write_outputs(rows, tmp_path)
+    assert doc["tiny"]["full"]["failed"] == 1 and doc["tiny"]["full"]["runs"] == 3
+    assert doc["tiny"]["full"]["fraction_stable"] == pytest.approx(2 / 3)
+    assert json.loads((tmp_path / "summary.json").read_text()) == doc
+    assert (tmp_path / "hist_tiny.png").exists()
+
+
+def test_a_run_whose_simulation_raises_is_recorded_by_run_one(tiny):
+    [draw] = draws({"c_h_m3_per_pa": 0.25}, 1, 0)
+    row = run_one(tiny, "no_such_controller", draw)
+    assert row["status"] == "failed" and "unknown controller" in row["error"]
+
+
+def test_local_cluster_listens_on_loopback_only():
+    with dask_client(2) as client:
+        info = client.scheduler_info()
+    addresses = [info["address"], *info["workers"]]
+    assert len(addresses) == 3
+    assert all(a.startswith("tcp://127.0.0.1:") for a in addresses), addresses
+
+
+def test_draws_depend_on_the_seed_and_stay_in_their_ranges(paper):
+    u = load_uncertainty()
+    a, b, c = draws(u, 50, 1), draws(u, 50, 1), draws(u, 50, 2)
+    assert a == b and a != c
+    assert draws(u, 60, 1)[:50] == a  # draw i depends on (seed, i) only
+    factors = np.array([[f for _, f in d.factors] for d in a])
+    assert factors.min() >= 0.75 and factors.max() <= 1.25 and factors.std() > 0.1
+    sc = drawn_scenario(paper, a[0], "gs_pi")
+    assert sc.controller_name == "gs_pi" and sc.model == paper.model  # the design stays nominal
+    assert sc.plant.c_h_m3_per_pa == paper.plant.c_h_m3_per_pa * dict(a[0].factors)["c_h_m3_per_pa"]
+
+
+def test_uncertainty_file_problems_name_file_and_key(tmp_path):
+    bad = tmp_path / "u.toml"
+    bad.write_text("[relative]\nc_h = 0.25\nk_p_per_v = 1.5\nj_v_kg_m2 = true\n[extra]\n")
+    with pytest.raises(ConfigError) as exc:
+        load_uncertainty(bad)
+    text = str(exc.value)
+    assert f"{bad}:relative.c_h: unknown plant parameter" in text
+    assert f"{bad}:relative.k_p_per_v: expected a number in [0, 0.9], got 1.5" in text
+    assert f"{bad}:relative.j_v_kg_m2: expected a number" in text
+    assert f"{bad}:extra: unknown table" in text
+
+
+def test_campaign_cli_refuses_bad_options_before_starting(tmp_path):
+    done = subprocess.run(
+        [sys.executable, "-m", "rigctl.cli", "campaign", "configs/scenarios/paper.toml",
+         "--samples", "2", "--controllers", "full,nope", "--out", str(tmp_path / "a" / "b")],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 2
+    assert "--controllers: unknown controller 'nope'" in done.stderr
+    assert "--out" in done.stderr and not (tmp_path / "a").exists()
