@@ -48,6 +48,7 @@ from rigctl.control.feedforward import BentAxisFeedforward
 from rigctl.control.observer import SdreObserver
 from rigctl.control.sdc import f_c
 from rigctl.control.sdre_pi import design_model
+from rigctl.names import ALPHA_P
 
 if TYPE_CHECKING:
     from rigctl.params import ControllerParams, RigParams
@@ -244,7 +245,7 @@ class GainScheduledPi:
         # the PI as the state feedback u = -k_w' [α_P, Δp, w] of eq. (25) with
         # w = (u_P - K_P e)/K_I, for the design-model closed loop of eq. (26)
         k_w = np.array([0.0, k_p * torque_per_pa, -k_i])
-        m = design_model(float(x[0]), alpha_m, omega_p_rad_per_s, t_s, p)
+        m = design_model(float(x[ALPHA_P]), alpha_m, omega_p_rad_per_s, t_s, p)
         return ControlOutput(
             u_p_v=u_p,
             u_m_v=u_m,
