@@ -52,7 +52,7 @@ def _sim(args: argparse.Namespace) -> int:
             _close_sink(truth)
     rep = report(result)
     print(
-        f"{rep['scenario']} ({scenario.controller_name}): {rep['ticks']} ticks, torque RMS "
+        f"{rep['scenario']}: {rep['ticks']} ticks ({scenario.controller_name}), torque RMS "
         f"error after 2 s {rep['torque_rms_error_nm']:.3f} N·m "
         f"({rep['torque_rms_error_percent_of_range']:.2f} % of {rep['torque_range_nm']:.1f} N·m), "
         f"max {rep['torque_max_error_nm']:.3f} N·m, "
@@ -104,6 +104,11 @@ def _run(args: argparse.Namespace) -> int:
         return preflight.refuse("rigctl", problems)
     # before anything goes on the bus: a real rig runs only a certified configuration
     if (args.require_certificate or is_hardware(spec)) and not args.allow_uncertified:
+        if scenario.controller_name != "full":  # rigctl verify linearises the full structure
+            print(f"rigctl: refusing to arm: the certificate covers the full structure only, "
+                  f"not {scenario.controller_name}; --allow-uncertified overrides",
+                  file=sys.stderr)  # fmt: skip
+            return 2
         cert = verify.certify(scenario.model, scenario.controller, scenario.t_s_s)
         if not cert.certified:
             print(

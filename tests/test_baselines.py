@@ -103,7 +103,8 @@ def test_gain_schedule_meets_its_tuning_rule_at_every_grid_point(paper):
             assert kp > 0 and ki > 0
             a, b, c = linearised_plant(a_m, w_p, tuning.trim_torque_nm, paper.model)
             a_d, b_d = zoh(a, b, paper.t_s_s)
-            plant = np.array([c @ np.linalg.solve(zk * np.eye(3) - a_d, b_d) for zk in z])
+            resolvent = z[:, None, None] * np.eye(3) - a_d
+            plant = np.linalg.solve(resolvent, np.tile(b_d, (len(z), 1))[..., None])[..., 0] @ c
             loop = (kp + ki * paper.t_s_s * z / (z - 1)) * plant
             assert np.abs(1 / (1 + loop)).max() <= tuning.max_sensitivity * 1.01
     # scheduled: the gains fall as the torque per Δp (α_M) and the pump gain (ω_P) rise
@@ -152,7 +153,7 @@ def test_scenario_controller_name_selects_the_controller(tmp_configs, tmp_path):
     done = subprocess.run([sys.executable, "-m", "rigctl.cli", "sim", str(scenario), "--report",
                            str(report)], capture_output=True, text=True, timeout=120)  # fmt: skip
     assert done.returncode == 0, done.stderr
-    assert "named (gs_pi)" in done.stdout
+    assert "named: 60 ticks (gs_pi)," in done.stdout
     # the PI has no compensation and a k_w of the form [0, K_P f_c, -K_I]: no u_DC at all
     assert json.loads(report.read_text())["torque_rms_error_nm"] > 1.0
 
@@ -181,3 +182,16 @@ def test_compare_writes_a_table_keyed_by_controller(tmp_configs, tmp_path):
     assert bad.returncode == 2
     assert "--controllers: unknown controller 'x'" in bad.stderr
     assert "names a controller twice" in bad.stderr
+
+
+def test_run_refuses_to_certify_a_baseline_before_the_bus_opens():
+    """The certificate (rigctl verify) is of the full structure: a baseline that must be
+    certified (a CAN adapter, or --require-certificate) is refused, nothing on the bus."""
+    done = subprocess.run(
+        [sys.executable, "-m", "rigctl.cli", "run", "--scenario", "configs/scenarios/paper.toml",
+         "--bus", "virtual:refused", "--require-certificate", "--controller", "gs_pi"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 2
+    assert "the certificate covers the full structure only, not gs_pi" in done.stderr
+    assert "paper on" not in done.stdout

@@ -40,12 +40,17 @@ def raises_on_draw_1(sc, controller, draw):
     return run_one(sc, controller, draw)
 
 
-def test_table_is_the_same_for_one_and_two_workers(tiny, tmp_path):
+def test_table_is_the_same_for_one_and_two_workers_on_a_loopback_cluster(tiny, tmp_path):
     uncertainty = load_uncertainty()
     tables = []
     for workers in (1, 2):
         with dask_client(workers) as client:
             rows = run_campaign(client, [tiny], CONTROLLERS, 3, 7, uncertainty, progress=False)
+            info = client.scheduler_info()
+        # the LocalCluster listens on loopback only
+        addresses = [info["address"], *info["workers"]]
+        assert len(addresses) == 1 + workers
+        assert all(a.startswith("tcp://127.0.0.1:") for a in addresses), addresses
         write_table(rows, tmp_path / f"runs{workers}.csv")
         tables.append((tmp_path / f"runs{workers}.csv").read_bytes())
     assert tables[0] == tables[1]
@@ -79,14 +84,6 @@ def test_a_run_whose_simulation_raises_is_recorded_by_run_one(tiny):
     [draw] = draws({"c_h_m3_per_pa": 0.25}, 1, 0)
     row = run_one(tiny, "no_such_controller", draw)
     assert row["status"] == "failed" and "unknown controller" in row["error"]
-
-
-def test_local_cluster_listens_on_loopback_only():
-    with dask_client(2) as client:
-        info = client.scheduler_info()
-    addresses = [info["address"], *info["workers"]]
-    assert len(addresses) == 3
-    assert all(a.startswith("tcp://127.0.0.1:") for a in addresses), addresses
 
 
 def test_draws_depend_on_the_seed_and_stay_in_their_ranges(paper):

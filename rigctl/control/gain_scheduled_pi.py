@@ -154,7 +154,7 @@ def tune_pi(a_d: np.ndarray, b_d: np.ndarray, c: np.ndarray, t_s: float,
     k_i = (-2.0 * c_wanted.imag / (t_s / np.tan(theta_c / 2.0))).ravel()
     k_p = (c_wanted.real - k_i.reshape(c_wanted.shape) * t_s / 2.0).ravel()
     w_c = np.broadcast_to(omegas, c_wanted.shape).ravel()
-    theta = np.geomspace(1e-4, math.pi, 800)
+    theta = np.geomspace(1e-4, math.pi, 400)
     g = _frequency_response(a_d, b_d, c, theta)
     integ = np.exp(1j * theta) / (np.exp(1j * theta) - 1.0)  # z/(z - 1)
     ok = (k_p >= 0.0) & (k_i > 0.0)

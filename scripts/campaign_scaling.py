@@ -1,0 +1,71 @@
+#!/usr/bin/env python3
+"""The campaign's speed-up from 1 to 2 Dask workers, measured in one run of this script.
+
+    .venv/bin/python scripts/campaign_scaling.py [--samples 20] [--scenario F] [--seed 0]
+
+The same campaign (every controller on ``--samples`` draws of the scenario) runs on a
+LocalCluster of 1 worker, then of 2; each cluster is started and warmed up first (every
+worker imports rigctl and builds the gain-scheduled PI's table for the nominal model,
+which it then caches), and the time from submitting the runs to the last result is
+compared. The two tables must be byte for byte equal. Prints both times, the ratio and the
+load average of the machine before and after (a shared machine's other load slows both).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from rigctl.campaign import dask_client, load_uncertainty, run_campaign, write_table  # noqa: E402
+from rigctl.control.registry import CONTROLLERS  # noqa: E402
+from rigctl.params import load_scenario  # noqa: E402
+
+
+def _warm(scenario_path: str) -> None:
+    """In a worker: the imports and the PI's gain table, before the clock starts."""
+    from rigctl.control.gain_scheduled_pi import gain_schedule
+    from rigctl.params import load_scenario
+
+    sc = load_scenario(scenario_path)
+    gain_schedule(sc.model, sc.t_s_s)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--samples", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--scenario", type=Path, default=ROOT / "configs/scenarios/paper.toml")
+    args = parser.parse_args()
+    sc = load_scenario(args.scenario)
+    uncertainty = load_uncertainty()
+    times, tables = {}, {}
+    load_before = os.getloadavg()
+    with tempfile.TemporaryDirectory() as tmp:
+        for workers in (1, 2):
+            with dask_client(workers) as client:
+                client.run(_warm, str(args.scenario))
+                start = time.perf_counter()
+                rows = run_campaign(client, [sc], list(CONTROLLERS), args.samples, args.seed,
+                                    uncertainty, progress=False)  # fmt: skip
+                times[workers] = time.perf_counter() - start
+            path = Path(tmp, f"runs{workers}.csv")
+            write_table(rows, path)
+            tables[workers] = path.read_bytes()
+            print(f"{workers} worker(s): {len(rows)} runs in {times[workers]:.1f} s")
+    load_after = os.getloadavg()
+    same = tables[1] == tables[2]
+    print(f"speed-up 2 workers vs 1: {times[1] / times[2]:.2f}x; tables identical: {same}")
+    print(f"load average (1, 5, 15 min) before {load_before}, after {load_after} "
+          f"on {os.cpu_count()} CPUs")  # fmt: skip
+    return 0 if same else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
