@@ -195,3 +195,22 @@ def test_run_refuses_to_certify_a_baseline_before_the_bus_opens():
     assert done.returncode == 2
     assert "the certificate covers the full structure only, not gs_pi" in done.stderr
     assert "paper on" not in done.stdout
+
+
+def test_a_baseline_chosen_by_option_records_its_name_and_replays_bit_exact(tmp_path):
+    """--controller overrides the files' [controller] name: the recording keeps the name,
+    and replay rebuilds that controller (not the files' default)."""
+    from rigctl.params import load_scenario
+    from rigctl.replay import replay
+    from rigctl.telemetry.mcap_sink import McapSink, read_recording
+
+    from .test_telemetry_mcap import short_scenario
+
+    sc = dataclasses.replace(load_scenario(short_scenario(tmp_path, 2.0)), controller_name="gs_pi")
+    sink = McapSink(tmp_path / "run.mcap", sc, lockstep=True)
+    _, _, outcome, _ = run_over_virtual_bus(sc, sink, lockstep=True)
+    sink.close()
+    assert outcome.exit_code == 0, outcome.message
+    result = replay(read_recording(tmp_path / "run.mcap"))
+    assert result.exit_code == 0, result.report()
+    assert result.ticks == sc.ticks
