@@ -15,6 +15,7 @@ from rigctl import preflight
 from rigctl.analysis import verify
 from rigctl.campaign import register as register_campaign
 from rigctl.compare import register as register_compare
+from rigctl.errors import RigctlError
 from rigctl.params import ConfigError
 from rigctl.replay import register_replay
 from rigctl.telemetry.sinks import add_telemetry_arguments
@@ -37,7 +38,7 @@ def _sim(args: argparse.Namespace) -> int:
         return preflight.refuse("rigctl", problems)
     try:
         sink, truth = open_sink(args, scenario), open_rig_truth(args)
-    except (ValueError, OSError, RuntimeError) as exc:
+    except (RigctlError, OSError) as exc:
         print(f"rigctl: telemetry: {exc}", file=sys.stderr)
         return 2
     try:
@@ -136,7 +137,7 @@ def _run(args: argparse.Namespace) -> int:
         print(f"rigctl: {realtime_setup(args.cpu)}")
     try:  # after the real-time setup: the telemetry workers inherit it
         sink = open_sink(args, scenario)
-    except (ValueError, OSError, RuntimeError) as exc:
+    except (RigctlError, OSError) as exc:
         bus.shutdown()
         print(f"rigctl: telemetry: {exc}", file=sys.stderr)
         return 2
@@ -146,7 +147,7 @@ def _run(args: argparse.Namespace) -> int:
             from rigctl.telemetry.rerun_sink import parse_rerun_mode
 
             print(f"rigctl: connect a viewer: .venv/bin/rerun {parse_rerun_mode(args.rerun).url}")
-    loop = ControlLoop(RigInterface(bus, codec, sink), scenario, lockstep=args.lockstep,
+    loop = ControlLoop(RigInterface(bus, codec), scenario, sink=sink, lockstep=args.lockstep,
                        wait_rearm=args.wait_rearm, keep_trace=args.trace is not None,
                        rig_timeout_s=args.rig_timeout)  # fmt: skip
     if args.wait_rearm:

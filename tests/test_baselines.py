@@ -201,8 +201,9 @@ def test_a_baseline_chosen_by_option_records_its_name_and_replays_bit_exact(tmp_
     """--controller overrides the files' [controller] name: the recording keeps the name,
     and replay rebuilds that controller (not the files' default)."""
     from rigctl.params import load_scenario
+    from rigctl.recording.reader import read_recording
+    from rigctl.recording.writer import McapSink
     from rigctl.replay import replay
-    from rigctl.telemetry.mcap_sink import McapSink, read_recording
 
     from .test_telemetry_mcap import short_scenario
 

@@ -17,9 +17,9 @@ import logging
 import math
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import can
 import numpy as np
@@ -30,8 +30,13 @@ from rigctl.params import Fault, Scenario
 from virtual_rig.faults import FaultInjector
 from virtual_rig.plant import HstPlant, initial_plant_state, plant_row
 
-if TYPE_CHECKING:
-    from rigctl.telemetry.rerun_sink import RigTruthLogger
+
+class TruthLogger(Protocol):
+    """Takes the plant's truth once per controller tick (rigctl's Rerun truth logger)."""
+
+    def log(self, tick: int, t_s: float, values: Mapping[str, float]) -> None:
+        """``values`` keyed by PLANT_COLUMNS names; ``t_s`` = tick · T_s."""
+
 
 log = logging.getLogger("virtual_rig")
 
@@ -101,7 +106,7 @@ class RigLog:
     once per tick to the Rerun truth logger if there is one."""
 
     t_s_s: float
-    truth: RigTruthLogger | None = None
+    truth: TruthLogger | None = None
     ticks: list[int] = field(default_factory=list)
     rows: list[tuple[float, ...]] = field(default_factory=list)
     applied: list[tuple[float, float]] = field(default_factory=list)  # (u_P, u_M) in V
@@ -136,6 +141,36 @@ class RigLog:
 
 
 class VirtualRig:
+    """The emulated rig as a node of its own on the bus: the plant (virtual_rig/plant.py),
+    its Δp and ω_M transducers, the pump drive and the two servo amplifiers. The
+    controller reaches it only through frames.
+
+    Parameters
+    ----------
+    bus : can.BusABC
+        The rig's bus handle: it receives SERVO_P_CMD, SERVO_M_CMD, RIGCTL_HEARTBEAT and
+        LOCKSTEP_SYNC, and sends DP_SENSOR, OMEGA_M_SENSOR, PUMP_DRIVE_SPEED and
+        RIG_STATUS.
+    scenario : Scenario
+        The plant (``scenario.plant``: the model with the scenario's overrides), the pump
+        speed ω_P(t) [rad/s], the noise seed, T_s [s] (lockstep) and the scenario's faults.
+    codec : FrameCodec, optional
+        Frames <-> values by the DBC; a fresh one by default.
+    faults : tuple of Fault
+        Injected besides the scenario's (virtual_rig/faults.py).
+    set_link : callable(bool), optional
+        Takes the bus interface down (False) or up (True), for the bus_loss fault.
+    truth : TruthLogger, optional
+        Gets the plant's true state (PLANT_COLUMNS) once per controller tick.
+
+    Notes
+    -----
+    :meth:`run_realtime` and :meth:`run_lockstep` change ``plant``, the amplifiers,
+    ``log`` (the truth per controller tick) and ``frame_errors``; a bad command frame is
+    counted, not raised. run_lockstep raises TimeoutError when no frame comes for
+    ``timeout_s``.
+    """
+
     def __init__(
         self,
         bus: can.BusABC,
@@ -143,7 +178,7 @@ class VirtualRig:
         codec: FrameCodec | None = None,
         faults: tuple[Fault, ...] = (),
         set_link: Callable[[bool], None] | None = None,
-        truth: RigTruthLogger | None = None,
+        truth: TruthLogger | None = None,
     ):
         self.bus = bus
         self.scenario = scenario

@@ -1,7 +1,7 @@
 """The telemetry a run asks for on its command line, as one :class:`Sink`.
 
 ``--rerun MODE`` (live traces, :mod:`rigctl.telemetry.rerun_sink`), ``--record FILE.mcap``
-(every frame and tick, :mod:`rigctl.telemetry.mcap_sink`) and ``--rerun-recording-id ID``,
+(every frame and tick, :mod:`rigctl.recording`) and ``--rerun-recording-id ID``,
 the Rerun recording that the controller and the virtual rig share. The id defaults to
 ``$RIGCTL_RERUN_RECORDING_ID`` (so a launcher can hand one id to both processes it
 starts), else a new one; ``args.rerun_recording_id`` holds the id in use.
@@ -13,12 +13,10 @@ import argparse
 import os
 import uuid
 from collections.abc import Sequence
-from functools import cache
 from typing import TYPE_CHECKING
 
 import can
 
-from drivers.codec import signal
 from rigctl.telemetry.record import NullSink, Sink, StateChange, TickRecord
 
 if TYPE_CHECKING:
@@ -28,26 +26,15 @@ if TYPE_CHECKING:
 RECORDING_ID_ENV = "RIGCTL_RERUN_RECORDING_ID"
 
 
-@cache
-def _state_names() -> dict[int, str]:
-    choices = signal("RIGCTL_HEARTBEAT", "HB_STATE").choices or {}
-    return {int(value): str(name) for value, name in choices.items()}
-
-
-def state_name(state: int) -> str:
-    """A safety state's name as the heartbeat's HB_STATE value table in the DBC gives it."""
-    return _state_names().get(int(state), f"state {int(state)}")
-
-
 class FanOut:
     """Several sinks as one; each takes the records without blocking."""
 
     def __init__(self, sinks: Sequence[Sink]) -> None:
         self.sinks = tuple(sinks)
 
-    def frame(self, direction: str, msg: can.Message) -> None:
+    def frame(self, direction: str, msg: can.Message, tick: int) -> None:
         for s in self.sinks:
-            s.frame(direction, msg)
+            s.frame(direction, msg, tick)
 
     def tick(self, record: TickRecord) -> None:
         for s in self.sinks:
@@ -101,7 +88,7 @@ def add_telemetry_arguments(parser: argparse.ArgumentParser) -> None:
 
 def open_sink(args: argparse.Namespace, scenario: Scenario) -> Sink:
     """The sinks ``args`` ask for (NullSink if none); close it after the run. Raises
-    ValueError for a malformed ``--rerun``, RerunError/OSError if a sink cannot open."""
+    ConfigError for a malformed ``--rerun``, RerunError/OSError if a sink cannot open."""
     sinks: list[Sink] = []
     rerun_mode = None
     if getattr(args, "rerun", None):
@@ -109,7 +96,7 @@ def open_sink(args: argparse.Namespace, scenario: Scenario) -> Sink:
 
         rerun_mode = parse_rerun_mode(args.rerun)  # before anything opens
     if getattr(args, "record", None):
-        from rigctl.telemetry.mcap_sink import McapSink
+        from rigctl.recording.writer import McapSink
 
         # rigctl sim runs in virtual time: no deadlines, as in lockstep
         simulated = getattr(args, "command", None) == "sim"
