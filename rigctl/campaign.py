@@ -47,6 +47,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from rigctl import preflight
+from rigctl.errors import RigctlError
 from rigctl.params import CONFIG_DIR, ConfigError, RigParams, read_toml
 
 if TYPE_CHECKING:
@@ -62,7 +63,7 @@ DASK_MISSING = (
 SUMMARY_METRIC = "torque_rms_error_nm"  # after the first 2 s, sim's headline figure
 
 
-class CampaignError(RuntimeError):
+class CampaignError(RigctlError, RuntimeError):
     """The campaign cannot start: Dask missing, a scheduler that does not answer."""
 
 
@@ -330,8 +331,10 @@ def _run(args: argparse.Namespace) -> int:
     target = args.out if args.out.exists() else args.out.parent
     if not target.is_dir() or not os.access(target, os.W_OK):
         problems.append(f"--out {args.out}: not a writable directory (nor one that can be made)")
-    if importlib.util.find_spec("distributed") is None:
-        problems.append(f"--workers/--scheduler: {DASK_MISSING}")
+    try:
+        import distributed  # noqa: F401  (the campaign extra)
+    except ImportError:
+        problems.append(DASK_MISSING)
     if problems:
         return preflight.refuse("rigctl", problems)
     plot = importlib.util.find_spec("matplotlib") is not None

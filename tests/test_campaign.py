@@ -119,3 +119,14 @@ def test_campaign_cli_refuses_bad_options_before_starting(tmp_path):
     assert done.returncode == 2
     assert "--controllers: unknown controller 'nope'" in done.stderr
     assert "--out" in done.stderr and not (tmp_path / "a").exists()
+
+
+def test_without_dask_the_campaign_names_the_extra(tmp_path):
+    code = ("import sys; sys.modules['distributed'] = None; from rigctl.cli import main; "
+            f"sys.exit(main(['campaign', 'configs/scenarios/paper.toml', '--samples', '1', "
+            f"'--out', {str(tmp_path / 'out')!r}]))")  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
+    assert done.returncode == 2
+    assert "pip install 'rigctl[campaign]'" in done.stderr
+    assert not (tmp_path / "out").exists()
