@@ -4,11 +4,13 @@
     .venv/bin/python scripts/campaign_scaling.py [--samples 20] [--scenario F] [--seed 0]
 
 The same campaign (every controller on ``--samples`` draws of the scenario) runs on a
-LocalCluster of 1 worker, then of 2; each cluster is started and warmed up first (every
-worker imports rigctl and builds the gain-scheduled PI's table for the nominal model,
-which it then caches), and the time from submitting the runs to the last result is
-compared. The two tables must be byte for byte equal. Prints both times, the ratio and the
-load average of the machine before and after (a shared machine's other load slows both).
+LocalCluster of 1 worker, of 2, of 2 again and of 1 again (ABBA: a load on the machine
+that drifts linearly over the measurement weighs on both equally); each cluster is
+started and warmed up first (every worker imports rigctl and builds the gain-scheduled
+PI's table for the nominal model, which it then caches), and the time from submitting the
+runs to the last result is summed per worker count. Every table must be byte for byte
+equal. Prints the times, the ratio and the load average of the machine before and after
+(a shared machine's other load slows both).
 """
 
 from __future__ import annotations
@@ -39,28 +41,29 @@ def _warm(scenario_path: str) -> None:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--samples", type=int, default=20)
+    parser.add_argument("--samples", type=int, default=12)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--scenario", type=Path, default=ROOT / "configs/scenarios/paper.toml")
     args = parser.parse_args()
     sc = load_scenario(args.scenario)
     uncertainty = load_uncertainty()
-    times, tables = {}, {}
+    times, tables = {1: 0.0, 2: 0.0}, []
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
-        for workers in (1, 2):
+        for i, workers in enumerate((1, 2, 2, 1)):
             with dask_client(workers) as client:
                 client.run(_warm, str(args.scenario))
                 start = time.perf_counter()
                 rows = run_campaign(client, [sc], list(CONTROLLERS), args.samples, args.seed,
                                     uncertainty, progress=False)  # fmt: skip
-                times[workers] = time.perf_counter() - start
-            path = Path(tmp, f"runs{workers}.csv")
+                elapsed = time.perf_counter() - start
+            times[workers] += elapsed
+            path = Path(tmp, f"runs{i}.csv")
             write_table(rows, path)
-            tables[workers] = path.read_bytes()
-            print(f"{workers} worker(s): {len(rows)} runs in {times[workers]:.1f} s")
+            tables.append(path.read_bytes())
+            print(f"{workers} worker(s): {len(rows)} runs in {elapsed:.1f} s")
     load_after = os.getloadavg()
-    same = tables[1] == tables[2]
+    same = all(t == tables[0] for t in tables)
     print(f"speed-up 2 workers vs 1: {times[1] / times[2]:.2f}x; tables identical: {same}")
     print(f"load average (1, 5, 15 min) before {load_before}, after {load_after} "
           f"on {os.cpu_count()} CPUs")  # fmt: skip
