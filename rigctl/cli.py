@@ -15,6 +15,7 @@ from rigctl import preflight
 from rigctl.analysis import verify
 from rigctl.campaign import register as register_campaign
 from rigctl.compare import register as register_compare
+from rigctl.control.registry import choose as choose_controller
 from rigctl.errors import RigctlError
 from rigctl.params import ConfigError
 from rigctl.replay import register_replay
@@ -34,7 +35,7 @@ def _sim(args: argparse.Namespace) -> int:
     problems = preflight.outputs(args)
     scenario = preflight.scenario(args.scenario, problems)
     if scenario is not None:
-        scenario = preflight.controller(scenario, args.controller, problems)
+        scenario = choose_controller(scenario, args.controller, problems)
     if scenario is None or problems:
         return preflight.refuse("rigctl", problems)
     try:
@@ -101,7 +102,7 @@ def _run(args: argparse.Namespace) -> int:
     db = preflight.dbc(args.dbc, problems)
     scenario = preflight.scenario(args.scenario, problems)
     if scenario is not None:
-        scenario = preflight.controller(scenario, getattr(args, "controller", None), problems)
+        scenario = choose_controller(scenario, getattr(args, "controller", None), problems)
     if scenario is None or spec is None or db is None or problems:
         return preflight.refuse("rigctl", problems)
     # before anything goes on the bus: a real rig runs only a certified configuration

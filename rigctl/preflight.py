@@ -130,22 +130,6 @@ def scenario(path: Path, problems: list[str]) -> Scenario | None:
         return None
 
 
-def controller(sc: Scenario, name: str | None, problems: list[str]) -> Scenario:
-    """The scenario with the controller it runs: ``name`` (the --controller option) if
-    given, else its ``[controller] name``; a problem naming the option or file:key if that
-    is no controller of rigctl.control.registry."""
-    import dataclasses
-
-    from rigctl.control.registry import unknown_controller
-
-    chosen = sc.controller_name if name is None else name
-    problem = unknown_controller(chosen)
-    if problem is not None:
-        problems.append(f"{sc.source}:controller.name: {problem}" if name is None
-                        else f"--controller: {problem}")  # fmt: skip
-    return dataclasses.replace(sc, controller_name=chosen)
-
-
 def bus(text: str, problems: list[str]) -> BusSpec | None:
     from drivers.bus import BusConfigError, parse_bus_spec
 

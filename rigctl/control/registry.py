@@ -20,6 +20,7 @@ them: for ``gs_pi`` only for the runtime's plausibility check and the telemetry.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Protocol
 
@@ -28,7 +29,7 @@ import numpy as np
 from rigctl.control.controller import ControlOutput, HstController
 
 if TYPE_CHECKING:
-    from rigctl.params import ControllerParams, RigParams
+    from rigctl.params import ControllerParams, RigParams, Scenario
 
 DEFAULT_CONTROLLER = "full"
 
@@ -84,6 +85,18 @@ def unknown_controller(name: object) -> str | None:
     if isinstance(name, str) and name in CONTROLLERS:
         return None
     return f"unknown controller {name!r} (one of {', '.join(CONTROLLERS)})"
+
+
+def choose(sc: Scenario, name: str | None, problems: list[str]) -> Scenario:
+    """The scenario with the controller it runs: ``name`` (the --controller option) if
+    given, else its ``[controller] name``; a problem naming the option or file:key if that
+    names no controller here."""
+    chosen = sc.controller_name if name is None else name
+    problem = unknown_controller(chosen)
+    if problem is not None:
+        problems.append(f"{sc.source}:controller.name: {problem}" if name is None
+                        else f"--controller: {problem}")  # fmt: skip
+    return dataclasses.replace(sc, controller_name=chosen)
 
 
 def make_controller(
