@@ -13,6 +13,9 @@ from pathlib import Path
 
 from rigctl import preflight
 from rigctl.analysis import verify
+from rigctl.campaign import register as register_campaign
+from rigctl.compare import register as register_compare
+from rigctl.control.registry import choose as choose_controller
 from rigctl.errors import RigctlError
 from rigctl.params import ConfigError
 from rigctl.replay import register_replay
@@ -31,6 +34,8 @@ def _sim(args: argparse.Namespace) -> int:
 
     problems = preflight.outputs(args)
     scenario = preflight.scenario(args.scenario, problems)
+    if scenario is not None:
+        scenario = choose_controller(scenario, args.controller, problems)
     if scenario is None or problems:
         return preflight.refuse("rigctl", problems)
     try:
@@ -50,9 +55,10 @@ def _sim(args: argparse.Namespace) -> int:
             _close_sink(truth)
     rep = report(result)
     print(
-        f"{rep['scenario']}: {rep['ticks']} ticks, torque RMS error after 2 s "
-        f"{rep['torque_rms_error_nm']:.3f} N·m ({rep['torque_rms_error_percent_of_range']:.2f} % "
-        f"of {rep['torque_range_nm']:.1f} N·m), max {rep['torque_max_error_nm']:.3f} N·m, "
+        f"{rep['scenario']}: {rep['ticks']} ticks ({scenario.controller_name}), torque RMS "
+        f"error after 2 s {rep['torque_rms_error_nm']:.3f} N·m "
+        f"({rep['torque_rms_error_percent_of_range']:.2f} % of {rep['torque_range_nm']:.1f} N·m), "
+        f"max {rep['torque_max_error_nm']:.3f} N·m, "
         f"α_M RMS error {rep['alpha_m_rms_error']:.4f}, "
         f"ρ_max {rep['max_closed_loop_spectral_radius']:.3f}, "
         f"{rep['realtime_factor']:.0f}× real time"
@@ -95,10 +101,17 @@ def _run(args: argparse.Namespace) -> int:
     spec = preflight.bus(args.bus, problems)
     db = preflight.dbc(args.dbc, problems)
     scenario = preflight.scenario(args.scenario, problems)
+    if scenario is not None:
+        scenario = choose_controller(scenario, getattr(args, "controller", None), problems)
     if scenario is None or spec is None or db is None or problems:
         return preflight.refuse("rigctl", problems)
     # before anything goes on the bus: a real rig runs only a certified configuration
     if (args.require_certificate or is_hardware(spec)) and not args.allow_uncertified:
+        if scenario.controller_name != "full":  # rigctl verify linearises the full structure
+            print(f"rigctl: refusing to arm: the certificate covers the full structure only, "
+                  f"not {scenario.controller_name}; --allow-uncertified overrides",
+                  file=sys.stderr)  # fmt: skip
+            return 2
         cert = verify.certify(scenario.model, scenario.controller, scenario.t_s_s)
         if not cert.certified:
             print(
@@ -261,6 +274,15 @@ def _supervise(child: subprocess.Popen) -> int:
     return 128 - code if code < 0 else code
 
 
+def add_controller_argument(parser: argparse.ArgumentParser) -> None:
+    from rigctl.control.registry import CONTROLLERS
+
+    names = ", ".join(f"{name} ({text})" for name, (_, text) in CONTROLLERS.items())
+    parser.add_argument("--controller", metavar="NAME",
+                        help=f"the controller (default: the scenario's [controller] name, "
+                             f"else full): {names}")  # fmt: skip
+
+
 MAX_RIG_TIMEOUT_S = 3600.0  # longer, and a lost rig is not noticed for an hour
 
 
@@ -271,6 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("scenario", type=Path, help="a scenario TOML (configs/scenarios/*.toml)")
     sim.add_argument("--report", type=Path, help="write the JSON report here")
     sim.add_argument("--plot", type=Path, metavar="DIR", help="write PNGs like Figs. 7-13 here")
+    add_controller_argument(sim)
     add_telemetry_arguments(sim)
     sim.set_defaults(func=_sim)
     verify.register(sub)
@@ -296,6 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="arm even if the configuration is not certified")  # fmt: skip
     run.add_argument("--trace", type=Path, help="write the controller's trace here (.npz)")
     run.add_argument("--report", type=Path, help="write the run's statistics here (.json)")
+    add_controller_argument(run)
     add_telemetry_arguments(run)
     run.set_defaults(func=_run)
 
@@ -306,6 +330,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_telemetry_arguments(demo)
     demo.set_defaults(func=_demo, rerun="auto")
     register_replay(sub)
+    register_compare(sub)
+    register_campaign(sub)
     return parser
 
 

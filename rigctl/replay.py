@@ -1,7 +1,7 @@
 """``rigctl replay FILE.mcap``: a recorded run's samples through the controller again.
 
 The scenario is rebuilt from the TOML texts in the recording's metadata; each recorded
-tick's measured samples go through a fresh :class:`HstController`, built as the loop
+tick's measured samples go through a fresh controller (the recorded one), built as the loop
 builds it, with the references the scenario gives at k·T_s; the replayed tick message
 (:func:`~rigctl.recording.schema.tick_message`: references, x̂, w, k_w, k_V, u_FB,
 u_DC, u, the DBC-quantised commands, torque estimate, H) must equal the recorded one to
@@ -32,7 +32,7 @@ import can
 import numpy as np
 
 from drivers.codec import load_database
-from rigctl.control.controller import HstController
+from rigctl.control.registry import Controller
 from rigctl.control.tick import control_tick, scenario_controller
 from rigctl.names import X_HAT_NAMES, Measurements
 from rigctl.params import ControllerParams, Scenario, load_controller
@@ -130,13 +130,13 @@ def _command_frames(rec: Recording) -> dict[tuple[int, str], float]:
     return values
 
 
-def _controller(sc: Scenario, recorded: dict[str, Any], restart: bool) -> HstController:
+def _controller(sc: Scenario, recorded: dict[str, Any], restart: bool) -> Controller:
     """As the loop builds it: at the start from the scenario; at a re-arm from x̂ then."""
     x_hat0 = np.array([recorded["x_hat"][n] for n in X_HAT_NAMES]) if restart else None
     return scenario_controller(sc, recorded["tick"], x_hat0)
 
 
-def _step(ctl: HstController, sc: Scenario, recorded: dict[str, Any]) -> dict[str, Any]:
+def _step(ctl: Controller, sc: Scenario, recorded: dict[str, Any]) -> dict[str, Any]:
     """One tick as the loop runs it, on the recorded samples; its tick message."""
     measured = Measurements(
         recorded["dp_pa"], recorded["omega_m_rad_per_s"], recorded["omega_p_rad_per_s"]
@@ -177,7 +177,7 @@ def replay(
     result = ReplayResult(rec.path, sc.name, mode, notes=_notes(rec, controller_file))
     commands = _command_frames(rec)
     restarts = {s["tick"] for s in rec.states if state_name(s["new"]) == "RUNNING"}
-    ctl: HstController | None = None
+    ctl: Controller | None = None
     previous: int | None = None
     for recorded in rec.ticks:
         k = recorded["tick"]

@@ -15,7 +15,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from drivers.codec import U_M_SIGNAL, U_P_SIGNAL, quantiser
-from rigctl.control.controller import ControlOutput, HstController
+from rigctl.control.controller import ControlOutput
+from rigctl.control.registry import Controller, make_controller
 from rigctl.names import ALPHA_M, DP, OMEGA_M, X_HAT_SIZE, Measurements
 
 if TYPE_CHECKING:
@@ -26,11 +27,13 @@ _Q_U_P, _Q_U_M = quantiser(U_P_SIGNAL), quantiser(U_M_SIGNAL)
 
 def scenario_controller(
     sc: Scenario, tick: int = 0, x_hat0: np.ndarray | None = None
-) -> HstController:
-    """The controller of scenario ``sc`` started at tick ``tick``: the bent-axis
-    feedforward at the reference α_M,d(k·T_s); x̂ from ``x_hat0`` (a re-arm), else the
-    rig at rest."""
-    return HstController(sc.model, sc.controller, sc.t_s_s, sc.alpha_m_ref(tick * sc.t_s_s), x_hat0)
+) -> Controller:
+    """The controller of scenario ``sc`` (its ``controller_name``, rigctl.control.registry)
+    started at tick ``tick``: the bent-axis feedforward at the reference α_M,d(k·T_s); x̂
+    from ``x_hat0`` (a re-arm), else the rig at rest."""
+    alpha_m_ref0 = sc.alpha_m_ref(tick * sc.t_s_s)
+    return make_controller(sc.controller_name, sc.model, sc.controller, sc.t_s_s, alpha_m_ref0,
+                           x_hat0)  # fmt: skip
 
 
 def rearm_estimate(alpha_m: float, measured: Measurements) -> np.ndarray:
@@ -78,13 +81,13 @@ class ControlTick:
                 o.w_nm_s, o.u_m_wanted_v)  # fmt: skip
 
 
-def control_tick(ctrl: HstController, sc: Scenario, k: int, measured: Measurements) -> ControlTick:
+def control_tick(ctrl: Controller, sc: Scenario, k: int, measured: Measurements) -> ControlTick:
     """Tick ``k`` of scenario ``sc``: the references at k·T_s and one step of ``ctrl``
     (which advances its observer, integrator and filters by one tick).
 
     Parameters
     ----------
-    ctrl : HstController
+    ctrl : Controller
         The scenario's controller (see :func:`scenario_controller`); changed in place.
     sc : Scenario
         Gives T_s and the references τ_M,ref(t) [N·m] and α_M,d(t).
@@ -101,7 +104,7 @@ def control_tick(ctrl: HstController, sc: Scenario, k: int, measured: Measuremen
     Raises
     ------
     DareError, numpy.linalg.LinAlgError, ArithmeticError, ValueError
-        From the laws, on inputs they cannot solve (see ``HstController.step``).
+        From the laws, on inputs they cannot solve (see ``HstController.step`` and the baselines').
     """
     t = k * sc.t_s_s
     tau_ref, alpha_ref = sc.tau_m_ref_nm(t), sc.alpha_m_ref(t)
