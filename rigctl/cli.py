@@ -112,7 +112,9 @@ def _run(args: argparse.Namespace) -> int:
                   f"not {scenario.controller_name}; --allow-uncertified overrides",
                   file=sys.stderr)  # fmt: skip
             return 2
-        cert = verify.certify(scenario.model, scenario.controller, scenario.t_s_s)
+        cert = verify.certify(
+            scenario.model, scenario.controller, scenario.t_s_s, until_refuted=True
+        )
         if not cert.certified:
             print(
                 f"rigctl: refusing to arm: the configuration is not certified (rigctl verify "

@@ -272,6 +272,18 @@ def test_weights_unstable_under_switching_are_not_certified(paper):
     assert np.abs(np.linalg.eigvals(a_v[1] @ a_v[2])).max() > 1.2  # no Lyapunov function exists
 
 
+def test_a_gate_stops_at_the_first_refuted_check(paper):
+    """until_refuted (rigctl run's gate) skips the full loop once an LMI has failed: the
+    same verdict without the bulk of the time. Without it the full loop is analysed."""
+    weights = dataclasses.replace(paper.controller, dev_u_fb_v=10.0)
+    quick = dict(observer_nodes=(3, 2, 3, 2), samples=50, full_loop_nodes=(2, 2, 2),
+                 mismatches=full_loop_module.MISMATCHES[:1])  # fmt: skip
+    gate = certify(paper.model, weights, paper.t_s_s, until_refuted=True, **quick)
+    assert not gate.certified and not gate.controller.certified and gate.full_loop is None
+    full = certify(paper.model, weights, paper.t_s_s, **quick)
+    assert not full.certified and full.full_loop is not None
+
+
 # --------------------------------------------------------------------------- command line
 
 

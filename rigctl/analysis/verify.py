@@ -337,6 +337,7 @@ def certify(
     gamma_tol: float = 2e-3,
     full_loop_nodes: tuple[int, int, int] | None = full_loop.NODES,
     mismatches: tuple[full_loop.Mismatch, ...] = full_loop.MISMATCHES,
+    until_refuted: bool = False,
 ) -> Certificate:
     """Certify the complete loop, and the SDRE PI loop and the SDRE observer of the design
     model, of ``model`` with ``weights`` at the sampling time ``t_s_s`` (module docstring).
@@ -347,6 +348,10 @@ def certify(
     the LMIs and checked with numpy proves the decay rate γ <= 1 - ``min_margin`` at every
     grid node and at every one of ``samples`` random operating points. Deterministic: the
     same arguments give the same certificate (but the runtimes).
+
+    With ``until_refuted`` the full loop (the bulk of the time) is not analysed once a
+    design-model LMI has failed: the verdict, not certified, is the same, reached sooner,
+    and ``full_loop`` is None. For a gate that needs the verdict only (``rigctl run``).
     """
     start = time.perf_counter()
     if samples < 1:
@@ -377,9 +382,10 @@ def certify(
         min_margin,
         gamma_tol,
     )
+    refuted = until_refuted and not (controller.certified and observer.certified)
     loop_map = (
         None
-        if full_loop_nodes is None
+        if full_loop_nodes is None or refuted
         else full_loop_map(model, weights, t_s_s, nodes=full_loop_nodes, cases=mismatches)
     )
     return Certificate(
