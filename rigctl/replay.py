@@ -243,8 +243,8 @@ def run(args: argparse.Namespace) -> int:
         if args.export:
             n = export_frames(rec, args.export)
             print(f"rigctl replay: wrote {n} frames to {args.export}")
-        weights = load_controller(args.controller) if args.controller else None
-        result = replay(rec, weights, args.controller)
+        weights = load_controller(args.weights) if args.weights else None
+        result = replay(rec, weights, args.weights)
     except RecordingError as exc:
         print(f"rigctl replay: {exc}", file=sys.stderr)
         return 2
@@ -265,7 +265,7 @@ def register_replay(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("recording", type=Path, help="an MCAP file from --record")
     p.add_argument(
-        "--controller",
+        "--weights",
         type=Path,
         metavar="TOML",
         help="replay with these controller weights instead of the recorded ones",

@@ -21,8 +21,6 @@ from rigctl.campaign import (
 )
 from rigctl.params import ConfigError
 
-pytest.importorskip("distributed")
-
 CONTROLLERS = ("full", "gs_pi")
 
 

@@ -87,14 +87,14 @@ def test_an_altered_weight_fails_at_its_first_divergence(lockstep_run, tmp_path)
     altered.write_text(
         controller.replace(old, f"dev_alpha_p = {scenario.controller.dev_alpha_p * 1.01}")
     )
-    out = rigctl_replay(path, "--controller", altered)
+    out = rigctl_replay(path, "--weights", altered)
     assert out.returncode == 1
     assert "DIVERGED at tick 0, k_w[0]: recorded " in out.stdout  # the gain, before any u
     assert "rigctl replay: error: tick 0, k_w[0]" in out.stderr
     assert f"controller weights from {altered}" in out.stdout
     # the unaltered file replays: the override itself changes nothing
     assert (
-        rigctl_replay(path, "--controller", path.parent / "configs" / "controller.toml").returncode
+        rigctl_replay(path, "--weights", path.parent / "configs" / "controller.toml").returncode
         == 0
     )
 

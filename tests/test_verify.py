@@ -294,7 +294,7 @@ def test_verify_exit_code_1_when_not_certified(tmp_path, capsys):
     controller.write_text(text.replace("dev_u_fb_v = 1.0\n", "dev_u_fb_v = 10.0\n"))
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["verify", "--controller", str(controller), "--samples", "50",
+    args = parser.parse_args(["verify", "--weights", str(controller), "--samples", "50",
                               "--full-loop-nodes", "2", "2", "2"])  # fmt: skip
     assert args.func(args) == 1
     assert "NOT CERTIFIED" in capsys.readouterr().out

@@ -781,13 +781,13 @@ def _verify(args: argparse.Namespace) -> int:
     from rigctl.params import load_controller, load_rig, load_scenario
 
     if args.scenario is not None:
-        if args.rig is not None or args.controller is not None:
-            raise ConfigError("give either --scenario or --rig/--controller, not both")
+        if args.rig is not None or args.weights is not None:
+            raise ConfigError("give either --scenario or --rig/--weights, not both")
         scenario = load_scenario(args.scenario)
         model, weights, t_s = scenario.model, scenario.controller, scenario.t_s_s
     else:
         model = load_rig(args.rig or CONFIG_DIR / "rig.toml")
-        weights = load_controller(args.controller or CONFIG_DIR / "controller.toml")
+        weights = load_controller(args.weights or CONFIG_DIR / "controller.toml")
         t_s = 0.05  # the paper's sampling time
     t_s = args.t_s_s if args.t_s_s is not None else t_s
     if not 0.0 < t_s <= 1.0:
@@ -831,7 +831,8 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--scenario", type=Path, help="a scenario TOML: its model, weights and T_s")
     p.add_argument("--rig", type=Path, help="rig TOML (default configs/rig.toml)")
-    p.add_argument("--controller", type=Path, help="weights TOML (default configs/controller.toml)")
+    p.add_argument("--weights", type=Path, metavar="TOML",
+                   help="controller weights TOML (default configs/controller.toml)")  # fmt: skip
     p.add_argument("--t-s-s", type=float, help="sampling time [s] (default: scenario's, or 0.05)")
     p.add_argument(
         "--alpha-p-range", type=float, nargs=2, default=(-1.0, 1.0), metavar=("LO", "HI"),
