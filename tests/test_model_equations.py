@@ -217,6 +217,31 @@ def test_rate_limits_are_the_pump_flow_left_over(paper, rig):
     assert rate_limits(fc, 1.0, omega_p, -2 * q, rig, w).rate_hi_nm_per_s == 0.0  # never < 0
 
 
+@settings(max_examples=300, deadline=None)
+@given(
+    st.floats(-2.0, 2.0),
+    st.floats(-300.0, 300.0),
+    st.floats(-1e-3, 1e-3),
+    st.floats(-1e13, 1e13),
+    st.floats(-100.0, 100.0),
+    st.floats(-100.0, 100.0),
+)
+def test_rate_limits_and_generator_for_any_sign_of_the_estimates(
+    paper, rig, alpha_m, omega_p, v, f, r_nm, tau0_nm
+):
+    """An observer far off its rig can give α̂_M < 0 or ω_P < 0 (a property test found a
+    math domain error there): the limits stay ordered, the acceleration bound a magnitude,
+    and the generator a finite step."""
+    w = paper.controller
+    lim = rate_limits(f_c(alpha_m, rig), f, omega_p, v, rig, w)
+    assert lim.rate_lo_nm_per_s <= 0.0 <= lim.rate_hi_nm_per_s
+    assert lim.accel_max_nm_per_s2 >= 0.0
+    gen = TorqueReferenceGenerator(w, T_S, tau0_nm)
+    for _ in range(3):
+        shaped = gen.step(r_nm, lim)
+        assert np.isfinite(shaped).all()
+
+
 @pytest.mark.parametrize(("saturation", "error", "k_w_w", "integrates"), [
     (0, 1.0, 2.0, True), (0, -1.0, 2.0, True),
     # u_FB = ... - k_w3 w: a positive error with k_w3 > 0 lowers u, a negative one raises it

@@ -95,14 +95,20 @@ def rate_limits(
     p: RigParams,
     weights: ControllerParams,
 ) -> RateLimits:
-    """The limits of the module docstring at the operating point (f_c, f, ω_P, v)."""
+    """The limits of the module docstring at the operating point (f_c, f, ω_P, v).
+
+    For any sign of the estimates: an observer far off its rig (or a reversed pump) can
+    give α̂_M < 0 or ω_P < 0, which turns the flow range into the torque range reversed;
+    the bounds are then the ends of that range, and the acceleration bound a magnitude.
+    """
     reach = 1.0 - weights.ref_alpha_p_margin
     q_top = 2.0 * p.v_p_m3_per_rad * math.tan(p.alpha_p_max_rad * reach) * omega_p_rad_per_s
     per_flow = f_c_m3_per_rad / p.c_h_m3_per_pa
+    ends = (per_flow * (-q_top + v_m3_per_s), per_flow * (q_top + v_m3_per_s))
     return RateLimits(
-        min(0.0, per_flow * (-q_top + v_m3_per_s)),
-        max(0.0, per_flow * (q_top + v_m3_per_s)),
-        f_c_m3_per_rad * f_pump_pa_per_s * weights.ref_alpha_p_rate_per_s,
+        min(0.0, *ends),
+        max(0.0, *ends),
+        abs(f_c_m3_per_rad * f_pump_pa_per_s) * weights.ref_alpha_p_rate_per_s,
     )
 
 
