@@ -4,6 +4,7 @@ drain the queue, a stop request honoured before the next command, safe frames on
 and a rig that resumes its cycle after a stall."""
 
 import dataclasses
+import gc
 import math
 import threading
 import time
@@ -72,6 +73,28 @@ def test_tick_0_computes_on_samples_received_after_the_warm_up(paper):
     assert min(seen["tick0_received_s"]) >= seen["forgot_s"]
     armed = [c for c in loop.transitions if c.new == SafetyState.ARMED]
     assert len(armed) == 1 and armed[0].cause == "every sensor on cycle"
+
+
+def test_the_heap_is_frozen_after_the_warm_up_before_arming(paper):
+    """A full garbage collection over the libraries' objects takes tens of ms (a stall CI
+    saw as a 107 ms late tick): the loop collects once after its warm-up and freezes what
+    is left, before arming: frozen by tick 0 (in lockstep, whose rig does not freeze, so by
+    the loop)."""
+    seen = {}
+    gc.unfreeze()
+
+    def hook(loop):
+        check = loop.monitor.check
+
+        def check_and_note(now_s, **kw):  # first called for tick 0, after arming
+            seen.setdefault("frozen", gc.get_freeze_count())
+            return check(now_s, **kw)
+
+        loop.monitor.check = check_and_note
+
+    _, _, outcome, _ = run_over_virtual_bus(short(paper, 0.5), lockstep=True, loop_hook=hook)
+    assert outcome.exit_code == 0, outcome.message
+    assert seen["frozen"] > 10_000  # the libraries' objects, not a handful
 
 
 def test_rig_started_5_s_after_the_controller_is_waited_for(paper):

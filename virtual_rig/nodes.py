@@ -13,6 +13,7 @@ The samples are drawn exactly as in ``rigctl.sim.simulate``, so the numbers agre
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import time
@@ -280,6 +281,10 @@ class VirtualRig:
         """
         sc = self.scenario
         self.faults.stop = stop  # a burst of fault frames ends on the stop request too
+        # as the controller's loop does: no full collection over the libraries' objects
+        # (tens of ms) in the 10 ms cycle
+        gc.collect()
+        gc.freeze()
         t0 = time.monotonic()
         j = 0
         omega_p = sc.omega_p_rad_per_s(0.0)

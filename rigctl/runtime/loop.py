@@ -22,6 +22,7 @@ import contextlib
 import copy
 import ctypes
 import ctypes.util
+import gc
 import math
 import os
 import time
@@ -253,6 +254,11 @@ class ControlLoop:
         sc = self.scenario
         try:
             self._warm_up()
+            # a full collection traverses every object the libraries made (~160 000, 40 ms
+            # on this machine), in whichever thread allocates: once here, then frozen, so
+            # later collections see only what the run makes
+            gc.collect()
+            gc.freeze()
             t0 = self._arm(stop)
         except _Stopped:
             return self._finish(Cause.NONE, "stopped on request before arming", 0)
