@@ -47,7 +47,8 @@ def heartbeats(frames):
 
 def record_first_check(loop, seen):
     """Wrap the loop's monitor to keep in ``seen``, at its first check, when it forgot the
-    pre-arming frames and when each sample of tick 0 was received."""
+    pre-arming frames, when each sample of tick 0 was received and how many objects the
+    garbage collector had frozen by then."""
     forget, check = loop.monitor.forget, loop.monitor.check
 
     def forget_and_note():
@@ -56,6 +57,7 @@ def record_first_check(loop, seen):
 
     def check_and_note(now_s, **kw):
         seen.setdefault("tick0_received_s", [s.received_s for s in loop.monitor.samples.values()])
+        seen.setdefault("frozen", gc.get_freeze_count())
         return check(now_s, **kw)
 
     loop.monitor.forget, loop.monitor.check = forget_and_note, check_and_note
@@ -82,17 +84,9 @@ def test_the_heap_is_frozen_after_the_warm_up_before_arming(paper):
     the loop)."""
     seen = {}
     gc.unfreeze()
-
-    def hook(loop):
-        check = loop.monitor.check
-
-        def check_and_note(now_s, **kw):  # first called for tick 0, after arming
-            seen.setdefault("frozen", gc.get_freeze_count())
-            return check(now_s, **kw)
-
-        loop.monitor.check = check_and_note
-
-    _, _, outcome, _ = run_over_virtual_bus(short(paper, 0.5), lockstep=True, loop_hook=hook)
+    _, _, outcome, _ = run_over_virtual_bus(
+        short(paper, 0.5), lockstep=True, loop_hook=lambda lp: record_first_check(lp, seen)
+    )
     assert outcome.exit_code == 0, outcome.message
     assert seen["frozen"] > 10_000  # the libraries' objects, not a handful
 
