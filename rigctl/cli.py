@@ -6,19 +6,23 @@ import argparse
 import ctypes
 import ctypes.util
 import json
+import resource
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from rigctl import preflight
 from rigctl.analysis import verify
+from rigctl.bench import register as register_bench
 from rigctl.campaign import register as register_campaign
 from rigctl.compare import register as register_compare
 from rigctl.control.registry import choose as choose_controller
 from rigctl.errors import RigctlError
 from rigctl.params import ConfigError
 from rigctl.replay import register_replay
+from rigctl.runtime.loop import DEFAULT_SPIN_S
 from rigctl.telemetry.sinks import add_telemetry_arguments
 
 
@@ -151,14 +155,17 @@ def _run(args: argparse.Namespace) -> int:
             from rigctl.telemetry.rerun_link import parse_rerun_mode
 
             print(f"rigctl: connect a viewer: .venv/bin/rerun {parse_rerun_mode(args.rerun).url}")
+    spin_s = 0.0 if args.lockstep else min(args.spin_us * 1e-6, 0.5 * scenario.t_s_s)
     loop = ControlLoop(RigInterface(bus, codec), scenario, sink=sink, lockstep=args.lockstep,
                        wait_rearm=args.wait_rearm, keep_trace=args.trace is not None,
-                       rig_timeout_s=args.rig_timeout)  # fmt: skip
+                       rig_timeout_s=args.rig_timeout, spin_s=spin_s)  # fmt: skip
     if args.wait_rearm:
         print(f"rigctl: after a safe stop, re-arm with: kill -USR1 {os.getpid()}")
+    started = time.monotonic()
     try:
         outcome = loop.run(stop=stop, rearm=RearmRequest())
     finally:
+        loop_wall_s = time.monotonic() - started
         bus.shutdown()
         _close_sink(sink)
         if args.trace:
@@ -166,7 +173,11 @@ def _run(args: argparse.Namespace) -> int:
                 loop.save_trace(str(args.trace))
             except OSError as exc:  # checked before the run; the disk may still fill up
                 print(f"rigctl: --trace {args.trace}: {exc}", file=sys.stderr)
-    stats = loop.stats.summary()
+    # the peak resident memory (getrusage reports KiB on Linux)
+    stats = loop.stats.summary() | {
+        "rss_max_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "loop_wall_s": loop_wall_s,  # from the warm-up to the safe values at the end
+    }
     print(f"rigctl: {outcome.message} after {outcome.ticks} ticks; " + ", ".join(
         f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in stats.items()
     ) + f", bad frames {loop.rig.frame_errors}" + (
@@ -249,6 +260,7 @@ def _demo(args: argparse.Namespace) -> int:
     try:
         args.trace = args.report = args.dbc = None
         args.wait_rearm, args.rig_timeout, args.cpu = False, 30.0, None
+        args.spin_us = DEFAULT_SPIN_S * 1e6
         args.require_certificate = args.allow_uncertified = False
         return _run(args)
     finally:
@@ -309,6 +321,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--rig-timeout", type=preflight.seconds(0.0, MAX_RIG_TIMEOUT_S),
                      default=10.0, help="s to wait for the rig")  # fmt: skip
     run.add_argument("--cpu", type=preflight.cpu_index, help="pin the loop to this CPU")
+    run.add_argument("--spin-us", type=preflight.microseconds(1e4),
+                     default=DEFAULT_SPIN_S * 1e6,
+                     help="real time: µs before each deadline spent polling instead of "
+                          f"sleeping (default {DEFAULT_SPIN_S * 1e6:g})")  # fmt: skip
     run.add_argument(
         "--dbc", type=Path, help="the rig's frame layout (default: drivers/hst_rig.dbc)"
     )
@@ -334,6 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
     register_replay(sub)
     register_compare(sub)
     register_campaign(sub)
+    register_bench(sub)
     return parser
 
 

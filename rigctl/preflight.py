@@ -29,14 +29,26 @@ EXIT_REFUSED = 2
 
 def seconds(lo: float, hi: float) -> Callable[[str], float]:
     """An argparse type: a finite number of seconds in (lo, hi]."""
+    return _bounded(lo, hi, "seconds", lo_included=False)
 
+
+def microseconds(hi: float) -> Callable[[str], float]:
+    """An argparse type: a finite number of microseconds in [0, hi]."""
+    return _bounded(0.0, hi, "microseconds", lo_included=True)
+
+
+def _bounded(lo: float, hi: float, unit: str, lo_included: bool) -> Callable[[str], float]:
     def parse(text: str) -> float:
         try:
             value = float(text)
         except ValueError:
             value = math.nan
-        if not (math.isfinite(value) and lo < value <= hi):
-            raise argparse.ArgumentTypeError(f"{text!r}: expected seconds in ({lo:g}, {hi:g}]")
+        above = value >= lo if lo_included else value > lo
+        if not (math.isfinite(value) and above and value <= hi):
+            bracket = "[" if lo_included else "("
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: expected {unit} in {bracket}{lo:g}, {hi:g}]"
+            )
         return value
 
     return parse

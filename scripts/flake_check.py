@@ -12,13 +12,12 @@ go through scripts/vcan-run (one guest boot for all of them). Prints one line pe
 from __future__ import annotations
 
 import argparse
-import contextlib
-import os
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
+
+from rigctl.bench import busy_core
 
 ROOT = Path(__file__).resolve().parent.parent
 PYTHON = ROOT / ".venv" / "bin" / "python"
@@ -26,28 +25,13 @@ PYTHON = ROOT / ".venv" / "bin" / "python"
 VCAN_RUN_S = 1800
 
 
-@contextlib.contextmanager
-def busy_core(enabled: bool) -> Iterator[None]:
-    """A process spinning on the last CPU for as long as the block runs."""
-    if not enabled:
-        yield
-        return
-    cpu = max(os.sched_getaffinity(0))
-    spin = subprocess.Popen(
-        [sys.executable, "-c", f"import os; os.sched_setaffinity(0, {{{cpu}}})\nwhile True: pass"]
-    )
-    try:
-        yield
-    finally:
-        spin.kill()
-        spin.wait()
-
-
 def pytest_argv(test: str) -> list[str]:
     return ["-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", test]
 
 
 def run_host(test: str, runs: int) -> list[bool]:
+    """Each failing run's whole output is kept in .flake-out/, one file per test and run."""
+    out_dir = ROOT / ".flake-out"
     results = []
     for i in range(runs):
         t0 = time.monotonic()
@@ -58,7 +42,11 @@ def run_host(test: str, runs: int) -> list[bool]:
         print(f"  {test} run {i + 1}/{runs}: {verdict} in {time.monotonic() - t0:.1f} s",
               flush=True)  # fmt: skip
         if out.returncode != 0:
-            print("\n".join(out.stdout.splitlines()[-25:]), flush=True)
+            out_dir.mkdir(exist_ok=True)
+            kept = out_dir / f"{test.replace('/', '_').replace(':', '_')}-run{i + 1}.out"
+            kept.write_text(out.stdout + out.stderr)
+            print("\n".join(out.stdout.splitlines()[-25:]), f"(whole output: {kept})",
+                  sep="\n", flush=True)  # fmt: skip
     return results
 
 

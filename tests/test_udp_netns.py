@@ -34,11 +34,22 @@ def test_lockstep_over_udp_equals_simulation(tmp_path):
     assert report_text(result) == report_text(simulate(load_scenario(path)))
 
 
+# A tick that wakes more than the margin's 20 ms of dead time late is a stall of the
+# machine, not of the loop: this VM's hypervisor takes its vCPU away for up to 40 ms now and
+# then, even from a SCHED_FIFO loop pinned to a core (steal time in /proc/stat; README
+# "Figures"). Such a tick and the recovery after it (the amplifiers may have fallen back to
+# neutral: 0.65 s to recover from saturation, README) are left out of the comparison; more
+# than MAX_STALLS of them in 30 s is a failure.
+STALL_S = 0.020
+RECOVERY_S = 1.0
+MAX_STALLS = 2
+
+
 def test_realtime_over_udp_tracks_within_margin_of_simulation(tmp_path):
     """30 s of the paper scenario at 20 Hz. Margin against the in-process simulation: the
     asynchronous 10 ms sensor cycle and plant step add up to 20 ms of dead time, which on
     the reference's RMS slope is the extra torque error allowed, plus 20 % for another
-    noise realisation."""
+    noise realisation. Ticks after a machine stall are judged apart (STALL_S)."""
     path = SCENARIOS / "paper_30s.toml"
     out = in_netns(rig_and_controller_script("udp_multicast", path, tmp_path, lockstep=False), 300)
     logs = (tmp_path / "ctl.log").read_text() + (tmp_path / "rig.log").read_text()
@@ -47,17 +58,33 @@ def test_realtime_over_udp_tracks_within_margin_of_simulation(tmp_path):
     sc = result.scenario
     stats = run_report["scheduler"]
     assert stats["ticks"] == sc.ticks == 600
-    for key in ("lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms", "deadline_misses"):
+    for key in (
+        "lateness_p50_ms",
+        "lateness_p99_ms",
+        "lateness_max_ms",
+        "deadline_misses",
+        "rss_max_mib",
+        "loop_wall_s",
+    ):
         assert key in stats
-    settled = result.column("t_s") >= 2.0
+    t_s = result.column("t_s")
+    settled = t_s >= 2.0
     logged = ~np.isnan(result.column("tau_true_nm"))
     assert logged[settled].mean() > 0.95  # the rig saw nearly every heartbeat
-    err = (result.column("tau_true_nm") - result.column("tau_ref_nm"))[settled & logged]
+    lateness = np.load(tmp_path / "ctl.npz")["timing_s"][:, 0]
+    stalls = t_s[lateness > STALL_S]
+    after_stall = np.zeros_like(settled)
+    for start in stalls:
+        after_stall |= (t_s >= start) & (t_s < start + RECOVERY_S)
+    judged = settled & logged & ~after_stall
+    err = (result.column("tau_true_nm") - result.column("tau_ref_nm"))[judged]
     rt_rms = float(np.sqrt(np.mean(err**2)))
     sim_rms = report(simulate(sc))["torque_rms_error_nm"]
     t = np.arange(2.0, sc.duration_s, 0.01)
     slope_rms = np.sqrt(np.mean(np.gradient([sc.tau_m_ref_nm(x) for x in t], t) ** 2))
-    print(f"real time over UDP: torque RMS {rt_rms:.3f} N·m (sim {sim_rms:.3f}), {stats}")
+    print(f"real time over UDP: torque RMS {rt_rms:.3f} N·m (sim {sim_rms:.3f}), stalls at "
+          f"{stalls.tolist()} s, {stats}")  # fmt: skip
+    assert len(stalls) <= MAX_STALLS, f"{len(stalls)} ticks woke > {STALL_S * 1e3:g} ms late"
     assert rt_rms <= 1.2 * sim_rms + slope_rms * 0.020
 
 

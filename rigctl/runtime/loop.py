@@ -25,6 +25,7 @@ import ctypes.util
 import gc
 import math
 import os
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -101,8 +102,20 @@ class Outcome:
     ticks: int
 
 
+MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4  # <sys/mman.h>
+# the longest the loop waits for the GIL when a telemetry thread holds it (Python's
+# default is 5 ms, a tenth of a 20 Hz period)
+GIL_SWITCH_INTERVAL_S = 1e-4
+
+
 def realtime_setup(cpu: int | None = None, priority: int = 50) -> str:
-    """SCHED_FIFO, mlockall and CPU affinity where permitted; one line saying what took."""
+    """SCHED_FIFO, memory locking and CPU affinity where permitted, and a short GIL switch
+    interval; one line saying what took.
+
+    Memory is locked on fault (MCL_ONFAULT): every page the process touches stays in RAM,
+    but the untouched reserve of thread stacks and allocator arenas is not made resident
+    (plain MCL_CURRENT | MCL_FUTURE populates all of it: 1.8 GB with Rerun's threads).
+    The warm-up touches what the loop uses before arming."""
     done, refused = [], []
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
@@ -110,10 +123,12 @@ def realtime_setup(cpu: int | None = None, priority: int = 50) -> str:
     except OSError as exc:
         refused.append(f"SCHED_FIFO ({exc.strerror})")
     libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
-    if libc.mlockall(1 | 2) == 0:  # MCL_CURRENT | MCL_FUTURE: no page faults in the loop
-        done.append("mlockall")
+    if libc.mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) == 0:
+        done.append("mlockall on fault")
     else:
         refused.append(f"mlockall ({os.strerror(ctypes.get_errno())})")
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    done.append(f"GIL switch {GIL_SWITCH_INTERVAL_S * 1e6:.0f} µs")
     if cpu is not None:
         try:
             os.sched_setaffinity(0, {cpu})
@@ -124,6 +139,9 @@ def realtime_setup(cpu: int | None = None, priority: int = 50) -> str:
     return line + (f"; not permitted: {', '.join(refused)}" if refused else "")
 
 
+# the last part of each real-time period spent polling: longer than the scheduler's wake-up
+# latency under load (p99 0.3-0.4 ms measured here when sleeping to the deadline)
+DEFAULT_SPIN_S = 500e-6
 # longest single wait: a stop request is honoured within it even when no frame arrives
 WAIT_SLICE_S = 0.05
 LOCKSTEP_HEARTBEAT_S = 0.5  # while waiting for the rig in lockstep
@@ -155,11 +173,15 @@ class ControlLoop:
         After a fault keep ticking in SAFE_STOP until ``rearm()`` is granted, instead of
         ending once u_P is at 0 V.
     keep_trace : bool
-        Keep every tick's CONTROL_COLUMNS row and matrices in memory (for save_trace).
+        Keep every tick's CONTROL_COLUMNS row, matrices, wake-up lateness and compute time
+        in memory (for save_trace).
     rig_timeout_s : float
         How long [s] arming, or a lockstep tick, waits for the rig before RIG_LOST.
     sink : Sink, optional
         Gets every frame (with its tick), tick record and state change; never blocks.
+    spin_s : float
+        Real time: the last ``spin_s`` [s] before each deadline are spent polling the bus
+        without sleeping, so the tick starts within microseconds of it (0: sleep until it).
 
     Raises
     ------
@@ -190,9 +212,13 @@ class ControlLoop:
         keep_trace: bool = True,
         rig_timeout_s: float = 10.0,
         sink: Sink | None = None,
+        spin_s: float = 0.0,
     ) -> None:
         if not (math.isfinite(rig_timeout_s) and rig_timeout_s > 0.0):
             raise ValueError(f"rig timeout {rig_timeout_s!r} s: must be finite and > 0")
+        if not (0.0 <= spin_s < scenario.t_s_s):
+            raise ValueError(f"spin {spin_s!r} s: must be >= 0 and below T_s {scenario.t_s_s} s")
+        self.spin_s = spin_s
         self.rig = rig
         self.scenario = scenario
         self.lockstep = lockstep
@@ -212,6 +238,7 @@ class ControlLoop:
         self.cause = Cause.NONE
         self.stats = TickStats()
         self.rows: list[tuple[float, ...]] = []
+        self.timing: list[tuple[float, float]] = []  # per row: lateness, compute [s]
         self.a_closed_loop: list[np.ndarray] = []
         self.a_observer_error: list[np.ndarray] = []
         self.transitions: list[StateChange] = []
@@ -284,6 +311,8 @@ class ControlLoop:
                     self.stats.misses += 1
                 if record is not None:  # SAFE_STOP ticks compute nothing to record
                     self.sink.tick(record(wall, lateness, done - wake))
+                    if self.keep_trace:
+                        self.timing.append((lateness, done - wake))
             except Exception as exc:  # every failure ends in the safe state
                 fault = as_fault(exc)
                 self._enter_safe_stop(fault, k)
@@ -299,6 +328,7 @@ class ControlLoop:
             path,
             control=np.array(self.rows, dtype=float).reshape(-1, len(CONTROL_COLUMNS)),
             columns=np.array(CONTROL_COLUMNS),
+            timing_s=np.array(self.timing, dtype=float).reshape(-1, 2),  # lateness, compute
             a_closed_loop=np.array(self.a_closed_loop).reshape(-1, 3, 3),
             a_observer_error=np.array(self.a_observer_error).reshape(-1, 6, 6),
         )
@@ -323,7 +353,7 @@ class ControlLoop:
             self._await_rig_tick(k, stop)
             return self.clock(), 0.0
         deadline = t0 + k * self.scenario.t_s_s
-        self.rig.poll(until_s=deadline, done=stop)
+        self.rig.poll(until_s=deadline, done=stop, spin_s=self.spin_s)
         wake = self.clock()
         lateness = wake - deadline
         self.stats.lateness.add(lateness)

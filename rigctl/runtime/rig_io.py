@@ -106,16 +106,23 @@ class RigInterface:
     def samples(self) -> dict[str, Sample]:
         return self.monitor.samples
 
-    def poll(self, until_s: float, done: Callable[[], bool] = lambda: False) -> None:
+    def poll(
+        self, until_s: float, done: Callable[[], bool] = lambda: False, spin_s: float = 0.0
+    ) -> None:
         """Receive and check frames until the monotonic time ``until_s`` or until ``done()``
-        holds after a frame; then take every frame already queued (at most DRAIN_LIMIT)."""
+        holds after a frame; then take every frame already queued (at most DRAIN_LIMIT).
+
+        The last ``spin_s`` before ``until_s`` are spent polling the bus without sleeping:
+        a thread woken from a sleep runs when the scheduler gets to it, one that spins is
+        already running."""
         while not done():
             remaining = until_s - self.clock()
             if remaining <= 0.0:
                 break
-            if (msg := self._recv(remaining)) is None:
-                return
-            self._take(msg)
+            if (msg := self._recv(max(remaining - spin_s, 0.0))) is not None:
+                self._take(msg)
+            elif spin_s <= 0.0:
+                return  # timed out: nothing is queued
         for _ in range(DRAIN_LIMIT):
             if (msg := self._recv(0.0)) is None:
                 return

@@ -1,0 +1,327 @@
+"""``rigctl bench``: the runtime's speed and footprint, side by side in one run.
+
+    rigctl bench [--lateness-s 60] [--rate-s 60] [--rates 20,50,100] [--json F]
+
+Measured, in this order, on this machine (described in the output):
+
+- compute: the warm-started Riccati solves of eq. (23) and (41) against scipy's
+  ``solve_discrete_are`` and ``control.dlqr`` on the matrices of a paper-scenario run
+  (ratios and residuals), and ``control_tick`` (the whole tick's laws) p50/p99/max;
+- sim: ``rigctl sim`` of the paper scenario, in multiples of real time;
+- lockstep: the virtual rig and the controller as two processes on the default bus;
+- floor: the same wake-up schedule in an empty loop, and the time the hypervisor took the
+  controller's CPU away (steal): the best lateness this machine allows;
+- lateness: 20 Hz real time with telemetry on (MCAP recording, Rerun traces) for
+  ``--lateness-s``, the other core idle, then loaded by a busy process the bench starts
+  and stops; the controller's wake-up lateness, deadline misses and peak resident memory;
+- rate: the highest loop rate of ``--rates`` that runs ``--rate-s`` with 0 misses.
+
+Each process run is the user's: ``virtual-rig`` and ``rigctl run`` on the embedded default
+bus (vcan0, else UDP multicast in a private network namespace, which needs root). The
+controller is pinned to the first CPU, the busy process to the last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+from rigctl import preflight
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+PAPER = CONFIGS / "scenarios" / "paper.toml"
+CONTROLLER_CPU = 0
+
+
+@contextlib.contextmanager
+def busy_core(enabled: bool = True) -> Iterator[None]:
+    """A process spinning on the machine's last CPU for as long as the block runs, at the
+    normal policy whatever the caller's (a real-time caller's child would starve it)."""
+    if not enabled:
+        yield
+        return
+    cpu = (os.cpu_count() or 1) - 1
+    code = (f"import os; os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0)); "
+            f"os.sched_setaffinity(0, {{{cpu}}})\nwhile True: pass")  # fmt: skip
+    spin = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        yield
+    finally:
+        spin.kill()
+        spin.wait()
+
+
+def machine() -> dict[str, object]:
+    """What the figures were measured on."""
+    model = next((line.partition(":")[2].strip() for line in
+                  Path("/proc/cpuinfo").read_text().splitlines()
+                  if line.startswith("model name")), platform.processor())  # fmt: skip
+    return {"cpu": model, "cpus": os.cpu_count(), "kernel": platform.release(),
+            "python": platform.python_version(), "load_1min": os.getloadavg()[0]}  # fmt: skip
+
+
+def scenario_file(directory: Path, name: str, duration_s: float, t_s_s: float) -> Path:
+    """The paper scenario with another duration and period."""
+    path = directory / f"{name}.toml"
+    path.write_text(
+        f'[scenario]\nbase = "{PAPER}"\nname = "{name}"\nduration_s = {duration_s}\n'
+        f't_s_s = {t_s_s}\nrig = "{CONFIGS}/rig.toml"\ncontroller = "{CONFIGS}/controller.toml"\n'
+    )
+    return path
+
+
+def steal_s(cpu: int = CONTROLLER_CPU) -> float:
+    """The time [s] the hypervisor has taken CPU ``cpu`` away since boot (/proc/stat)."""
+    for line in Path("/proc/stat").read_text().splitlines():
+        if line.startswith(f"cpu{cpu} "):
+            return int(line.split()[8]) / os.sysconf("SC_CLK_TCK")
+    return float("nan")
+
+
+def floor_loop(duration_s: float, period_s: float, spin_s: float) -> dict[str, float]:
+    """The wake-up lateness of an empty loop scheduled as the controller's is (SCHED_FIFO,
+    its CPU, absolute deadlines, sleep then spin): what the machine allows at best."""
+    os.sched_setaffinity(0, {CONTROLLER_CPU})
+    with contextlib.suppress(OSError):
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+    late = []
+    t0 = time.monotonic() + period_s
+    for k in range(round(duration_s / period_s)):
+        deadline = t0 + k * period_s
+        if (nap := deadline - spin_s - time.monotonic()) > 0.0:
+            time.sleep(nap)
+        while (now := time.monotonic()) < deadline:
+            pass
+        late.append(now - deadline)
+    late.sort()
+    return {"lateness_p50_ms": 1e3 * late[len(late) // 2],
+            "lateness_p99_ms": 1e3 * late[int(0.99 * len(late))],
+            "lateness_max_ms": 1e3 * late[-1], "ticks": len(late)}  # fmt: skip
+
+
+def bench_floor(duration_s: float, loaded: bool) -> dict[str, float]:
+    """:func:`floor_loop` in a process of its own, and the steal time meanwhile."""
+    from rigctl.runtime.loop import DEFAULT_SPIN_S
+
+    code = (f"import json; from rigctl.bench import floor_loop; "
+            f"print(json.dumps(floor_loop({duration_s}, 0.05, {DEFAULT_SPIN_S})))")  # fmt: skip
+    stolen = steal_s()
+    with busy_core(loaded):
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             check=True)  # fmt: skip
+    return json.loads(out.stdout) | {"steal_s": steal_s() - stolen}
+
+
+def run_pair(scenario: Path, out: Path, *, lockstep: bool, record: bool = False) -> dict:
+    """``virtual-rig`` and ``rigctl run`` on the default bus; the controller's report
+    (``exit_code`` added, and ``wall_s``: the controller process from start to exit)."""
+    mode = ["--lockstep"] if lockstep else []
+    py = sys.executable
+    rig = subprocess.Popen([py, "-m", "virtual_rig.cli", "--scenario", str(scenario), *mode],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    report = out / f"{scenario.stem}.json"
+    # the demo's telemetry: the MCAP recording and the Rerun traces (to a file)
+    telemetry = ["--record", str(out / f"{scenario.stem}.mcap"),
+                 "--rerun", f"save:{out / scenario.stem}.rrd"] if record else []  # fmt: skip
+    argv = [py, "-m", "rigctl.cli", "run", "--scenario", str(scenario), "--report", str(report),
+            "--rig-timeout", "60", "--cpu", str(CONTROLLER_CPU), *mode, *telemetry]  # fmt: skip
+    start = time.monotonic()
+    try:
+        ctl = subprocess.run(argv, capture_output=True, text=True)
+    finally:
+        rig.terminate()
+        rig.wait(timeout=30)
+    wall_s = time.monotonic() - start
+    if not report.exists():
+        raise RuntimeError(f"rigctl run wrote no report (exit {ctl.returncode}): {ctl.stderr}")
+    return json.loads(report.read_text()) | {"exit_code": ctl.returncode, "wall_s": wall_s}
+
+
+def bench_sim() -> dict[str, float]:
+    from rigctl.params import load_scenario
+    from rigctl.sim import simulate
+
+    sc = load_scenario(PAPER)
+    start = time.perf_counter()
+    simulate(sc)
+    wall_s = time.perf_counter() - start
+    return {"scenario_s": sc.duration_s, "wall_s": wall_s, "x_real_time": sc.duration_s / wall_s}
+
+
+def bench_lockstep(tmp: Path) -> dict[str, float]:
+    from rigctl.params import load_scenario
+
+    rep = run_pair(PAPER, tmp, lockstep=True)
+    duration_s = load_scenario(PAPER).duration_s
+    loop_s = rep["scheduler"]["loop_wall_s"]
+    return {"exit_code": rep["exit_code"], "scenario_s": duration_s, "loop_wall_s": loop_s,
+            "x_real_time": duration_s / loop_s, "process_wall_s": rep["wall_s"],
+            "x_real_time_with_start": duration_s / rep["wall_s"]}  # fmt: skip
+
+
+def bench_lateness(tmp: Path, duration_s: float, loaded: bool) -> dict:
+    name = "lateness_loaded" if loaded else "lateness_idle"
+    stolen = steal_s()
+    with busy_core(loaded):
+        rep = run_pair(scenario_file(tmp, name, duration_s, 0.05), tmp, lockstep=False,
+                       record=True)  # fmt: skip
+    return {"exit_code": rep["exit_code"], "frame_errors": rep["frame_errors"],
+            "steal_s": steal_s() - stolen} | rep["scheduler"]  # fmt: skip
+
+
+def bench_rates(tmp: Path, rates_hz: list[float], duration_s: float) -> dict:
+    """Each rate in turn, the other core loaded; the highest with 0 misses and exit 0."""
+    runs = {}
+    with busy_core():
+        for rate in sorted(rates_hz):
+            path = scenario_file(tmp, f"rate_{rate:g}hz", duration_s, 1.0 / rate)
+            rep = run_pair(path, tmp, lockstep=False)
+            runs[f"{rate:g}"] = {"exit_code": rep["exit_code"]} | rep["scheduler"]
+    held = [float(r) for r, v in runs.items() if v["exit_code"] == 0 and not v["deadline_misses"]]
+    return {"runs": runs, "highest_hz_without_misses": max(held, default=None)}
+
+
+def bench_compute() -> dict:
+    from rigctl.analysis.compute_bench import bench_dare, bench_tick, dare_cases
+    from rigctl.params import load_scenario
+
+    sc = load_scenario(PAPER)
+    return {"dare": bench_dare(dare_cases(sc), repeats=3), "tick": bench_tick(sc)}
+
+
+def table(results: dict) -> str:
+    """The figures that the README quotes, one per line, with the issue's goal."""
+    rows: list[tuple[str, str, str]] = []
+    compute = results.get("compute")
+    if compute:
+        for kind, d in compute["dare"].items():
+            rows.append((f"DARE {kind}: ours / scipy / dlqr median µs",
+                         f"{d['ours_median_us']:.1f} / {d['scipy_median_us']:.1f} / "
+                         f"{d['dlqr_median_us']:.1f} (scipy {d['scipy_ratio']:.1f}x, "
+                         f"residual {d['ours_residual_max']:.1e})", ">= 10x, <= 1e-9"))  # fmt: skip
+        t = compute["tick"]
+        rows.append(("control_tick p50 / p99 / max µs",
+                     f"{t['p50_us']:.0f} / {t['p99_us']:.0f} / {t['max_us']:.0f}",
+                     "p99 <= 250"))  # fmt: skip
+    if "sim" in results:
+        speed = results["sim"]["x_real_time"]
+        rows.append(("rigctl sim, paper scenario", f"{speed:.0f}x real time", ">= 500x"))
+    if "lockstep" in results:
+        r = results["lockstep"]
+        rows.append(("lockstep over the bus (the loop; the processes from their start)",
+                     f"{r['x_real_time']:.1f}x / {r['x_real_time_with_start']:.1f}x real time",
+                     ">= 40x"))  # fmt: skip
+    for key, label in (("floor_idle", "other core idle"), ("floor_loaded", "other core busy")):
+        if key in results:
+            r = results[key]
+            rows.append((f"empty loop's lateness p50 / p99 / max ms, {label}",
+                         f"{r['lateness_p50_ms']:.3f} / {r['lateness_p99_ms']:.3f} / "
+                         f"{r['lateness_max_ms']:.3f}, steal {r['steal_s']:.2f} s",
+                         "the machine's floor"))  # fmt: skip
+    for key, label in (
+        ("lateness_idle", "other core idle"),
+        ("lateness_loaded", "other core busy"),
+    ):
+        if key in results:
+            r = results[key]
+            rows.append((f"20 Hz lateness p50 / p99 / max ms, {label}",
+                         f"{r['lateness_p50_ms']:.3f} / {r['lateness_p99_ms']:.3f} / "
+                         f"{r['lateness_max_ms']:.3f}, misses {r['deadline_misses']}, "
+                         f"steal {r['steal_s']:.2f} s, exit {r['exit_code']}",
+                         "p99 <= 0.1, max <= 1, 0 misses"))  # fmt: skip
+            rows.append((f"controller peak RSS, {label}", f"{r['rss_max_mib']:.0f} MiB",
+                         "<= 200"))  # fmt: skip
+    if "rates" in results:
+        rows.append(("highest loop rate with 0 misses",
+                     f"{results['rates']['highest_hz_without_misses']} Hz", "1000 Hz"))  # fmt: skip
+    width = max(len(r[0]) for r in rows)
+    return "\n".join(f"{a:<{width}}  {b}   (goal: {c})" for a, b, c in rows)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from drivers.bus import default_bus_spec, in_private_netns, private_netns_argv
+
+    if default_bus_spec().interface == "udp_multicast" and not in_private_netns():
+        if os.geteuid() != 0:
+            print("rigctl bench: no vcan0 here, and UDP multicast needs a private network "
+                  "namespace, which needs root", file=sys.stderr)  # fmt: skip
+            return 2
+        return subprocess.call(private_netns_argv([sys.executable, "-m", "rigctl.cli",
+                                                   *sys.argv[1:]]))  # fmt: skip
+    results: dict = {"machine": machine()}
+    steps = [("compute", bench_compute), ("sim", bench_sim)]
+    with tempfile.TemporaryDirectory(prefix="rigctl-bench-") as tmp_name:
+        tmp = Path(tmp_name)
+        steps += [
+            ("lockstep", lambda: bench_lockstep(tmp)),
+            ("floor_idle", lambda: bench_floor(args.lateness_s, loaded=False)),
+            ("floor_loaded", lambda: bench_floor(args.lateness_s, loaded=True)),
+            ("lateness_idle", lambda: bench_lateness(tmp, args.lateness_s, loaded=False)),
+            ("lateness_loaded", lambda: bench_lateness(tmp, args.lateness_s, loaded=True)),
+            ("rates", lambda: bench_rates(tmp, args.rates, args.rate_s)),
+        ]
+        for name, step in steps:
+            if name in args.skip:
+                continue
+            print(f"rigctl bench: {name} ...", file=sys.stderr, flush=True)
+            results[name] = step()
+    results["machine"]["load_1min_end"] = os.getloadavg()[0]
+    print(table(results))
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
+    return 0
+
+
+def _rates(text: str) -> list[float]:
+    try:
+        rates = [float(r) for r in text.split(",")]
+    except ValueError:
+        rates = []
+    if not rates or not all(0.0 < r <= 1000.0 for r in rates):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected rates in Hz, e.g. 20,50,100")
+    return rates
+
+
+STEPS = (
+    "compute",
+    "sim",
+    "lockstep",
+    "floor_idle",
+    "floor_loaded",
+    "lateness_idle",
+    "lateness_loaded",
+    "rates",
+)
+
+
+def _steps(text: str) -> list[str]:
+    steps = text.split(",")
+    unknown = [s for s in steps if s not in STEPS]
+    if unknown:
+        raise argparse.ArgumentTypeError(f"unknown step {unknown[0]!r}: expected {','.join(STEPS)}")
+    return steps
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("bench", help="speed and footprint, measured side by side",
+                              description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("--lateness-s", type=preflight.seconds(0.0, 3600.0), default=60.0,
+                   help="s of 20 Hz real time per lateness run (default 60)")  # fmt: skip
+    p.add_argument("--rate-s", type=preflight.seconds(0.0, 3600.0), default=60.0,
+                   help="s per loop rate (default 60)")  # fmt: skip
+    p.add_argument("--rates", type=_rates, default=[20.0, 50.0, 100.0],
+                   help="loop rates to try, Hz (default 20,50,100)")  # fmt: skip
+    p.add_argument("--skip", type=_steps, default=[],
+                   help=f"steps to leave out, of {','.join(STEPS)}")  # fmt: skip
+    p.add_argument("--json", type=Path, help="write every figure here")
+    p.set_defaults(func=_run)

@@ -1,0 +1,155 @@
+"""The wake-up path (sleep then spin), memory locked on fault, and ``rigctl bench``.
+
+Timing is measured, never asserted: what these tests check is behaviour (which waits the
+poll asks the bus for, which pages are resident, what the bench reports)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from rigctl.runtime.rig_io import RigInterface
+
+from .processes import run
+
+
+def rigctl(argv, timeout_s=120):
+    return run([sys.executable, "-m", "rigctl.cli", *argv], timeout_s)
+
+
+class StepClock:
+    """A clock that a receive moves on by the time it waited (at least 1 µs)."""
+
+    def __init__(self, now_s: float = 0.0):
+        self.now_s = now_s
+
+    def __call__(self) -> float:
+        return self.now_s
+
+
+class SilentBus:
+    """Nothing is ever received; each receive's timeout is kept and passes on the clock."""
+
+    channel_info = "silent bus"
+
+    def __init__(self, clock: StepClock):
+        self.clock = clock
+        self.timeouts: list[float] = []
+
+    def recv(self, timeout=None):
+        self.timeouts.append(timeout)
+        self.clock.now_s += max(timeout, 1e-6)
+        return None
+
+
+@pytest.mark.parametrize("spin_s", [0.0, 5e-4])
+def test_poll_sleeps_until_the_spin_then_polls_without_waiting(spin_s):
+    clock = StepClock()
+    bus = SilentBus(clock)
+    RigInterface(bus, clock=clock).poll(until_s=0.05, spin_s=spin_s)
+    assert bus.timeouts[0] == pytest.approx(0.05 - spin_s)
+    if spin_s == 0.0:
+        assert bus.timeouts == [pytest.approx(0.05)]  # one sleep: nothing queued after it
+    else:
+        spins = bus.timeouts[1:]
+        assert spins and all(t < 1e-9 for t in spins)  # never a wait in the last spin_s
+        assert len(spins) == pytest.approx(spin_s / 1e-6, abs=2)
+    assert clock.now_s >= 0.05
+
+
+def test_the_loop_refuses_a_spin_of_a_period_or_more(paper):
+    from rigctl.runtime.loop import ControlLoop
+
+    clock = StepClock()
+    with pytest.raises(ValueError, match="spin"):
+        ControlLoop(RigInterface(SilentBus(clock), clock=clock), paper, spin_s=paper.t_s_s)
+
+
+LOCKED_THREAD = """
+import resource, sys, threading
+from rigctl.runtime.loop import realtime_setup
+print(realtime_setup())
+def rss_mib():
+    for line in open("/proc/self/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+before = rss_mib()
+threading.stack_size(256 << 20)
+t = threading.Thread(target=lambda: None)
+t.start(); t.join()
+print(rss_mib() - before)
+"""
+
+
+def test_memory_is_locked_on_fault_not_populated():
+    """A thread with a 256 MiB stack, started after the real-time setup, adds only the
+    pages it touches (MCL_FUTURE without MCL_ONFAULT would make all of it resident)."""
+    out = subprocess.run([sys.executable, "-c", LOCKED_THREAD], capture_output=True, text=True,
+                         check=True)  # fmt: skip
+    setup, grown_mib = out.stdout.splitlines()
+    assert "mlockall on fault" in setup, setup
+    assert float(grown_mib) < 32.0
+
+
+def test_floor_loop_keeps_its_schedule():
+    """In a process of its own, as the bench runs it (it changes its policy and CPU)."""
+    code = "import json; from rigctl import bench; print(json.dumps(bench.floor_loop(0.5, 0.05, 5e-4)))"
+    r = json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                  check=True).stdout)  # fmt: skip
+    assert r["ticks"] == 10
+    assert 0.0 <= r["lateness_p50_ms"] <= r["lateness_p99_ms"] <= r["lateness_max_ms"]
+
+
+def test_options_name_what_is_wrong():
+    for argv, why in [(["--rates", "20,0"], "expected rates in Hz"),
+                      (["--skip", "compute,nap"], "unknown step 'nap'"),
+                      (["--lateness-s", "-1"], "expected seconds")]:  # fmt: skip
+        out = rigctl(["bench", *argv])
+        assert out.returncode == 2 and why in out.stderr, out.stderr
+
+
+@pytest.mark.slow
+def test_bench_measures_sim_and_lockstep_and_writes_json(tmp_path):
+    """The steps that need no minutes of real time, as a user runs them."""
+    report = tmp_path / "bench.json"
+    skip = "compute,floor_idle,floor_loaded,lateness_idle,lateness_loaded,rates"
+    out = rigctl(["bench", "--skip", skip, "--json", str(report)], timeout_s=600)
+    assert out.returncode == 0, out.stderr
+    results = json.loads(report.read_text())
+    assert results["lockstep"]["exit_code"] == 0
+    for step in ("sim", "lockstep"):
+        assert results[step]["x_real_time"] > 1.0
+    assert results["machine"]["cpus"] >= 1
+    assert "lockstep over the bus" in out.stdout and "rigctl sim" in out.stdout
+
+
+BUSY_FROM_A_REAL_TIME_CALLER = """
+import json, os, subprocess, time
+from rigctl import bench
+os.sched_setaffinity(0, {0})
+os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+started = []
+real_popen = subprocess.Popen
+subprocess.Popen = lambda *a, **k: started.append(real_popen(*a, **k)) or started[-1]
+with bench.busy_core():
+    time.sleep(0.5)
+    child = started[0].pid
+    stat = open(f"/proc/{child}/stat").read().rsplit(")", 1)[1].split()
+    during = {"policy": os.sched_getscheduler(child), "cpus": sorted(os.sched_getaffinity(child)),
+              "user_ticks": int(stat[11])}
+print(json.dumps(during | {"stopped_after": started[0].poll() is not None}))
+"""
+
+
+def test_the_busy_core_spins_at_the_normal_policy_while_the_block_runs():
+    """Even from a SCHED_FIFO caller pinned to CPU 0 (as the bench's floor loop is): a
+    real-time spinner would starve that CPU, and this test would time out."""
+    out = run([sys.executable, "-c", BUSY_FROM_A_REAL_TIME_CALLER], 60)
+    assert out.returncode == 0, out.stderr
+    seen = json.loads(out.stdout)
+    assert seen["policy"] == os.SCHED_OTHER
+    assert seen["cpus"] == [os.cpu_count() - 1]
+    assert seen["user_ticks"] > 0  # it did spin
+    assert seen["stopped_after"]  # and stopped with the block
