@@ -163,6 +163,11 @@ class FrameCodec:
         self._tx_counter: dict[int, int] = {}
         self._rx_last: dict[int, tuple[int, bytes]] = {}  # per id: counter and data accepted
 
+    def forget_received(self) -> None:
+        """Forget the alive counters accepted so far: each id's next frame starts its
+        sequence anew (frames lost while nobody read are no sign of a second sender)."""
+        self._rx_last.clear()
+
     def frame_id(self, name: str) -> int:
         return self._by_name[name].message.frame_id
 

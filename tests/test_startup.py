@@ -77,6 +77,43 @@ def test_tick_0_computes_on_samples_received_after_the_warm_up(paper):
     assert len(armed) == 1 and armed[0].cause == "every sensor on cycle"
 
 
+class BacklogBus:
+    """A bus whose queue already holds ``backlog`` when the loop starts, as a socket's
+    buffer does after the controller's start-up (the kernel dropped what came after)."""
+
+    def __init__(self, bus, backlog):
+        self.bus, self.backlog = bus, backlog  # taken from as it is read
+        self.channel_info = bus.channel_info
+
+    def recv(self, timeout=None):
+        return self.backlog.pop(0) if self.backlog else self.bus.recv(timeout=timeout)
+
+    def send(self, msg, timeout=None):
+        self.bus.send(msg, timeout)
+
+
+def test_a_backlog_cut_off_by_the_kernel_breaks_no_sequence(paper):
+    """Frames queued before arming, then a gap (the rig's next frames start its counters
+    anew here): the backlog is taken unchecked and every sequence starts again, so the
+    run counts no bad frame (taking the backlog as frames counted one break per sensor)."""
+    rig_codec = FrameCodec()
+    backlog = [rig_codec.encode(name, {signal: value})
+               for _ in range(3)
+               for name, signal, value in (("DP_SENSOR", "DP_PA", 1e6),
+                                           ("OMEGA_M_SENSOR", "OMEGA_M_RAD_PER_S", 1.0),
+                                           ("PUMP_DRIVE_SPEED", "OMEGA_P_RAD_PER_S", 100.0))]  # fmt: skip
+
+    def with_backlog(loop):
+        loop.rig.bus = BacklogBus(loop.rig.bus, backlog)
+
+    loop, _, outcome, _ = run_over_virtual_bus(short(paper, 0.5), lockstep=False,
+                                               rig_starts=((0.3, None),),
+                                               loop_hook=with_backlog)  # fmt: skip
+    assert outcome.exit_code == 0, outcome.message
+    assert not backlog  # it was read
+    assert loop.rig.frame_errors == 0, loop.rig.last_error
+
+
 def test_the_heap_is_frozen_after_the_warm_up_before_arming(paper):
     """A full garbage collection over the libraries' objects takes tens of ms (a stall CI
     saw as a 107 ms late tick): the loop collects once after its warm-up and freezes what

@@ -191,11 +191,11 @@ class ControlLoop:
     Notes
     -----
     Start-up (the arming handshake, README "Safety"): a warm-up step of a throwaway
-    controller copy pays the cold Riccati solves and first-call costs; then everything
-    received so far is drained and forgotten, and INIT -> ARMED only once every sensor has
-    delivered ``arm_cycles`` frames in a row on its DBC cycle. t_0 is placed half a sensor
-    cycle after the newest sample, so each tick wakes between two sensor frames. Lockstep
-    arms when the rig has answered SYNC_HELLO with tick 0's samples.
+    controller copy pays the cold Riccati solves and first-call costs; then the backlog is
+    discarded unchecked (RigInterface.discard_backlog), and INIT -> ARMED only once every
+    sensor has delivered ``arm_cycles`` frames in a row on its DBC cycle. t_0 is placed half
+    a sensor cycle after the newest sample, so each tick wakes between two sensor frames.
+    Lockstep arms when the rig has answered SYNC_HELLO with tick 0's samples.
 
     Each tick: wait for the deadline (receiving frames), drain the queue, honour a stop
     request, then read -> update -> write. Any exception in a tick or in the warm-up becomes
@@ -463,7 +463,7 @@ class ControlLoop:
                 heard = all(name in self.monitor.samples for name in SENSORS)
                 return heard and self.rig.rig_tick == 0
         else:
-            self.rig.poll(until_s=self.clock())  # what queued up before the warm-up...
+            self.rig.discard_backlog()  # what queued up before the warm-up...
             self.monitor.forget()  # ...proves nothing about now
 
             def armed() -> bool:

@@ -128,6 +128,21 @@ class RigInterface:
                 return
             self._take(msg)
 
+    def discard_backlog(self) -> int:
+        """Take whatever queued up while nobody read (at most DRAIN_LIMIT frames) without
+        checking it, then restart every alive-counter sequence; returns how many frames.
+
+        While the controller starts (the sinks, the warm-up) the socket's buffer fills,
+        then the kernel drops what arrives: the backlog is old, and the first frame after
+        it breaks each sender's sequence although nothing is wrong with the link. The
+        frames still reach the telemetry hook."""
+        taken = 0
+        while taken < DRAIN_LIMIT and (msg := self._recv(0.0)) is not None:
+            self.on_frame("rx", msg)
+            taken += 1
+        self.codec.forget_received()
+        return taken
+
     def _recv(self, timeout_s: float) -> can.Message | None:
         try:
             return self.bus.recv(timeout=timeout_s)
