@@ -36,6 +36,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from rigctl import preflight
+from rigctl.runtime.signals import die_with_parent
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 PAPER = CONFIGS / "scenarios" / "paper.toml"
@@ -52,7 +53,7 @@ def busy_core(enabled: bool = True) -> Iterator[None]:
     cpu = (os.cpu_count() or 1) - 1
     code = (f"import os; os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0)); "
             f"os.sched_setaffinity(0, {{{cpu}}})\nwhile True: pass")  # fmt: skip
-    spin = subprocess.Popen([sys.executable, "-c", code])
+    spin = subprocess.Popen([sys.executable, "-c", code], preexec_fn=die_with_parent)
     try:
         yield
     finally:

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import ctypes
-import ctypes.util
 import json
 import resource
 import signal
@@ -23,6 +21,7 @@ from rigctl.errors import RigctlError
 from rigctl.params import ConfigError
 from rigctl.replay import register_replay
 from rigctl.runtime.loop import DEFAULT_SPIN_S
+from rigctl.runtime.signals import die_with_parent
 from rigctl.telemetry.sinks import add_telemetry_arguments
 
 
@@ -251,12 +250,12 @@ def _demo(args: argparse.Namespace) -> int:
         print("rigctl: no vcan0 here: UDP multicast in a private network namespace")
         record = ["--record", args.record] if args.record else []
         argv = [sys.executable, "-m", "rigctl.cli", "demo", *common, *record]
-        return _supervise(subprocess.Popen(private_netns_argv(argv), preexec_fn=_die_with_parent))
+        return _supervise(subprocess.Popen(private_netns_argv(argv), preexec_fn=die_with_parent))
     os.environ[RECORDING_ID_ENV] = args.rerun_recording_id
     # its own session: a terminal's Ctrl-C reaches the controller only, which commands the
     # safe values first; the rig is stopped after (and dies with us if we are killed)
     rig = subprocess.Popen([sys.executable, "-m", "virtual_rig.cli", *common],
-                           start_new_session=True, preexec_fn=_die_with_parent)  # fmt: skip
+                           start_new_session=True, preexec_fn=die_with_parent)  # fmt: skip
     try:
         args.trace = args.report = args.dbc = None
         args.wait_rearm, args.rig_timeout, args.cpu = False, 30.0, None
@@ -270,13 +269,6 @@ def _demo(args: argparse.Namespace) -> int:
         except subprocess.TimeoutExpired:
             rig.kill()
             rig.wait()
-
-
-def _die_with_parent() -> None:
-    """In a child, before exec: SIGTERM when the parent dies (even by SIGKILL), so no
-    controller or rig outlives the demo that started it."""
-    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
-    libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
 def _supervise(child: subprocess.Popen) -> int:

@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -153,3 +154,31 @@ def test_the_busy_core_spins_at_the_normal_policy_while_the_block_runs():
     assert seen["cpus"] == [os.cpu_count() - 1]
     assert seen["user_ticks"] > 0  # it did spin
     assert seen["stopped_after"]  # and stopped with the block
+
+
+ORPHANED = """
+import subprocess, time
+from rigctl import bench
+started = []
+real_popen = subprocess.Popen
+subprocess.Popen = lambda *a, **k: started.append(real_popen(*a, **k)) or started[-1]
+with bench.busy_core():
+    print(started[0].pid, flush=True)
+    time.sleep(60)
+"""
+
+
+def test_the_busy_core_dies_with_the_process_that_started_it():
+    """A bench or flake-check killed mid-run (SIGKILL: no clean-up runs) leaves no spinner."""
+    parent = subprocess.Popen([sys.executable, "-c", ORPHANED], stdout=subprocess.PIPE, text=True)
+    spinner = int(parent.stdout.readline())
+    parent.kill()
+    parent.wait()
+    for _ in range(100):  # the kernel's SIGTERM to it, then init reaps it
+        try:
+            os.kill(spinner, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.05)
+    os.kill(spinner, 9)
+    pytest.fail(f"the busy process {spinner} outlived its parent")

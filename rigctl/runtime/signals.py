@@ -3,6 +3,8 @@ commands go out before the process ends), SIGUSR1 asks for a re-arm after a safe
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import signal
 
 
@@ -32,3 +34,10 @@ class RearmRequest:
     def __call__(self) -> bool:
         pending, self._pending = self._pending, False
         return pending
+
+
+def die_with_parent() -> None:
+    """In a child, before exec: SIGTERM when the parent dies (even by SIGKILL), so no
+    controller, rig or load process outlives what started it."""
+    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+    libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
