@@ -1,6 +1,7 @@
 """``rigctl bench``: the runtime's speed and footprint, side by side in one run.
 
-    rigctl bench [--lateness-s 60] [--rate-s 60] [--rates 20,50,100] [--json F]
+    rigctl bench [--lateness-s 60] [--floor-s 60] [--rate-s 60] [--rates 20,50,100]
+                 [--skip STEP,...] [--json F]
 
 Measured, in this order, on this machine (described in the output):
 
@@ -264,8 +265,8 @@ def _run(args: argparse.Namespace) -> int:
         tmp = Path(tmp_name)
         steps += [
             ("lockstep", lambda: bench_lockstep(tmp)),
-            ("floor_idle", lambda: bench_floor(args.lateness_s, loaded=False)),
-            ("floor_loaded", lambda: bench_floor(args.lateness_s, loaded=True)),
+            ("floor_idle", lambda: bench_floor(args.floor_s, loaded=False)),
+            ("floor_loaded", lambda: bench_floor(args.floor_s, loaded=True)),
             ("lateness_idle", lambda: bench_lateness(tmp, args.lateness_s, loaded=False)),
             ("lateness_loaded", lambda: bench_lateness(tmp, args.lateness_s, loaded=True)),
             ("rates", lambda: bench_rates(tmp, args.rates, args.rate_s)),
@@ -318,6 +319,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     p.add_argument("--lateness-s", type=preflight.seconds(0.0, 3600.0), default=60.0,
                    help="s of 20 Hz real time per lateness run (default 60)")  # fmt: skip
+    p.add_argument("--floor-s", type=preflight.seconds(0.0, 3600.0), default=60.0,
+                   help="s of the empty loop per floor run (default 60)")  # fmt: skip
     p.add_argument("--rate-s", type=preflight.seconds(0.0, 3600.0), default=60.0,
                    help="s per loop rate (default 60)")  # fmt: skip
     p.add_argument("--rates", type=_rates, default=[20.0, 50.0, 100.0],
