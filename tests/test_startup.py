@@ -301,8 +301,8 @@ def test_a_pause_of_the_whole_machine_is_no_lost_rig(paper):
     loop, _, outcome, _ = run_over_virtual_bus(short(paper, 3.0), lockstep=False,
                                                rig_hook=rig_hook,
                                                loop_hook=pause_the_controller_too)  # fmt: skip
+    assert outcome.exit_code == 0, outcome.message  # first: a run that ended early says why
     assert machine["resumed"].is_set()
-    assert outcome.exit_code == 0, outcome.message
     assert loop.stats.misses >= 4  # the pause was real: six ticks fell due in it
 
 

@@ -85,7 +85,11 @@ def test_realtime_over_udp_tracks_within_margin_of_simulation(tmp_path):
     print(f"real time over UDP: torque RMS {rt_rms:.3f} N·m (sim {sim_rms:.3f}), stalls at "
           f"{stalls.tolist()} s, {stats}")  # fmt: skip
     assert len(stalls) <= MAX_STALLS, f"{len(stalls)} ticks woke > {STALL_S * 1e3:g} ms late"
-    assert rt_rms <= 1.2 * sim_rms + slope_rms * 0.020
+    worst = np.argsort(-np.abs(err))[:5]
+    assert rt_rms <= 1.2 * sim_rms + slope_rms * 0.020, (
+        f"largest errors {err[worst].round(2).tolist()} N·m at {t_s[judged][worst].tolist()} s\n"
+        + logs
+    )
 
 
 def test_killed_rig_is_noticed_within_two_ticks_over_udp(tmp_path):
