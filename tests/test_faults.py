@@ -74,7 +74,8 @@ def test_fault_leads_to_safe_stop(paper, spec, cause, max_ticks):
     loop, rig, outcome = run_with_faults(paper, [parse_fault(f"{spec}@{FAULT_AT_S}+2")],
                                          rig_hook=record_sends(sent))  # fmt: skip
     assert outcome.exit_code == cause, outcome.message
-    assert rig.faults.injected[name] > 0
+    # a stop before the fault began is some other loss: its message says which
+    assert rig.faults.injected[name] > 0, outcome.message
     if name == "stuck":  # counted in frames, whatever pace a loaded machine left the rig
         dp = CODEC.frame_id("DP_SENSOR")  # thread: the 25th equal value (last reading + 24)
         stuck = [
@@ -84,7 +85,7 @@ def test_fault_leads_to_safe_stop(paper, spec, cause, max_ticks):
         assert 0 < (safe.wall_s - stuck[STUCK_FRAMES - 2]) / paper.t_s_s <= 1.5
     else:
         ticks = ticks_to_safe_stop(loop, rig, name)
-        assert 0 < ticks <= max_ticks + 0.5  # +0.5: the tick's phase against the fault's start
+        assert 0 < ticks <= max_ticks + 0.5, outcome.message  # +0.5: the phase to the fault
     assert loop.rig.write  # safe values went out: checked on the bus in the vcan tests
     assert loop.safe_stop.at_zero
 
