@@ -1,4 +1,6 @@
-"""Command line: ``rigctl sim`` (virtual time) and ``rigctl run`` (over CAN)."""
+"""``rigctl``: the torque controller of the hydrostatic transmission test rig (Dang &
+Aschemann) in virtual time (sim, compare, campaign), on a CAN bus (run, demo with the
+virtual rig), and the tools around it (verify, replay, bench)."""
 
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ from rigctl import preflight
 from rigctl.analysis import verify
 from rigctl.bench import register as register_bench
 from rigctl.campaign import register as register_campaign
+from rigctl.cli_common import add_version, plain_help
 from rigctl.compare import register as register_compare
 from rigctl.control.registry import choose as choose_controller
 from rigctl.errors import RigctlError
@@ -294,7 +297,10 @@ MAX_RIG_TIMEOUT_S = 3600.0  # longer, and a lost rig is not noticed for an hour
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rigctl", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    add_version(parser)
+    sub = parser.add_subparsers(
+        dest="command", required=True, help="what to do (rigctl COMMAND --help: its options)"
+    )
     sim = sub.add_parser("sim", help="closed loop against the virtual plant, in virtual time")
     sim.add_argument("scenario", type=Path, help="a scenario TOML (configs/scenarios/*.toml)")
     sim.add_argument("--report", type=Path, help="write the JSON report here")
@@ -334,7 +340,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(func=_run)
 
     demo = sub.add_parser("demo", help="virtual rig + controller on the default bus")
-    demo.add_argument("--scenario", type=Path, default=Path("configs/scenarios/paper.toml"))
+    demo.add_argument(
+        "--scenario",
+        type=Path,
+        default=Path("configs/scenarios/paper.toml"),
+        help="a scenario TOML (default: configs/scenarios/paper.toml)",
+    )
     demo.add_argument("--bus", default="auto", help="socketcan:vcan0 | udp_multicast | auto")
     demo.add_argument("--lockstep", action="store_true", help="as fast as the CPU allows")
     add_telemetry_arguments(demo)
@@ -343,6 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
     register_compare(sub)
     register_campaign(sub)
     register_bench(sub)
+    plain_help(parser)
     return parser
 
 

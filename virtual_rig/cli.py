@@ -12,6 +12,7 @@ from pathlib import Path
 
 from drivers.bus import BusConfigError, open_bus
 from rigctl import preflight
+from rigctl.cli_common import add_version, plain_help
 from rigctl.errors import RigctlError
 from rigctl.params import MAX_DURATION_S, ConfigError, Fault, Scenario
 from rigctl.runtime.signals import StopRequest
@@ -26,6 +27,7 @@ RIG_PRIORITY = 45  # SCHED_FIFO, below the controller loop's 50
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="virtual-rig", description=__doc__)
+    add_version(parser)
     parser.add_argument("--bus", default="auto", help="socketcan:vcan0 | udp_multicast | auto")
     parser.add_argument("--scenario", type=Path, required=True, help="scenario TOML")
     parser.add_argument("--lockstep", action="store_true", help="advance on LOCKSTEP_SYNC")
@@ -37,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
         help="NAME:TARGET@START+DURATION[=PARAM], e.g. drop:DP_SENSOR@5+1",
     )  # fmt: skip
     add_rerun_arguments(parser)
+    plain_help(parser)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="virtual-rig: %(message)s")
     log = logging.getLogger("virtual_rig")

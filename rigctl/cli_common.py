@@ -1,0 +1,45 @@
+"""What the two command lines, ``rigctl`` and ``virtual-rig``, share: ``--version``, help
+texts in plain text."""
+
+from __future__ import annotations
+
+import argparse
+import re
+from importlib.metadata import version
+
+# :role:`target`, :role:`~a.b.name` (shown as name) or :role:`text <target>` (shown as text)
+_ROLE = re.compile(r":[a-z]+(?::[a-z]+)?:`(~?)([^`<]*?)\s*(?:<[^>]*>)?`")
+_LITERAL = re.compile(r"``(.+?)``", re.DOTALL)
+
+
+def plain_text(text: str) -> str:
+    """``text`` without the reStructuredText markup of the project's docstrings."""
+
+    def role(match: re.Match[str]) -> str:
+        tilde, target = match.groups()
+        return target.rpartition(".")[2] if tilde else target
+
+    return _LITERAL.sub(r"\1", _ROLE.sub(role, text))
+
+
+def plain_help(parser: argparse.ArgumentParser) -> None:
+    """Turn the description, epilog and every option's help of ``parser`` and of its
+    subcommands into plain text (many descriptions are module docstrings)."""
+    for attr in ("description", "epilog"):
+        text = getattr(parser, attr)
+        if text:
+            setattr(parser, attr, plain_text(text))
+    for action in parser._actions:
+        if action.help and action.help is not argparse.SUPPRESS:
+            action.help = plain_text(action.help)
+        if isinstance(action, argparse._SubParsersAction):
+            for choice in action._choices_actions:  # the subcommands' one-line help
+                choice.help = plain_text(choice.help or "")
+            for sub in action.choices.values():
+                plain_help(sub)
+
+
+def add_version(parser: argparse.ArgumentParser) -> None:
+    """``--version``: the program's name and the installed rigctl package's version."""
+    parser.add_argument("--version", action="version",
+                        version=f"%(prog)s {version('rigctl')}")  # fmt: skip
