@@ -21,7 +21,7 @@ from rigctl.cli_common import add_version, plain_help
 from rigctl.compare import register as register_compare
 from rigctl.control.registry import choose as choose_controller
 from rigctl.errors import RigctlError
-from rigctl.params import ConfigError
+from rigctl.params import CONFIG_DIR, ConfigError
 from rigctl.replay import register_replay
 from rigctl.runtime.loop import DEFAULT_SPIN_S
 from rigctl.runtime.signals import die_with_parent
@@ -343,8 +343,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--scenario",
         type=Path,
-        default=Path("configs/scenarios/paper.toml"),
-        help="a scenario TOML (default: configs/scenarios/paper.toml)",
+        default=CONFIG_DIR / "scenarios" / "paper.toml",
+        help="a scenario TOML (default: the package's configs/scenarios/paper.toml)",
     )
     demo.add_argument("--bus", default="auto", help="socketcan:vcan0 | udp_multicast | auto")
     demo.add_argument("--lockstep", action="store_true", help="as fast as the CPU allows")

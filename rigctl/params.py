@@ -714,13 +714,20 @@ def _read_scenario_tables(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, 
     return merged
 
 
-def _file_name(head: dict[str, Any], key: str, default: str, where: str,
-               problems: _Problems) -> str | None:  # fmt: skip
-    name = head.get(key, default)
+def _file_name(head: dict[str, Any], key: str, default: str, path: Path,
+               problems: _Problems) -> Path | None:  # fmt: skip
+    """The file ``[scenario] key`` names, relative to the scenario at ``path``; a missing
+    one is told at that key (a scenario copied elsewhere loses its default's file)."""
+    where, name = f"{path}:scenario.{key}", head.get(key, default)
     if not isinstance(name, str) or not name:
-        problems.add(f"{where}.{key}", f"expected a file name, got {_show(name)}")
+        problems.add(where, f"expected a file name, got {_show(name)}")
         return None
-    return name
+    file = path.parent / name
+    if not file.exists():
+        implicit = f" (not given: the default {default}, relative to the scenario)"
+        problems.add(where, f"{file}: no such configuration file{'' if key in head else implicit}")
+        return None
+    return file
 
 
 def _head(head: dict[str, Any], where: str, problems: _Problems,
@@ -783,20 +790,18 @@ def load_scenario(path: Path | str) -> Scenario:
                for s, kind in _SECTIONS.items()}  # fmt: skip
     head, where = section["scenario"] or {}, f"{path}:scenario"
     name, t_s, duration, seed = _head(head, where, problems, section["scenario"] is not None)
-    rig_path, ctl_path = (_file_name(head, key, default, where, problems)
+    rig_path, ctl_path = (_file_name(head, key, default, path, problems)
                           for key, default in (("rig", "../rig.toml"),
                                                ("controller", "../controller.toml")))  # fmt: skip
-    model = _load(RigParams, path.parent / rig_path, problems) if rig_path else None
-    controller, safety = (
-        _load_controller_file(path.parent / ctl_path, problems) if ctl_path else (None, None)
-    )
+    model = _load(RigParams, rig_path, problems) if rig_path else None
+    controller, safety = _load_controller_file(ctl_path, problems) if ctl_path else (None, None)
     alpha, tau, omega_p = _references(section["reference"], path, problems)
     plant = _plant(section["plant"] or {}, model, path, problems)
     faults = tuple(_fault(f, f"{path}:fault[{i}]", duration, problems)
                    for i, f in enumerate(section["fault"] or []))  # fmt: skip
     controller_name = _controller_name(section["controller"] or {}, path, problems)
     if safety is not None and t_s is not None:
-        _check_blind_time(safety, t_s, f"{path.parent / str(ctl_path)}:safety.", problems)
+        _check_blind_time(safety, t_s, f"{ctl_path}:safety.", problems)
     if model is not None:
         if t_s is not None:
             _check_sampling(model, t_s, where, problems)
