@@ -47,7 +47,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from rigctl import preflight
-from rigctl.errors import RigctlError
+from rigctl.errors import RigctlError, writing
 from rigctl.params import CONFIG_DIR, ConfigError, RigParams, read_toml
 
 if TYPE_CHECKING:
@@ -319,7 +319,7 @@ def _run(args: argparse.Namespace) -> int:
 
     from rigctl.compare import controller_list
 
-    problems: list[str] = []
+    problems = preflight.outputs(args)
     names = controller_list(args.controllers, problems)
     scenarios = [sc for p in args.scenarios if (sc := preflight.scenario(p, problems))]
     if len({sc.name for sc in scenarios}) != len(scenarios):
@@ -328,9 +328,6 @@ def _run(args: argparse.Namespace) -> int:
         uncertainty = load_uncertainty(args.uncertainty)
     except ConfigError as exc:
         problems.extend(exc.problems)
-    target = args.out if args.out.exists() else args.out.parent
-    if not target.is_dir() or not os.access(target, os.W_OK):
-        problems.append(f"--out {args.out}: not a writable directory (nor one that can be made)")
     try:
         import distributed  # noqa: F401  (the campaign extra)
     except ImportError:
@@ -348,7 +345,8 @@ def _run(args: argparse.Namespace) -> int:
         print(f"rigctl: {exc}", file=sys.stderr)
         return 2
     wall = time.perf_counter() - start
-    doc = write_outputs(rows, args.out, plot)
+    with writing("--out", args.out):
+        doc = write_outputs(rows, args.out, plot)
     print(format_summary(doc))
     print(f"rigctl: {len(rows)} runs in {wall:.1f} s; wrote {args.out}/runs.csv, summary.json"
           + (", hist_*.png" if plot else " (no histograms: needs matplotlib)"))  # fmt: skip

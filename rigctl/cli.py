@@ -11,16 +11,17 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from rigctl import preflight
 from rigctl.analysis import verify
 from rigctl.bench import register as register_bench
 from rigctl.campaign import register as register_campaign
-from rigctl.cli_common import add_version, plain_help
+from rigctl.cli_common import add_version, plain_help, run_command
 from rigctl.compare import register as register_compare
 from rigctl.control.registry import choose as choose_controller
-from rigctl.errors import RigctlError
+from rigctl.errors import EXIT_OUTPUT, OutputError, RigctlError, writing
 from rigctl.params import CONFIG_DIR, ConfigError
 from rigctl.replay import register_replay
 from rigctl.runtime.loop import DEFAULT_SPIN_S
@@ -84,12 +85,14 @@ def _sim(args: argparse.Namespace) -> int:
             f"2 % settling ≤ {rep['step_settling_max_s']:.2f} s"
         )
     if args.report:
-        args.report.write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
+        with writing("--report", args.report):
+            args.report.write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
     if args.plot:
         from rigctl.plots import write_figures
 
-        for path in write_figures(result, args.plot):
-            print(f"wrote {path}")
+        with writing("--plot", args.plot):
+            for path in write_figures(result, args.plot):
+                print(f"wrote {path}")
     return 0
 
 
@@ -164,6 +167,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.wait_rearm:
         print(f"rigctl: after a safe stop, re-arm with: kill -USR1 {os.getpid()}")
     started = time.monotonic()
+    written = True  # every output (checked before the run; the disk may still fill up)
     try:
         outcome = loop.run(stop=stop, rearm=RearmRequest())
     finally:
@@ -171,10 +175,7 @@ def _run(args: argparse.Namespace) -> int:
         bus.shutdown()
         _close_sink(sink)
         if args.trace:
-            try:
-                loop.save_trace(str(args.trace))
-            except OSError as exc:  # checked before the run; the disk may still fill up
-                print(f"rigctl: --trace {args.trace}: {exc}", file=sys.stderr)
+            written = _write("--trace", args.trace, lambda: loop.save_trace(str(args.trace)))
     # the peak resident memory (getrusage reports KiB on Linux)
     stats = loop.stats.summary() | {
         "rss_max_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -188,12 +189,27 @@ def _run(args: argparse.Namespace) -> int:
         report = {"scenario": scenario.name, "bus": str(spec), "mode": mode,
                   "exit_code": outcome.exit_code, "message": outcome.message,
                   "frame_errors": loop.rig.frame_errors, "scheduler": stats}  # fmt: skip
-        args.report.write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+        text = json.dumps(report, indent=2, sort_keys=True) + "\n"
+        written &= _write("--report", args.report, lambda: args.report.write_text(text))
     if outcome.exit_code:
         print(f"rigctl: error: {outcome.message}", file=sys.stderr)
         return outcome.exit_code
     # stopped by a signal: the shell's convention, 128 + its number (130 for Ctrl-C)
-    return 0 if stop.signal is None else 128 + stop.signal
+    if stop.signal is not None:
+        return 128 + stop.signal
+    return 0 if written else EXIT_OUTPUT
+
+
+def _write(option: str, path: Path, write: Callable[[], object]) -> bool:
+    """``write()`` an output of the run; if it fails, one line naming ``option`` and False
+    (the run's own outcome still decides the exit code first)."""
+    try:
+        with writing(option, path):
+            write()
+    except OutputError as exc:
+        print(f"rigctl: {exc}", file=sys.stderr)
+        return False
+    return True
 
 
 def _close_sink(sink) -> None:
@@ -354,12 +370,18 @@ def build_parser() -> argparse.ArgumentParser:
     register_compare(sub)
     register_campaign(sub)
     register_bench(sub)
+    for name in ("verify", "bench"):  # commands that do not check their outputs themselves
+        command = sub.choices[name]
+        command.set_defaults(func=preflight.outputs_first(command.get_default("func")))
     plain_help(parser)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    return run_command("rigctl", lambda: _dispatch(build_parser().parse_args(argv)))
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     try:
         return args.func(args)
     except ConfigError as exc:

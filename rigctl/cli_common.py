@@ -1,11 +1,16 @@
 """What the two command lines, ``rigctl`` and ``virtual-rig``, share: ``--version``, help
-texts in plain text."""
+texts in plain text, and the end of a command that cannot write an output: one line,
+never a traceback."""
 
 from __future__ import annotations
 
 import argparse
 import re
+import sys
+from collections.abc import Callable
 from importlib.metadata import version
+
+from rigctl.errors import EXIT_OUTPUT, OutputError
 
 # :role:`target`, :role:`~a.b.name` (shown as name) or :role:`text <target>` (shown as text)
 _ROLE = re.compile(r":[a-z]+(?::[a-z]+)?:`(~?)([^`<]*?)\s*(?:<[^>]*>)?`")
@@ -43,3 +48,13 @@ def add_version(parser: argparse.ArgumentParser) -> None:
     """``--version``: the program's name and the installed rigctl package's version."""
     parser.add_argument("--version", action="version",
                         version=f"%(prog)s {version('rigctl')}")  # fmt: skip
+
+
+def run_command(prog: str, command: Callable[[], int]) -> int:
+    """``command()``'s exit code; an output that could not be written after the work is
+    one line naming its option, and EXIT_OUTPUT."""
+    try:
+        return command()
+    except OutputError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return EXIT_OUTPUT

@@ -23,6 +23,7 @@ import numpy as np
 
 from rigctl import preflight
 from rigctl.control.registry import CONTROLLERS, DEFAULT_CONTROLLER, unknown_controller
+from rigctl.errors import writing
 from rigctl.sim import report, simulate
 
 if TYPE_CHECKING:
@@ -143,12 +144,14 @@ def _run(args: argparse.Namespace) -> int:
             "ratios": {f"{DEFAULT_CONTROLLER}/{BASELINE}": {sc: ratios(table, sc) for sc in order}},
             "scenarios": {sc.name: str(sc.source) for sc in scenarios},
         }
-        args.report.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
+        with writing("--report", args.report):
+            args.report.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
     if args.plot:
         from rigctl.plots import write_overlay
 
-        for sc in order:
-            print(f"wrote {write_overlay(results[sc], args.plot / f'compare_{sc}.png')}")
+        with writing("--plot", args.plot):
+            for sc in order:
+                print(f"wrote {write_overlay(results[sc], args.plot / f'compare_{sc}.png')}")
     return 0
 
 

@@ -103,12 +103,15 @@ def _writable_dir(option: str, path: Path) -> str | None:
 def outputs(
     args: argparse.Namespace, *, rerun_files: Literal["controller", "rig", "both"] = "controller"
 ) -> list[str]:
-    """The problems of every output option ``args`` has: --report, --plot, --trace,
-    --record, --rerun (its mode, and for save:FILE.rrd the files written: the controller's,
-    the rig's beside it, or "both")."""
+    """The problems of every output option ``args`` has: --report, --json, --plot, --out
+    (a directory), --trace, --record, --export, --rerun (its mode, and for save:FILE.rrd
+    the files written: the controller's, the rig's beside it, or "both")."""
     problems = []
-    if getattr(args, "report", None):
-        problems.append(_writable_file("--report", args.report))
+    for option in ("report", "json", "export"):
+        if getattr(args, option, None):
+            problems.append(_writable_file(f"--{option}", getattr(args, option)))
+    if getattr(args, "out", None):
+        problems.append(_writable_dir("--out", args.out))
     if getattr(args, "plot", None):
         problems.append(_writable_dir("--plot", args.plot))
         if importlib.util.find_spec("matplotlib") is None:
@@ -160,6 +163,19 @@ def dbc(path: Path | None, problems: list[str]) -> Database | None:
     except DbcError as exc:
         problems.append(str(exc))
         return None
+
+
+def outputs_first(
+    command: Callable[[argparse.Namespace], int],
+) -> Callable[[argparse.Namespace], int]:
+    """``command`` run only if every output path of its arguments passes ``outputs``
+    (for a command that does not check them itself)."""
+
+    def checked(args: argparse.Namespace) -> int:
+        problems = outputs(args)
+        return refuse("rigctl", problems) if problems else command(args)
+
+    return checked
 
 
 def refuse(prog: str, problems: list[str]) -> int:

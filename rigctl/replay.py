@@ -32,8 +32,10 @@ import can
 import numpy as np
 
 from drivers.codec import load_database
+from rigctl import preflight
 from rigctl.control.registry import Controller
 from rigctl.control.tick import control_tick, scenario_controller
+from rigctl.errors import writing
 from rigctl.names import X_HAT_NAMES, Measurements
 from rigctl.params import ControllerParams, Scenario, load_controller
 from rigctl.recording.provenance import git_revision
@@ -238,10 +240,14 @@ def export_frames(rec: Recording, path: Path) -> int:
 
 def run(args: argparse.Namespace) -> int:
     """The ``replay`` subcommand."""
+    problems = preflight.outputs(args)
+    if problems:
+        return preflight.refuse("rigctl replay", problems)
     try:
         rec = read_recording(args.recording)
         if args.export:
-            n = export_frames(rec, args.export)
+            with writing("--export", args.export):
+                n = export_frames(rec, args.export)
             print(f"rigctl replay: wrote {n} frames to {args.export}")
         weights = load_controller(args.weights) if args.weights else None
         result = replay(rec, weights, args.weights)

@@ -1,6 +1,7 @@
 """The conventions every command of `rigctl` and `virtual-rig` keeps, as a new user meets
-them: --version, help in plain text with every option explained, defaults that do not
-depend on the working directory."""
+them: --version, help in plain text with every option explained, every output path
+refused before the work starts and a write that fails after it in one line, defaults
+that do not depend on the working directory."""
 
 import argparse
 import re
@@ -17,6 +18,7 @@ from rigctl.params import load_scenario
 
 from . import cli_probe
 from .conftest import SCENARIOS
+from .test_cli import refused, short
 
 # reStructuredText a help text must not show: roles and inline literals
 MARKUP = re.compile(r":[a-z]+:`|``")
@@ -86,3 +88,59 @@ def test_a_scenario_copied_without_its_rig_and_controller_names_file_and_key(tmp
     assert w.problems()[0] == (
         f"rigctl: {copy}:scenario.rig: {tmp_path}/rig.toml: no such configuration file"
     )
+
+
+def _short(tmp_configs) -> str:
+    return str(short(tmp_configs))
+
+
+# each command that writes files, with an output the run could never write
+UNWRITABLE = {
+    "sim --report": (["sim", _short, "--report", "/proc/x.json"], "--report /proc/x.json: cannot write: "),
+    "sim --plot": (["sim", _short, "--plot", "/proc/x"], "--plot /proc/x: cannot write in /proc: "),
+    "compare --report": (["compare", _short, "--report", "/proc/x.json"], "--report /proc/x.json: cannot write: "),
+    "compare --plot": (["compare", _short, "--plot", "/proc/x"], "--plot /proc/x: cannot write in /proc: "),
+    "campaign --out": (["campaign", _short, "--samples", "1", "--out", "/proc/x"], "--out /proc/x: cannot write in /proc: "),
+    "replay --export": (["replay", "run.mcap", "--export", "/proc/x.log"], "--export /proc/x.log: cannot write: "),
+    "verify --report": (["verify", "--report", "/proc/x.json"], "--report /proc/x.json: cannot write: "),
+    "verify --plot": (["verify", "--plot", "/proc/x"], "--plot /proc/x: cannot write in /proc: "),
+    "bench --json": (["bench", "--json", "/proc/x.json"], "--json /proc/x.json: cannot write: "),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("case", sorted(UNWRITABLE))
+def test_an_unwritable_output_is_refused_before_the_work(tmp_configs, case):
+    """Were tracebacks after the whole run (campaign, verify) or not checked at all."""
+    argv, message = UNWRITABLE[case]
+    w = refused(cli_probe.rigctl([a(tmp_configs) if callable(a) else a for a in argv]), message)
+    assert w.stdout == ""
+    (line,) = w.problems()
+    assert line.startswith(f"rigctl{' replay' if case.startswith('replay') else ''}: {message}")
+
+
+@pytest.mark.parametrize("command", ["sim", "compare"])
+def test_a_report_that_fails_after_the_run_is_one_line_and_exit_74(tmp_configs, command):
+    """/dev/full takes the probe (an open), then fails the write: the disk is full."""
+    w = cli_probe.rigctl([command, _short(tmp_configs), "--report", "/dev/full"])
+    assert w.code == 74, w.stderr
+    assert w.stderr == "rigctl: --report /dev/full: No space left on device\n"
+
+
+def test_a_run_whose_report_fails_still_exits_with_its_own_outcome(tmp_configs):
+    """No rig: RIG_LOST (3) is the run's outcome, and the failed report is one more line."""
+    w = cli_probe.rigctl(["run", "--scenario", _short(tmp_configs), "--bus", "virtual:x",
+                          "--lockstep", "--rig-timeout", "0.3", "--report", "/dev/full"])  # fmt: skip
+    assert w.code == 3, w.stderr
+    assert "rigctl: --report /dev/full: No space left on device\n" in w.stderr
+    assert "rigctl: error: no start: not armed within 0.3 s" in w.stderr
+    assert "Traceback" not in w.stderr
+
+
+def test_a_campaign_whose_table_cannot_be_written_names_the_file(tmp_configs, tmp_path):
+    out = tmp_path / "out"
+    (out / "runs.csv").mkdir(parents=True)  # passes the check of --out, fails the write
+    done = subprocess.run([sys.executable, "-m", "rigctl.cli", "campaign", _short(tmp_configs),
+                           "--samples", "1", "--controllers", "full", "--workers", "1",
+                           "--out", str(out)], capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert done.returncode == 74, done.stderr
+    assert done.stderr == f"rigctl: --out {out}: {out}/runs.csv: Is a directory\n"

@@ -53,6 +53,7 @@ from rigctl.analysis.lmi import LmiResult, check_lyapunov, lyapunov_lmi
 from rigctl.control.observer import C_M, SdreObserver, observer_model
 from rigctl.control.sdc import f_2, f_3, f_c, f_pump
 from rigctl.control.sdre_pi import SdrePiFeedback, design_model
+from rigctl.errors import writing
 from rigctl.params import CONFIG_DIR, ConfigError
 
 if TYPE_CHECKING:
@@ -810,12 +811,13 @@ def _verify(args: argparse.Namespace) -> int:
         return 1
     print(summary(cert))
     if args.report:
-        args.report.parent.mkdir(parents=True, exist_ok=True)
-        args.report.write_text(json.dumps(report(cert), indent=2, sort_keys=True) + "\n")
+        with writing("--report", args.report):
+            args.report.write_text(json.dumps(report(cert), indent=2, sort_keys=True) + "\n")
     if args.plot:
-        paths = write_eigenvalue_maps(cert, args.plot)
-        if cert.full_loop is not None:
-            paths += write_full_loop_figures(cert.full_loop, args.plot)
+        with writing("--plot", args.plot):
+            paths = write_eigenvalue_maps(cert, args.plot)
+            if cert.full_loop is not None:
+                paths += write_full_loop_figures(cert.full_loop, args.plot)
         for path in paths:
             print(f"wrote {path}")
     return 0 if cert.certified else 1
