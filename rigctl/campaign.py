@@ -37,6 +37,7 @@ import json
 import logging
 import math
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -182,13 +183,31 @@ def dask_client(workers: int, scheduler: str | None = None) -> Iterator[Any]:
             yield client
         return
     # loopback only, no dashboard; one thread a worker (the runs are CPU-bound numpy)
-    with (
-        LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                     dashboard_address=None, worker_dashboard_address=None,
-                     silence_logs=logging.ERROR) as cluster,
-        Client(cluster) as client,
-    ):  # fmt: skip
+    with _sigint_deferred() as interrupted:  # a cluster cut off while it starts cannot close
+        cluster = LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+            worker_dashboard_address=None,
+            silence_logs=logging.ERROR,
+        )
+    with cluster, Client(cluster) as client:
+        if interrupted:
+            raise KeyboardInterrupt
         yield client
+
+
+@contextlib.contextmanager
+def _sigint_deferred() -> Iterator[list[int]]:
+    """A SIGINT in the block does not interrupt it: it is noted in the list yielded."""
+    received: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, _frame: received.append(signum))
+    try:
+        yield received
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def run_campaign(

@@ -1,11 +1,12 @@
 """What the two command lines, ``rigctl`` and ``virtual-rig``, share: ``--version``, help
-texts in plain text, and the end of a command that cannot write an output: one line,
-never a traceback."""
+texts in plain text, and the end of a command that is interrupted or cannot write an
+output: one line, never a traceback."""
 
 from __future__ import annotations
 
 import argparse
 import re
+import signal
 import sys
 from collections.abc import Callable
 from importlib.metadata import version
@@ -51,10 +52,14 @@ def add_version(parser: argparse.ArgumentParser) -> None:
 
 
 def run_command(prog: str, command: Callable[[], int]) -> int:
-    """``command()``'s exit code; an output that could not be written after the work is
-    one line naming its option, and EXIT_OUTPUT."""
+    """``command()``'s exit code. Ctrl-C (SIGINT) is one line and 130, the shell's 128 + the
+    signal's number; an output that could not be written after the work is one line naming
+    its option, and EXIT_OUTPUT."""
     try:
         return command()
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted (SIGINT)", file=sys.stderr)
+        return 128 + signal.SIGINT
     except OutputError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return EXIT_OUTPUT

@@ -1,13 +1,15 @@
 """The conventions every command of `rigctl` and `virtual-rig` keeps, as a new user meets
 them: --version, help in plain text with every option explained, every output path
-refused before the work starts and a write that fails after it in one line, defaults
-that do not depend on the working directory."""
+refused before the work starts and a write that fails after it in one line, Ctrl-C as
+exit 130 in one line, defaults that do not depend on the working directory."""
 
 import argparse
 import re
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from importlib.metadata import version
 
 import pytest
@@ -144,3 +146,61 @@ def test_a_campaign_whose_table_cannot_be_written_names_the_file(tmp_configs, tm
                            "--out", str(out)], capture_output=True, text=True, timeout=120)  # fmt: skip
     assert done.returncode == 74, done.stderr
     assert done.stderr == f"rigctl: --out {out}: {out}/runs.csv: Is a directory\n"
+
+
+# main() started, then the command's own work: the import of the CLI before it is not a
+# command's (a Ctrl-C there is Python's)
+STARTED = "import sys; from rigctl.cli import main; print('started', flush=True); sys.exit(main())"
+
+
+def interrupted(argv: list[str], after_s: float = 0.5) -> subprocess.CompletedProcess:
+    """``rigctl argv`` in a process of its own, sent SIGINT ``after_s`` into its main()."""
+    proc = subprocess.Popen([sys.executable, "-c", STARTED, *argv], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    assert proc.stdout.readline() == "started\n"
+    time.sleep(after_s)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def long_scenario(tmp_configs, duration_s: float = 3600.0) -> str:
+    return str(short(tmp_configs, duration_s=duration_s))
+
+
+@pytest.fixture(scope="module")
+def long_recording(tmp_path_factory):
+    """A recording that takes seconds to replay: 300 s of the paper scenario, simulated."""
+    tmp = tmp_path_factory.mktemp("recording")
+    shutil.copytree(SCENARIOS.parent, tmp / "configs")
+    path = tmp / "long.mcap"
+    done = subprocess.run([sys.executable, "-m", "rigctl.cli", "sim", long_scenario(
+        tmp / "configs", 300.0), "--record", str(path)], capture_output=True, text=True,
+        timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    return path
+
+
+@pytest.mark.parametrize("command", ["sim", "compare", "campaign", "replay"])
+def test_sigint_ends_a_long_command_with_130_in_one_line(command, tmp_configs, tmp_path, request):
+    """Was a traceback (and a shell's 130 only by Python's own signal death)."""
+    argv = {
+        "sim": lambda: ["sim", long_scenario(tmp_configs)],
+        "compare": lambda: ["compare", long_scenario(tmp_configs), "--controllers", "full"],
+        "campaign": lambda: ["campaign", long_scenario(tmp_configs), "--samples", "2",
+                             "--controllers", "full", "--workers", "1", "--out", str(tmp_path)],
+        "replay": lambda: ["replay", str(request.getfixturevalue("long_recording"))],
+    }[command]()  # fmt: skip
+    done = interrupted(argv)
+    assert done.returncode == 130, done.stderr
+    assert done.stderr == "rigctl: interrupted (SIGINT)\n"
+
+
+@pytest.mark.parametrize("after_s", [0.1, 0.4, 0.8, 1.2])
+def test_sigint_while_the_campaigns_cluster_starts_ends_it_cleanly(tmp_configs, tmp_path, after_s):
+    """A Ctrl-C in the middle of the LocalCluster's start left a cluster that distributed's
+    exit hook could not close: a traceback after the one line."""
+    done = interrupted(["campaign", long_scenario(tmp_configs), "--samples", "2", "--controllers",
+                        "full", "--workers", "1", "--out", str(tmp_path)], after_s)  # fmt: skip
+    assert done.returncode == 130, done.stderr
+    assert done.stderr == "rigctl: interrupted (SIGINT)\n"

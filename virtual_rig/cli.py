@@ -12,7 +12,7 @@ from pathlib import Path
 
 from drivers.bus import BusConfigError, open_bus
 from rigctl import preflight
-from rigctl.cli_common import add_version, plain_help
+from rigctl.cli_common import add_version, plain_help, run_command
 from rigctl.errors import RigctlError
 from rigctl.params import MAX_DURATION_S, ConfigError, Fault, Scenario
 from rigctl.runtime.signals import StopRequest
@@ -26,6 +26,10 @@ RIG_PRIORITY = 45  # SCHED_FIFO, below the controller loop's 50
 
 
 def main(argv: list[str] | None = None) -> int:
+    return run_command("virtual-rig", lambda: _run(argv))
+
+
+def _run(argv: list[str] | None) -> int:
     parser = argparse.ArgumentParser(prog="virtual-rig", description=__doc__)
     add_version(parser)
     parser.add_argument("--bus", default="auto", help="socketcan:vcan0 | udp_multicast | auto")
