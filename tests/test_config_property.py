@@ -387,7 +387,7 @@ def rig_thread(example: Example, channel: str) -> cli_probe.Rig | None:
 
     def run() -> None:
         try:
-            rig.run_lockstep(stop=stop.is_set, timeout_s=30.0)
+            rig.run_lockstep(stop=stop.is_set, start_timeout_s=30.0)
         finally:
             bus.shutdown()
 

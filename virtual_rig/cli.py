@@ -19,7 +19,7 @@ from rigctl.runtime.signals import StopRequest
 from rigctl.telemetry.queue import TelemetryError
 from rigctl.telemetry.rerun_options import add_rerun_arguments, open_rig_truth
 from virtual_rig.faults import parse_fault
-from virtual_rig.nodes import VirtualRig
+from virtual_rig.nodes import LOCKSTEP_SILENCE_TIMEOUT_S, LOCKSTEP_START_TIMEOUT_S, VirtualRig
 
 IP_LINK_TIMEOUT_S = 5.0
 RIG_PRIORITY = 45  # SCHED_FIFO, below the controller loop's 50
@@ -34,7 +34,10 @@ def _run(argv: list[str] | None) -> int:
     add_version(parser)
     parser.add_argument("--bus", default="auto", help="socketcan:vcan0 | udp_multicast | auto")
     parser.add_argument("--scenario", type=Path, required=True, help="scenario TOML")
-    parser.add_argument("--lockstep", action="store_true", help="advance on LOCKSTEP_SYNC")
+    parser.add_argument("--lockstep", action="store_true",
+                        help="advance on LOCKSTEP_SYNC; end with the controller (its SAFE_STOP "
+                             f"heartbeat), or {LOCKSTEP_SILENCE_TIMEOUT_S:g} s after its last "
+                             f"frame ({LOCKSTEP_START_TIMEOUT_S:g} s for its first)")  # fmt: skip
     parser.add_argument("--duration", type=preflight.seconds(0.0, MAX_DURATION_S),
                         help="real time: stop after this many s")  # fmt: skip
     parser.add_argument("--trace", type=Path, help="write the plant's truth here (.npz)")

@@ -125,7 +125,7 @@ class FaultInjector:
             elif f.name == "corrupt_payload":
                 msg = _with_byte(msg, 3, msg.data[3] ^ 0x10)
         for f in faults:
-            self._count(f.name)
+            self._count(f.name, now_s)
         if any(f.name == "drop" for f in faults):
             return
         delay = next((f for f in faults if f.name == "delay"), None)
@@ -155,12 +155,12 @@ class FaultInjector:
                     if self.stop():
                         return
                     self.send(junk)
-                self._count("babble")
+                self._count("babble", now_s)
         loss = next((f for f in self._active(now_s) if f.name == "bus_loss"), None)
         if loss is not None and self._link_up_at is None and "bus_loss" not in self.first_wall_s:
             self._set_link(False)
             self._link_up_at = time.monotonic() + loss.duration_s
-            self._count("bus_loss")
+            self._count("bus_loss", now_s)
             log.warning("fault bus_loss: interface down for %.1f s", loss.duration_s)
         self.restore_link()
 
@@ -177,11 +177,13 @@ class FaultInjector:
             self._link_up_at = None
             log.warning("fault bus_loss: interface up")
 
-    def _count(self, name: str) -> None:
+    def _count(self, name: str, now_s: float) -> None:
+        """One more action of fault ``name`` at the rig's time ``now_s`` (s since its start:
+        the scenario's clock), told once."""
         self.injected[name] += 1
         if name not in self.first_wall_s:
             self.first_wall_s[name] = time.time()
-            log.warning("fault %s active from %.6f", name, self.first_wall_s[name])
+            log.warning("fault %s active from %.3f s", name, now_s)
 
     def send(self, msg: can.Message) -> None:
         """Every frame of the rig goes out here, so a link taken down is no crash."""

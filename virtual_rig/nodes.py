@@ -42,6 +42,11 @@ class TruthLogger(Protocol):
 log = logging.getLogger("virtual_rig")
 
 PLANT_STEP_S = 0.01  # the sensors' cycle time in the DBC
+# Lockstep: how long the rig waits for the controller's first frame (its imports, warm-up
+# and certificate gate come first), and how long it may fall silent after it (it sends
+# a heartbeat at least every 0.5 s while it waits for the rig, rigctl.runtime.loop)
+LOCKSTEP_START_TIMEOUT_S = 60.0
+LOCKSTEP_SILENCE_TIMEOUT_S = 5.0
 SECOND_SOURCE_BREAKS = 3  # alive-counter breaks of one command id within 1 s
 
 
@@ -168,8 +173,8 @@ class VirtualRig:
     -----
     :meth:`run_realtime` and :meth:`run_lockstep` change ``plant``, the amplifiers,
     ``log`` (the truth per controller tick) and ``frame_errors``; a bad command frame is
-    counted, not raised. run_lockstep raises TimeoutError when no frame comes for
-    ``timeout_s``.
+    counted, not raised. run_lockstep raises TimeoutError when the controller is silent
+    too long (its ``start_timeout_s`` and ``silence_timeout_s``).
     """
 
     def __init__(
@@ -312,9 +317,16 @@ class VirtualRig:
                     self._status(j)
             self._publish(omega_p, j * PLANT_STEP_S)
 
-    def run_lockstep(self, stop=lambda: False, timeout_s: float = 60.0) -> None:
+    def run_lockstep(
+        self,
+        stop=lambda: False,
+        start_timeout_s: float = LOCKSTEP_START_TIMEOUT_S,
+        silence_timeout_s: float = LOCKSTEP_SILENCE_TIMEOUT_S,
+    ) -> None:
         """One T_s per LOCKSTEP_SYNC, until the scenario's last tick, the controller's
-        SAFE_STOP heartbeat (it has left the loop) or ``stop()``.
+        SAFE_STOP heartbeat (it has left the loop) or ``stop()``. TimeoutError when no frame
+        came for ``start_timeout_s`` from the start, or for ``silence_timeout_s`` after the
+        first (a controller that ended without its SAFE_STOP heartbeat reaching the rig).
 
         Each tick's samples are followed by RIG_STATUS(tick), which tells the controller
         that the samples of that tick are complete. Tick 0's samples go out on request
@@ -325,15 +337,16 @@ class VirtualRig:
         k = 0
         omega_p = sc.omega_p_rad_per_s(0.0)
         self.log.record(0, plant_row(self.plant, omega_p), self._applied())
-        last_heard = time.monotonic()
+        last_heard, timeout_s = time.monotonic(), start_timeout_s
         while k < sc.ticks and not stop():
             msg = self.bus.recv(timeout=0.05)
             self.faults.restore_link()
             if msg is None:
                 if time.monotonic() - last_heard > timeout_s:
-                    raise TimeoutError(f"lockstep: no sync for {timeout_s:.0f} s at tick {k}")
+                    raise TimeoutError(f"lockstep: no frame from the controller for "
+                                       f"{timeout_s:g} s at tick {k}")  # fmt: skip
                 continue
-            last_heard = time.monotonic()
+            last_heard, timeout_s = time.monotonic(), silence_timeout_s
             # In lockstep, amplifier time is tick time: a command is valid for its tick.
             frame = self._handle(msg, k * sc.t_s_s)
             if frame is not None and frame.name == "RIGCTL_HEARTBEAT":

@@ -1,0 +1,74 @@
+"""The lockstep virtual rig ends promptly when its controller has gone without a word, and
+tells the times of its faults on the scenario's clock."""
+
+import itertools
+import logging
+import threading
+import time
+
+import can
+import pytest
+
+from drivers.codec import SYNC_HELLO, FrameCodec
+from virtual_rig.faults import FaultInjector, parse_fault
+from virtual_rig.nodes import VirtualRig
+
+_channels = itertools.count()
+
+
+def lockstep_rig(scenario, **timeouts):
+    """A lockstep rig thread on a fresh virtual channel; its end: (error, seconds run)."""
+    channel = f"rigctl-rig-end-{next(_channels)}"
+    rig_bus = can.Bus(interface="virtual", channel=channel)
+    ended: dict = {}
+
+    def run() -> None:
+        start = time.monotonic()
+        try:
+            VirtualRig(rig_bus, scenario).run_lockstep(**timeouts)
+        except TimeoutError as exc:
+            ended["error"] = str(exc)
+        finally:
+            ended["after_s"] = time.monotonic() - start
+            rig_bus.shutdown()
+
+    return threading.Thread(target=run, daemon=True), channel, ended
+
+
+def test_a_controller_gone_silent_ends_the_rig_after_the_silence_timeout(paper):
+    """The controller asked for tick 0's samples, then died without its SAFE_STOP
+    heartbeat (killed, or the frame lost): the rig waited 60 s for it."""
+    thread, channel, ended = lockstep_rig(paper, start_timeout_s=30.0, silence_timeout_s=0.3)
+    thread.start()
+    controller = can.Bus(interface="virtual", channel=channel)
+    try:
+        controller.send(FrameCodec().encode("LOCKSTEP_SYNC", {"SYNC_TICK": SYNC_HELLO}))
+        thread.join(10)
+    finally:
+        controller.shutdown()
+    assert not thread.is_alive()
+    assert ended["error"] == "lockstep: no frame from the controller for 0.3 s at tick 0"
+    assert 0.3 <= ended["after_s"] < 3.0
+
+
+def test_before_the_controllers_first_frame_the_rig_waits_its_start_timeout(paper):
+    """The controller's start (imports, warm-up, certificate gate) may take long."""
+    thread, _, ended = lockstep_rig(paper, start_timeout_s=1.0, silence_timeout_s=0.1)
+    thread.start()
+    thread.join(10)
+    assert ended["error"] == "lockstep: no frame from the controller for 1 s at tick 0"
+    assert ended["after_s"] >= 1.0
+
+
+@pytest.mark.parametrize("now_s", [0.0, 1.25, 79.95])
+def test_a_faults_first_action_is_logged_on_the_scenario_clock(caplog, now_s):
+    """Was the wall clock's epoch seconds (``fault drop active from 1797301163.194957``)."""
+    bus = can.Bus(interface="virtual", channel=f"rigctl-rig-end-{next(_channels)}")
+    try:
+        faults = FaultInjector(bus, FrameCodec(), (parse_fault("drop:DP_SENSOR@0+100"),))
+        with caplog.at_level(logging.WARNING, logger="virtual_rig"):
+            faults.send_sample("DP_SENSOR", {"DP_PA": 1e5}, now_s)
+            faults.send_sample("DP_SENSOR", {"DP_PA": 1e5}, now_s + 0.01)
+    finally:
+        bus.shutdown()
+    assert [r.getMessage() for r in caplog.records] == [f"fault drop active from {now_s:.3f} s"]
