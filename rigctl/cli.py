@@ -11,17 +11,16 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 from rigctl import preflight
 from rigctl.analysis import verify
 from rigctl.bench import register as register_bench
 from rigctl.campaign import register as register_campaign
-from rigctl.cli_common import add_version, plain_help, run_command
+from rigctl.cli_common import add_version, plain_help, run_command, write_output
 from rigctl.compare import register as register_compare
 from rigctl.control.registry import choose as choose_controller
-from rigctl.errors import EXIT_OUTPUT, OutputError, RigctlError, writing
+from rigctl.errors import EXIT_OUTPUT, RigctlError, writing
 from rigctl.params import CONFIG_DIR, ConfigError
 from rigctl.replay import register_replay
 from rigctl.runtime.loop import DEFAULT_SPIN_S
@@ -175,7 +174,8 @@ def _run(args: argparse.Namespace) -> int:
         bus.shutdown()
         _close_sink(sink)
         if args.trace:
-            written = _write("--trace", args.trace, lambda: loop.save_trace(str(args.trace)))
+            written = write_output("rigctl", "--trace", args.trace,
+                                   lambda: loop.save_trace(str(args.trace)))  # fmt: skip
     # the peak resident memory (getrusage reports KiB on Linux)
     stats = loop.stats.summary() | {
         "rss_max_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -190,7 +190,8 @@ def _run(args: argparse.Namespace) -> int:
                   "exit_code": outcome.exit_code, "message": outcome.message,
                   "frame_errors": loop.rig.frame_errors, "scheduler": stats}  # fmt: skip
         text = json.dumps(report, indent=2, sort_keys=True) + "\n"
-        written &= _write("--report", args.report, lambda: args.report.write_text(text))
+        written &= write_output("rigctl", "--report", args.report,
+                                lambda: args.report.write_text(text))  # fmt: skip
     if outcome.exit_code:
         print(f"rigctl: error: {outcome.message}", file=sys.stderr)
         return outcome.exit_code
@@ -198,18 +199,6 @@ def _run(args: argparse.Namespace) -> int:
     if stop.signal is not None:
         return 128 + stop.signal
     return 0 if written else EXIT_OUTPUT
-
-
-def _write(option: str, path: Path, write: Callable[[], object]) -> bool:
-    """``write()`` an output of the run; if it fails, one line naming ``option`` and False
-    (the run's own outcome still decides the exit code first)."""
-    try:
-        with writing(option, path):
-            write()
-    except OutputError as exc:
-        print(f"rigctl: {exc}", file=sys.stderr)
-        return False
-    return True
 
 
 def _close_sink(sink) -> None:

@@ -10,8 +10,9 @@ import signal
 import sys
 from collections.abc import Callable
 from importlib.metadata import version
+from pathlib import Path
 
-from rigctl.errors import EXIT_OUTPUT, OutputError
+from rigctl.errors import EXIT_OUTPUT, OutputError, writing
 
 # :role:`target`, :role:`~a.b.name` (shown as name) or :role:`text <target>` (shown as text)
 _ROLE = re.compile(r":[a-z]+(?::[a-z]+)?:`(~?)([^`<]*?)\s*(?:<[^>]*>)?`")
@@ -63,3 +64,15 @@ def run_command(prog: str, command: Callable[[], int]) -> int:
     except OutputError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return EXIT_OUTPUT
+
+
+def write_output(prog: str, option: str, path: Path, write: Callable[[], object]) -> bool:
+    """``write()`` the output of ``option`` after the work; if it fails, one line naming it
+    and False (for a command whose own outcome decides its exit code first)."""
+    try:
+        with writing(option, path):
+            write()
+    except OutputError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return False
+    return True

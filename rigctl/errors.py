@@ -33,5 +33,6 @@ def writing(option: str, path: Path) -> Iterator[None]:
     try:
         yield
     except OSError as exc:
-        where = f"{exc.filename}: " if exc.filename not in (None, str(path)) else ""
+        inside = exc.filename is not None and str(exc.filename) != str(path)
+        where = f"{exc.filename}: " if inside else ""
         raise OutputError(f"{option} {path}: {where}{exc.strerror or exc}") from exc

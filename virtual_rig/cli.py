@@ -12,8 +12,8 @@ from pathlib import Path
 
 from drivers.bus import BusConfigError, open_bus
 from rigctl import preflight
-from rigctl.cli_common import add_version, plain_help, run_command
-from rigctl.errors import RigctlError
+from rigctl.cli_common import add_version, plain_help, run_command, write_output
+from rigctl.errors import EXIT_OUTPUT, RigctlError
 from rigctl.params import MAX_DURATION_S, ConfigError, Fault, Scenario
 from rigctl.runtime.signals import StopRequest
 from rigctl.telemetry.queue import TelemetryError
@@ -99,8 +99,10 @@ def _run(argv: list[str] | None) -> int:
                 truth.close()
             except TelemetryError as exc:  # in serve mode the controller's proxy may be gone
                 log.warning("rerun: %s", exc)
-        if args.trace:
-            rig.log.save(str(args.trace), rig.events)
+        if args.trace and not write_output(
+            "virtual-rig", "--trace", args.trace, lambda: rig.log.save(str(args.trace), rig.events)
+        ):
+            code = code or EXIT_OUTPUT  # the rig's own outcome first
     injected = {name: n for name, n in rig.faults.injected.items() if n}
     if injected:
         log.info("faults injected (frames or steps): %s", injected)
