@@ -17,6 +17,7 @@ import pytest
 from rigctl.cli import build_parser
 from rigctl.cli_common import plain_text
 from rigctl.params import load_scenario
+from virtual_rig.cli import build_parser as build_rig_parser
 
 from . import cli_probe
 from .conftest import SCENARIOS
@@ -29,7 +30,8 @@ MARKUP = re.compile(r":[a-z]+:`|``")
 def subcommands() -> dict[str, argparse.ArgumentParser]:
     parser = build_parser()
     (sub,) = (a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    return {"rigctl": parser} | {f"rigctl {name}": p for name, p in sub.choices.items()}
+    commands = {"rigctl": parser} | {f"rigctl {name}": p for name, p in sub.choices.items()}
+    return commands | {"virtual-rig": build_rig_parser()}
 
 
 @pytest.mark.parametrize(("program", "module"), [("rigctl", "rigctl.cli"),
@@ -43,10 +45,7 @@ def test_version_is_the_installed_packages(program, module):
 
 def test_every_help_text_is_plain_text_and_every_option_has_one():
     helps = {name: p.format_help() for name, p in subcommands().items()}
-    rig = cli_probe.virtual_rig(["--help"])
-    assert rig.code == 0
-    helps["virtual-rig"] = rig.stdout
-    assert {"rigctl sim", "rigctl run", "rigctl demo", "rigctl verify", "rigctl replay",
+    assert {"virtual-rig", "rigctl sim", "rigctl run", "rigctl demo", "rigctl verify", "rigctl replay",
             "rigctl compare", "rigctl campaign", "rigctl bench"} <= helps.keys()  # fmt: skip
     marked = {name: MARKUP.findall(text) for name, text in helps.items() if MARKUP.search(text)}
     assert not marked

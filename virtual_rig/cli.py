@@ -26,10 +26,10 @@ RIG_PRIORITY = 45  # SCHED_FIFO, below the controller loop's 50
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_command("virtual-rig", lambda: _run(argv))
+    return run_command("virtual-rig", lambda: _run(build_parser().parse_args(argv)))
 
 
-def _run(argv: list[str] | None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="virtual-rig", description=__doc__)
     add_version(parser)
     parser.add_argument("--bus", default="auto", help="socketcan:vcan0 | udp_multicast | auto")
@@ -47,7 +47,10 @@ def _run(argv: list[str] | None) -> int:
     )  # fmt: skip
     add_rerun_arguments(parser)
     plain_help(parser)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="virtual-rig: %(message)s")
     log = logging.getLogger("virtual_rig")
     problems = preflight.outputs(args, rerun_files="rig")
