@@ -191,8 +191,17 @@ def test_sigint_ends_a_long_command_with_130_in_one_line(command, tmp_configs, t
         "replay": lambda: ["replay", str(request.getfixturevalue("long_recording"))],
     }[command]()  # fmt: skip
     done = interrupted(argv)
+    interrupted_in_one_line(done)
+    if command != "campaign":  # nothing else of theirs writes to stderr
+        assert done.stderr == "rigctl: interrupted (SIGINT)\n"
+
+
+def interrupted_in_one_line(done: subprocess.CompletedProcess) -> None:
+    """Exit 130 with the one line; no traceback, nor anything ignored at exit (a line that
+    Dask's own logging may add under load, a warning, is not the command's)."""
     assert done.returncode == 130, done.stderr
-    assert done.stderr == "rigctl: interrupted (SIGINT)\n"
+    assert "rigctl: interrupted (SIGINT)" in done.stderr.splitlines()
+    assert "Traceback" not in done.stderr and "Exception" not in done.stderr, done.stderr
 
 
 @pytest.mark.parametrize("after_s", [0.1, 0.4, 0.8, 1.2])
@@ -201,5 +210,4 @@ def test_sigint_while_the_campaigns_cluster_starts_ends_it_cleanly(tmp_configs, 
     exit hook could not close: a traceback after the one line."""
     done = interrupted(["campaign", long_scenario(tmp_configs), "--samples", "2", "--controllers",
                         "full", "--workers", "1", "--out", str(tmp_path)], after_s)  # fmt: skip
-    assert done.returncode == 130, done.stderr
-    assert done.stderr == "rigctl: interrupted (SIGINT)\n"
+    interrupted_in_one_line(done)
