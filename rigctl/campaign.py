@@ -37,6 +37,7 @@ import json
 import logging
 import math
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -47,7 +48,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from rigctl import preflight
-from rigctl.errors import RigctlError
+from rigctl.errors import RigctlError, writing
 from rigctl.params import CONFIG_DIR, ConfigError, RigParams, read_toml
 
 if TYPE_CHECKING:
@@ -182,13 +183,31 @@ def dask_client(workers: int, scheduler: str | None = None) -> Iterator[Any]:
             yield client
         return
     # loopback only, no dashboard; one thread a worker (the runs are CPU-bound numpy)
-    with (
-        LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                     dashboard_address=None, worker_dashboard_address=None,
-                     silence_logs=logging.ERROR) as cluster,
-        Client(cluster) as client,
-    ):  # fmt: skip
+    with _sigint_deferred() as interrupted:  # a cluster cut off while it starts cannot close
+        cluster = LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+            worker_dashboard_address=None,
+            silence_logs=logging.ERROR,
+        )
+    with cluster, Client(cluster) as client:
+        if interrupted:
+            raise KeyboardInterrupt
         yield client
+
+
+@contextlib.contextmanager
+def _sigint_deferred() -> Iterator[list[int]]:
+    """A SIGINT in the block does not interrupt it: it is noted in the list yielded."""
+    received: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, _frame: received.append(signum))
+    try:
+        yield received
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def run_campaign(
@@ -319,7 +338,7 @@ def _run(args: argparse.Namespace) -> int:
 
     from rigctl.compare import controller_list
 
-    problems: list[str] = []
+    problems = preflight.outputs(args)
     names = controller_list(args.controllers, problems)
     scenarios = [sc for p in args.scenarios if (sc := preflight.scenario(p, problems))]
     if len({sc.name for sc in scenarios}) != len(scenarios):
@@ -328,9 +347,6 @@ def _run(args: argparse.Namespace) -> int:
         uncertainty = load_uncertainty(args.uncertainty)
     except ConfigError as exc:
         problems.extend(exc.problems)
-    target = args.out if args.out.exists() else args.out.parent
-    if not target.is_dir() or not os.access(target, os.W_OK):
-        problems.append(f"--out {args.out}: not a writable directory (nor one that can be made)")
     try:
         import distributed  # noqa: F401  (the campaign extra)
     except ImportError:
@@ -348,7 +364,8 @@ def _run(args: argparse.Namespace) -> int:
         print(f"rigctl: {exc}", file=sys.stderr)
         return 2
     wall = time.perf_counter() - start
-    doc = write_outputs(rows, args.out, plot)
+    with writing("--out", args.out):
+        doc = write_outputs(rows, args.out, plot)
     print(format_summary(doc))
     print(f"rigctl: {len(rows)} runs in {wall:.1f} s; wrote {args.out}/runs.csv, summary.json"
           + (", hist_*.png" if plot else " (no histograms: needs matplotlib)"))  # fmt: skip

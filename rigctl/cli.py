@@ -1,4 +1,6 @@
-"""Command line: ``rigctl sim`` (virtual time) and ``rigctl run`` (over CAN)."""
+"""``rigctl``: the torque controller of the hydrostatic transmission test rig (Dang &
+Aschemann) in virtual time (sim, compare, campaign), on a CAN bus (run, demo with the
+virtual rig), and the tools around it (verify, replay, bench)."""
 
 from __future__ import annotations
 
@@ -15,10 +17,11 @@ from rigctl import preflight
 from rigctl.analysis import verify
 from rigctl.bench import register as register_bench
 from rigctl.campaign import register as register_campaign
+from rigctl.cli_common import add_version, plain_help, run_command, write_output
 from rigctl.compare import register as register_compare
 from rigctl.control.registry import choose as choose_controller
-from rigctl.errors import RigctlError
-from rigctl.params import ConfigError
+from rigctl.errors import EXIT_OUTPUT, RigctlError, writing
+from rigctl.params import CONFIG_DIR, ConfigError
 from rigctl.replay import register_replay
 from rigctl.runtime.loop import DEFAULT_SPIN_S
 from rigctl.runtime.signals import die_with_parent
@@ -81,12 +84,14 @@ def _sim(args: argparse.Namespace) -> int:
             f"2 % settling ≤ {rep['step_settling_max_s']:.2f} s"
         )
     if args.report:
-        args.report.write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
+        with writing("--report", args.report):
+            args.report.write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
     if args.plot:
         from rigctl.plots import write_figures
 
-        for path in write_figures(result, args.plot):
-            print(f"wrote {path}")
+        with writing("--plot", args.plot):
+            for path in write_figures(result, args.plot):
+                print(f"wrote {path}")
     return 0
 
 
@@ -161,6 +166,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.wait_rearm:
         print(f"rigctl: after a safe stop, re-arm with: kill -USR1 {os.getpid()}")
     started = time.monotonic()
+    written = True  # every output (checked before the run; the disk may still fill up)
     try:
         outcome = loop.run(stop=stop, rearm=RearmRequest())
     finally:
@@ -168,10 +174,8 @@ def _run(args: argparse.Namespace) -> int:
         bus.shutdown()
         _close_sink(sink)
         if args.trace:
-            try:
-                loop.save_trace(str(args.trace))
-            except OSError as exc:  # checked before the run; the disk may still fill up
-                print(f"rigctl: --trace {args.trace}: {exc}", file=sys.stderr)
+            written = write_output("rigctl", "--trace", args.trace,
+                                   lambda: loop.save_trace(str(args.trace)))  # fmt: skip
     # the peak resident memory (getrusage reports KiB on Linux)
     stats = loop.stats.summary() | {
         "rss_max_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -185,12 +189,16 @@ def _run(args: argparse.Namespace) -> int:
         report = {"scenario": scenario.name, "bus": str(spec), "mode": mode,
                   "exit_code": outcome.exit_code, "message": outcome.message,
                   "frame_errors": loop.rig.frame_errors, "scheduler": stats}  # fmt: skip
-        args.report.write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+        text = json.dumps(report, indent=2, sort_keys=True) + "\n"
+        written &= write_output("rigctl", "--report", args.report,
+                                lambda: args.report.write_text(text))  # fmt: skip
     if outcome.exit_code:
         print(f"rigctl: error: {outcome.message}", file=sys.stderr)
         return outcome.exit_code
     # stopped by a signal: the shell's convention, 128 + its number (130 for Ctrl-C)
-    return 0 if stop.signal is None else 128 + stop.signal
+    if stop.signal is not None:
+        return 128 + stop.signal
+    return 0 if written else EXIT_OUTPUT
 
 
 def _close_sink(sink) -> None:
@@ -294,7 +302,10 @@ MAX_RIG_TIMEOUT_S = 3600.0  # longer, and a lost rig is not noticed for an hour
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rigctl", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    add_version(parser)
+    sub = parser.add_subparsers(
+        dest="command", required=True, help="what to do (rigctl COMMAND --help: its options)"
+    )
     sim = sub.add_parser("sim", help="closed loop against the virtual plant, in virtual time")
     sim.add_argument("scenario", type=Path, help="a scenario TOML (configs/scenarios/*.toml)")
     sim.add_argument("--report", type=Path, help="write the JSON report here")
@@ -334,7 +345,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(func=_run)
 
     demo = sub.add_parser("demo", help="virtual rig + controller on the default bus")
-    demo.add_argument("--scenario", type=Path, default=Path("configs/scenarios/paper.toml"))
+    demo.add_argument(
+        "--scenario",
+        type=Path,
+        default=CONFIG_DIR / "scenarios" / "paper.toml",
+        help="a scenario TOML (default: the package's configs/scenarios/paper.toml)",
+    )
     demo.add_argument("--bus", default="auto", help="socketcan:vcan0 | udp_multicast | auto")
     demo.add_argument("--lockstep", action="store_true", help="as fast as the CPU allows")
     add_telemetry_arguments(demo)
@@ -343,11 +359,18 @@ def build_parser() -> argparse.ArgumentParser:
     register_compare(sub)
     register_campaign(sub)
     register_bench(sub)
+    for name in ("verify", "bench"):  # commands that do not check their outputs themselves
+        command = sub.choices[name]
+        command.set_defaults(func=preflight.outputs_first(command.get_default("func")))
+    plain_help(parser)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    return run_command("rigctl", lambda: _dispatch(build_parser().parse_args(argv)))
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     try:
         return args.func(args)
     except ConfigError as exc:

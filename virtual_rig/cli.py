@@ -12,23 +12,32 @@ from pathlib import Path
 
 from drivers.bus import BusConfigError, open_bus
 from rigctl import preflight
-from rigctl.errors import RigctlError
+from rigctl.cli_common import add_version, plain_help, run_command, write_output
+from rigctl.errors import EXIT_OUTPUT, RigctlError
 from rigctl.params import MAX_DURATION_S, ConfigError, Fault, Scenario
 from rigctl.runtime.signals import StopRequest
 from rigctl.telemetry.queue import TelemetryError
 from rigctl.telemetry.rerun_options import add_rerun_arguments, open_rig_truth
 from virtual_rig.faults import parse_fault
-from virtual_rig.nodes import VirtualRig
+from virtual_rig.nodes import LOCKSTEP_SILENCE_TIMEOUT_S, LOCKSTEP_START_TIMEOUT_S, VirtualRig
 
 IP_LINK_TIMEOUT_S = 5.0
 RIG_PRIORITY = 45  # SCHED_FIFO, below the controller loop's 50
 
 
 def main(argv: list[str] | None = None) -> int:
+    return run_command("virtual-rig", lambda: _run(build_parser().parse_args(argv)))
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="virtual-rig", description=__doc__)
+    add_version(parser)
     parser.add_argument("--bus", default="auto", help="socketcan:vcan0 | udp_multicast | auto")
     parser.add_argument("--scenario", type=Path, required=True, help="scenario TOML")
-    parser.add_argument("--lockstep", action="store_true", help="advance on LOCKSTEP_SYNC")
+    parser.add_argument("--lockstep", action="store_true",
+                        help="advance on LOCKSTEP_SYNC; end with the controller (its SAFE_STOP "
+                             f"heartbeat), or {LOCKSTEP_SILENCE_TIMEOUT_S:g} s after its last "
+                             f"frame ({LOCKSTEP_START_TIMEOUT_S:g} s for its first)")  # fmt: skip
     parser.add_argument("--duration", type=preflight.seconds(0.0, MAX_DURATION_S),
                         help="real time: stop after this many s")  # fmt: skip
     parser.add_argument("--trace", type=Path, help="write the plant's truth here (.npz)")
@@ -37,7 +46,11 @@ def main(argv: list[str] | None = None) -> int:
         help="NAME:TARGET@START+DURATION[=PARAM], e.g. drop:DP_SENSOR@5+1",
     )  # fmt: skip
     add_rerun_arguments(parser)
-    args = parser.parse_args(argv)
+    plain_help(parser)
+    return parser
+
+
+def _run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="virtual-rig: %(message)s")
     log = logging.getLogger("virtual_rig")
     problems = preflight.outputs(args, rerun_files="rig")
@@ -89,8 +102,10 @@ def main(argv: list[str] | None = None) -> int:
                 truth.close()
             except TelemetryError as exc:  # in serve mode the controller's proxy may be gone
                 log.warning("rerun: %s", exc)
-        if args.trace:
-            rig.log.save(str(args.trace), rig.events)
+        if args.trace and not write_output(
+            "virtual-rig", "--trace", args.trace, lambda: rig.log.save(str(args.trace), rig.events)
+        ):
+            code = code or EXIT_OUTPUT  # the rig's own outcome first
     injected = {name: n for name, n in rig.faults.injected.items() if n}
     if injected:
         log.info("faults injected (frames or steps): %s", injected)
