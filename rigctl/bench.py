@@ -37,6 +37,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from rigctl import preflight
+from rigctl.errors import writing
 from rigctl.runtime.signals import die_with_parent
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -279,7 +280,8 @@ def _run(args: argparse.Namespace) -> int:
     results["machine"]["load_1min_end"] = os.getloadavg()[0]
     print(table(results))
     if args.json:
-        args.json.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
+        with writing("--json", args.json):
+            args.json.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
     return 0
 
 
