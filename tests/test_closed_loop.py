@@ -5,8 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-import rigctl.control.observer
-import rigctl.control.sdre_pi
+import rigctl.control.dare
 from rigctl.control.dare import residual, solve_dare
 from rigctl.params import load_scenario
 from rigctl.sim import report, report_text, simulate
@@ -104,16 +103,20 @@ def test_same_seed_gives_byte_identical_report(paper, paper_run):
 
 
 def test_every_tick_solves_its_riccati_equations(paper, monkeypatch):
-    """The warm-started solves of a real run satisfy eq. (23)/(41) to 1e-9."""
-    worst = []
+    """The warm-started solves of a real run satisfy eq. (23)/(41) to 1e-9 by the reference
+    formula (not the solver's own, which reports the same residual), and every solve that
+    was given a start (all but the first of each design) kept it: no cold fallback."""
+    worst, refused = [], []
 
     def checked(a, b, q, r, p0=None, **kw):
         sol = solve_dare(a, b, q, r, p0, **kw)
         worst.append(residual(a, b, q, r, sol.p))
+        assert abs(sol.residual - worst[-1]) <= 1e-13
+        refused.append(kw.get("k0") is not None and not sol.warm)
         return sol
 
-    monkeypatch.setattr(rigctl.control.sdre_pi, "solve_dare", checked)
-    monkeypatch.setattr(rigctl.control.observer, "solve_dare", checked)
+    monkeypatch.setattr(rigctl.control.dare, "solve_dare", checked)
     simulate(dataclasses.replace(paper, duration_s=20.0))
     assert len(worst) == 2 * 400
     assert max(worst) <= 1e-9
+    assert not any(refused)

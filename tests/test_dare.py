@@ -3,8 +3,12 @@
 import control
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.linalg import solve_discrete_are
 
-from rigctl.control.dare import DareError, residual, solve_dare
+import rigctl.control.dare
+from rigctl.control.dare import RESIDUAL_BOUND, DareError, _stein, residual, solve_dare
 from rigctl.control.observer import C_M, SdreObserver, observer_model
 from rigctl.control.sdre_pi import SdrePiFeedback, design_model
 
@@ -107,3 +111,139 @@ def test_unstabilisable_pair_raises():
     b = np.array([[0.0], [1.0]])
     with pytest.raises(DareError):
         solve_dare(a, b, np.eye(2), np.eye(1))
+
+
+# ------------------------------------------------------------ the fast warm solve
+
+
+def envelope(rig):
+    """(α_P, ω_P, α_M, ω_M) ranges of the rig's envelope (as rigctl verify grids it)."""
+    return ((-1.0, 1.0), (rig.omega_p_min_rad_per_s, rig.omega_p_max_rad_per_s),
+            (rig.eps_m, 1.0), (rig.omega_m_min_rad_per_s, rig.omega_m_max_rad_per_s))  # fmt: skip
+
+
+def scaled_pi(m, w):
+    """The PI design's DARE (23) as SdrePiFeedback solves it (Bryson-scaled, Q = I, R = 1)."""
+    s = np.array([w.dev_alpha_p, w.dev_dp_pa, w.dev_w_nm_s])
+    return m.a_wd * (s[None, :] / s[:, None]), (m.b_wd * (w.dev_u_fb_v / s))[:, None]
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 6])
+def test_stein_in_symmetric_unknowns_equals_the_kronecker_solve(n):
+    rng = np.random.default_rng(n)
+    for _ in range(20):
+        a_c = rng.normal(size=(n, n))
+        a_c *= rng.uniform(0.1, 0.99) / np.abs(np.linalg.eigvals(a_c)).max()  # stable
+        c = rng.normal(size=(n, n))
+        c = c + c.T
+        x = _stein(a_c, c)
+        kron = np.linalg.solve(np.eye(n * n) - np.kron(a_c.T, a_c.T), c.ravel()).reshape(n, n)
+        np.testing.assert_allclose(x, kron, rtol=1e-10, atol=1e-12 * np.abs(kron).max())
+        np.testing.assert_array_equal(x, x.T)
+
+
+def test_stein_with_reciprocal_eigenvalues_is_singular():
+    assert _stein(np.diag([2.0, 0.5]), np.eye(2)) is None  # 2 * 0.5 = 1
+
+
+@given(st.lists(st.tuples(*(st.floats(0.0, 1.0),) * 4), min_size=2, max_size=12))
+@settings(max_examples=40, deadline=None)
+def test_warm_solves_over_the_envelope_equal_dlqr_and_scipy(rig, paper, walk):
+    """Both designs followed by their trackers along a walk of operating points anywhere
+    in the envelope (neighbours or far apart): every gain equals control.dlqr's and P
+    SciPy's, at a residual within the bound, and a warm start is never refused.
+
+    At ω_M ~ 0 the motor angle leaves Δp (f_2 = 0 in eq. 37) and is unobservable: there
+    python-control's H is garbage (1e21), and the observer's is checked by A_ed - H C_m
+    being stable only."""
+    w = paper.controller
+    lo, hi = np.array(envelope(rig)).T
+    fb = SdrePiFeedback(w, T_S)
+    obs = SdreObserver(rig, w, T_S, np.zeros(6))
+    q_e, r_e = np.diag(w.q_observer()), np.diag(w.r_observer())
+    for u in walk:
+        ap, wp, am, om = lo + (hi - lo) * np.array(u)
+        m = design_model(ap, am, wp, T_S, rig)
+        k_ref, _, _ = control.dlqr(m.a_wd, m.b_wd[:, None], np.diag(w.q_feedback()), w.r_feedback())
+        np.testing.assert_allclose(fb.gain(m), k_ref[0], rtol=1e-7)
+        a, b = scaled_pi(m, w)
+        sol = fb.riccati.solve(a, b)
+        np.testing.assert_allclose(sol.p, solve_discrete_are(a, b, np.eye(3), np.eye(1)), rtol=1e-8)
+        assert sol.residual <= RESIDUAL_BOUND
+
+        a_ed, _ = observer_model(np.array([ap, am, 0.0, om, 0.0, 0.0]), wp, T_S, rig)
+        h, _ = obs.gains(a_ed)
+        assert np.abs(np.linalg.eigvals(a_ed - h @ C_M)).max() < 1.0
+        if om >= 1.0:
+            k_ref, _, _ = control.dlqr(a_ed.T, C_M.T, q_e, r_e)
+            np.testing.assert_allclose(h, k_ref.T, rtol=1e-6, atol=1e-14)
+    assert fb.riccati.cold_solves == obs.riccati.cold_solves == 0
+
+
+def test_tracker_takes_one_newton_step_along_a_smooth_sweep(rig, paper):
+    """The secant prediction: along a sweep of α_P, α_M and ω_P at the pace of the paper
+    scenario's references, one Hewer step per solve once the Jacobian is learnt (from the
+    last solution alone it takes two)."""
+    w = paper.controller
+    fb = SdrePiFeedback(w, T_S)
+    steps = []
+    for t in np.arange(0.0, 0.8, 0.1 * T_S):
+        m = design_model(0.5 * np.sin(t), 0.6 + 0.3 * np.cos(0.7 * t), 150 + 30 * np.sin(0.5 * t),
+                         T_S, rig)  # fmt: skip
+        steps.append(fb.riccati.solve(*scaled_pi(m, w)).iterations)
+    assert set(steps[5:]) == {1}
+    assert fb.riccati.cold_solves == 0
+
+
+def test_start_at_the_anti_stabilising_solution_is_refused():
+    """Newton from the gain of the DARE's other solution (p = 2 - sqrt 5 < 0 for a = 2, b =
+    q = r = 1) converges to it, residual ~0: P > 0 fails, and the doubling gives the
+    stabilising p = 2 + sqrt 5."""
+    a, b, one = np.array([[2.0]]), np.array([[1.0]]), np.eye(1)
+    p_other = 2.0 - np.sqrt(5.0)
+    sol = solve_dare(a, b, one, one, np.array([[p_other]]))
+    assert not sol.warm
+    np.testing.assert_allclose(sol.p, [[2.0 + np.sqrt(5.0)]], rtol=1e-12)
+    assert abs(2.0 - sol.k[0, 0]) < 1.0
+
+
+def refused_tracker(paper, rig):
+    fb = SdrePiFeedback(paper.controller, T_S)
+    first = scaled_pi(design_model(0.1, 0.8, 150.0, T_S, rig), paper.controller)
+    fb.riccati.solve(*first)  # cold, not counted
+    return fb, scaled_pi(design_model(0.11, 0.8, 150.0, T_S, rig), paper.controller)
+
+
+def test_tracker_counts_a_warm_start_leading_to_a_non_stabilising_solution(rig, paper, monkeypatch):
+    fb, (a, b) = refused_tracker(paper, rig)
+    monkeypatch.setattr(fb.riccati, "predict", lambda a: np.zeros((1, 3)))  # A_c = A: |λ| = 1
+    sol = fb.riccati.solve(a, b)
+    assert not sol.warm and fb.riccati.cold_solves == 1
+    np.testing.assert_allclose(sol.p, solve_discrete_are(a, b, np.eye(3), np.eye(1)), rtol=1e-8)
+    assert residual(a, b, np.eye(3), np.eye(1), sol.p) <= RESIDUAL_BOUND
+
+
+def test_tracker_counts_a_warm_solve_whose_residual_is_above_the_bound(rig, paper, monkeypatch):
+    """A Stein solve that lost accuracy (its solution off by 1e-6): Newton stalls at a
+    residual ~1e-6, the check refuses it, the doubling (no Stein solve) solves it, counted;
+    the next tick's warm start is refused again while the fault lasts."""
+    fb, (a, b) = refused_tracker(paper, rig)
+    real = rigctl.control.dare._stein
+    monkeypatch.setattr(rigctl.control.dare, "_stein", lambda a_c, c: real(a_c, c) * (1 + 1e-6))
+    for _ in range(2):
+        sol = fb.riccati.solve(a, b)
+        assert not sol.warm and sol.residual <= RESIDUAL_BOUND
+    assert fb.riccati.cold_solves == 2
+    monkeypatch.undo()
+    assert fb.riccati.solve(a, b).warm and fb.riccati.cold_solves == 2
+
+
+def test_controller_exposes_its_cold_solves(paper, monkeypatch):
+    from rigctl.control.tick import scenario_controller
+
+    ctrl = scenario_controller(paper)
+    ctrl.step(0.0, 0.0, 150.0, 0.0, 0.9)
+    assert ctrl.cold_solves == 0
+    monkeypatch.setattr(ctrl.observer.riccati, "predict", lambda a: np.zeros((2, 6)))
+    ctrl.step(0.0, 0.0, 150.0, 0.0, 0.9)
+    assert ctrl.cold_solves == 1

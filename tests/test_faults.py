@@ -99,14 +99,14 @@ def test_babbling_node_is_survived(paper):
 
 def test_numerical_failure_is_a_safe_stop_not_a_crash(paper, monkeypatch):
     calls = itertools.count()
-    real = rigctl.control.sdre_pi.solve_dare
+    real = rigctl.control.sdre_pi.SdrePiFeedback.gain
 
-    def failing(*args, **kwargs):
+    def failing(self, m):
         if next(calls) == 40:
             raise DareError("injected: no stabilising solution")
-        return real(*args, **kwargs)
+        return real(self, m)
 
-    monkeypatch.setattr(rigctl.control.sdre_pi, "solve_dare", failing)
+    monkeypatch.setattr(rigctl.control.sdre_pi.SdrePiFeedback, "gain", failing)
     loop, _, outcome = run_with_faults(paper, [], duration_s=4.0)
     assert outcome.exit_code == Cause.NUMERICAL
     assert "no stabilising solution" in outcome.message

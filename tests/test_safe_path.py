@@ -124,7 +124,7 @@ def test_warm_up_failure_is_numerical_with_safe_frames(paper, monkeypatch):
     def no_solution(*args, **kwargs):
         raise DareError("injected: no stabilising solution")
 
-    monkeypatch.setattr(rigctl.control.sdre_pi, "solve_dare", no_solution)
+    monkeypatch.setattr(rigctl.control.sdre_pi.SdrePiFeedback, "gain", no_solution)
     _, _, outcome, frames = run_over_virtual_bus(short(paper, 1.0), lockstep=False)
     assert outcome.exit_code == Cause.NUMERICAL
     assert outcome.message.startswith("no start: warm-up step failed: injected")

@@ -96,6 +96,12 @@ class HstController:
             else None
         )
 
+    @property
+    def cold_solves(self) -> int:
+        """The ticks whose Riccati equation (23) or (41) refused its warm start and was
+        solved cold instead (rigctl.control.dare.DareTracker), so far."""
+        return self.feedback.riccati.cold_solves + self.observer.riccati.cold_solves
+
     def step(
         self,
         dp_pa: float,

@@ -8,46 +8,71 @@ for x(k+1) = A x(k) + B u(k) with cost sum x'Qx + u'Ru. The observer's filter Ri
 equation (ERRATA 4) is the same equation for (A', C'): its gain ``K`` is ``H'``.
 
 SDRE control re-solves this every tick for matrices that change little from one tick to
-the next, so the solve is warm-started: Newton's method (Hewer's iteration) from the
-previous tick's solution, each step an exact Lyapunov solve. It converges quadratically,
-which is why one or two steps reach machine precision. A cold start, or a warm start whose
-gain no longer stabilises the new matrices, falls back to the structured doubling
-algorithm (Chu, Fan & Lin 2005), which needs no stabilising initial gain. Both are plain
-numpy on small dense matrices: no scipy import on the runtime's path.
+the next, so the solve is warm-started: Newton's method (Hewer's iteration) from a start
+near the solution, each step an exact Stein (discrete Lyapunov) solve in the n(n+1)/2
+unknowns of the symmetric P, one LU solve (6 unknowns for the PI design, 21 for the
+observer, instead of the n²×n² Kronecker system). It converges quadratically: from
+:class:`DareTracker`'s secant prediction of the gain one step reaches the tolerance on
+almost every tick. Every iterate's relative residual is computed with its gain (they
+share the products), so every warm solve is checked: it is accepted only with a residual
+at most ``tol`` (and never above :data:`RESIDUAL_BOUND`) and P > 0, which for Q > 0 makes
+it the stabilising solution. Otherwise, and on a cold start, the structured doubling algorithm
+(Chu, Fan & Lin 2005) solves it, which needs no stabilising initial gain; its result is
+checked against the same bound. Both are plain numpy on small dense matrices: no scipy
+import on the runtime's path.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import functools
+import math
+from typing import NamedTuple
 
 import numpy as np
 
 from rigctl.errors import RigctlError
+
+RESIDUAL_BOUND = 1e-9  # the largest relative residual (see `residual`) a solve may return
 
 
 class DareError(RigctlError, ArithmeticError):
     """The Riccati equation has no stabilising solution the solver could find."""
 
 
-@dataclass(frozen=True)
-class DareSolution:
+class DareSolution(NamedTuple):
     p: np.ndarray  # the stabilising solution P = P' > 0
     k: np.ndarray  # the gain (R + B'PB)^-1 B'PA
+    m: np.ndarray  # (R + B'PB)^-1 B'P, so K = M A; for the dual (41) M' is the filter gain
     iterations: int
     warm: bool  # True when Newton's method from the given start converged
+    residual: float  # its relative residual, as `residual` defines it
 
 
 def gain(a: np.ndarray, b: np.ndarray, r: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Eq. (24) with the missing A restored (ERRATA 3): K = (R + B'PB)^-1 B'PA."""
+    return _gain_m(b, r, p)[1] @ a
+
+
+def _gain_m(b: np.ndarray, r: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """B'P and M = S^-1 B'P for the SPD S = R + B'PB: a division for one input, Cramer's
+    rule for two (the observer's two outputs), not a LAPACK call."""
     bt_p = b.T @ p
-    rhs = bt_p @ a
-    if r.shape[0] == 1:  # scalar input: a division, not a LAPACK call
-        return rhs / (r[0, 0] + bt_p @ b[:, 0])
     s = r + bt_p @ b
-    if r.shape[0] == 2:  # two inputs (the observer's two outputs): Cramer's rule on SPD S
-        det = s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0]
-        return np.array([[s[1, 1], -s[0, 1]], [-s[1, 0], s[0, 0]]]) @ rhs / det
-    return np.linalg.solve(s, rhs)
+    if s.shape[0] == 1:
+        return bt_p, bt_p / s[0, 0]
+    if s.shape[0] == 2:
+        (s00, s01), (s10, s11) = s.tolist()
+        det = s00 * s11 - s01 * s10
+        return bt_p, np.array(((s11 / det, -s01 / det), (-s10 / det, s00 / det))) @ bt_p
+    return bt_p, np.linalg.solve(s, bt_p)
+
+
+def _iterate(a, b, q, r, p) -> tuple[np.ndarray, np.ndarray, float]:
+    """K and M of P, and its relative residual, from the DARE in its filter form
+    A'(P - PB S^-1 B'P)A + Q - P (the same as `residual`'s, with the products shared)."""
+    bt_p, m = _gain_m(b, r, p)
+    res = a.T @ (p - bt_p.T @ m) @ a + q - p
+    return m @ a, m, math.sqrt(np.vdot(res, res) / np.vdot(p, p))
 
 
 def residual(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, p: np.ndarray) -> float:
@@ -64,57 +89,103 @@ def solve_dare(
     r: np.ndarray,
     p0: np.ndarray | None = None,
     *,
+    k0: np.ndarray | None = None,
     tol: float = 1e-12,
     max_iter: int = 60,
 ) -> DareSolution:
-    """Stabilising solution of the DARE, warm-started from ``p0`` when given.
+    """Stabilising solution of the DARE, warm-started from the gain ``k0`` or, without it,
+    from the gain of ``p0``, when given.
 
-    Raises :class:`DareError` when neither method converges within ``max_iter`` steps
-    (the pair is not stabilisable, or the data are not finite).
+    ``tol`` is the relative residual at which Newton's method has converged (at most
+    :data:`RESIDUAL_BOUND`), and the doubling's relative step. Raises :class:`DareError`
+    when neither method converges within ``max_iter`` steps to a residual within
+    :data:`RESIDUAL_BOUND` (the pair is not stabilisable, or the data are not finite).
     """
-    if p0 is not None:
-        warm = _newton(a, b, q, r, p0, tol, max_iter)
+    if k0 is None and p0 is not None:
+        k0 = gain(a, b, r, p0)
+    if k0 is not None:
+        warm = _newton(a, b, q, r, k0, min(tol, RESIDUAL_BOUND), max_iter)
         if warm is not None:
             return warm
     return _doubling(a, b, q, r, tol, max_iter)
 
 
-def _newton(a, b, q, r, p, tol, max_iter) -> DareSolution | None:
-    """Hewer's iteration: P_{j+1} solves P = A_c' P A_c + Q + K_j' R K_j, A_c = A - B K_j.
+def _newton(a, b, q, r, k, tol, max_iter) -> DareSolution | None:
+    """Hewer's iteration from the gain K_0: P_{j+1} solves P = A_c' P A_c + Q + K_j' R K_j,
+    A_c = A - B K_j, and K_{j+1} is its gain.
 
-    The step is the error of the previous iterate, and the error after a step is of the
-    order of the step squared, so a step below sqrt(tol) leaves an error near tol.
-    Returns None when the start does not lead to the stabilising solution.
+    Stops at a residual within ``tol``, or where the residual stops falling (the round-off
+    floor, or a start outside the quadratic convergence); returns None unless the last
+    iterate is within RESIDUAL_BOUND and P > 0 (Cholesky succeeds).
     """
-    n = a.shape[0]
-    diagonal = slice(None, None, n * n + 1)
-    stop = np.sqrt(tol)
-    for j in range(1, max_iter + 1):
-        k = gain(a, b, r, p)
-        a_c = a - b @ k
-        q_k = q + k.T @ r @ k
-        # Kronecker form of the Lyapunov equation: exact, and for n <= 6 cheaper in numpy
-        # than Bartels-Stewart; a singular system means A_c has reciprocal eigenvalues.
-        at = a_c.T
-        lyap = (at[:, None, :, None] * -at[None, :, None, :]).reshape(n * n, n * n)
-        lyap.flat[diagonal] += 1.0  # I - A_c' ⊗ A_c'
-        try:
-            p_new = np.linalg.solve(lyap, q_k.reshape(-1)).reshape(n, n)
-        except np.linalg.LinAlgError:
+    rel = best = math.inf
+    steps = 0
+    while steps < max_iter:
+        steps += 1
+        p = _stein(a - b @ k, q + k.T @ r @ k)
+        if p is None:
             return None
-        p_new = 0.5 * (p_new + p_new.T)
-        step = np.abs(p_new - p).max()
-        p = p_new
-        if not np.isfinite(step):
-            return None
-        if step <= stop * np.abs(p).max():
-            # a fixed point; it is the stabilising one only if P > 0 (Cholesky succeeds)
-            try:
-                np.linalg.cholesky(p)
-            except np.linalg.LinAlgError:
-                return None
-            return DareSolution(p, gain(a, b, r, p), j, True)
-    return None
+        k, m, rel = _iterate(a, b, q, r, p)
+        if rel <= tol or not rel < best:  # converged, stalled, or not finite
+            break
+        best = rel
+    if not rel <= RESIDUAL_BOUND:
+        return None
+    try:
+        np.linalg.cholesky(p)
+    except np.linalg.LinAlgError:
+        return None
+    return DareSolution(p, k, m, steps, True, rel)
+
+
+class _SteinTables(NamedTuple):
+    """Index tables of the Stein equation X - A_c' X A_c = C in the unknowns X_st, s <= t."""
+
+    first: np.ndarray  # (N, N) flat index of A_c[s,i] A_c[t,j] in outer(A_c, A_c), row (i, j)
+    second: np.ndarray  # (N, N) likewise of A_c[t,i] A_c[s,j]
+    weight: np.ndarray  # (N,) 1/2 on the diagonal unknowns, where the two products are one
+    eye: np.ndarray  # (N, N)
+    upper: np.ndarray  # (N,) flat index of C_ij, i <= j, in the n×n C
+    full: np.ndarray  # (n, n) index of X_ij among the unknowns
+
+
+@functools.cache
+def _stein_tables(n: int) -> _SteinTables:
+    rows, cols = np.triu_indices(n)
+    i, j = rows[:, None], cols[:, None]  # the equation (i, j)
+    s, t = rows[None, :], cols[None, :]  # the unknown X_st = X_ts
+    nn = n * n
+    full = np.empty((n, n), dtype=np.intp)
+    full[rows, cols] = full[cols, rows] = np.arange(len(rows))
+    tables = _SteinTables(
+        first=(s * n + i) * nn + t * n + j,
+        second=(t * n + i) * nn + s * n + j,
+        weight=np.where(rows == cols, 0.5, 1.0),
+        eye=np.eye(len(rows)),
+        upper=rows * n + cols,
+        full=full,
+    )
+    for table in tables:
+        table.setflags(write=False)
+    return tables
+
+
+def _stein(a_c: np.ndarray, c: np.ndarray) -> np.ndarray | None:
+    """The symmetric X of X = A_c' X A_c + C (C symmetric), or None if A_c has a pair of
+    reciprocal eigenvalues (the equation is singular).
+
+    (A_c' X A_c)_ij = sum_st A_c[s,i] X_st A_c[t,j]: for s < t the unknown X_st = X_ts
+    takes both products, for s = t one (the weight halves their sum there).
+    """
+    t = _stein_tables(a_c.shape[0])
+    flat = a_c.ravel()
+    products = (flat[:, None] * flat).ravel()
+    lhs = t.eye - (products[t.first] + products[t.second]) * t.weight
+    try:
+        x = np.linalg.solve(lhs, c.ravel()[t.upper])
+    except np.linalg.LinAlgError:
+        return None
+    return x[t.full]
 
 
 def _doubling(a, b, q, r, tol, max_iter) -> DareSolution:
@@ -139,5 +210,59 @@ def _doubling(a, b, q, r, tol, max_iter) -> DareSolution:
             if not np.isfinite(step):
                 break
             if step <= tol * scale:
-                return DareSolution(h, gain(a, b, r, h), j, False)
+                k, m, rel = _iterate(a, b, q, r, h)
+                if not rel <= RESIDUAL_BOUND:
+                    raise DareError(
+                        f"doubling converged to a relative residual {rel:.1e} > {RESIDUAL_BOUND:g}"
+                    )
+                return DareSolution(h, k, m, j, False, rel)
     raise DareError(f"no stabilising solution after {max_iter} doubling steps")
+
+
+class DareTracker:
+    """The DARE of one SDRE design, re-solved every tick as its A moves with the estimate.
+
+    Each tick's solve starts Hewer's iteration from a secant prediction of the gain: the
+    last solution's K moved along a Jacobian dvec(K)/dvec(A) that Broyden's update learns
+    from the solutions so far (J += (K - K_0) ΔA' / (ΔA'ΔA), K_0 the prediction made for
+    ΔA). The operating point moves smoothly, and the noise of the estimate moves A only in
+    the few entries the SDC factorisation lets vary, which the secant learns. On the paper
+    scenario the predicted K_0 is off by 2e-8 to 3e-8 relative (median; at most 2e-5),
+    the last solution's K by 1e-5 to 2e-5 (at most 3e-3), and one step from the
+    prediction reaches the tolerance on 94 % (observer) and 98 % (PI) of the ticks, where
+    the last solution needed two on most.
+
+    B, Q and R are the design's and constant (the servo's b, the observer's C_m), so only
+    A is followed. A warm start the solver refuses (its residual above the tolerance, or P
+    not positive definite) is solved cold by the doubling and counted in ``cold_solves``;
+    the secant then starts afresh. The first solve, which has no start, is cold and is not
+    counted.
+    """
+
+    def __init__(self, q: np.ndarray, r: np.ndarray, *, tol: float, max_iter: int) -> None:
+        self.q, self.r, self.tol, self.max_iter = q, r, tol, max_iter
+        self.cold_solves = 0  # warm starts refused, solved cold instead
+        self._a: np.ndarray | None = None  # A and K of the last solve
+        self._k: np.ndarray | None = None
+        self._jac = np.zeros((r.shape[0] * q.shape[0], q.size))  # the secant dvec(K)/dvec(A)
+
+    def predict(self, a: np.ndarray) -> np.ndarray | None:
+        """The warm start K_0 for ``a`` (None before the first solve). Changes nothing."""
+        if self._k is None:
+            return None
+        return self._k + (self._jac @ (a - self._a).ravel()).reshape(self._k.shape)
+
+    def solve(self, a: np.ndarray, b: np.ndarray) -> DareSolution:
+        """The stabilising solution for (a, b), from the predicted start; see the class."""
+        k0 = self.predict(a)
+        sol = solve_dare(a, b, self.q, self.r, k0=k0, tol=self.tol, max_iter=self.max_iter)
+        if k0 is not None and sol.warm:
+            step = (a - self._a).ravel()
+            size = step @ step
+            if size > 0.0:
+                self._jac += (sol.k - k0).reshape(-1, 1) * (step / size)
+        else:
+            self.cold_solves += k0 is not None
+            self._jac[:] = 0.0
+        self._a, self._k = a.copy(), sol.k
+        return sol

@@ -218,6 +218,11 @@ class GainScheduledPi:
         self._u_p_v = 0.0  # u_P(k-1) after its clip: the integral of the velocity form
         self._e_prev_nm: float | None = None
 
+    @property
+    def cold_solves(self) -> int:
+        """The observer's Riccati solves (41) that refused their warm start (HstController's)."""
+        return self.observer.riccati.cold_solves
+
     def step(
         self,
         dp_pa: float,

@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from rigctl.control.dare import solve_dare
+from rigctl.control.dare import DareTracker
 from rigctl.control.sdc import f_2, f_3, f_pump
 from rigctl.names import DP, OMEGA_M, Q_U
 
@@ -124,29 +124,16 @@ class SdreObserver:
         self._similarity = s[None, :] / s[:, None]  # S^-1 A S element-wise
         self._c_scaled = (C_M * s[None, :] / t[:, None]).T  # (T^-1 C S)'
         self._h_scale = s[:, None] / t[None, :]  # H = S H_s T^-1, M = S M_s T^-1
-        self._eye6 = np.eye(6)
-        self._eye2 = np.eye(2)
-        self._tol = weights.dare_tol
-        self._max_iter = weights.dare_max_iter
-        self._p_scaled: np.ndarray | None = None
+        self.riccati = DareTracker(
+            np.eye(6), np.eye(2), tol=weights.dare_tol, max_iter=weights.dare_max_iter
+        )
         self.x_hat = np.array(x_hat0, dtype=float)
 
     def gains(self, a_ed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """H of eq. (42) (predictor form, ERRATA 4) and the filter gain
         M = P_e C'(R_e + C P_e C')^-1, H = A_ed M, from the warm-started dual DARE (41)."""
-        sol = solve_dare(
-            (a_ed * self._similarity).T,
-            self._c_scaled,
-            self._eye6,
-            self._eye2,
-            self._p_scaled,
-            tol=self._tol,
-            max_iter=self._max_iter,
-        )
-        self._p_scaled = sol.p
-        p_c = sol.p @ self._c_scaled  # P_s C_s'
-        m_s = np.linalg.solve(self._eye2 + self._c_scaled.T @ p_c, p_c.T).T
-        return sol.k.T * self._h_scale, m_s * self._h_scale
+        sol = self.riccati.solve((a_ed * self._similarity).T, self._c_scaled)
+        return sol.k.T * self._h_scale, sol.m.T * self._h_scale
 
     def correct(self, y_m: np.ndarray, omega_p: float) -> Correction:
         """x̂(k|k) from the prediction x̂(k) and this tick's measurement y_m(k)."""

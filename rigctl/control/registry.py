@@ -35,7 +35,11 @@ DEFAULT_CONTROLLER = "full"
 
 
 class Controller(Protocol):
-    """What the loop needs of a controller: one step per tick."""
+    """What the loop needs of a controller: one step per tick, and the count of its
+    Riccati solves that refused their warm start (for the run's statistics)."""
+
+    @property
+    def cold_solves(self) -> int: ...
 
     def step(
         self,

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from rigctl.control.dare import solve_dare
+from rigctl.control.dare import DareTracker
 from rigctl.control.sdc import f_c, f_pump
 
 if TYPE_CHECKING:
@@ -67,22 +67,16 @@ class SdrePiFeedback:
         s = np.array([weights.dev_alpha_p, weights.dev_dp_pa, weights.dev_w_nm_s])
         self._similarity = s[None, :] / s[:, None]  # S^-1 A S element-wise, S = diag(s)
         self._b_scale = weights.dev_u_fb_v / s  # S^-1 b dev_u
-        self._eye = np.eye(3)
-        self._one = np.eye(1)
-        self._tol = weights.dare_tol
-        self._max_iter = weights.dare_max_iter
-        self._p_scaled: np.ndarray | None = None
+        self.riccati = DareTracker(
+            np.eye(3), np.eye(1), tol=weights.dare_tol, max_iter=weights.dare_max_iter
+        )
         self.w_nm_s = 0.0
 
     def gain(self, m: DesignModel) -> np.ndarray:
         """k_w of eq. (24) for the design model at this tick (warm-started DARE (23))."""
         a_s = m.a_wd * self._similarity
         b_s = (m.b_wd * self._b_scale)[:, None]
-        sol = solve_dare(
-            a_s, b_s, self._eye, self._one, self._p_scaled, tol=self._tol, max_iter=self._max_iter
-        )
-        self._p_scaled = sol.p
-        return sol.k[0] * self._b_scale  # K = dev_u K_s S^-1
+        return self.riccati.solve(a_s, b_s).k[0] * self._b_scale  # K = dev_u K_s S^-1
 
     def control(
         self,
