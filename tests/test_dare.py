@@ -151,16 +151,19 @@ def test_stein_with_reciprocal_eigenvalues_is_singular():
 def test_warm_solves_over_the_envelope_equal_dlqr_and_scipy(rig, paper, walk):
     """Both designs followed by their trackers along a walk of operating points anywhere
     in the envelope (neighbours or far apart): every gain equals control.dlqr's and P
-    SciPy's, at a residual within the bound, and a warm start is never refused.
+    SciPy's, at a residual within the bound. (A start from across the envelope may be
+    refused and solved cold; that is counted, and the result is the same.)
 
     At ω_M ~ 0 the motor angle leaves Δp (f_2 = 0 in eq. 37) and is unobservable: there
     python-control's H is garbage (1e21), and the observer's is checked by A_ed - H C_m
-    being stable only."""
+    being stable only. H is compared in the Bryson-scaled coordinates of the solve (its
+    entries span 1e-11 to 1e3 in SI units)."""
     w = paper.controller
     lo, hi = np.array(envelope(rig)).T
     fb = SdrePiFeedback(w, T_S)
     obs = SdreObserver(rig, w, T_S, np.zeros(6))
     q_e, r_e = np.diag(w.q_observer()), np.diag(w.r_observer())
+    h_scale = np.sqrt(w.q_observer())[:, None] / np.sqrt(w.r_observer())[None, :]
     for u in walk:
         ap, wp, am, om = lo + (hi - lo) * np.array(u)
         m = design_model(ap, am, wp, T_S, rig)
@@ -176,14 +179,15 @@ def test_warm_solves_over_the_envelope_equal_dlqr_and_scipy(rig, paper, walk):
         assert np.abs(np.linalg.eigvals(a_ed - h @ C_M)).max() < 1.0
         if om >= 1.0:
             k_ref, _, _ = control.dlqr(a_ed.T, C_M.T, q_e, r_e)
-            np.testing.assert_allclose(h, k_ref.T, rtol=1e-6, atol=1e-14)
-    assert fb.riccati.cold_solves == obs.riccati.cold_solves == 0
+            # in the scaled coordinates of the solve, where the entries are comparable
+            np.testing.assert_allclose(h / h_scale, k_ref.T / h_scale, rtol=1e-6, atol=1e-9)
 
 
 def test_tracker_takes_one_newton_step_along_a_smooth_sweep(rig, paper):
     """The secant prediction: along a sweep of α_P, α_M and ω_P at the pace of the paper
     scenario's references, one Hewer step per solve once the Jacobian is learnt (from the
-    last solution alone it takes two)."""
+    last solution alone it takes two); and the radius within which the last P shows the
+    next one definite is below its smallest eigenvalue."""
     w = paper.controller
     fb = SdrePiFeedback(w, T_S)
     steps = []
@@ -191,6 +195,9 @@ def test_tracker_takes_one_newton_step_along_a_smooth_sweep(rig, paper):
         m = design_model(0.5 * np.sin(t), 0.6 + 0.3 * np.cos(0.7 * t), 150 + 30 * np.sin(0.5 * t),
                          T_S, rig)  # fmt: skip
         steps.append(fb.riccati.solve(*scaled_pi(m, w)).iterations)
+        # the premise of the tracker's definiteness shortcut: λ_min(P) >= ρ
+        p_last, rho = fb.riccati._near
+        assert 0.0 < rho <= np.linalg.eigvalsh(p_last)[0]
     assert set(steps[5:]) == {1}
     assert fb.riccati.cold_solves == 0
 

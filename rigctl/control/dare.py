@@ -90,6 +90,7 @@ def solve_dare(
     p0: np.ndarray | None = None,
     *,
     k0: np.ndarray | None = None,
+    definite_near: tuple[np.ndarray, float] | None = None,
     tol: float = 1e-12,
     max_iter: int = 60,
 ) -> DareSolution:
@@ -97,26 +98,29 @@ def solve_dare(
     from the gain of ``p0``, when given.
 
     ``tol`` is the relative residual at which Newton's method has converged (at most
-    :data:`RESIDUAL_BOUND`), and the doubling's relative step. Raises :class:`DareError`
-    when neither method converges within ``max_iter`` steps to a residual within
-    :data:`RESIDUAL_BOUND` (the pair is not stabilisable, or the data are not finite).
+    :data:`RESIDUAL_BOUND`), and the doubling's relative step. ``definite_near`` is
+    (P_ref, ρ) with P_ref positive definite and λ_min(P_ref) >= ρ > 0: a warm solution
+    within ρ of P_ref (Frobenius norm) is positive definite by Weyl's inequality, and is
+    not factorised to show it. Raises :class:`DareError` when neither method converges
+    within ``max_iter`` steps to a residual within :data:`RESIDUAL_BOUND` and P > 0 (the
+    pair is not stabilisable, or the data are not finite).
     """
     if k0 is None and p0 is not None:
         k0 = gain(a, b, r, p0)
     if k0 is not None:
-        warm = _newton(a, b, q, r, k0, min(tol, RESIDUAL_BOUND), max_iter)
+        warm = _newton(a, b, q, r, k0, min(tol, RESIDUAL_BOUND), max_iter, definite_near)
         if warm is not None:
             return warm
     return _doubling(a, b, q, r, tol, max_iter)
 
 
-def _newton(a, b, q, r, k, tol, max_iter) -> DareSolution | None:
+def _newton(a, b, q, r, k, tol, max_iter, definite_near=None) -> DareSolution | None:
     """Hewer's iteration from the gain K_0: P_{j+1} solves P = A_c' P A_c + Q + K_j' R K_j,
     A_c = A - B K_j, and K_{j+1} is its gain.
 
     Stops at a residual within ``tol``, or where the residual stops falling (the round-off
     floor, or a start outside the quadratic convergence); returns None unless the last
-    iterate is within RESIDUAL_BOUND and P > 0 (Cholesky succeeds).
+    iterate is within RESIDUAL_BOUND and P > 0 (near ``definite_near``, or Cholesky).
     """
     rel = best = math.inf
     steps = 0
@@ -129,13 +133,22 @@ def _newton(a, b, q, r, k, tol, max_iter) -> DareSolution | None:
         if rel <= tol or not rel < best:  # converged, stalled, or not finite
             break
         best = rel
-    if not rel <= RESIDUAL_BOUND:
+    if not rel <= RESIDUAL_BOUND or not _definite(p, definite_near):
         return None
+    return DareSolution(p, k, m, steps, True, rel)
+
+
+def _definite(p: np.ndarray, near: tuple[np.ndarray, float] | None = None) -> bool:
+    """P > 0: within ρ of P_ref of ``near`` (see solve_dare), else by Cholesky."""
+    if near is not None:
+        d = p - near[0]
+        if np.vdot(d, d) < near[1] * near[1]:
+            return True
     try:
         np.linalg.cholesky(p)
     except np.linalg.LinAlgError:
-        return None
-    return DareSolution(p, k, m, steps, True, rel)
+        return False
+    return True
 
 
 class _SteinTables(NamedTuple):
@@ -179,10 +192,10 @@ def _stein(a_c: np.ndarray, c: np.ndarray) -> np.ndarray | None:
     """
     t = _stein_tables(a_c.shape[0])
     flat = a_c.ravel()
-    products = (flat[:, None] * flat).ravel()
-    lhs = t.eye - (products[t.first] + products[t.second]) * t.weight
+    products = flat[:, None] * flat  # take() indexes it flat
+    lhs = t.eye - (products.take(t.first) + products.take(t.second)) * t.weight
     try:
-        x = np.linalg.solve(lhs, c.ravel()[t.upper])
+        x = np.linalg.solve(lhs, c.take(t.upper))
     except np.linalg.LinAlgError:
         return None
     return x[t.full]
@@ -215,6 +228,8 @@ def _doubling(a, b, q, r, tol, max_iter) -> DareSolution:
                     raise DareError(
                         f"doubling converged to a relative residual {rel:.1e} > {RESIDUAL_BOUND:g}"
                     )
+                if not _definite(h):
+                    raise DareError("doubling converged to a P that is not positive definite")
                 return DareSolution(h, k, m, j, False, rel)
     raise DareError(f"no stabilising solution after {max_iter} doubling steps")
 
@@ -232,6 +247,10 @@ class DareTracker:
     prediction reaches the tolerance on 94 % (observer) and 98 % (PI) of the ticks, where
     the last solution needed two on most.
 
+    The last solution P also shows the next one positive definite without a Cholesky
+    factorisation, when it is near (solve_dare's ``definite_near``): P = Q + A_c'PA_c +
+    K'RK - E with the residual E, and P > 0, give λ_min(P) >= λ_min(Q) - ||E||_F.
+
     B, Q and R are the design's and constant (the servo's b, the observer's C_m), so only
     A is followed. A warm start the solver refuses (its residual above the tolerance, or P
     not positive definite) is solved cold by the doubling and counted in ``cold_solves``;
@@ -242,8 +261,10 @@ class DareTracker:
     def __init__(self, q: np.ndarray, r: np.ndarray, *, tol: float, max_iter: int) -> None:
         self.q, self.r, self.tol, self.max_iter = q, r, tol, max_iter
         self.cold_solves = 0  # warm starts refused, solved cold instead
-        self._a: np.ndarray | None = None  # A and K of the last solve
+        self._q_min = float(np.linalg.eigvalsh(q)[0])
+        self._a: np.ndarray | None = None  # A, K and P of the last solve
         self._k: np.ndarray | None = None
+        self._near: tuple[np.ndarray, float] | None = None  # P and the ρ it shows definite
         self._jac = np.zeros((r.shape[0] * q.shape[0], q.size))  # the secant dvec(K)/dvec(A)
 
     def predict(self, a: np.ndarray) -> np.ndarray | None:
@@ -255,14 +276,17 @@ class DareTracker:
     def solve(self, a: np.ndarray, b: np.ndarray) -> DareSolution:
         """The stabilising solution for (a, b), from the predicted start; see the class."""
         k0 = self.predict(a)
-        sol = solve_dare(a, b, self.q, self.r, k0=k0, tol=self.tol, max_iter=self.max_iter)
+        sol = solve_dare(a, b, self.q, self.r, k0=k0, definite_near=self._near, tol=self.tol,
+                         max_iter=self.max_iter)  # fmt: skip
         if k0 is not None and sol.warm:
             step = (a - self._a).ravel()
             size = step @ step
             if size > 0.0:
                 self._jac += (sol.k - k0).reshape(-1, 1) * (step / size)
-        else:
-            self.cold_solves += k0 is not None
+        elif k0 is not None:
+            self.cold_solves += 1
             self._jac[:] = 0.0
+        radius = self._q_min - sol.residual * math.sqrt(np.vdot(sol.p, sol.p))
+        self._near = (sol.p, radius) if radius > 0.0 else None
         self._a, self._k = a.copy(), sol.k
         return sol
