@@ -149,20 +149,21 @@ class HstController:
         """
         p = self._p
         x_pred = self.observer.x_hat
-        corrected = self.observer.correct(np.array([dp_pa, omega_m_rad_per_s]), omega_p_rad_per_s)
-        x = corrected.x_hat
+        corrected = self.observer.correct(np.array((dp_pa, omega_m_rad_per_s)), omega_p_rad_per_s)
+        x = corrected.x_hat.tolist()  # the scalar laws below run on plain floats
         alpha_p, alpha_m, dp, omega_m, q_u = x[ALPHA_P], x[ALPHA_M], x[DP], x[OMEGA_M], x[Q_U]
 
         u_m = self.feedforward.step(alpha_m_ref)
         m = design_model(alpha_p, alpha_m, omega_p_rad_per_s, self._t_s, p)
         k_w = self.feedback.gain(m)
+        k = k_w.tolist()
         w = self.feedback.w_nm_s
         torque_per_pa = f_c(alpha_m, p)
-        tau_ref, ref = self._reference(torque_ref_nm, x, omega_p_rad_per_s)
-        u_fb = self.feedback.control(k_w, alpha_p, dp, ref.dp_pa, ref.alpha_p, ref.u_v)
+        v = lumped_disturbance(alpha_m, omega_m, q_u, p)
+        tau_ref, ref = self._reference(torque_ref_nm, torque_per_pa, v, alpha_p, omega_p_rad_per_s)
+        u_fb = self.feedback.control(k, alpha_p, dp, ref.dp_pa, ref.alpha_p, ref.u_v)
         k_v1, k_v0 = (compensation_coefficients(m.a_d, m.b_d, m.e_d, m.c, k_w[:2])
                       if self.compensation else (0.0, 0.0))  # fmt: skip
-        v = lumped_disturbance(alpha_m, omega_m, q_u, p)
         u_dc = self.compensator.step(v, k_v1, k_v0)
 
         if self.generator is not None:  # eq. (31) lags v by 1.5 ticks: see motor_flow_change
@@ -174,8 +175,8 @@ class HstController:
 
         torque = torque_per_pa * dp
         saturation = int(u_p_wanted > p.u_p_limit_v) - int(u_p_wanted < -p.u_p_limit_v)
-        integrated = self.feedback.integrate(tau_ref, torque, saturation, float(k_w[2]))
-        a_err = self.observer.predict(corrected, np.array([u_p, u_m]))
+        integrated = self.feedback.integrate(tau_ref, torque, saturation, k[2])
+        a_err = self.observer.predict(corrected, np.array((u_p, u_m)))
         return ControlOutput(
             u_p_v=u_p,
             u_m_v=u_m,
@@ -187,7 +188,7 @@ class HstController:
             k_w=k_w,
             k_v=(k_v1, k_v0),
             h=corrected.h,
-            a_closed_loop=m.a_wd - np.outer(m.b_wd, k_w),
+            a_closed_loop=m.a_wd - m.b_wd[:, None] * k_w,
             a_observer_error=a_err,
             tau_ref_shaped_nm=tau_ref,
             integrated=integrated,
@@ -195,17 +196,16 @@ class HstController:
         )
 
     def _reference(
-        self, torque_ref_nm: float, x: np.ndarray, omega_p: float
+        self, torque_ref_nm: float, torque_per_pa: float, v: float, alpha_p: float, omega_p: float
     ) -> tuple[float, ReferenceState]:
         """The torque the integral tracks and the reference state of the law (25):
-        r and [0, r/f_c] or [0, 0] without the generator, else τ_s and its x_r, u_r."""
+        r and [0, r/f_c] or [0, 0] without the generator, else τ_s and its x_r, u_r;
+        at the estimate's f_c(α̂_M), lumped disturbance v and α̂_P."""
         p = self._p
-        torque_per_pa = f_c(x[ALPHA_M], p)
         if self.generator is None:
             dp_ref = torque_ref_nm / torque_per_pa if self._reference_state else 0.0
             return torque_ref_nm, ReferenceState(0.0, dp_ref, 0.0)
-        f = f_pump(x[ALPHA_P], omega_p, p)
-        v = lumped_disturbance(x[ALPHA_M], x[OMEGA_M], x[Q_U], p)
+        f = f_pump(alpha_p, omega_p, p)
         limits = rate_limits(torque_per_pa, f, omega_p, v, p, self._weights)
         shaped = self.generator.step(torque_ref_nm, limits)
         return shaped.tau_nm, reference_state(shaped, torque_per_pa, f, self._t_s, p)

@@ -30,11 +30,16 @@ def lumped_disturbance(alpha_m: float, omega_m: float, q_u: float, p: RigParams)
 def compensation_coefficients(
     a_d: np.ndarray, b_d: np.ndarray, e_d: np.ndarray, c: np.ndarray, k: np.ndarray
 ) -> tuple[float, float]:
-    """(k_V1, k_V0) of eq. (30)-(31) for A_c = A_d - b_d k' of eq. (27)."""
-    a_c = a_d - np.outer(b_d, k)
-    c_shift = c @ a_c - (a_c[0, 0] + a_c[1, 1]) * c  # c'(A_c - tr(A_c) I)
-    n_b = float(c_shift @ b_d)
-    return -float(c @ e_d) / n_b, -float(c_shift @ e_d) / n_b
+    """(k_V1, k_V0) of eq. (30)-(31) for A_c = A_d - b_d k' of eq. (27), in plain floats
+    (2×2 algebra, cheaper than numpy calls)."""
+    (a00, a01), (a10, a11) = a_d.tolist()
+    (b0, b1), (e0, e1), (c0, c1), (k0, k1) = b_d.tolist(), e_d.tolist(), c.tolist(), k.tolist()
+    ac00, ac01, ac10, ac11 = a00 - b0 * k0, a01 - b0 * k1, a10 - b1 * k0, a11 - b1 * k1
+    trace = ac00 + ac11
+    # c'(A_c - tr(A_c) I)
+    s0, s1 = c0 * ac00 + c1 * ac10 - trace * c0, c0 * ac01 + c1 * ac11 - trace * c1
+    n_b = s0 * b0 + s1 * b1
+    return -(c0 * e0 + c1 * e1) / n_b, -(s0 * e0 + s1 * e1) / n_b
 
 
 class DisturbanceCompensator:

@@ -261,7 +261,7 @@ class GainScheduledPi:
             k_w=k_w,
             k_v=(0.0, 0.0),
             h=corrected.h,
-            a_closed_loop=m.a_wd - np.outer(m.b_wd, k_w),
+            a_closed_loop=m.a_wd - m.b_wd[:, None] * k_w,
             a_observer_error=a_err,
             tau_ref_shaped_nm=torque_ref_nm,
             integrated=u_p == u_p_wanted,

@@ -57,9 +57,8 @@ u_r being the held input of the exact zero-order-hold servo lag (7) that moves �
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, NamedTuple
-
-import numpy as np
 
 from rigctl.names import OMEGA_M, TAU_U
 
@@ -203,7 +202,7 @@ def reference_state(
 
 
 def motor_flow_change(
-    tau_s_nm: float, f_c_m3_per_rad: float, x_hat: np.ndarray, t_s_s: float, p: RigParams
+    tau_s_nm: float, f_c_m3_per_rad: float, x_hat: Sequence[float], t_s_s: float, p: RigParams
 ) -> float:
     """Δv, how far the lumped disturbance v of eq. (14) moves over the 1.5 ticks by which
     the compensation (31) lags it, because the shaped torque accelerates the motor (m³/s):

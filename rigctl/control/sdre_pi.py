@@ -9,6 +9,7 @@ to the disturbance compensation (disturbance.py).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
@@ -34,17 +35,19 @@ class DesignModel(NamedTuple):
 def design_model(
     alpha_p: float, alpha_m: float, omega_p: float, t_s: float, p: RigParams
 ) -> DesignModel:
-    """Eq. (15)/(16) for A, b, e, c; eq. (19) for the integral extension; eq. (21) Euler."""
-    a_d = np.array([[1.0 - t_s / p.t_up_s, 0.0], [t_s * f_pump(alpha_p, omega_p, p), 1.0]])
-    b_d = np.array([t_s * p.k_p_per_v / p.t_up_s, 0.0])
-    e_d = np.array([0.0, t_s / p.c_h_m3_per_pa])
-    c = np.array([0.0, f_c(alpha_m, p)])
-    a_wd = np.zeros((3, 3))
-    a_wd[:2, :2] = a_d
-    a_wd[2, :2] = -t_s * c
-    a_wd[2, 2] = 1.0
-    b_wd = np.array([b_d[0], b_d[1], 0.0])
-    return DesignModel(a_d, b_d, e_d, c, a_wd, b_wd)
+    """Eq. (15)/(16) for A, b, e, c; eq. (19) for the integral extension; eq. (21) Euler.
+    A_d and b_d are views into A_wd and b_wd."""
+    torque_per_pa = f_c(alpha_m, p)
+    a_wd = np.array(
+        (
+            (1.0 - t_s / p.t_up_s, 0.0, 0.0),
+            (t_s * f_pump(alpha_p, omega_p, p), 1.0, 0.0),
+            (0.0, -t_s * torque_per_pa, 1.0),  # -T_s c'
+        )
+    )
+    b_wd = np.array((t_s * p.k_p_per_v / p.t_up_s, 0.0, 0.0))
+    e_d = np.array((0.0, t_s / p.c_h_m3_per_pa))
+    return DesignModel(a_wd[:2, :2], b_wd[:2], e_d, np.array((0.0, torque_per_pa)), a_wd, b_wd)
 
 
 def controllability_matrix(a_w: np.ndarray, b_w: np.ndarray) -> np.ndarray:
@@ -80,7 +83,7 @@ class SdrePiFeedback:
 
     def control(
         self,
-        k_w: np.ndarray,
+        k_w: Sequence[float],
         alpha_p: float,
         dp_pa: float,
         dp_ref_pa: float,
