@@ -22,6 +22,7 @@ LAYER_OF = {
     "rigctl.recording": "telemetry",
     "rigctl.runtime": "runtime",
     "rigctl.analysis": "analysis",
+    "rigctl.analysis.compute_bench": "app",  # it runs the simulation to measure the tick
     # applications: they wire the layers together
     "rigctl": "app",
     "virtual_rig.cli": "app",

@@ -1,0 +1,228 @@
+"""The compute of a tick, measured: the Riccati solves against SciPy and python-control,
+and the whole ``control_tick``. Pure measurement, no CLI (``rigctl bench`` prints it).
+
+Both replay a simulated run of the scenario: ``rigctl.sim.simulate`` gives the samples the
+controller got on every tick, and a fresh controller of the scenario is fed them again
+through :func:`~rigctl.control.tick.control_tick`. The laws are deterministic, so the
+replay is that run tick for tick (checked: its trace rows must equal the run's); the
+matrices of the solves are the controller's own, caught at its two
+:class:`~rigctl.control.dare.DareTracker`, so nothing of their construction is repeated.
+
+Timings are ``time.perf_counter_ns`` around each call, so they include the machine's
+noise; each solver runs over all the cases in turn, as a loop calls it, and the solvers
+take turns over the repeats, so that a noisy spell spreads over them all. SciPy's
+solver calls LAPACK on matrices large enough for OpenBLAS to start threads: run with
+``OPENBLAS_NUM_THREADS=1`` (set before numpy is imported), or on a loaded machine SciPy is
+slowed ~10x by its own threads and the ratios flatter ours. The results are plain dicts
+of floats, ints and strings (JSON as they are).
+
+This module runs the simulation, so it sits in the application layer
+(tests/test_imports.py), not with the offline analysis beside it.
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from rigctl.control.dare import DareSolution, DareTracker, residual, solve_dare
+from rigctl.control.tick import control_tick, scenario_controller
+from rigctl.names import CONTROL_COLUMNS, Measurements
+from rigctl.sim import simulate
+
+if TYPE_CHECKING:
+    from rigctl.control.registry import Controller
+    from rigctl.params import Scenario
+
+KINDS = ("pi_3", "observer_6")  # the PI design's DARE (23), the observer's dual (41)
+SOLVERS = ("ours", "tracker", "scipy", "dlqr")  # see bench_dare
+
+
+@dataclass(frozen=True)
+class DareCase:
+    """One tick's Riccati equation as the controller solved it."""
+
+    kind: str  # one of KINDS
+    a: np.ndarray
+    b: np.ndarray
+    q: np.ndarray
+    r: np.ndarray
+    k_warm: np.ndarray | None  # the tracker's predicted gain K_0 (None: the first, cold solve)
+    tol: float
+    max_iter: int
+
+    def solve(self) -> DareSolution:
+        """The runtime's solve of this equation: warm from ``k_warm`` (cold without)."""
+        return solve_dare(self.a, self.b, self.q, self.r, k0=self.k_warm, tol=self.tol,
+                          max_iter=self.max_iter)  # fmt: skip
+
+
+class _Recorder:
+    """Stands in for a controller's DareTracker: notes each equation and its start, then
+    lets the tracker solve it."""
+
+    def __init__(self, tracker: DareTracker, kind: str, cases: list[DareCase]) -> None:
+        self.tracker, self.kind, self.cases = tracker, kind, cases
+
+    def solve(self, a: np.ndarray, b: np.ndarray) -> DareSolution:
+        t = self.tracker
+        self.cases.append(DareCase(self.kind, a.copy(), b.copy(), t.q, t.r, t.predict(a),
+                                   t.tol, t.max_iter))  # fmt: skip
+        return t.solve(a, b)
+
+    @property
+    def cold_solves(self) -> int:
+        return self.tracker.cold_solves
+
+
+def _trackers(ctrl: Controller) -> Iterator[tuple[str, object]]:
+    """(kind, owner) of each Riccati tracker the controller has (``owner.riccati``)."""
+    for kind, name in zip(KINDS, ("feedback", "observer"), strict=True):
+        owner = getattr(ctrl, name, None)
+        if isinstance(getattr(owner, "riccati", None), DareTracker):
+            yield kind, owner
+
+
+def _replay(sc: Scenario, setup: Callable[[Controller], None] = lambda ctrl: None) -> list[int]:
+    """Feed the samples of a simulated run of ``sc`` to a fresh controller of ``sc``,
+    prepared by ``setup``, with the heap collected and frozen (as the runtime's loop does
+    after its warm-up); returns the nanoseconds of each tick: ``control_tick`` and the
+    commands quantised as the bus carries them. Raises RuntimeError if the replay's trace
+    differs from the run's."""
+    run = simulate(sc)
+    columns = ("dp_meas_pa", "omega_m_meas_rad_per_s", "omega_p_meas_rad_per_s")
+    samples = [Measurements(*m) for m in zip(*(run.column(c).tolist() for c in columns),
+                                             strict=True)]  # fmt: skip
+    ctrl = scenario_controller(sc)
+    setup(ctrl)
+    rows = np.empty((len(samples), len(CONTROL_COLUMNS)))
+    elapsed: list[int] = []
+    clock = time.perf_counter_ns
+    gc.collect()
+    gc.freeze()
+    try:
+        for k, measured in enumerate(samples):
+            t0 = clock()
+            tick = control_tick(ctrl, sc, k, measured)
+            _ = tick.u_p_sent_v, tick.u_m_sent_v
+            elapsed.append(clock() - t0)
+            rows[k] = tick.row()
+    finally:
+        gc.unfreeze()
+    if not np.array_equal(rows, run.trace[:, : len(CONTROL_COLUMNS)], equal_nan=True):
+        raise RuntimeError(f"{sc.name}: the replay's trace differs from the simulated run's")
+    return elapsed
+
+
+def dare_cases(scenario: Scenario) -> list[DareCase]:
+    """The Riccati equations of both designs (those the scenario's controller has) on
+    every tick of a simulated run of ``scenario``, with the start each solve was given."""
+    cases: list[DareCase] = []
+
+    def record(ctrl: Controller) -> None:
+        for kind, owner in _trackers(ctrl):
+            owner.riccati = _Recorder(owner.riccati, kind, cases)
+
+    _replay(scenario, record)
+    return cases
+
+
+def _stats_us(ns: list[int] | np.ndarray) -> dict[str, float]:
+    us = np.asarray(ns, dtype=float) / 1e3
+    return {"median": float(np.median(us)), "p99": float(np.percentile(us, 99))}
+
+
+def _dlqr() -> Callable[..., Any] | None:
+    try:
+        import control
+    except ImportError:  # the ``test`` extra
+        return None
+    return control.dlqr
+
+
+def residual_of(c: DareCase, p: np.ndarray) -> float:
+    """The relative residual of P in the case's equation (rigctl.control.dare.residual)."""
+    return residual(c.a, c.b, c.q, c.r, p)
+
+
+def _timed(
+    solver: Callable[[DareCase], np.ndarray], cases: list[DareCase]
+) -> tuple[list[int], list[np.ndarray]]:
+    """The nanoseconds and the P of ``solver`` on each case in turn."""
+    ns, ps = [], []
+    for c in cases:
+        t0 = time.perf_counter_ns()
+        p = solver(c)
+        ns.append(time.perf_counter_ns() - t0)
+        ps.append(p)
+    return ns, ps
+
+
+def bench_dare(cases: list[DareCase], repeats: int = 5) -> dict[str, Any]:
+    """Per kind of case: median and p99 µs of each solver on the same matrices, ``repeats``
+    times over the cases (each solver over all of them in turn, as a loop would call it);
+    the ratios of their medians to ours; the largest relative residual of each
+    (rigctl.control.dare.residual); and the warm starts ours refused.
+
+    ``ours`` is ``solve_dare`` from the case's start, as the runtime solves it (cold on
+    the first case); ``tracker`` the whole tracker step that makes the start and learns
+    from the solution, replayed in order; ``scipy`` is ``solve_discrete_are`` and ``dlqr``
+    python-control's ``dlqr`` (None without python-control)."""
+    from scipy.linalg import solve_discrete_are
+
+    dlqr = _dlqr()
+    out: dict[str, Any] = {"repeats": repeats}
+    out["openblas_num_threads"] = os.environ.get("OPENBLAS_NUM_THREADS")
+    for kind in KINDS:
+        mine = [c for c in cases if c.kind == kind]
+        if not mine:
+            continue
+        solvers: dict[str, Callable[[DareCase], np.ndarray]] = {
+            "ours": lambda c: c.solve().p,
+            "scipy": lambda c: solve_discrete_are(c.a, c.b, c.q, c.r),
+        }
+        if dlqr is not None:
+            solvers["dlqr"] = lambda c: dlqr(c.a, c.b, c.q, c.r)[1]
+        times: dict[str, list[int]] = {name: [] for name in SOLVERS}
+        worst: dict[str, float] = {}
+        for rep in range(repeats):
+            for name, solver in solvers.items():
+                ns, ps = _timed(solver, mine)
+                times[name] += ns
+                if rep == 0:
+                    worst[name] = max(map(residual_of, mine, ps))
+            c0 = mine[0]
+            tracker = DareTracker(c0.q, c0.r, tol=c0.tol, max_iter=c0.max_iter)
+            times["tracker"] += _timed(lambda c, t=tracker: t.solve(c.a, c.b).p, mine)[0]
+        stats = {name: _stats_us(ns) if ns else None for name, ns in times.items()}
+        ours = stats["ours"]["median"]
+        out[kind] = {
+            "cases": len(mine),
+            **{f"{name}_us": stats[name] for name in SOLVERS},
+            "ratio_scipy_over_ours": stats["scipy"]["median"] / ours,
+            "ratio_dlqr_over_ours": stats["dlqr"]["median"] / ours if dlqr else None,
+            "max_residual": {name: worst.get(name) for name in ("ours", "scipy", "dlqr")},
+            "cold_fallbacks": sum(c.k_warm is not None and not c.solve().warm for c in mine),
+        }
+    return out
+
+
+def bench_tick(scenario: Scenario) -> dict[str, Any]:
+    """p50, p99 and max µs of ``control_tick`` (the references, the controller's step, the
+    tick's record) on every tick of a simulated run of ``scenario``, replayed on a fresh
+    controller; also the ticks, and the warm starts the controller had to solve cold."""
+    held: list[Controller] = []
+    us = np.array(_replay(scenario, held.append), dtype=float) / 1e3
+    return {
+        "ticks": len(us),
+        "p50_us": float(np.median(us)),
+        "p99_us": float(np.percentile(us, 99)),
+        "max_us": float(us.max()),
+        "cold_solves": int(getattr(held[0], "cold_solves", 0)),
+    }

@@ -1,0 +1,78 @@
+"""rigctl.analysis.compute_bench on a few ticks: sane, finite, JSON-serialisable numbers
+(no timing assertions: the machine decides those)."""
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+from rigctl.analysis.compute_bench import KINDS, bench_dare, bench_tick, dare_cases
+from rigctl.control.dare import residual
+
+
+@pytest.fixture(scope="module")
+def few_ticks(paper):
+    return dataclasses.replace(paper, duration_s=40 * paper.t_s_s)
+
+
+@pytest.fixture(scope="module")
+def cases(few_ticks):
+    return dare_cases(few_ticks)
+
+
+def finite_numbers(value):
+    if isinstance(value, dict):
+        for v in value.values():
+            yield from finite_numbers(v)
+    elif isinstance(value, (int, float)) and not isinstance(value, bool):
+        yield value
+
+
+def test_cases_are_both_designs_on_every_tick_with_the_runtime_start(cases):
+    assert sorted(c.kind for c in cases) == sorted(KINDS * 40)
+    for kind, shape in zip(KINDS, ((3, 3), (6, 6)), strict=True):
+        mine = [c for c in cases if c.kind == kind]
+        assert mine[0].k_warm is None and all(c.k_warm is not None for c in mine[1:])
+        assert all(c.a.shape == shape for c in mine)
+        for c in mine[1:]:
+            sol = c.solve()
+            assert sol.warm and residual(c.a, c.b, c.q, c.r, sol.p) <= 1e-9
+
+
+def test_bench_dare_gives_finite_positive_timings_and_small_residuals(cases):
+    out = bench_dare(cases, repeats=1)
+    json.dumps(out)
+    for kind in KINDS:
+        r = out[kind]
+        assert r["cases"] == 40 and r["cold_fallbacks"] == 0
+        for solver in ("ours", "tracker", "scipy", "dlqr"):
+            assert 0 < r[f"{solver}_us"]["median"] <= r[f"{solver}_us"]["p99"] < math.inf
+        assert r["ratio_scipy_over_ours"] > 0 and r["ratio_dlqr_over_ours"] > 0
+        assert all(0 <= res <= 1e-9 for res in r["max_residual"].values())
+    assert all(math.isfinite(x) for x in finite_numbers(out))
+
+
+def test_bench_tick_over_the_replayed_run(few_ticks):
+    out = bench_tick(few_ticks)
+    json.dumps(out)
+    assert out["ticks"] == 40 and out["cold_solves"] == 0
+    assert 0 < out["p50_us"] <= out["p99_us"] <= out["max_us"] < math.inf
+
+
+def test_a_replay_that_differs_from_the_run_is_refused(few_ticks, monkeypatch):
+    """The replay must be the run: a controller made different (here its observer's
+    estimate nudged before the first tick) is caught, not measured."""
+    import rigctl.analysis.compute_bench as cb
+
+    real = cb.scenario_controller
+
+    def nudged(sc):
+        ctrl = real(sc)
+        ctrl.observer.x_hat = ctrl.observer.x_hat + np.array([0, 0, 1e3, 0, 0, 0])
+        return ctrl
+
+    monkeypatch.setattr(cb, "scenario_controller", nudged)
+    with pytest.raises(RuntimeError, match="differs from the simulated run"):
+        bench_tick(few_ticks)
