@@ -221,9 +221,14 @@ def refused_tracker(paper, rig):
     return fb, scaled_pi(design_model(0.11, 0.8, 150.0, T_S, rig), paper.controller)
 
 
+def bad_start(tracker, monkeypatch, k0):
+    """The tracker's next prediction made ``k0`` (as a corrupted secant would)."""
+    monkeypatch.setattr(tracker, "_predict", lambda a: ((a - a).ravel(), k0))
+
+
 def test_tracker_counts_a_warm_start_leading_to_a_non_stabilising_solution(rig, paper, monkeypatch):
     fb, (a, b) = refused_tracker(paper, rig)
-    monkeypatch.setattr(fb.riccati, "predict", lambda a: np.zeros((1, 3)))  # A_c = A: |λ| = 1
+    bad_start(fb.riccati, monkeypatch, np.zeros((1, 3)))  # A_c = A: |λ| = 1, singular Stein
     sol = fb.riccati.solve(a, b)
     assert not sol.warm and fb.riccati.cold_solves == 1
     np.testing.assert_allclose(sol.p, solve_discrete_are(a, b, np.eye(3), np.eye(1)), rtol=1e-8)
@@ -251,6 +256,6 @@ def test_controller_exposes_its_cold_solves(paper, monkeypatch):
     ctrl = scenario_controller(paper)
     ctrl.step(0.0, 0.0, 150.0, 0.0, 0.9)
     assert ctrl.cold_solves == 0
-    monkeypatch.setattr(ctrl.observer.riccati, "predict", lambda a: np.zeros((2, 6)))
+    bad_start(ctrl.observer.riccati, monkeypatch, np.zeros((2, 6)))
     ctrl.step(0.0, 0.0, 150.0, 0.0, 0.9)
     assert ctrl.cold_solves == 1

@@ -54,12 +54,14 @@ class DareCase:
     q: np.ndarray
     r: np.ndarray
     k_warm: np.ndarray | None  # the tracker's predicted gain K_0 (None: the first, cold solve)
+    definite_near: tuple[np.ndarray, float] | None  # the last solution, which may show P > 0
     tol: float
     max_iter: int
 
     def solve(self) -> DareSolution:
         """The runtime's solve of this equation: warm from ``k_warm`` (cold without)."""
-        return solve_dare(self.a, self.b, self.q, self.r, k0=self.k_warm, tol=self.tol,
+        return solve_dare(self.a, self.b, self.q, self.r, k0=self.k_warm,
+                          definite_near=self.definite_near, tol=self.tol,
                           max_iter=self.max_iter)  # fmt: skip
 
 
@@ -73,7 +75,7 @@ class _Recorder:
     def solve(self, a: np.ndarray, b: np.ndarray) -> DareSolution:
         t = self.tracker
         self.cases.append(DareCase(self.kind, a.copy(), b.copy(), t.q, t.r, t.predict(a),
-                                   t.tol, t.max_iter))  # fmt: skip
+                                   t.definite_near, t.tol, t.max_iter))  # fmt: skip
         return t.solve(a, b)
 
     @property

@@ -267,25 +267,34 @@ class DareTracker:
         self._near: tuple[np.ndarray, float] | None = None  # P and the ρ it shows definite
         self._jac = np.zeros((r.shape[0] * q.shape[0], q.size))  # the secant dvec(K)/dvec(A)
 
+    @property
+    def definite_near(self) -> tuple[np.ndarray, float] | None:
+        """(P, ρ) of the last solution for solve_dare's ``definite_near`` (None if none)."""
+        return self._near
+
     def predict(self, a: np.ndarray) -> np.ndarray | None:
         """The warm start K_0 for ``a`` (None before the first solve). Changes nothing."""
-        if self._k is None:
-            return None
-        return self._k + (self._jac @ (a - self._a).ravel()).reshape(self._k.shape)
+        return None if self._k is None else self._predict(a)[1]
+
+    def _predict(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """ΔA as a vector, and K_0."""
+        step = (a - self._a).ravel()
+        return step, self._k + (self._jac @ step).reshape(self._k.shape)
 
     def solve(self, a: np.ndarray, b: np.ndarray) -> DareSolution:
         """The stabilising solution for (a, b), from the predicted start; see the class."""
-        k0 = self.predict(a)
-        sol = solve_dare(a, b, self.q, self.r, k0=k0, definite_near=self._near, tol=self.tol,
-                         max_iter=self.max_iter)  # fmt: skip
-        if k0 is not None and sol.warm:
-            step = (a - self._a).ravel()
+        if self._k is None:
+            sol = solve_dare(a, b, self.q, self.r, tol=self.tol, max_iter=self.max_iter)
+        else:
+            step, k0 = self._predict(a)
+            sol = solve_dare(a, b, self.q, self.r, k0=k0, definite_near=self._near,
+                             tol=self.tol, max_iter=self.max_iter)  # fmt: skip
             size = step @ step
-            if size > 0.0:
+            if not sol.warm:
+                self.cold_solves += 1
+                self._jac[:] = 0.0
+            elif size > 0.0:
                 self._jac += (sol.k - k0).reshape(-1, 1) * (step / size)
-        elif k0 is not None:
-            self.cold_solves += 1
-            self._jac[:] = 0.0
         radius = self._q_min - sol.residual * math.sqrt(np.vdot(sol.p, sol.p))
         self._near = (sol.p, radius) if radius > 0.0 else None
         self._a, self._k = a.copy(), sol.k
