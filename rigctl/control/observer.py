@@ -65,7 +65,7 @@ def observer_model(
     compensation (31) and the feedback (25), turn it into a 5.6 Hz mode that is unstable at
     α_M = 1, ω_P >= 185 rad/s and high torque (rigctl.analysis.full_loop shows it).
     """
-    alpha_p, alpha_m, _, omega_m = x_e[0], x_e[1], x_e[2], x_e[3]
+    alpha_p, alpha_m, _, omega_m = x_e[:4].tolist()
     a = np.eye(6)
     b = np.zeros((6, 2))
     lags = (
