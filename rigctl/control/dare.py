@@ -238,7 +238,7 @@ class DareTracker:
     """The DARE of one SDRE design, re-solved every tick as its A moves with the estimate.
 
     Each tick's solve starts Hewer's iteration from a secant prediction of the gain: the
-    last solution's K moved along a Jacobian dvec(K)/dvec(A) that Broyden's update learns
+    last solution's K moved along a Jacobian dK/dvec(A) that Broyden's update learns
     from the solutions so far (J += (K - K_0) ΔA' / (ΔA'ΔA), K_0 the prediction made for
     ΔA). The operating point moves smoothly, and the noise of the estimate moves A only in
     the few entries the SDC factorisation lets vary, which the secant learns. On the paper
@@ -265,7 +265,7 @@ class DareTracker:
         self._a: np.ndarray | None = None  # A, K and P of the last solve
         self._k: np.ndarray | None = None
         self._near: tuple[np.ndarray, float] | None = None  # P and the ρ it shows definite
-        self._jac = np.zeros((r.shape[0] * q.shape[0], q.size))  # the secant dvec(K)/dvec(A)
+        self._jac = np.zeros((r.shape[0], q.shape[0], q.size))  # the secant dK/dvec(A)
 
     @property
     def definite_near(self) -> tuple[np.ndarray, float] | None:
@@ -279,7 +279,7 @@ class DareTracker:
     def _predict(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """ΔA as a vector, and K_0."""
         step = (a - self._a).ravel()
-        return step, self._k + (self._jac @ step).reshape(self._k.shape)
+        return step, self._k + self._jac @ step
 
     def solve(self, a: np.ndarray, b: np.ndarray) -> DareSolution:
         """The stabilising solution for (a, b), from the predicted start; see the class."""
@@ -294,7 +294,7 @@ class DareTracker:
                 self.cold_solves += 1
                 self._jac[:] = 0.0
             elif size > 0.0:
-                self._jac += (sol.k - k0).reshape(-1, 1) * (step / size)
+                self._jac += (sol.k - k0)[:, :, None] * (step / size)
         radius = self._q_min - sol.residual * math.sqrt(np.vdot(sol.p, sol.p))
         self._near = (sol.p, radius) if radius > 0.0 else None
         self._a, self._k = a.copy(), sol.k
