@@ -208,10 +208,12 @@ def test_start_at_the_anti_stabilising_solution_is_refused():
     stabilising p = 2 + sqrt 5."""
     a, b, one = np.array([[2.0]]), np.array([[1.0]]), np.eye(1)
     p_other = 2.0 - np.sqrt(5.0)
-    sol = solve_dare(a, b, one, one, np.array([[p_other]]))
-    assert not sol.warm
-    np.testing.assert_allclose(sol.p, [[2.0 + np.sqrt(5.0)]], rtol=1e-12)
-    assert abs(2.0 - sol.k[0, 0]) < 1.0
+    # a definite neighbour too far to vouch for it: Cholesky decides, and refuses
+    for near in (None, (np.array([[1.0]]), 0.5)):
+        sol = solve_dare(a, b, one, one, np.array([[p_other]]), definite_near=near)
+        assert not sol.warm
+        np.testing.assert_allclose(sol.p, [[2.0 + np.sqrt(5.0)]], rtol=1e-12)
+        assert abs(2.0 - sol.k[0, 0]) < 1.0
 
 
 def refused_tracker(paper, rig):
