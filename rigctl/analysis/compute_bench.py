@@ -9,8 +9,8 @@ matrices of the solves are the controller's own, caught at its two
 :class:`~rigctl.control.dare.DareTracker`, so nothing of their construction is repeated.
 
 Timings are ``time.perf_counter_ns`` around each call, so they include the machine's
-noise; each solver runs over all the cases in turn, as a loop calls it, and the solvers
-take turns over the repeats, so that a noisy spell spreads over them all. SciPy's
+noise; the solvers take the cases in turns of a few dozen, so that each runs hot as in
+a loop and a noisy spell spreads over them all. SciPy's
 solver calls LAPACK on matrices large enough for OpenBLAS to start threads: run with
 ``OPENBLAS_NUM_THREADS=1`` (set before numpy is imported), or on a loaded machine SciPy is
 slowed ~10x by its own threads and the ratios flatter ours. The results are plain dicts
@@ -153,6 +153,9 @@ def residual_of(c: DareCase, p: np.ndarray) -> float:
     return residual(c.a, c.b, c.q, c.r, p)
 
 
+CHUNK = 50  # cases each solver takes in turn (see bench_dare)
+
+
 def _timed(
     solver: Callable[[DareCase], np.ndarray], cases: list[DareCase]
 ) -> tuple[list[int], list[np.ndarray]]:
@@ -168,14 +171,15 @@ def _timed(
 
 def bench_dare(cases: list[DareCase], repeats: int = 5) -> dict[str, Any]:
     """Per kind of case: median and p99 µs of each solver on the same matrices, ``repeats``
-    times over the cases (each solver over all of them in turn, as a loop would call it);
-    the ratios of their medians to ours; the largest relative residual of each
-    (rigctl.control.dare.residual); and the warm starts ours refused.
+    times over the cases; the ratios of their medians to ours; the largest relative
+    residual of each (rigctl.control.dare.residual); and the warm starts ours refused.
 
     ``ours`` is ``solve_dare`` from the case's start, as the runtime solves it (cold on
     the first case); ``tracker`` the whole tracker step that makes the start and learns
     from the solution, replayed in order; ``scipy`` is ``solve_discrete_are`` and ``dlqr``
-    python-control's ``dlqr`` (None without python-control)."""
+    python-control's ``dlqr`` (None without python-control). The solvers take the cases
+    in turns of CHUNK each: hot in its turn as in a loop, and a noisy spell of the machine
+    spread over all of them."""
     from scipy.linalg import solve_discrete_are
 
     dlqr = _dlqr()
@@ -185,23 +189,25 @@ def bench_dare(cases: list[DareCase], repeats: int = 5) -> dict[str, Any]:
         mine = [c for c in cases if c.kind == kind]
         if not mine:
             continue
-        solvers: dict[str, Callable[[DareCase], np.ndarray]] = {
-            "ours": lambda c: c.solve().p,
-            "scipy": lambda c: solve_discrete_are(c.a, c.b, c.q, c.r),
-        }
-        if dlqr is not None:
-            solvers["dlqr"] = lambda c: dlqr(c.a, c.b, c.q, c.r)[1]
         times: dict[str, list[int]] = {name: [] for name in SOLVERS}
         worst: dict[str, float] = {}
         for rep in range(repeats):
-            for name, solver in solvers.items():
-                ns, ps = _timed(solver, mine)
-                times[name] += ns
-                if rep == 0:
-                    worst[name] = max(map(residual_of, mine, ps))
             c0 = mine[0]
             tracker = DareTracker(c0.q, c0.r, tol=c0.tol, max_iter=c0.max_iter)
-            times["tracker"] += _timed(lambda c, t=tracker: t.solve(c.a, c.b).p, mine)[0]
+            solvers: dict[str, Callable[[DareCase], np.ndarray]] = {
+                "ours": lambda c: c.solve().p,
+                "tracker": lambda c, t=tracker: t.solve(c.a, c.b).p,
+                "scipy": lambda c: solve_discrete_are(c.a, c.b, c.q, c.r),
+            }
+            if dlqr is not None:
+                solvers["dlqr"] = lambda c: dlqr(c.a, c.b, c.q, c.r)[1]
+            for i in range(0, len(mine), CHUNK):
+                chunk = mine[i : i + CHUNK]
+                for name, solver in solvers.items():
+                    ns, ps = _timed(solver, chunk)
+                    times[name] += ns
+                    if rep == 0:
+                        worst[name] = max(worst.get(name, 0.0), *map(residual_of, chunk, ps))
         stats = {name: _stats_us(ns) if ns else None for name, ns in times.items()}
         ours = stats["ours"]["median"]
         out[kind] = {
