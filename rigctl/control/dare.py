@@ -262,7 +262,7 @@ class DareTracker:
         self.q, self.r, self.tol, self.max_iter = q, r, tol, max_iter
         self.cold_solves = 0  # warm starts refused, solved cold instead
         self._q_min = float(np.linalg.eigvalsh(q)[0])
-        self._a: np.ndarray | None = None  # A, K and P of the last solve
+        self._a: np.ndarray | None = None  # A and K of the last solve
         self._k: np.ndarray | None = None
         self._near: tuple[np.ndarray, float] | None = None  # P and the ρ it shows definite
         self._jac = np.zeros((r.shape[0], q.shape[0], q.size))  # the secant dK/dvec(A)
