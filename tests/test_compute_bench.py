@@ -59,6 +59,7 @@ def test_bench_tick_over_the_replayed_run(few_ticks):
     json.dumps(out)
     assert out["ticks"] == 40 and out["cold_solves"] == 0
     assert 0 < out["p50_us"] <= out["p99_us"] <= out["max_us"] < math.inf
+    assert 0 < out["cpu_p50_us"] <= out["cpu_p99_us"] <= out["cpu_max_us"] < math.inf
 
 
 def test_a_replay_that_differs_from_the_run_is_refused(few_ticks, monkeypatch):

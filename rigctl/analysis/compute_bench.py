@@ -91,12 +91,14 @@ def _trackers(ctrl: Controller) -> Iterator[tuple[str, object]]:
             yield kind, owner
 
 
-def _replay(sc: Scenario, setup: Callable[[Controller], None] = lambda ctrl: None) -> list[int]:
+def _replay(
+    sc: Scenario, setup: Callable[[Controller], None] = lambda ctrl: None
+) -> tuple[list[int], list[int]]:
     """Feed the samples of a simulated run of ``sc`` to a fresh controller of ``sc``,
     prepared by ``setup``, with the heap collected and frozen (as the runtime's loop does
-    after its warm-up); returns the nanoseconds of each tick: ``control_tick`` and the
-    commands quantised as the bus carries them. Raises RuntimeError if the replay's trace
-    differs from the run's."""
+    after its warm-up); returns the wall and the thread CPU nanoseconds of each tick:
+    ``control_tick`` and the commands quantised as the bus carries them. Raises
+    RuntimeError if the replay's trace differs from the run's."""
     run = simulate(sc)
     columns = ("dp_meas_pa", "omega_m_meas_rad_per_s", "omega_p_meas_rad_per_s")
     samples = [Measurements(*m) for m in zip(*(run.column(c).tolist() for c in columns),
@@ -104,22 +106,26 @@ def _replay(sc: Scenario, setup: Callable[[Controller], None] = lambda ctrl: Non
     ctrl = scenario_controller(sc)
     setup(ctrl)
     rows = np.empty((len(samples), len(CONTROL_COLUMNS)))
-    elapsed: list[int] = []
-    clock = time.perf_counter_ns
+    wall: list[int] = []
+    cpu: list[int] = []
+    clock, cpu_clock = time.perf_counter_ns, time.thread_time_ns
     gc.collect()
     gc.freeze()
     try:
         for k, measured in enumerate(samples):
+            c0 = cpu_clock()
             t0 = clock()
             tick = control_tick(ctrl, sc, k, measured)
             _ = tick.u_p_sent_v, tick.u_m_sent_v
-            elapsed.append(clock() - t0)
+            t1 = clock()
+            cpu.append(cpu_clock() - c0)
+            wall.append(t1 - t0)
             rows[k] = tick.row()
     finally:
         gc.unfreeze()
     if not np.array_equal(rows, run.trace[:, : len(CONTROL_COLUMNS)], equal_nan=True):
         raise RuntimeError(f"{sc.name}: the replay's trace differs from the simulated run's")
-    return elapsed
+    return wall, cpu
 
 
 def dare_cases(scenario: Scenario) -> list[DareCase]:
@@ -223,14 +229,20 @@ def bench_dare(cases: list[DareCase], repeats: int = 5) -> dict[str, Any]:
 
 def bench_tick(scenario: Scenario) -> dict[str, Any]:
     """p50, p99 and max µs of ``control_tick`` (the references, the controller's step, the
-    tick's record) on every tick of a simulated run of ``scenario``, replayed on a fresh
-    controller; also the ticks, and the warm starts the controller had to solve cold."""
+    commands quantised for the bus) on every tick of a simulated run of ``scenario``,
+    replayed on a fresh controller: wall time (``perf_counter_ns``), and the thread's CPU
+    time (``thread_time_ns``), which leaves out the time the process was preempted and
+    so tells the tick's compute from the machine's other load. Also the ticks, and the
+    warm starts the controller had to solve cold."""
     held: list[Controller] = []
-    us = np.array(_replay(scenario, held.append), dtype=float) / 1e3
+    wall, cpu = (np.array(ns, dtype=float) / 1e3 for ns in _replay(scenario, held.append))
     return {
-        "ticks": len(us),
-        "p50_us": float(np.median(us)),
-        "p99_us": float(np.percentile(us, 99)),
-        "max_us": float(us.max()),
+        "ticks": len(wall),
+        "p50_us": float(np.median(wall)),
+        "p99_us": float(np.percentile(wall, 99)),
+        "max_us": float(wall.max()),
+        "cpu_p50_us": float(np.median(cpu)),
+        "cpu_p99_us": float(np.percentile(cpu, 99)),
+        "cpu_max_us": float(cpu.max()),
         "cold_solves": int(getattr(held[0], "cold_solves", 0)),
     }
