@@ -44,13 +44,14 @@ def test_cases_are_both_designs_on_every_tick_with_the_runtime_start(cases):
 def test_bench_dare_gives_finite_positive_timings_and_small_residuals(cases):
     out = bench_dare(cases, repeats=1)
     json.dumps(out)
-    for kind in KINDS:
-        r = out[kind]
+    assert set(out) == set(KINDS)
+    for r in out.values():
         assert r["cases"] == 40 and r["cold_fallbacks"] == 0
         for solver in ("ours", "tracker", "scipy", "dlqr"):
-            assert 0 < r[f"{solver}_us"]["median"] <= r[f"{solver}_us"]["p99"] < math.inf
-        assert r["ratio_scipy_over_ours"] > 0 and r["ratio_dlqr_over_ours"] > 0
-        assert all(0 <= res <= 1e-9 for res in r["max_residual"].values())
+            assert 0 < r[f"{solver}_median_us"] <= r[f"{solver}_p99_us"] < math.inf
+        assert r["scipy_ratio"] > 0 and r["dlqr_ratio"] > 0
+        for solver in ("ours", "scipy", "dlqr"):
+            assert 0 <= r[f"{solver}_residual_max"] <= 1e-9
     assert all(math.isfinite(x) for x in finite_numbers(out))
 
 

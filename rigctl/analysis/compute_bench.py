@@ -141,11 +141,6 @@ def dare_cases(scenario: Scenario) -> list[DareCase]:
     return cases
 
 
-def _stats_us(ns: list[int] | np.ndarray) -> dict[str, float]:
-    us = np.asarray(ns, dtype=float) / 1e3
-    return {"median": float(np.median(us)), "p99": float(np.percentile(us, 99))}
-
-
 def _dlqr() -> Callable[..., Any] | None:
     try:
         import control
@@ -175,10 +170,12 @@ def _timed(
     return ns, ps
 
 
-def bench_dare(cases: list[DareCase], repeats: int = 5) -> dict[str, Any]:
-    """Per kind of case: median and p99 µs of each solver on the same matrices, ``repeats``
-    times over the cases; the ratios of their medians to ours; the largest relative
-    residual of each (rigctl.control.dare.residual); and the warm starts ours refused.
+def bench_dare(cases: list[DareCase], repeats: int = 5) -> dict[str, dict[str, Any]]:
+    """Per kind of case (KINDS), flat: ``{solver}_median_us`` and ``{solver}_p99_us`` of
+    each solver on the same matrices, ``repeats`` times over the cases; ``scipy_ratio``
+    and ``dlqr_ratio``, their medians over ours; ``{solver}_residual_max``, the largest
+    relative residual (rigctl.control.dare.residual); ``cold_fallbacks``, the warm starts
+    ours refused; and ``cases``, ``repeats``, ``openblas_num_threads``.
 
     ``ours`` is ``solve_dare`` from the case's start, as the runtime solves it (cold on
     the first case); ``tracker`` the whole tracker step that makes the start and learns
@@ -189,8 +186,7 @@ def bench_dare(cases: list[DareCase], repeats: int = 5) -> dict[str, Any]:
     from scipy.linalg import solve_discrete_are
 
     dlqr = _dlqr()
-    out: dict[str, Any] = {"repeats": repeats}
-    out["openblas_num_threads"] = os.environ.get("OPENBLAS_NUM_THREADS")
+    out: dict[str, dict[str, Any]] = {}
     for kind in KINDS:
         mine = [c for c in cases if c.kind == kind]
         if not mine:
@@ -214,16 +210,19 @@ def bench_dare(cases: list[DareCase], repeats: int = 5) -> dict[str, Any]:
                     times[name] += ns
                     if rep == 0:
                         worst[name] = max(worst.get(name, 0.0), *map(residual_of, chunk, ps))
-        stats = {name: _stats_us(ns) if ns else None for name, ns in times.items()}
-        ours = stats["ours"]["median"]
-        out[kind] = {
-            "cases": len(mine),
-            **{f"{name}_us": stats[name] for name in SOLVERS},
-            "ratio_scipy_over_ours": stats["scipy"]["median"] / ours,
-            "ratio_dlqr_over_ours": stats["dlqr"]["median"] / ours if dlqr else None,
-            "max_residual": {name: worst.get(name) for name in ("ours", "scipy", "dlqr")},
-            "cold_fallbacks": sum(c.k_warm is not None and not c.solve().warm for c in mine),
-        }
+        result: dict[str, Any] = {"cases": len(mine), "repeats": repeats}
+        for name in SOLVERS:
+            us = np.asarray(times[name], dtype=float) / 1e3
+            result[f"{name}_median_us"] = float(np.median(us)) if us.size else None
+            result[f"{name}_p99_us"] = float(np.percentile(us, 99)) if us.size else None
+        ours = result["ours_median_us"]
+        result["scipy_ratio"] = result["scipy_median_us"] / ours
+        result["dlqr_ratio"] = result["dlqr_median_us"] / ours if dlqr else None
+        for name in ("ours", "scipy", "dlqr"):
+            result[f"{name}_residual_max"] = worst.get(name)
+        result["cold_fallbacks"] = sum(c.k_warm is not None and not c.solve().warm for c in mine)
+        result["openblas_num_threads"] = os.environ.get("OPENBLAS_NUM_THREADS")
+        out[kind] = result
     return out
 
 
