@@ -9,12 +9,12 @@ matrices of the solves are the controller's own, caught at its two
 :class:`~rigctl.control.dare.DareTracker`, so nothing of their construction is repeated.
 
 Timings are ``time.perf_counter_ns`` around each call, so they include the machine's
-noise; the solvers take the cases in turns of a few dozen, so that each runs hot as in
-a loop and a noisy spell spreads over them all. SciPy's
-solver calls LAPACK on matrices large enough for OpenBLAS to start threads: run with
-``OPENBLAS_NUM_THREADS=1`` (set before numpy is imported), or on a loaded machine SciPy is
-slowed ~10x by its own threads and the ratios flatter ours. The results are plain dicts
-of floats, ints and strings (JSON as they are).
+noise; the solvers take the cases in turns of a few dozen, so that each runs hot as in a
+loop and a noisy spell spreads over them all. SciPy's solver calls LAPACK on matrices
+large enough for OpenBLAS to start threads: run with ``OPENBLAS_NUM_THREADS=1`` (set
+before numpy is imported), or on a loaded machine SciPy is slowed ~10x by its own
+threads and the ratios flatter ours. The results are plain dicts of floats, ints,
+strings and None (JSON as they are).
 
 This module runs the simulation, so it sits in the application layer
 (tests/test_imports.py), not with the offline analysis beside it.
