@@ -218,6 +218,11 @@ class GainScheduledPi:
         self._u_p_v = 0.0  # u_P(k-1) after its clip: the integral of the velocity form
         self._e_prev_nm: float | None = None
 
+    @property
+    def cold_solves(self) -> int:
+        """The observer's Riccati solves (41) that refused their warm start (HstController's)."""
+        return self.observer.riccati.cold_solves
+
     def step(
         self,
         dp_pa: float,
@@ -256,7 +261,7 @@ class GainScheduledPi:
             k_w=k_w,
             k_v=(0.0, 0.0),
             h=corrected.h,
-            a_closed_loop=m.a_wd - np.outer(m.b_wd, k_w),
+            a_closed_loop=m.a_wd - m.b_wd[:, None] * k_w,
             a_observer_error=a_err,
             tau_ref_shaped_nm=torque_ref_nm,
             integrated=u_p == u_p_wanted,

@@ -9,11 +9,12 @@ to the disturbance compensation (disturbance.py).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from rigctl.control.dare import solve_dare
+from rigctl.control.dare import DareTracker
 from rigctl.control.sdc import f_c, f_pump
 
 if TYPE_CHECKING:
@@ -34,17 +35,19 @@ class DesignModel(NamedTuple):
 def design_model(
     alpha_p: float, alpha_m: float, omega_p: float, t_s: float, p: RigParams
 ) -> DesignModel:
-    """Eq. (15)/(16) for A, b, e, c; eq. (19) for the integral extension; eq. (21) Euler."""
-    a_d = np.array([[1.0 - t_s / p.t_up_s, 0.0], [t_s * f_pump(alpha_p, omega_p, p), 1.0]])
-    b_d = np.array([t_s * p.k_p_per_v / p.t_up_s, 0.0])
-    e_d = np.array([0.0, t_s / p.c_h_m3_per_pa])
-    c = np.array([0.0, f_c(alpha_m, p)])
-    a_wd = np.zeros((3, 3))
-    a_wd[:2, :2] = a_d
-    a_wd[2, :2] = -t_s * c
-    a_wd[2, 2] = 1.0
-    b_wd = np.array([b_d[0], b_d[1], 0.0])
-    return DesignModel(a_d, b_d, e_d, c, a_wd, b_wd)
+    """Eq. (15)/(16) for A, b, e, c; eq. (19) for the integral extension; eq. (21) Euler.
+    A_d and b_d are views into A_wd and b_wd."""
+    torque_per_pa = f_c(alpha_m, p)
+    a_wd = np.array(
+        (
+            (1.0 - t_s / p.t_up_s, 0.0, 0.0),
+            (t_s * f_pump(alpha_p, omega_p, p), 1.0, 0.0),
+            (0.0, -t_s * torque_per_pa, 1.0),  # -T_s c'
+        )
+    )
+    b_wd = np.array((t_s * p.k_p_per_v / p.t_up_s, 0.0, 0.0))
+    e_d = np.array((0.0, t_s / p.c_h_m3_per_pa))
+    return DesignModel(a_wd[:2, :2], b_wd[:2], e_d, np.array((0.0, torque_per_pa)), a_wd, b_wd)
 
 
 def controllability_matrix(a_w: np.ndarray, b_w: np.ndarray) -> np.ndarray:
@@ -67,26 +70,20 @@ class SdrePiFeedback:
         s = np.array([weights.dev_alpha_p, weights.dev_dp_pa, weights.dev_w_nm_s])
         self._similarity = s[None, :] / s[:, None]  # S^-1 A S element-wise, S = diag(s)
         self._b_scale = weights.dev_u_fb_v / s  # S^-1 b dev_u
-        self._eye = np.eye(3)
-        self._one = np.eye(1)
-        self._tol = weights.dare_tol
-        self._max_iter = weights.dare_max_iter
-        self._p_scaled: np.ndarray | None = None
+        self.riccati = DareTracker(
+            np.eye(3), np.eye(1), tol=weights.dare_tol, max_iter=weights.dare_max_iter
+        )
         self.w_nm_s = 0.0
 
     def gain(self, m: DesignModel) -> np.ndarray:
         """k_w of eq. (24) for the design model at this tick (warm-started DARE (23))."""
         a_s = m.a_wd * self._similarity
         b_s = (m.b_wd * self._b_scale)[:, None]
-        sol = solve_dare(
-            a_s, b_s, self._eye, self._one, self._p_scaled, tol=self._tol, max_iter=self._max_iter
-        )
-        self._p_scaled = sol.p
-        return sol.k[0] * self._b_scale  # K = dev_u K_s S^-1
+        return self.riccati.solve(a_s, b_s).k[0] * self._b_scale  # K = dev_u K_s S^-1
 
     def control(
         self,
-        k_w: np.ndarray,
+        k_w: Sequence[float],
         alpha_p: float,
         dp_pa: float,
         dp_ref_pa: float,
