@@ -193,12 +193,27 @@ def bench_rates(tmp: Path, rates_hz: list[float], duration_s: float) -> dict:
     return {"runs": runs, "highest_hz_without_misses": max(held, default=None)}
 
 
-def bench_compute() -> dict:
+def compute_figures() -> dict:
+    """Scheduled as the loop is (its CPU, SCHED_FIFO where permitted), so what is measured
+    is the computation, not the machine's other work."""
     from rigctl.analysis.compute_bench import bench_dare, bench_tick, dare_cases
     from rigctl.params import load_scenario
 
+    os.sched_setaffinity(0, {CONTROLLER_CPU})
+    with contextlib.suppress(OSError):
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
     sc = load_scenario(PAPER)
     return {"dare": bench_dare(dare_cases(sc), repeats=3), "tick": bench_tick(sc)}
+
+
+def bench_compute() -> dict:
+    """:func:`compute_figures` in a child with one BLAS thread: on a machine whose other
+    core is busy, a multi-threaded OpenBLAS makes scipy's solver on these small matrices
+    ten times slower (3.5 ms), which would flatter the ratio."""
+    code = "import json; from rigctl import bench; print(json.dumps(bench.compute_figures()))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env=os.environ | {"OPENBLAS_NUM_THREADS": "1"})  # fmt: skip
+    return json.loads(out.stdout) | {"openblas_threads": 1}
 
 
 def table(results: dict) -> str:

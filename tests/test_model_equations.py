@@ -8,7 +8,7 @@ import itertools
 import numpy as np
 import pytest
 import scipy.linalg
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from rigctl.control.feedforward import BentAxisFeedforward
@@ -173,6 +173,7 @@ def test_generator_passes_a_followable_reference_unchanged(paper):
     accel=st.floats(50.0, 20000.0),
     time_constant=st.floats(0.05, 0.5),
 )
+@example(start=0.0, target=0.5, rate_lo=-5.0, rate_hi=12.0, accel=217.0, time_constant=0.25)
 def test_generator_moves_to_a_step_within_its_limits_without_overshoot(
     paper, start, target, rate_lo, rate_hi, accel, time_constant
 ):

@@ -43,7 +43,11 @@ The rates ṙ, r̈ of the given reference are backward differences over the last
 the third difference exceeds T_s³ j_max (a jerk no smooth reference has: a step of more
 than T_s³ j_max, seen for the three ticks whose differences it spoils), the reference is
 not followable: the lock is lost, the chase starts at rest where τ_s was, and a step is a
-change of level only. A smaller jump is passed as given.
+change of level only. It is followable again once three ticks in a row pass both tests:
+then no window of four references holds a jump the tests refused, whose differences would
+give the chase rates the reference does not have (a 0.5 N·m step against a 12 N·m/s rate
+bound passed the third tick after it with ṙ = 3 N·m/s, r̈ = 200 N·m/s², and overshot by
+0.16 N·m). A smaller jump that passes throughout is passed as given.
 
 Reference state (the design model driven along τ_s, α_M held over the tick):
 
@@ -64,6 +68,10 @@ from rigctl.names import OMEGA_M, TAU_U
 
 if TYPE_CHECKING:
     from rigctl.params import ControllerParams, RigParams
+
+
+# the ticks whose windows of four references hold any one of them beside a newer one
+STENCIL_TICKS = 3
 
 
 class RateLimits(NamedTuple):
@@ -127,6 +135,7 @@ class TorqueReferenceGenerator:
         self._jump_nm = weights.ref_jerk_max_nm_per_s3 * t_s_s**3
         self._lock_nm = 0.1 * self._jump_nm
         self._r_hist: tuple[float, float, float] | None = None  # r(k-1), r(k-2), r(k-3)
+        self._passed = STENCIL_TICKS  # ticks in a row whose window passed the tests
         self.locked = False
 
     def step(self, r_nm: float, limits: RateLimits) -> ShapedReference:
@@ -175,11 +184,12 @@ class TorqueReferenceGenerator:
         # derivative at k + 1/2 (the middle of the tick the held value acts over)
         rate = (11.0 * r_nm - 18.0 * r1 + 9.0 * r2 - 2.0 * r3) / (6.0 * t_s)
         accel = (2.0 * r_nm - 5.0 * r1 + 4.0 * r2 - r3) / (t_s * t_s)
-        followable = (
+        passed = (
             abs(r_nm - 3.0 * r1 + 3.0 * r2 - r3) <= self._jump_nm
             and limits.rate_lo_nm_per_s <= rate <= limits.rate_hi_nm_per_s
         )
-        if not followable:
+        self._passed = self._passed + 1 if passed else 0
+        if self._passed < STENCIL_TICKS:
             return 0.0, 0.0, False
         a_max = limits.accel_max_nm_per_s2
         return rate, min(max(accel, -a_max), a_max), True
