@@ -130,7 +130,8 @@ def run_pair(scenario: Path, out: Path, *, lockstep: bool, record: bool = False)
     mode = ["--lockstep"] if lockstep else []
     py = sys.executable
     rig = subprocess.Popen([py, "-m", "virtual_rig.cli", "--scenario", str(scenario), *mode],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                           preexec_fn=die_with_parent)  # fmt: skip
     report = out / f"{scenario.stem}.json"
     # the demo's telemetry: the MCAP recording and the Rerun traces (to a file)
     telemetry = ["--record", str(out / f"{scenario.stem}.mcap"),
@@ -139,7 +140,7 @@ def run_pair(scenario: Path, out: Path, *, lockstep: bool, record: bool = False)
             "--rig-timeout", "60", "--cpu", str(CONTROLLER_CPU), *mode, *telemetry]  # fmt: skip
     start = time.monotonic()
     try:
-        ctl = subprocess.run(argv, capture_output=True, text=True)
+        ctl = subprocess.run(argv, capture_output=True, text=True, preexec_fn=die_with_parent)
     finally:
         rig.terminate()
         rig.wait(timeout=30)
