@@ -180,6 +180,8 @@ def _run(args: argparse.Namespace) -> int:
     stats = loop.stats.summary() | {
         "rss_max_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "loop_wall_s": loop_wall_s,  # from the warm-up to the safe values at the end
+        # Riccati warm starts refused (residual above 1e-9), solved cold instead
+        "cold_solves": loop.controller.cold_solves,
     }
     print(f"rigctl: {outcome.message} after {outcome.ticks} ticks; " + ", ".join(
         f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in stats.items()

@@ -65,6 +65,7 @@ def test_realtime_over_udp_tracks_within_margin_of_simulation(tmp_path):
         "deadline_misses",
         "rss_max_mib",
         "loop_wall_s",
+        "cold_solves",
     ):
         assert key in stats
     t_s = result.column("t_s")
