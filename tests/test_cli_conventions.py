@@ -153,9 +153,14 @@ STARTED = "import sys; from rigctl.cli import main; print('started', flush=True)
 
 
 def interrupted(argv: list[str], after_s: float = 0.5) -> subprocess.CompletedProcess:
-    """``rigctl argv`` in a process of its own, sent SIGINT ``after_s`` into its main()."""
+    """``rigctl argv`` in a process of its own, sent SIGINT ``after_s`` into its main().
+
+    SIGINT at its default in the child, as at a terminal: a test run started in the
+    background by a shell (``.ci/run &``) ignores SIGINT, and its children inherit that,
+    so Python would install no handler and the command would run to its end."""
     proc = subprocess.Popen([sys.executable, "-c", STARTED, *argv], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
     assert proc.stdout.readline() == "started\n"
     time.sleep(after_s)
     proc.send_signal(signal.SIGINT)
