@@ -93,9 +93,9 @@ def steal_s(cpu: int = CONTROLLER_CPU) -> float:
 def floor_loop(duration_s: float, period_s: float, spin_s: float) -> dict[str, float]:
     """The wake-up lateness of an empty loop scheduled as the controller's is (SCHED_FIFO,
     its CPU, absolute deadlines, sleep then spin): what the machine allows at best."""
-    os.sched_setaffinity(0, {CONTROLLER_CPU})
-    with contextlib.suppress(OSError):
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+    from rigctl.runtime.loop import realtime_setup
+
+    realtime_setup(CONTROLLER_CPU)  # the loop's own set-up: its CPU, SCHED_FIFO, locking
     late = []
     t0 = time.monotonic() + period_s
     for k in range(round(duration_s / period_s)):
@@ -199,10 +199,9 @@ def compute_figures() -> dict:
     is the computation, not the machine's other work."""
     from rigctl.analysis.compute_bench import bench_dare, bench_tick, dare_cases
     from rigctl.params import load_scenario
+    from rigctl.runtime.loop import realtime_setup
 
-    os.sched_setaffinity(0, {CONTROLLER_CPU})
-    with contextlib.suppress(OSError):
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+    realtime_setup(CONTROLLER_CPU)  # the loop's own set-up: its CPU, SCHED_FIFO, locking
     sc = load_scenario(PAPER)
     return {"dare": bench_dare(dare_cases(sc), repeats=3), "tick": bench_tick(sc)}
 
