@@ -18,6 +18,7 @@ import pytest
 
 from drivers.codec import FrameCodec
 from rigctl.runtime.safety import Cause, SafetyState
+from virtual_rig.nodes import LOCKSTEP_SILENCE_TIMEOUT_S
 
 from ..conftest import SCENARIOS
 from ..processes import ROOT
@@ -55,8 +56,8 @@ def run_fault(tmp_path, *specs):
 
 
 def end_rig(rig):
-    """The lockstep rig ends by itself after the scenario or the controller's SAFE_STOP
-    heartbeat; only when none reached it (the link was down) is it told to."""
+    """The lockstep rig ends by itself: after the scenario, the controller's SAFE_STOP
+    heartbeat or its silence timeout; one still running after 20 s is told to."""
     try:
         rig.wait(20)
     except subprocess.TimeoutExpired:
@@ -118,16 +119,19 @@ def test_babbling_node_on_vcan(tmp_path):
 
 def test_bus_loss_on_vcan(tmp_path):
     """`ip link set vcan0 down` for 2 s: the controller's next frame fails, one clear line,
-    SAFE_STOP, exit code BUS_ERROR; nothing crashed, the rig brought the link back."""
+    SAFE_STOP, exit code BUS_ERROR; nothing crashed, the rig brought the link back. The
+    controller's SAFE_STOP heartbeat went out while the link was down, so the rig ends on
+    its silence timeout (exit 3, one line saying so) after the link is up, not before."""
     rig_code, ctl_code, _, rig_text, ctl_text = run_fault(
         tmp_path, f"bus_loss@{FAULT_TICK * T_S}+2"
     )
     assert "Traceback" not in rig_text + ctl_text, rig_text + ctl_text
-    assert rig_code == 0, rig_text
     assert ctl_code == Cause.BUS_ERROR, ctl_text
     m = re.search(r"BUS_ERROR at tick (\d+): (send of \w+|receive) failed", ctl_text)
     assert m, ctl_text
-    assert "interface up" in rig_text
+    silent = f"lockstep: no frame from the controller for {LOCKSTEP_SILENCE_TIMEOUT_S:g} s"
+    assert rig_code == 3 and silent in rig_text, rig_text
+    assert rig_text.index("interface up") < rig_text.index(silent), rig_text
     record({"fault": "bus_loss", "cause": "BUS_ERROR", "exit_code": ctl_code,
             "ticks_to_safe_stop": int(m.group(1)) - FAULT_TICK})  # fmt: skip
     assert int(m.group(1)) - FAULT_TICK <= 1
