@@ -5,7 +5,9 @@ and a rig that resumes its cycle after a stall."""
 
 import dataclasses
 import gc
+import logging
 import math
+import re
 import threading
 import time
 
@@ -306,12 +308,21 @@ def test_a_pause_of_the_whole_machine_is_no_lost_rig(paper):
     assert loop.stats.misses >= 4  # the pause was real: six ticks fell due in it
 
 
-def test_the_rig_resumes_its_cycle_after_a_stall_without_a_burst(paper):
+def test_the_rig_resumes_its_cycle_after_a_stall_without_a_burst(paper, caplog):
+    """...and says it stalled, and that it spent the stall off the CPU (here a sleep)."""
     rig_bus, spy = (can.Bus(interface="virtual", channel="rig-stall") for _ in range(2))
     rig = VirtualRig(StallingBus(rig_bus, 0.5, 0.3), short(paper, 2.0))
     t0 = time.monotonic()
-    rig.run_realtime(1.5)
+    with caplog.at_level(logging.WARNING, logger="virtual_rig"):
+        rig.run_realtime(1.5)
     elapsed = time.monotonic() - t0
+    stalls = [r.getMessage() for r in caplog.records if "stalled" in r.getMessage()]
+    assert len(stalls) == 1, stalls
+    m = re.fullmatch(r"the cycle stalled at (\S+) s: (\d+) plant steps fell due at once \(in it "
+                     r"(\S+) ms of CPU, \d+ page faults, \d+ involuntary switches\)", stalls[0])  # fmt: skip
+    assert m, stalls[0]
+    assert 0.0 < float(m.group(1)) < 1.5 and int(m.group(2)) >= 25  # 300 ms: 30 steps
+    assert float(m.group(3)) < 100.0  # of the 300 ms
     times = []
     while (m := spy.recv(timeout=0)) is not None:
         if m.arbitration_id == CODEC.frame_id("DP_SENSOR"):

@@ -96,7 +96,12 @@ def test_realtime_over_udp_tracks_within_margin_of_simulation(tmp_path):
 def test_killed_rig_is_noticed_within_two_ticks_over_udp(tmp_path):
     """Two processes and an independent observer (python-can's own Logger on the group):
     SIGKILL of the virtual rig; the controller stops after two ticks without samples,
-    with the safe values on the bus, and exits non-zero with a clear line."""
+    with the safe values on the bus, and exits non-zero with a clear line.
+
+    The ticks are counted from the rig's last sample before the SAFE_STOP heartbeat: on
+    this machine a process can stall for 100 ms (a first touch of memory waits up to
+    42 ms on the hypervisor), and a rig silenced that way before the kill is the same
+    case for the controller."""
     py, scenario = sys.executable, SCENARIOS / "paper_30s.toml"
     observer = (f"import can, time; bus = can.Bus(interface='udp_multicast', channel='{UDP_GROUP}', "
                 f"hop_limit=0); n = can.Notifier(bus, [can.Logger('{tmp_path}/bus.log')]); "
@@ -108,19 +113,20 @@ def test_killed_rig_is_noticed_within_two_ticks_over_udp(tmp_path):
         f"sleep 8; kill -KILL $rig; wait $ctl; code=$?; wait $obs; exit $code"
     )
     out = in_netns(script, 120)
-    ctl_text = (tmp_path / "ctl.log").read_text()
-    assert out.returncode == Cause.RIG_LOST, ctl_text
-    assert "rigctl: error: RIG_LOST at tick" in ctl_text
-    assert "without a new valid frame for 2 ticks" in ctl_text
+    logs = "\n".join((tmp_path / f"{name}.log").read_text() for name in ("ctl", "rig"))
+    assert out.returncode == Cause.RIG_LOST, logs
+    assert "rigctl: error: RIG_LOST at tick" in logs
+    assert "without a new valid frame for 2 ticks" in logs
     codec = FrameCodec()
     frames = [(m.timestamp, codec.decode(m)) for m in can.LogReader(str(tmp_path / "bus.log"))
               if m.arbitration_id in codec.owner_ids | {codec.frame_id("DP_SENSOR")}]  # fmt: skip
-    last_sample = max(ts for ts, f in frames if f.name == "DP_SENSOR")
-    hb = [f for ts, f in frames if f.name == "RIGCTL_HEARTBEAT" and ts > last_sample]
-    first_tick_after = int(hb[0].values["HB_TICK"])
-    assert hb[-1].values["HB_STATE"] == SafetyState.SAFE_STOP
-    assert int(hb[-1].values["HB_TICK"]) - first_tick_after == 2
-    u_p = [f for ts, f in frames if f.name == "SERVO_P_CMD" and ts > last_sample]
+    hb = [(ts, f) for ts, f in frames if f.name == "RIGCTL_HEARTBEAT"]
+    stop_ts = next(ts for ts, f in hb if f.values["HB_STATE"] == SafetyState.SAFE_STOP)
+    last_sample = max(ts for ts, f in frames if f.name == "DP_SENSOR" and ts < stop_ts)
+    silent = [f for ts, f in hb if last_sample < ts <= stop_ts]
+    print(f"the rig's last sample {stop_ts - last_sample:.3f} s before the SAFE_STOP heartbeat")
+    assert int(silent[-1].values["HB_TICK"]) - int(silent[0].values["HB_TICK"]) == 2, logs
+    u_p = [f for ts, f in frames if f.name == "SERVO_P_CMD"]
     assert u_p[-1].values["U_P_V"] == 0.0
 
 

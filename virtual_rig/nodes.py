@@ -16,6 +16,7 @@ from __future__ import annotations
 import gc
 import logging
 import math
+import resource
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -47,6 +48,7 @@ PLANT_STEP_S = 0.01  # the sensors' cycle time in the DBC
 # a heartbeat at least every 0.5 s while it waits for the rig, rigctl.runtime.loop)
 LOCKSTEP_START_TIMEOUT_S = 60.0
 LOCKSTEP_SILENCE_TIMEOUT_S = 5.0
+STALL_STEPS = 2  # a real-time cycle that falls this many plant steps behind is logged
 SECOND_SOURCE_BREAKS = 3  # alive-counter breaks of one command id within 1 s
 
 
@@ -282,7 +284,8 @@ class VirtualRig:
 
         After a stall of the rig's own process, the plant takes every step that fell due
         (its physics does not pause), but the sensors publish once, the newest state, and
-        resume their cycle: no backlog of samples in a burst.
+        resume their cycle: no backlog of samples in a burst. A stall of more than
+        STALL_STEPS steps is logged with what the thread did in it (see `_stalled`).
         """
         sc = self.scenario
         self.faults.stop = stop  # a burst of fault frames ends on the stop request too
@@ -294,6 +297,7 @@ class VirtualRig:
         j = 0
         omega_p = sc.omega_p_rad_per_s(0.0)
         self._publish(omega_p, 0.0)
+        usage = resource.getrusage(resource.RUSAGE_THREAD)
         while not stop() and (duration_s is None or j * PLANT_STEP_S < duration_s):
             deadline = t0 + (j + 1) * PLANT_STEP_S
             while (remaining := deadline - time.monotonic()) > 0:
@@ -305,6 +309,10 @@ class VirtualRig:
                         self.log.record(tick, plant_row(self.plant, omega_p), self._applied())
                         self._controller_stopped(frame, time.monotonic() - t0)
             due = max(1, math.floor((time.monotonic() - t0) / PLANT_STEP_S) - j)
+            if due > STALL_STEPS:
+                usage = _stalled(usage, due, j * PLANT_STEP_S)
+            else:
+                usage = resource.getrusage(resource.RUSAGE_THREAD)
             for _ in range(due):
                 start_s = j * PLANT_STEP_S
                 u_p = self.servo_p.output(start_s, PLANT_STEP_S)
@@ -369,6 +377,19 @@ class VirtualRig:
                     self.faults.tick(k * sc.t_s_s)
                     self._publish(omega_p, k * sc.t_s_s)
                     self._status(k)
+
+
+def _stalled(before: resource.struct_rusage, due: int, at_s: float) -> resource.struct_rusage:
+    """Log a stall of the real-time cycle with the thread's CPU time, page faults and
+    context switches in it: little CPU and no involuntary switch say the machine held the
+    thread (on a VM, a first touch of memory can wait tens of ms on the hypervisor)."""
+    now = resource.getrusage(resource.RUSAGE_THREAD)
+    cpu_ms = (now.ru_utime + now.ru_stime - before.ru_utime - before.ru_stime) * 1e3
+    log.warning("the cycle stalled at %.3f s: %d plant steps fell due at once (in it %.1f ms "
+                "of CPU, %d page faults, %d involuntary switches)", at_s, due, cpu_ms,
+                now.ru_minflt + now.ru_majflt - before.ru_minflt - before.ru_majflt,
+                now.ru_nivcsw - before.ru_nivcsw)  # fmt: skip
+    return now
 
 
 def _choice(codec: FrameCodec, signal: str, name: str) -> int:
