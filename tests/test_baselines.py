@@ -67,7 +67,9 @@ def test_baseline_over_the_bus_in_lockstep_equals_its_simulation(paper, name):
     loop, _, outcome, _ = run_over_virtual_bus(sc, lockstep=True)
     assert outcome.exit_code == 0 and outcome.ticks == sc.ticks
     sim = simulate(sc)
-    np.testing.assert_array_equal(np.array(loop.rows), sim.trace[:, : len(CONTROL_COLUMNS)])
+    np.testing.assert_array_equal(
+        np.array(loop.trace.control), sim.trace[:, : len(CONTROL_COLUMNS)]
+    )
 
 
 def test_sdre_pi_has_no_compensation_and_lqr_pi_a_fixed_gain(paper):

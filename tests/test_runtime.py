@@ -17,8 +17,8 @@ from .virtual_bus import run_over_virtual_bus
 
 
 def merged(scenario, loop, rig):
-    return assemble(scenario, np.array(loop.rows), np.array(rig.log.rows),
-                    np.array(loop.a_closed_loop), np.array(loop.a_observer_error), 1.0)  # fmt: skip
+    return assemble(scenario, np.array(loop.trace.control), np.array(rig.log.rows),
+                    np.array(loop.trace.a_closed_loop), np.array(loop.trace.a_observer_error), 1.0)  # fmt: skip
 
 
 def test_lockstep_equals_simulation_bit_for_bit(paper):
@@ -26,7 +26,7 @@ def test_lockstep_equals_simulation_bit_for_bit(paper):
     assert outcome.exit_code == 0 and outcome.ticks == paper.ticks
     sim = simulate(paper)
     n = len(CONTROL_COLUMNS)
-    np.testing.assert_array_equal(np.array(loop.rows), sim.trace[:, :n])
+    np.testing.assert_array_equal(np.array(loop.trace.control), sim.trace[:, :n])
     np.testing.assert_array_equal(np.array(rig.log.rows), sim.trace[:, n:])
     assert report_text(merged(paper, loop, rig)) == report_text(sim)
 
@@ -75,7 +75,7 @@ def test_lost_rig_is_noticed_within_two_ticks(paper):
     assert u_p_last.values["U_P_V"] == 0.0  # safe: swashplate to neutral
     # u_M holds the last plausible estimate of α_M, as the DBC quantises it
     u_m_last = [f for _, f in decoded_commands(decoded, "SERVO_M_CMD")][-1].values["U_M_V"]
-    alpha_m_est = loop.rows[-1][CONTROL_COLUMNS.index("alpha_m_est")]
+    alpha_m_est = loop.trace.control[-1][CONTROL_COLUMNS.index("alpha_m_est")]
     assert u_m_last == quantised_u_m(alpha_m_est / sc.model.k_m_per_v)
 
 
@@ -108,3 +108,23 @@ def test_histogram_percentiles_within_one_percent():
     for q in (50, 99):
         assert hist.percentile_s(q) == pytest.approx(np.percentile(samples, q), rel=0.011)
     assert hist.max_s == samples.max()
+
+
+def test_the_trace_is_written_into_memory_allocated_before_the_run(paper):
+    """A tick writes its trace row in place: the run allocates nothing that grows with it
+    for the trace (in lists it held ~1.8 kB more a tick, a fresh page every two ticks,
+    and on a VM the first touch of a page can wait tens of ms)."""
+    before = {}
+
+    def hold(loop):
+        t = loop.trace
+        before.update(control=t.control.base, timing_s=t.timing_s.base,
+                      a_closed_loop=t.a_closed_loop.base,
+                      a_observer_error=t.a_observer_error.base)  # fmt: skip
+
+    loop, _, outcome, _ = run_over_virtual_bus(paper, lockstep=True, loop_hook=hold)
+    assert outcome.exit_code == 0, outcome.message
+    assert loop.trace.control.shape == (paper.ticks, len(CONTROL_COLUMNS))
+    for name, allocated in before.items():
+        assert getattr(loop.trace, name).base is allocated, name
+    assert np.isfinite(loop.trace.timing_s).all()

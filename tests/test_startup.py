@@ -178,7 +178,7 @@ def test_lockstep_rig_started_late_is_waited_for(paper):
     loop, _, outcome, _ = run_over_virtual_bus(short(paper, 1.0), lockstep=True,
                                                rig_starts=((2.0, None),))  # fmt: skip
     assert outcome.exit_code == 0, outcome.message
-    assert len(loop.rows) == 20
+    assert len(loop.trace.control) == 20
 
 
 # ----------------------------------------------------------------- stops and safe frames

@@ -92,7 +92,7 @@ def test_channels_schemas_and_counts_by_the_mcap_reader(lockstep_recording):
     # lockstep: one Δp frame before each tick, and that is the sample the tick used
     assert [f["DP_PA"] for f in dp_frames] == [t["dp_pa"] for t in ticks]
     assert [f["tick"] for f in dp_frames] == [t["tick"] for t in ticks] == list(range(200))
-    assert [t["u_p_sent_v"] for t in ticks] == [row[13] for row in loop.rows]
+    assert [t["u_p_sent_v"] for t in ticks] == [row[13] for row in loop.trace.control]
 
     configs = path.parent / "configs"
     assert metadata["rigctl.config"] == {

@@ -110,8 +110,10 @@ def test_saved_recordings_have_every_series_per_tick_and_the_truth(tmp_path):
     # the values are the loop's and the rig's, tick by tick
     ticks = range(scenario.ticks)
     torque = scalars["/ctl/torque"]
-    assert [torque[k] for k in ticks] == [[r[1], r[6]] for r in loop.rows]  # reference, estimate
-    assert [scalars["/ctl/u_p"][k][3] for k in ticks] == [r[13] for r in loop.rows]  # sent
+    assert [torque[k] for k in ticks] == [
+        [r[1], r[6]] for r in loop.trace.control
+    ]  # reference, estimate
+    assert [scalars["/ctl/u_p"][k][3] for k in ticks] == [r[13] for r in loop.trace.control]  # sent
     truth_torque = scalars["/rig/truth/tau_true_nm"]
     column = PLANT_COLUMNS.index("tau_true_nm")
     assert [truth_torque[k][0] for k in rig.log.ticks] == [r[column] for r in rig.log.rows]

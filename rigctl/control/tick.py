@@ -73,10 +73,12 @@ class ControlTick:
         return _Q_U_M(self.output.u_m_v)
 
     def row(self) -> tuple[float, ...]:
-        """The tick's CONTROL_COLUMNS (rigctl.names), the commands as sent."""
+        """The tick's CONTROL_COLUMNS (rigctl.names), the commands as sent; plain floats
+        (numpy scalars in a tuple assigned to an array row leave ~200 B each in numpy's
+        caches, which tracemalloc counts)."""
         m, o = self.measured, self.output
-        return (self.t_s, self.tau_ref_nm, self.alpha_m_ref,
-                m.omega_p_rad_per_s, m.dp_pa, m.omega_m_rad_per_s, o.torque_est_nm, *o.x_hat,
+        return (self.t_s, self.tau_ref_nm, self.alpha_m_ref, m.omega_p_rad_per_s, m.dp_pa,
+                m.omega_m_rad_per_s, o.torque_est_nm, *o.x_hat.tolist(),
                 self.u_p_sent_v, self.u_m_sent_v, o.u_fb_v, o.u_dc_v, o.tau_ref_shaped_nm,
                 o.w_nm_s, o.u_m_wanted_v)  # fmt: skip
 

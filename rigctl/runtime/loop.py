@@ -77,6 +77,49 @@ class Histogram:
         return min(float(self.EDGES_S[min(i, len(self.EDGES_S) - 1)]), self.max_s)
 
 
+class Trace:
+    """Every computed tick's CONTROL_COLUMNS row, matrices (eq. 26's A_wd - b_wd k_w' and
+    the observer's error dynamics), wake-up lateness and compute time, in arrays sized for
+    the scenario and written through before the loop starts: a tick fills its row in
+    place and the run allocates nothing that grows with it. (On this VM the first touch
+    of a page can wait tens of ms on the hypervisor; a trace in lists took a fresh page
+    every two ticks.)"""
+
+    def __init__(self, ticks: int) -> None:
+        self._control = np.full((ticks, len(CONTROL_COLUMNS)), np.nan)
+        self._timing = np.full((ticks, 2), np.nan)
+        self._a_closed_loop = np.full((ticks, 3, 3), np.nan)
+        self._a_observer_error = np.full((ticks, 6, 6), np.nan)
+        self.n = 0
+
+    def add(self, row: tuple[float, ...], a_closed_loop: np.ndarray,
+            a_observer_error: np.ndarray) -> None:  # fmt: skip
+        self._control[self.n] = row
+        self._a_closed_loop[self.n] = a_closed_loop
+        self._a_observer_error[self.n] = a_observer_error
+        self.n += 1
+
+    def time(self, lateness_s: float, compute_s: float) -> None:
+        """The last added row's wake-up lateness and compute time."""
+        self._timing[self.n - 1] = (lateness_s, compute_s)
+
+    @property
+    def control(self) -> np.ndarray:
+        return self._control[: self.n]
+
+    @property
+    def timing_s(self) -> np.ndarray:
+        return self._timing[: self.n]
+
+    @property
+    def a_closed_loop(self) -> np.ndarray:
+        return self._a_closed_loop[: self.n]
+
+    @property
+    def a_observer_error(self) -> np.ndarray:
+        return self._a_observer_error[: self.n]
+
+
 @dataclass
 class TickStats:
     """Per-tick wake-up lateness and compute time, and deadline misses."""
@@ -174,7 +217,7 @@ class ControlLoop:
         ending once u_P is at 0 V.
     keep_trace : bool
         Keep every tick's CONTROL_COLUMNS row, matrices, wake-up lateness and compute time
-        in memory (for save_trace).
+        in memory, in ``trace`` (a :class:`Trace`, for save_trace).
     rig_timeout_s : float
         How long [s] arming, or a lockstep tick, waits for the rig before RIG_LOST.
     sink : Sink, optional
@@ -237,10 +280,7 @@ class ControlLoop:
         self.state = SafetyState.INIT
         self.cause = Cause.NONE
         self.stats = TickStats()
-        self.rows: list[tuple[float, ...]] = []
-        self.timing: list[tuple[float, float]] = []  # per row: lateness, compute [s]
-        self.a_closed_loop: list[np.ndarray] = []
-        self.a_observer_error: list[np.ndarray] = []
+        self.trace = Trace(scenario.ticks if keep_trace else 0)
         self.transitions: list[StateChange] = []
         self.safe_stop = SafeStop(scenario.safety.safe_ramp_u_p_v_per_s, scenario.t_s_s,
                                   scenario.model.k_m_per_v, scenario.alpha_m_ref(0.0))  # fmt: skip
@@ -312,7 +352,7 @@ class ControlLoop:
                 if record is not None:  # SAFE_STOP ticks compute nothing to record
                     self.sink.tick(record(wall, lateness, done - wake))
                     if self.keep_trace:
-                        self.timing.append((lateness, done - wake))
+                        self.trace.time(lateness, done - wake)
             except Exception as exc:  # every failure ends in the safe state
                 fault = as_fault(exc)
                 self._enter_safe_stop(fault, k)
@@ -324,14 +364,10 @@ class ControlLoop:
         return self._finish(self.cause, "scenario complete", sc.ticks)
 
     def save_trace(self, path: str) -> None:
-        np.savez(
-            path,
-            control=np.array(self.rows, dtype=float).reshape(-1, len(CONTROL_COLUMNS)),
-            columns=np.array(CONTROL_COLUMNS),
-            timing_s=np.array(self.timing, dtype=float).reshape(-1, 2),  # lateness, compute
-            a_closed_loop=np.array(self.a_closed_loop).reshape(-1, 3, 3),
-            a_observer_error=np.array(self.a_observer_error).reshape(-1, 6, 6),
-        )
+        t = self.trace
+        np.savez(path, control=t.control, columns=np.array(CONTROL_COLUMNS),
+                 timing_s=t.timing_s,  # lateness, compute
+                 a_closed_loop=t.a_closed_loop, a_observer_error=t.a_observer_error)  # fmt: skip
 
     # ----------------------------------------------------------------- one tick
 
@@ -389,9 +425,7 @@ class ControlLoop:
             self.rig.sync(k)
         self.safe_stop.sent(tick.u_p_sent_v)  # what went on the bus, as the DBC quantised it
         if self.keep_trace:
-            self.rows.append(tick.row())
-            self.a_closed_loop.append(out.a_closed_loop)
-            self.a_observer_error.append(out.a_observer_error)
+            self.trace.add(tick.row(), out.a_closed_loop, out.a_observer_error)
         return lambda wall, lateness, compute: TickRecord(tick, wall, lateness, compute,
                                                           self.state)  # fmt: skip
 

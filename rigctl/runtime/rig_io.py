@@ -173,10 +173,9 @@ class RigInterface:
             if exc.sequence and fid != self.codec.frame_id("RIG_STATUS"):
                 self.monitor.sequence_break(self.codec.name(fid), reception_s(msg, self.clock()))
             return
-        if frame.name in SENSORS:
-            self.monitor.observe(
-                frame.name, frame.values[SENSORS[frame.name]], reception_s(msg, self.clock())
-            )
+        if frame.name in SENSORS:  # a float: cantools decodes an integer scale to an int
+            value = float(frame.values[SENSORS[frame.name]])
+            self.monitor.observe(frame.name, value, reception_s(msg, self.clock()))
         elif frame.name == "RIG_STATUS":
             self.rig_tick = int(frame.values["RIG_TICK"])
 
