@@ -177,6 +177,15 @@ class ControllerParams:
     # what double precision can reach)
     dare_tol: float = _bounds(1e-14, 1e-3, "", "riccati")
     dare_max_iter: int = _bounds(1, 1000, "iterations", "riccati")
+    # the gain-scheduled PI baseline's tuning rule (rigctl/control/gain_scheduled_pi.py)
+    gs_max_sensitivity: float = _bounds(1.05, 10.0, "", "gain_scheduled_pi")
+    gs_trim_torque_nm: float = _bounds(0.0, 1e4, "N·m", "gain_scheduled_pi")
+    gs_grid_alpha_m: int = _bounds(2, 100, "points", "gain_scheduled_pi")
+    gs_grid_omega_p: int = _bounds(2, 100, "points", "gain_scheduled_pi")
+    gs_phase_margin_min_deg: float = _bounds(1.0, 89.0, "°", "gain_scheduled_pi")
+    gs_phase_margin_max_deg: float = _bounds(1.0, 89.0, "°", "gain_scheduled_pi")
+    gs_phase_margin_candidates: int = _bounds(1, 1000, "candidates", "gain_scheduled_pi")
+    gs_crossover_candidates: int = _bounds(2, 10000, "candidates", "gain_scheduled_pi")
 
     def q_feedback(self) -> np.ndarray:
         """Diagonal of Q in eq. (22)."""
@@ -604,8 +613,14 @@ def _load_controller_file(
         table = dotted.split(".")[0]
         own = name in safety_fields or (table == "safety" and name not in weight_fields)
         (safety if own else weights).append(item)
-    return (_build(ControllerParams, weights, path, problems),
-            _build(SafetyParams, safety, path, problems))  # fmt: skip
+    controller = _build(ControllerParams, weights, path, problems)
+    if controller is not None:
+        lo, hi = controller.gs_phase_margin_min_deg, controller.gs_phase_margin_max_deg
+        if lo > hi:
+            problems.add(f"{path}:gain_scheduled_pi.gs_phase_margin_min_deg",
+                         f"{lo!r} must not exceed gs_phase_margin_max_deg ({hi!r})")  # fmt: skip
+            controller = None
+    return controller, _build(SafetyParams, safety, path, problems)
 
 
 def load_controller_file(path: Path) -> tuple[ControllerParams, SafetyParams]:

@@ -32,11 +32,11 @@ from rigctl.params import load_scenario  # noqa: E402
 
 def _warm(scenario_path: str) -> None:
     """In a worker: the imports and the PI's gain table, before the clock starts."""
-    from rigctl.control.gain_scheduled_pi import gain_schedule
+    from rigctl.control.gain_scheduled_pi import PiTuning, gain_schedule
     from rigctl.params import load_scenario
 
     sc = load_scenario(scenario_path)
-    gain_schedule(sc.model, sc.t_s_s)
+    gain_schedule(sc.model, sc.t_s_s, PiTuning.of(sc.controller))
 
 
 def main() -> int:

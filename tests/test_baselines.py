@@ -95,8 +95,8 @@ def test_lqr_gain_is_python_controls_dlqr_at_the_nominal_point(paper):
 
 def test_gain_schedule_meets_its_tuning_rule_at_every_grid_point(paper):
     """Ms ≤ 1.7 and a stable sampled loop at each point, recomputed here by brute force."""
-    tuning = PiTuning()
-    g = gain_schedule(paper.model, paper.t_s_s)
+    tuning = PiTuning.of(paper.controller)
+    g = gain_schedule(paper.model, paper.t_s_s, tuning)
     theta = np.linspace(1e-4, np.pi, 5000)
     z = np.exp(1j * theta)
     for i, a_m in enumerate(g.alpha_m):
@@ -217,3 +217,15 @@ def test_a_baseline_chosen_by_option_records_its_name_and_replays_bit_exact(tmp_
     result = replay(read_recording(tmp_path / "run.mcap"))
     assert result.exit_code == 0, result.report()
     assert result.ticks == sc.ticks
+
+
+def test_the_pi_tuning_comes_from_the_controller_file(paper):
+    """[gain_scheduled_pi] sets the grid, and a lower peak sensitivity there gives smaller
+    gains at every grid point (the rule takes the highest crossover it allows)."""
+    shipped = gain_schedule(paper.model, paper.t_s_s, PiTuning.of(paper.controller))
+    coarse = dataclasses.replace(paper.controller, gs_grid_alpha_m=3, gs_grid_omega_p=2)
+    assert gain_schedule(paper.model, paper.t_s_s, PiTuning.of(coarse)).k_p_v_per_nm.shape == (3, 2)
+    tighter = dataclasses.replace(paper.controller, gs_max_sensitivity=1.3)
+    g = gain_schedule(paper.model, paper.t_s_s, PiTuning.of(tighter))
+    np.testing.assert_array_equal(g.alpha_m, shipped.alpha_m)
+    assert (g.k_i_v_per_nm_s < shipped.k_i_v_per_nm_s).all()

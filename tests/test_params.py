@@ -89,6 +89,14 @@ def test_bad_controller_file(tmp_configs):
     )
 
 
+def test_pi_phase_margins_out_of_order_are_refused_naming_the_key(tmp_configs):
+    edit(tmp_configs / "controller.toml", "gs_phase_margin_min_deg = 30.0",
+         "gs_phase_margin_min_deg = 85.0")  # fmt: skip
+    line = only(refusal(tmp_configs / "controller.toml", load_controller))
+    assert line.endswith("controller.toml:gain_scheduled_pi.gs_phase_margin_min_deg: 85.0 "
+                         "must not exceed gs_phase_margin_max_deg (80.0)")  # fmt: skip
+
+
 # -------------------------------------------------------------- the cases, by name
 
 
@@ -377,6 +385,8 @@ CROSS = {
     "omega_p_max_rad_per_s",
     "omega_m_min_rad_per_s",
     "omega_m_max_rad_per_s",
+    "gs_phase_margin_min_deg",
+    "gs_phase_margin_max_deg",
 }
 
 

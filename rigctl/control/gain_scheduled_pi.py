@@ -21,11 +21,12 @@ the disturbance models of eq. 43 as the design model knows them):
     (1 + r_J) J_V dω_M/dt = f_c Δp - (d_V + τ_f'(ω_M0)) ω_M,   y = τ_M = f_c Δp,
 
 sampled with a zero-order hold at T_s (no further delay: the sample and the command share
-a tick). Tuning, per grid point: a fixed phase margin ``phase_margin_deg`` at the highest
-crossover frequency for which K_P ≥ 0, K_I > 0, the sampled loop is stable and the peak
-sensitivity max|1/(1 + C G)| stays ≤ ``max_sensitivity`` (which also bounds the gain
-margin to ≥ Ms/(Ms - 1)). Given the crossover θ_c = ω_c T_s the margin fixes C(e^{jθ_c}) =
-e^{j(φ_m - π)}/G(e^{jθ_c}), two real equations for K_P and K_I:
+a tick). Tuning ([gain_scheduled_pi] of the controller file), per grid point: a phase
+margin from ``phase_margins_deg`` at the highest crossover frequency for which K_P ≥ 0,
+K_I > 0, the sampled loop is stable and the peak sensitivity max|1/(1 + C G)| stays
+≤ ``max_sensitivity`` (which also bounds the gain margin to ≥ Ms/(Ms - 1)). Given the
+crossover θ_c = ω_c T_s the margin fixes C(e^{jθ_c}) = e^{j(φ_m - π)}/G(e^{jθ_c}), two
+real equations for K_P and K_I:
 
     K_I = -2 Im C / (T_s cot(θ_c/2)),   K_P = Re C - K_I T_s / 2.
 
@@ -56,17 +57,25 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class PiTuning:
-    """The tuning rule of the module docstring."""
+    """The tuning rule of the module docstring ([gain_scheduled_pi] of the controller
+    file: ControllerParams.gs_*)."""
 
-    max_sensitivity: float = 1.7  # Ms: gain margin ≥ 2.4 (7.7 dB), phase margin ≥ 34°
-    trim_torque_nm: float = 20.0  # the steady state each grid point is linearised at
-    grid_alpha_m: int = 6
-    grid_omega_p: int = 4
-    # the candidates (φ_m, ω_c): margins evenly in [30°, 80°], crossovers log-spaced from
-    # 0.01/T_s to 0.9 π/T_s rad/s
-    phase_margins_deg: tuple[float, float] = (30.0, 80.0)
-    phase_margin_candidates: int = 26
-    crossover_candidates: int = 120
+    max_sensitivity: float  # Ms
+    trim_torque_nm: float  # the steady state each grid point is linearised at
+    grid_alpha_m: int
+    grid_omega_p: int
+    # the candidates (φ_m, ω_c): margins evenly in [lo, hi] degrees, crossovers log-spaced
+    # from 0.01/T_s to 0.9 π/T_s rad/s
+    phase_margins_deg: tuple[float, float]
+    phase_margin_candidates: int
+    crossover_candidates: int
+
+    @classmethod
+    def of(cls, weights: ControllerParams) -> PiTuning:
+        w = weights
+        return cls(w.gs_max_sensitivity, w.gs_trim_torque_nm, w.gs_grid_alpha_m,
+                   w.gs_grid_omega_p, (w.gs_phase_margin_min_deg, w.gs_phase_margin_max_deg),
+                   w.gs_phase_margin_candidates, w.gs_crossover_candidates)  # fmt: skip
 
 
 class GainSchedule(NamedTuple):
@@ -180,7 +189,7 @@ def tune_pi(a_d: np.ndarray, b_d: np.ndarray, c: np.ndarray, t_s: float,
 
 
 @cache
-def gain_schedule(p: RigParams, t_s_s: float, tuning: PiTuning = PiTuning()) -> GainSchedule:
+def gain_schedule(p: RigParams, t_s_s: float, tuning: PiTuning) -> GainSchedule:
     """K_P, K_I tuned at every grid point of the module docstring (cached per model)."""
     alpha_m = np.linspace(p.eps_m, 1.0, tuning.grid_alpha_m)
     omega_p = np.linspace(p.omega_p_min_rad_per_s, p.omega_p_max_rad_per_s, tuning.grid_omega_p)
@@ -206,11 +215,10 @@ class GainScheduledPi:
         t_s_s: float,
         alpha_m_ref0: float,
         x_hat0: np.ndarray | None = None,
-        tuning: PiTuning = PiTuning(),
     ) -> None:
         self._p = model
         self._t_s = t_s_s
-        self.schedule = gain_schedule(model, t_s_s, tuning)
+        self.schedule = gain_schedule(model, t_s_s, PiTuning.of(weights))
         self.feedforward = BentAxisFeedforward(model, t_s_s, alpha_m_ref0)
         x0 = initial_estimate(alpha_m_ref0) if x_hat0 is None else x_hat0
         self.observer = SdreObserver(model, weights, t_s_s, x0)  # monitoring only
