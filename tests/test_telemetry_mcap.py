@@ -56,6 +56,36 @@ def lockstep_recording(tmp_path_factory):
     return tmp / "run.mcap", scenario, loop, frames
 
 
+def test_lockstep_recording_is_on_the_scenario_clock(lockstep_recording):
+    """Every message's log and publish time is t = k·T_s of its tick from the clock origin
+    in the metadata (a 10 s scenario spans 10 s, ticks at 20 Hz), so a viewer's timeline
+    is the scenario's; the wall clock stays in the payloads."""
+    path, scenario, _, _ = lockstep_recording
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        run = {m.name: m.metadata for m in reader.iter_metadata()}["rigctl.run"]
+        origin = int(run["clock_origin_ns"])
+        times = [(channel.topic, message.log_time, message.publish_time, json.loads(message.data))
+                 for _, channel, message in reader.iter_messages(log_time_order=False)]  # fmt: skip
+    assert run["log_time"] == "scenario clock"
+    t_s_ns = round(scenario.t_s_s * 1e9)
+    for topic, log_ns, publish_ns, payload in times:
+        assert log_ns == publish_ns == origin + payload["tick"] * t_s_ns, (topic, payload)
+    ticks = [log_ns for topic, log_ns, _, _ in times if topic == "/control/tick"]
+    assert ticks == [origin + k * t_s_ns for k in range(scenario.ticks)]
+    assert [log_ns for _, log_ns, _, _ in times] == sorted(log_ns for _, log_ns, _, _ in times)
+    walls = [p["wall_s"] for topic, _, _, p in times if topic == "/scheduler"]
+    assert walls[-1] - walls[0] < 0.5 * scenario.duration_s  # lockstep ran faster than that
+    # Rerun's checker finds no timeline issue on any channel
+    check = subprocess.run([RERUN, "mcap", "check", path], capture_output=True, text=True,
+                           timeout=60)  # fmt: skip
+    assert check.returncode == 0, check.stdout + check.stderr
+    rows = [r for r in map(str.split, check.stdout.splitlines()) if len(r) > 3 and r[3][0] == "/"]
+    assert len(rows) == len({t for t, *_ in times}) and all(r[0] == "ok" for r in rows), (
+        check.stdout
+    )
+
+
 def test_channels_schemas_and_counts_by_the_mcap_reader(lockstep_recording):
     path, scenario, loop, frames = lockstep_recording
     with open(path, "rb") as f:

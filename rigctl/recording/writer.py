@@ -1,6 +1,13 @@
 """Recording a run to MCAP: a :class:`~rigctl.telemetry.record.Sink` whose worker
 thread writes the channels of :mod:`rigctl.recording.schema`.
 
+Timestamps: in real time every message's log time is the wall clock (a frame's publish
+time its bus timestamp). In lockstep and in ``rigctl sim``, which run in virtual time, the
+log and publish time of every message is the scenario's clock, t = k·T_s of its tick,
+counted from the run's start on the wall clock (``clock_origin_ns`` in the ``rigctl.run``
+metadata), so that a viewer's timeline shows the scenario's 20 Hz; the wall clock stays
+in the payloads (``wall_s``, a frame's ``bus_timestamp_s``).
+
 A SIGKILL loses what followed the last closed chunk: the worker closes one and flushes the
 file at its first wake-up ``flush_s`` (0.25 s) after the previous one, a wake-up being the
 end of each tick (every 0.5 s without ticks). :func:`rigctl.recording.reader.read_recording`
@@ -64,12 +71,16 @@ class _McapWriter:
         self._t_s_s = scenario.t_s_s
         self._lockstep = lockstep
         self._flush_s = flush_s
+        self._origin_ns = time.time_ns()  # the scenario clock's t = 0 (lockstep, sim)
         self._db = load_database()
         w = self._writer = Writer(stream, chunk_size=256 * 1024, compression=CompressionType.LZ4)
         w.start(profile="", library="rigctl")
         scenario_file, texts = config_files(scenario.source)
         w.add_metadata("rigctl.config", texts)
-        w.add_metadata("rigctl.run", run_metadata(scenario, scenario_file, lockstep, run_info))
+        clock = {"log_time": "scenario clock" if lockstep else "wall clock",
+                 "clock_origin_ns": str(self._origin_ns)}  # fmt: skip
+        run = run_metadata(scenario, scenario_file, lockstep, {**clock, **run_info})
+        w.add_metadata("rigctl.run", run)
         schemas: dict[str, int] = {}
 
         def channel(topic: str, name: str, schema: bytes) -> int:
@@ -107,7 +118,12 @@ class _McapWriter:
             self._writer.flush()  # closes the chunk: what a SIGKILL leaves is readable
             self._flushed, self._pending = time.monotonic(), False
 
-    def _add(self, channel: int, wall_ns: int, message: Any, publish_ns: int | None = None):
+    def _add(self, channel: int, tick: int, wall_ns: int, message: Any,
+             publish_ns: int | None = None) -> None:  # fmt: skip
+        """One message of ``tick``: on the scenario clock in virtual time, else at
+        ``wall_ns`` (published at ``publish_ns``, if given)."""
+        if self._lockstep:
+            wall_ns = publish_ns = self._origin_ns + round(tick * self._t_s_s * 1e9)
         publish_ns = wall_ns if publish_ns is None else publish_ns
         self._writer.add_message(channel, wall_ns, _dumps(message), publish_ns)
 
@@ -127,6 +143,7 @@ class _McapWriter:
         bus_ns = round(msg.timestamp * 1e9) if msg.timestamp else wall_ns
         self._add(
             self._frames[direction],
+            tick,
             wall_ns,
             {
                 "direction": direction,
@@ -143,14 +160,16 @@ class _McapWriter:
         self.counts[f"frames_{direction}"] += 1
         if signals is not None:
             message = {"direction": direction, "tick": tick, **signals}
-            self._add(self._signals[msg.arbitration_id], wall_ns, message, bus_ns)
+            self._add(self._signals[msg.arbitration_id], tick, wall_ns, message, bus_ns)
 
     def _tick(self, r: TickRecord, dropped: int) -> None:
         wall_ns = round(r.wall_s * 1e9)
-        self._add(self._tick_channel, wall_ns, tick_message(r.control))
+        k = r.control.tick
+        self._add(self._tick_channel, k, wall_ns, tick_message(r.control))
         missed = not self._lockstep and r.lateness_s + r.compute_s > self._t_s_s
         self._add(
             self._sched_channel,
+            k,
             wall_ns,
             {
                 "tick": r.control.tick,
@@ -168,6 +187,7 @@ class _McapWriter:
     def _state(self, c: StateChange) -> None:
         self._add(
             self._state_channel,
+            c.tick,
             round(c.wall_s * 1e9),
             {
                 "tick": c.tick,
