@@ -34,7 +34,7 @@ def _sim(args: argparse.Namespace) -> int:
 
     from rigctl.control.dare import DareError
     from rigctl.runtime.safety import Cause
-    from rigctl.sim import report, simulate
+    from rigctl.sim import report, simulate, simulate_over_bus
     from rigctl.telemetry.rerun_options import open_rig_truth
     from rigctl.telemetry.sinks import open_sink
 
@@ -50,8 +50,14 @@ def _sim(args: argparse.Namespace) -> int:
         print(f"rigctl: telemetry: {exc}", file=sys.stderr)
         return 2
     try:
-        with tqdm(total=scenario.ticks, unit="tick", disable=None, leave=False) as bar:
-            result = simulate(scenario, lambda done: bar.update(done - bar.n), sink, truth)
+        if args.record:  # every frame: through the runtime and the rig, on an in-memory bus
+            result, outcome = simulate_over_bus(scenario, sink, truth)
+            if outcome.exit_code:
+                print(f"rigctl: {outcome.message}", file=sys.stderr)
+                return outcome.exit_code
+        else:
+            with tqdm(total=scenario.ticks, unit="tick", disable=None, leave=False) as bar:
+                result = simulate(scenario, lambda done: bar.update(done - bar.n), sink, truth)
     except (DareError, np.linalg.LinAlgError) as exc:  # a valid but numerically failing design
         print(f"rigctl: numerical failure: {exc}", file=sys.stderr)
         return int(Cause.NUMERICAL)

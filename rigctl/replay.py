@@ -214,19 +214,29 @@ def replay(
     return result
 
 
+def recorded_channel(rec: Recording) -> str:
+    """The channel the frames went over: the recorded --bus spec's (``vcan0`` of
+    ``socketcan:vcan0``), ``sim`` for rigctl sim's in-memory bus."""
+    bus = rec.metadata.get("rigctl.run", {}).get("bus")
+    return (bus.partition(":")[2] or bus) if bus else "sim"
+
+
 def export_frames(rec: Recording, path: Path) -> int:
     """Every recorded frame into a python-can log (format by suffix: .asc, .log, .blf,
-    .csv, .trc, ...), stamped with its wall-clock hand-over time; returns the count."""
+    .csv, .trc, ...), stamped with its log time (the wall clock in real time, the
+    scenario's clock in lockstep and sim) on the recorded channel; returns the count."""
     try:
         writer = can.Logger(path)
     except ValueError as exc:
         raise RecordingError(f"--export {path}: {exc}") from None
+    channel = recorded_channel(rec)
     with writer:
         for f in rec.frames:
             m = f.message
             writer.on_message_received(
                 can.Message(
                     timestamp=f.log_time_ns / 1e9,
+                    channel=channel,
                     arbitration_id=m.arbitration_id,
                     is_extended_id=m.is_extended_id,
                     is_error_frame=m.is_error_frame,

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -28,6 +29,7 @@ from virtual_rig.plant import HstPlant, initial_plant_state, plant_row
 __all__ = ["COL", "CONTROL_COLUMNS", "PLANT_COLUMNS", "TRACE_COLUMNS"]  # the trace's schema
 
 if TYPE_CHECKING:
+    from rigctl.runtime.loop import Outcome
     from rigctl.telemetry.rerun_link import RigTruthLogger
 
 SETTLE_S = 2.0  # the start-up transient left out of the error metrics
@@ -81,6 +83,41 @@ def simulate(
         if progress is not None and (k + 1) % 200 == 0:
             progress(k + 1)
     return SimResult(sc, trace, a_cl, a_err, time.perf_counter() - start)
+
+
+def simulate_over_bus(
+    scenario: Scenario, sink: Sink, truth: RigTruthLogger | None = None
+) -> tuple[SimResult, Outcome]:
+    """``simulate`` through the runtime, for a recording with every CAN frame: the loop in
+    lockstep against the virtual rig (in a thread) over python-can's in-memory bus, both
+    encoding and checking their frames as over a real one. The numbers are simulate's to
+    the last bit (tests/test_runtime.py); a fault ends it as the runtime's loop does."""
+    import can
+
+    from rigctl.runtime.loop import ControlLoop
+    from rigctl.runtime.rig_io import RigInterface
+    from virtual_rig.nodes import VirtualRig
+
+    channel = f"rigctl-sim-{id(sink)}"
+    rig = VirtualRig(can.Bus(interface="virtual", channel=channel), scenario, truth=truth)
+    ctl_bus = can.Bus(interface="virtual", channel=channel)
+    done = threading.Event()
+    thread = threading.Thread(target=rig.run_lockstep, args=(done.is_set,), daemon=True)
+    thread.start()
+    start = time.perf_counter()
+    try:
+        loop = ControlLoop(RigInterface(ctl_bus), scenario, sink=sink, lockstep=True)
+        outcome = loop.run()
+    finally:
+        done.set()
+        thread.join(10.0)
+        for bus in (ctl_bus, rig.bus):
+            bus.shutdown()
+    wall_s = time.perf_counter() - start
+    t = loop.trace
+    result = assemble(scenario, t.control, np.array(rig.log.rows, dtype=float).reshape(
+        -1, len(PLANT_COLUMNS)), t.a_closed_loop, t.a_observer_error, wall_s)  # fmt: skip
+    return result, outcome
 
 
 def assemble(

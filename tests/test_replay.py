@@ -5,12 +5,13 @@ that python-can and cantools read back."""
 import itertools
 import subprocess
 import sys
+from collections import Counter
 
 import can
 import cantools
 import pytest
 
-from drivers.codec import DEFAULT_DBC
+from drivers.codec import DEFAULT_DBC, load_database
 from rigctl.cli import main
 from rigctl.params import load_scenario
 from rigctl.recording.reader import RecordingError, read_recording, recorded_scenario
@@ -117,6 +118,33 @@ def test_export_reads_back_with_python_can_and_cantools(lockstep_run, tmp_path, 
                for m in frames if m.arbitration_id == db.get_message_by_name("SERVO_P_CMD").frame_id]  # fmt: skip
     assert servo_p[:-1] == [t["u_p_sent_v"] for t in rec.ticks]  # then the safe stop's 0 V
     assert all(b.timestamp >= a.timestamp for a, b in itertools.pairwise(frames))
+
+
+def test_a_sim_recording_has_every_frame_and_replays_and_exports(tmp_path):
+    """`rigctl sim --record` runs through the runtime and the rig on an in-memory bus: the
+    frames a run over the bus would carry, the same numbers as the plain sim (its report
+    line), a bit-exact replay, and an export on the channel ``sim``."""
+    scenario = short_scenario(tmp_path, 3.0)
+    sim = [sys.executable, "-m", "rigctl.cli", "sim", str(scenario)]
+    runs = ((), ("--record", str(tmp_path / "sim.mcap")))
+    out = [
+        subprocess.run([*sim, *extra], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        for extra in runs
+    ]
+    for o in out:
+        assert o.returncode == 0, o.stdout + o.stderr
+    plain, recorded = (o.stdout.split(", ρ_max")[0] for o in out)
+    assert plain == recorded  # the errors to the printed digit; the speed differs
+    rec = read_recording(tmp_path / "sim.mcap")
+    ticks = len(rec.ticks)
+    names = Counter(load_database().get_message_by_frame_id(f.message.arbitration_id).name
+                    for f in rec.frames)  # fmt: skip
+    for name in ("DP_SENSOR", "OMEGA_M_SENSOR", "SERVO_P_CMD", "SERVO_M_CMD", "LOCKSTEP_SYNC"):
+        assert names[name] >= ticks == 60, names
+    assert rigctl_replay(tmp_path / "sim.mcap").returncode == 0
+    assert main(["replay", str(tmp_path / "sim.mcap"), "--export", str(tmp_path / "s.log")]) == 0
+    exported = list(can.LogReader(tmp_path / "s.log"))
+    assert len(exported) == len(rec.frames) and {m.channel for m in exported} == {"sim"}
 
 
 def test_missing_ticks_stop_the_replay_with_a_clear_error(lockstep_run):
