@@ -1,4 +1,12 @@
-"""A python-can bus from a one-line spec: ``socketcan:vcan0``, ``udp_multicast``, ``virtual:rig``.
+"""A python-can bus from a one-line spec: ``INTERFACE:CHANNEL[,KEY=VALUE...]``.
+
+Any interface python-can has (``can.VALID_INTERFACES``), its keyword arguments after the
+channel: ``socketcan:can0``, ``socketcan:can0,fd=true``, ``pcan:PCAN_USBBUS1,bitrate=500000``,
+``kvaser:0,bitrate=500000``, ``vector:0,app_name=CANalyzer,bitrate=500000``,
+``slcan:/dev/ttyACM0,bitrate=500000``, ``virtual:rig``, ``udp_multicast[:GROUP]``. A value
+is a boolean (true/false), a number or else a string. ``can`` takes python-can's own
+configuration (``can:SECTION`` one section of its file): the environment's CAN_INTERFACE,
+CAN_CHANNEL, CAN_BITRATE and CAN_CONFIG, then /etc/can.conf, ~/.can or ~/.canrc.
 
 ``auto`` is the embedded default: the host's vcan0 where it exists, else python-can's
 UDP multicast bus. UDP multicast is opened with hop limit 0 (no datagram leaves the host)
@@ -8,16 +16,22 @@ sends membership reports out of every real interface, and nothing may leave the 
 
 from __future__ import annotations
 
+import re
 import socket
 from dataclasses import dataclass
 from pathlib import Path
 
 import can
+import can.util
 
 from rigctl.errors import RigctlError
 
 UDP_GROUP = "239.74.163.2"  # python-can's IPv4 default group, routed to lo in our netns
-INTERFACES = ("socketcan", "udp_multicast", "virtual")
+INTERFACES = tuple(sorted(can.VALID_INTERFACES))
+SOFTWARE_BUSES = frozenset({"virtual", "udp_multicast"})  # no device behind them
+CONFIG_SPEC = "can"  # python-can's own configuration
+
+Option = bool | int | float | str
 
 
 class BusConfigError(RigctlError, ValueError):
@@ -28,22 +42,70 @@ class BusConfigError(RigctlError, ValueError):
 class BusSpec:
     interface: str
     channel: str
+    options: tuple[tuple[str, Option], ...] = ()  # python-can's keyword arguments
 
     def __str__(self) -> str:
-        return f"{self.interface}:{self.channel}"
+        extra = "".join(f",{k}={str(v).lower() if isinstance(v, bool) else v}"
+                        for k, v in self.options)  # fmt: skip
+        return f"{self.interface}:{self.channel}{extra}"
+
+
+def _option(text: str, where: str) -> tuple[str, Option]:
+    key, eq, raw = text.partition("=")
+    key = key.strip()
+    if not eq or not re.fullmatch(r"[a-z_][a-z0-9_]*", key):
+        raise BusConfigError(f"bus '{where}': '{text}' is not KEY=VALUE (e.g. bitrate=500000)")
+    raw = raw.strip()
+    if raw.lower() in ("true", "false"):
+        return key, raw.lower() == "true"
+    for kind in (int, float):
+        try:
+            return key, kind(raw)
+        except ValueError:
+            pass
+    return key, raw
 
 
 def parse_bus_spec(text: str) -> BusSpec:
+    """The spec of the module docstring; BusConfigError naming what is wrong."""
     if text == "auto":
         return default_bus_spec()
-    interface, _, channel = text.partition(":")
+    head, *rest = text.split(",")
+    interface, _, channel = head.partition(":")
+    if interface == CONFIG_SPEC:
+        if rest:
+            raise BusConfigError(f"bus '{text}': python-can's configuration takes no options "
+                                 "here; set them in its file or environment")  # fmt: skip
+        return _configured(text, channel or None)
     if interface not in INTERFACES:
-        raise BusConfigError(f"bus '{text}': interface must be one of {', '.join(INTERFACES)}")
+        raise BusConfigError(f"bus '{text}': interface must be one of {', '.join(INTERFACES)} "
+                             f"(python-can's), '{CONFIG_SPEC}' or auto")  # fmt: skip
+    options = dict(_option(item, text) for item in rest)
+    if len(options) < len(rest):
+        raise BusConfigError(f"bus '{text}': an option is given twice")
     if interface == "udp_multicast":
-        return BusSpec(interface, channel or UDP_GROUP)
+        if "hop_limit" in options:
+            raise BusConfigError(f"bus '{text}': hop_limit is always 0 (no datagram may leave "
+                                 "the host)")  # fmt: skip
+        channel = channel or UDP_GROUP
     if not channel:
         raise BusConfigError(f"bus '{text}': give a channel, e.g. {interface}:vcan0")
-    return BusSpec(interface, channel)
+    return BusSpec(interface, channel, tuple(options.items()))
+
+
+def _configured(text: str, context: str | None) -> BusSpec:
+    """python-can's configuration, as can.Bus() without arguments would resolve it."""
+    where = "(read from CAN_INTERFACE, CAN_CHANNEL, CAN_CONFIG, /etc/can.conf, ~/.can, ~/.canrc)"
+    try:
+        config = can.util.load_config(context=context)
+    except (can.CanError, ValueError, OSError) as exc:
+        raise BusConfigError(f"bus '{text}': python-can's configuration: {exc} {where}") from exc
+    interface, channel = config.pop("interface", None), config.pop("channel", None)
+    if channel is None:
+        raise BusConfigError(f"bus '{text}': python-can's configuration: no channel {where}")
+    options = tuple(sorted((k, v) for k, v in config.items() if v is not None))
+    spec = f"{interface}:{channel}" + "".join(f",{k}={v}" for k, v in options)
+    return parse_bus_spec(spec)
 
 
 def default_bus_spec() -> BusSpec:
@@ -58,8 +120,11 @@ def network_interfaces() -> set[str]:
 
 
 def is_hardware(spec: BusSpec) -> bool:
-    """A SocketCAN interface backed by a device (a CAN adapter), not vcan or a software bus."""
-    return spec.interface == "socketcan" and Path(f"/sys/class/net/{spec.channel}/device").exists()
+    """A CAN adapter: any interface but the software buses, and SocketCAN only where a
+    device backs the interface (not vcan)."""
+    if spec.interface == "socketcan":
+        return Path(f"/sys/class/net/{spec.channel}/device").exists()
+    return spec.interface not in SOFTWARE_BUSES
 
 
 def in_private_netns() -> bool:
@@ -83,7 +148,9 @@ def open_bus(spec: BusSpec) -> can.BusABC:
                     "loopback (group joins would leave the host); run it in a private network "
                     "namespace (rigctl demo makes one itself)"
                 )
-            return can.Bus(interface="udp_multicast", channel=spec.channel, hop_limit=0)
-        return can.Bus(interface=spec.interface, channel=spec.channel)
-    except (OSError, can.CanError) as exc:
+            return can.Bus(interface="udp_multicast", channel=spec.channel, hop_limit=0,
+                           **dict(spec.options))  # fmt: skip
+        return can.Bus(interface=spec.interface, channel=spec.channel, **dict(spec.options))
+    except (OSError, ImportError, TypeError, ValueError, can.CanError) as exc:
+        # a missing vendor library, an option the interface does not take, no device
         raise BusConfigError(f"bus {spec}: cannot open: {exc}") from exc

@@ -325,7 +325,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="the controller on a CAN bus (real time or lockstep)")
     run.add_argument("--scenario", type=Path, required=True, help="a scenario TOML")
-    run.add_argument("--bus", default="auto", help="socketcan:vcan0 | udp_multicast | auto")
+    run.add_argument(
+        "--bus",
+        default="auto",
+        help="INTERFACE:CHANNEL[,KEY=VALUE...] of python-can "
+        "(socketcan:vcan0, pcan:PCAN_USBBUS1,bitrate=500000, udp_multicast), can "
+        "(python-can's configuration) or auto",
+    )
     run.add_argument("--lockstep", action="store_true", help="tick on the rig's samples")
     run.add_argument("--wait-rearm", action="store_true",
                      help="after a fault, hold the safe values and wait for SIGUSR1")  # fmt: skip
@@ -359,7 +365,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=CONFIG_DIR / "scenarios" / "paper.toml",
         help="a scenario TOML (default: the package's configs/scenarios/paper.toml)",
     )
-    demo.add_argument("--bus", default="auto", help="socketcan:vcan0 | udp_multicast | auto")
+    demo.add_argument(
+        "--bus",
+        default="auto",
+        help="INTERFACE:CHANNEL[,KEY=VALUE...] of python-can "
+        "(socketcan:vcan0, pcan:PCAN_USBBUS1,bitrate=500000, udp_multicast), can "
+        "(python-can's configuration) or auto",
+    )
     demo.add_argument("--lockstep", action="store_true", help="as fast as the CPU allows")
     add_telemetry_arguments(demo)
     demo.set_defaults(func=_demo, rerun="auto")

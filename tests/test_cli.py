@@ -57,16 +57,29 @@ def test_bad_scenario_is_a_clear_error(tmp_path):
     assert "Traceback" not in out.stderr
 
 
-def test_run_refuses_an_uncertified_configuration(tmp_configs):
+@pytest.mark.parametrize(
+    "bus", [("virtual:refused", "--require-certificate"), ("pcan:PCAN_USBBUS1,bitrate=500000",)]
+)
+def test_run_refuses_an_uncertified_configuration(tmp_configs, bus):
     """dev_u_fb_v = 10: every frozen loop is stable, yet switching between two operating
-    points grows the state (rigctl verify says not certified). Nothing may reach the bus."""
+    points grows the state (rigctl verify says not certified). Nothing may reach the bus:
+    on a software bus when asked to check, on any CAN adapter always."""
     ctl = tmp_configs / "controller.toml"
     ctl.write_text(ctl.read_text().replace("dev_u_fb_v = 1.0", "dev_u_fb_v = 10.0"))
     out = rigctl("run", "--scenario", str(tmp_configs / "scenarios" / "paper_30s.toml"),
-                 "--bus", "virtual:refused", "--require-certificate")  # fmt: skip
+                 "--bus", *bus)  # fmt: skip
     assert out.returncode == 2
     assert "refusing to arm: the configuration is not certified" in out.stderr
-    assert "paper_30s on" not in out.stdout  # the bus was never opened
+    assert "paper_30s on" not in out.stdout and "cannot open" not in out.stderr  # no bus
+
+
+def test_an_adapter_that_cannot_open_is_one_line_and_exit_2(tmp_configs):
+    """Any python-can interface by its spec; here no PCAN library or device."""
+    out = rigctl("run", "--scenario", str(tmp_configs / "scenarios" / "paper_30s.toml"),
+                 "--bus", "pcan:PCAN_USBBUS1,bitrate=500000", "--allow-uncertified")  # fmt: skip
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert "rigctl: bus pcan:PCAN_USBBUS1,bitrate=500000: cannot open: " in out.stderr
+    assert "Traceback" not in out.stderr
 
 
 def test_run_rejects_a_dbc_without_a_required_signal(tmp_path):

@@ -32,7 +32,13 @@ def main(argv: list[str] | None = None) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="virtual-rig", description=__doc__)
     add_version(parser)
-    parser.add_argument("--bus", default="auto", help="socketcan:vcan0 | udp_multicast | auto")
+    parser.add_argument(
+        "--bus",
+        default="auto",
+        help="INTERFACE:CHANNEL[,KEY=VALUE...] of python-can "
+        "(socketcan:vcan0, pcan:PCAN_USBBUS1,bitrate=500000, udp_multicast), can "
+        "(python-can's configuration) or auto",
+    )
     parser.add_argument("--scenario", type=Path, required=True, help="scenario TOML")
     parser.add_argument("--lockstep", action="store_true",
                         help="advance on LOCKSTEP_SYNC; end with the controller (its SAFE_STOP "
