@@ -21,6 +21,7 @@ from rigctl.cli_common import add_version, plain_help, run_command, write_output
 from rigctl.compare import register as register_compare
 from rigctl.control.registry import choose as choose_controller
 from rigctl.errors import EXIT_OUTPUT, RigctlError, writing
+from rigctl.export import register_export
 from rigctl.params import CONFIG_DIR, ConfigError
 from rigctl.replay import register_replay
 from rigctl.runtime.loop import DEFAULT_SPIN_S
@@ -376,6 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_telemetry_arguments(demo)
     demo.set_defaults(func=_demo, rerun="auto")
     register_replay(sub)
+    register_export(sub)
     register_compare(sub)
     register_campaign(sub)
     register_bench(sub)

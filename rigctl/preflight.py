@@ -107,9 +107,14 @@ def outputs(
     (a directory), --trace, --record, --export, --rerun (its mode, and for save:FILE.rrd
     the files written: the controller's, the rig's beside it, or "both")."""
     problems = []
-    for option in ("report", "json", "export"):
+    for option in ("report", "json", "export", "to"):
         if getattr(args, option, None):
             problems.append(_writable_file(f"--{option}", getattr(args, option)))
+    for option in ("export", "to"):  # a frame log: its format by the suffix
+        if getattr(args, option, None):
+            from rigctl.export import format_problem
+
+            problems.append(format_problem(f"--{option}", Path(getattr(args, option))))
     if getattr(args, "out", None):
         problems.append(_writable_dir("--out", args.out))
     if getattr(args, "plot", None):

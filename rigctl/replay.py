@@ -28,7 +28,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import can
 import numpy as np
 
 from drivers.codec import load_database
@@ -36,6 +35,7 @@ from rigctl import preflight
 from rigctl.control.registry import Controller
 from rigctl.control.tick import control_tick, scenario_controller
 from rigctl.errors import writing
+from rigctl.export import export_frames
 from rigctl.names import X_HAT_NAMES, Measurements
 from rigctl.params import ControllerParams, Scenario, load_controller
 from rigctl.recording.provenance import git_revision
@@ -212,40 +212,6 @@ def replay(
             return result
         result.ticks += 1
     return result
-
-
-def recorded_channel(rec: Recording) -> str:
-    """The channel the frames went over: the recorded --bus spec's (``vcan0`` of
-    ``socketcan:vcan0``), ``sim`` for rigctl sim's in-memory bus."""
-    bus = rec.metadata.get("rigctl.run", {}).get("bus")
-    return (bus.partition(":")[2] or bus) if bus else "sim"
-
-
-def export_frames(rec: Recording, path: Path) -> int:
-    """Every recorded frame into a python-can log (format by suffix: .asc, .log, .blf,
-    .csv, .trc, ...), stamped with its log time (the wall clock in real time, the
-    scenario's clock in lockstep and sim) on the recorded channel; returns the count."""
-    try:
-        writer = can.Logger(path)
-    except ValueError as exc:
-        raise RecordingError(f"--export {path}: {exc}") from None
-    channel = recorded_channel(rec)
-    with writer:
-        for f in rec.frames:
-            m = f.message
-            writer.on_message_received(
-                can.Message(
-                    timestamp=f.log_time_ns / 1e9,
-                    channel=channel,
-                    arbitration_id=m.arbitration_id,
-                    is_extended_id=m.is_extended_id,
-                    is_error_frame=m.is_error_frame,
-                    dlc=m.dlc,
-                    data=m.data,
-                    is_rx=f.direction == "rx",
-                )
-            )
-    return len(rec.frames)
 
 
 def run(args: argparse.Namespace) -> int:

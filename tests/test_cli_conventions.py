@@ -103,6 +103,7 @@ UNWRITABLE = {
     "compare --plot": (["compare", _short, "--plot", "/proc/x"], "--plot /proc/x: cannot write in /proc: "),
     "campaign --out": (["campaign", _short, "--samples", "1", "--out", "/proc/x"], "--out /proc/x: cannot write in /proc: "),
     "replay --export": (["replay", "run.mcap", "--export", "/proc/x.log"], "--export /proc/x.log: cannot write: "),
+    "export --to": (["export", "run.mcap", "--to", "/proc/x.log"], "--to /proc/x.log: cannot write: "),
     "verify --report": (["verify", "--report", "/proc/x.json"], "--report /proc/x.json: cannot write: "),
     "verify --plot": (["verify", "--plot", "/proc/x"], "--plot /proc/x: cannot write in /proc: "),
     "bench --json": (["bench", "--json", "/proc/x.json"], "--json /proc/x.json: cannot write: "),
@@ -116,7 +117,10 @@ def test_an_unwritable_output_is_refused_before_the_work(tmp_configs, case):
     w = refused(cli_probe.rigctl([a(tmp_configs) if callable(a) else a for a in argv]), message)
     assert w.stdout == ""
     (line,) = w.problems()
-    assert line.startswith(f"rigctl{' replay' if case.startswith('replay') else ''}: {message}")
+    command = case.split()[0]
+    assert line.startswith(
+        f"rigctl{f' {command}' if command in ('replay', 'export') else ''}: {message}"
+    )
 
 
 @pytest.mark.parametrize("command", ["sim", "compare"])
