@@ -12,6 +12,14 @@ recorded x̂ of its first tick, as the loop builds one. Ticks missing from the r
 (telemetry dropped under overload) end the replay there. A recording cut off by a kill is
 replayed as far as it goes.
 
+A capture of the bus instead (candump ``.log``, ``.blf``, ``.asc``, ``.csv``, ``.trc``,
+read by python-can), with ``--scenario``: tick k's samples are the newest Δp, ω_M and
+ω_P frames before its SERVO_P_CMD, and the commands the controller computes from them
+must equal the SERVO_P_CMD / SERVO_M_CMD it sent, until its first heartbeat that is not
+RUNNING. Bit-exact for a lockstep run (the rig's samples of tick k come before
+RIG_STATUS(k)); in real time a sample that arrived while a tick computed cannot be told
+from one it used, so a capture may diverge where the run did not.
+
 Exit codes: 0 every value equal; 1 a divergence (the first one is reported: tick,
 signal, both values); 2 a recording or configuration that cannot be replayed.
 """
@@ -21,6 +29,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import struct
 import sys
 from collections.abc import Iterator
@@ -28,6 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import can
 import numpy as np
 
 from drivers.codec import load_database
@@ -41,6 +51,7 @@ from rigctl.params import ControllerParams, Scenario, load_controller
 from rigctl.recording.provenance import git_revision
 from rigctl.recording.reader import Recording, RecordingError, read_recording, recorded_scenario
 from rigctl.recording.schema import tick_message
+from rigctl.runtime.rig_io import SENSORS
 from rigctl.telemetry.record import state_name
 
 # the commands on the bus, against the replayed tick message's quantised commands
@@ -214,19 +225,79 @@ def replay(
     return result
 
 
+def replay_capture(path: Path, sc: Scenario) -> ReplayResult:
+    """Replay a bus capture against scenario ``sc``; see the module's docstring."""
+    try:
+        frames = list(can.LogReader(path))
+    except (OSError, ValueError, NotImplementedError) as exc:
+        raise RecordingError(f"{path}: cannot read as a CAN capture: {exc}") from None
+    db = load_database()
+    by_id = {m.frame_id: m for m in db.messages}
+    sensors = {db.get_message_by_name(n).frame_id: (n, sig) for n, sig in SENSORS.items()}
+    mode = "lockstep" if any(by_id.get(m.arbitration_id) is not None
+                             and by_id[m.arbitration_id].name == "LOCKSTEP_SYNC"
+                             for m in frames) else "real time"  # fmt: skip
+    result = ReplayResult(path, sc.name, f"capture, {mode}")
+    newest: dict[str, float] = {}
+    sent: dict[str, float] = {}
+    ctl = scenario_controller(sc)
+    for msg in frames:
+        fid = msg.arbitration_id
+        if fid not in by_id or msg.is_error_frame:
+            continue
+        values = db.decode_message(fid, bytes(msg.data), decode_choices=False)
+        name = by_id[fid].name
+        if fid in sensors:
+            newest[sensors[fid][0]] = float(values[sensors[fid][1]])
+        elif name in ("SERVO_P_CMD", "SERVO_M_CMD") and name not in sent:
+            sent[name] = float(values["U_P_V" if name == "SERVO_P_CMD" else "U_M_V"])
+            if name == "SERVO_P_CMD":
+                measured = Measurements(*(newest.get(n, math.nan) for n in SENSORS))
+        elif name == "RIGCTL_HEARTBEAT":
+            if state_name(int(values["HB_STATE"])) != "RUNNING":
+                break
+            k = int(values["HB_TICK"])
+            if len(sent) < 2 or k != result.ticks:
+                result.unusable = f"tick {result.ticks}: its commands or heartbeat are missing"
+                return result
+            tick = control_tick(ctl, sc, k, measured)
+            for frame, sig, key in COMMAND_FRAMES:
+                result.frames += 1
+                value = getattr(tick, key)
+                if not _same(sent[frame], value):
+                    result.divergence = Divergence(k, f"{frame}.{sig} (frame)", sent[frame],
+                                                   value, 0)  # fmt: skip
+                    return result
+            result.ticks += 1
+            sent = {}
+    result.segments = 1
+    return result
+
+
 def run(args: argparse.Namespace) -> int:
     """The ``replay`` subcommand."""
     problems = preflight.outputs(args)
+    capture = args.recording.suffix.lower() != ".mcap"
+    sc = preflight.scenario(args.scenario, problems) if args.scenario else None
+    if capture and args.scenario is None:
+        problems.append(f"{args.recording}: a bus capture holds no scenario: give --scenario")
+    if capture and args.export:
+        problems.append("--export: a capture is already a frame log (rigctl export takes MCAP)")
     if problems:
         return preflight.refuse("rigctl replay", problems)
     try:
-        rec = read_recording(args.recording)
-        if args.export:
-            with writing("--export", args.export):
-                n = export_frames(rec, args.export)
-            print(f"rigctl replay: wrote {n} frames to {args.export}")
         weights = load_controller(args.weights) if args.weights else None
-        result = replay(rec, weights, args.weights)
+        if capture:
+            assert sc is not None
+            result = replay_capture(args.recording, sc if weights is None
+                                    else dataclasses.replace(sc, controller=weights))  # fmt: skip
+        else:
+            rec = read_recording(args.recording)
+            if args.export:
+                with writing("--export", args.export):
+                    n = export_frames(rec, args.export)
+                print(f"rigctl replay: wrote {n} frames to {args.export}")
+            result = replay(rec, weights, args.weights)
     except RecordingError as exc:
         print(f"rigctl replay: {exc}", file=sys.stderr)
         return 2
@@ -245,7 +316,10 @@ def register_replay(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("recording", type=Path, help="an MCAP file from --record")
+    p.add_argument("recording", type=Path,
+                   help="an MCAP file from --record, or a capture (.log, .blf, ...)")  # fmt: skip
+    p.add_argument("--scenario", type=Path,
+                   help="the scenario a bus capture ran (an MCAP file holds its own)")  # fmt: skip
     p.add_argument(
         "--weights",
         type=Path,

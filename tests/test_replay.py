@@ -177,3 +177,42 @@ def test_unusable_files_are_clear_errors(lockstep_run, tmp_path):
         '"seed": 1', '"seed": 7')}  # fmt: skip
     with pytest.raises(RecordingError, match=r"rebuild another scenario .*seed: recorded 7"):
         replay(rec)
+
+
+@pytest.mark.parametrize("suffix", [".log", ".blf"])
+def test_a_bus_capture_replays_bit_exact_against_its_scenario(lockstep_run, tmp_path, suffix):
+    """A candump log or BLF capture holds only frames: with --scenario, each tick's newest
+    samples before its SERVO_P_CMD give the commands it sent, to the last bit."""
+    path, _ = lockstep_run
+    capture = tmp_path / f"capture{suffix}"
+    assert main(["export", str(path), "--to", str(capture)]) == 0
+    scenario = path.parent / "configs" / "scenarios" / "short.toml"
+    out = rigctl_replay(capture, "--scenario", scenario)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "(short, capture, lockstep): 200 ticks bit-exact: 0 values and 400 command frames" in (
+        out.stdout
+    )
+
+
+def test_a_capture_whose_command_differs_diverges_at_that_tick(lockstep_run, tmp_path):
+    path, _ = lockstep_run
+    capture = tmp_path / "capture.log"
+    assert main(["export", str(path), "--to", str(capture)]) == 0
+    lines = capture.read_text().splitlines()
+    servo_p = [i for i, line in enumerate(lines) if " 200#" in line]
+    i = servo_p[57]  # tick 57's SERVO_P_CMD: U_P_V's low byte (bytes 2-3) off by one mV
+    head, data = lines[i].rsplit("#", 1)
+    lines[i] = f"{head}#{data[:4]}{(int(data[4:6], 16) ^ 1):02X}{data[6:]}"
+    capture.write_text("\n".join(lines) + "\n")
+    out = rigctl_replay(capture, "--scenario", path.parent / "configs" / "scenarios" / "short.toml")
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert "DIVERGED at tick 57, SERVO_P_CMD.U_P_V (frame)" in out.stdout
+
+
+def test_a_capture_without_a_scenario_is_refused(lockstep_run, tmp_path):
+    path, _ = lockstep_run
+    capture = tmp_path / "capture.log"
+    assert main(["export", str(path), "--to", str(capture)]) == 0
+    out = rigctl_replay(capture)
+    assert out.returncode == 2
+    assert f"{capture}: a bus capture holds no scenario: give --scenario" in out.stderr
