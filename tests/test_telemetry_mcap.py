@@ -70,7 +70,17 @@ def test_lockstep_recording_is_on_the_scenario_clock(lockstep_recording):
     assert run["log_time"] == "scenario clock"
     t_s_ns = round(scenario.t_s_s * 1e9)
     for topic, log_ns, publish_ns, payload in times:
-        assert log_ns == publish_ns == origin + payload["tick"] * t_s_ns, (topic, payload)
+        if topic == "/log":  # foxglove.Log: its own timestamp is the log time
+            stamp = payload["timestamp"]
+            assert log_ns == publish_ns == stamp["sec"] * 10**9 + stamp["nsec"], payload
+        else:
+            assert log_ns == publish_ns == origin + payload["tick"] * t_s_ns, (topic, payload)
+    logs = [(p["level"], p["message"]) for topic, _, _, p in times if topic == "/log"]
+    assert [(level, m.split(":")[0]) for level, m in logs] == [
+        (2, "INIT -> ARMED"),
+        (2, "ARMED -> RUNNING"),
+        (3, "RUNNING -> SAFE_STOP"),
+    ]
     ticks = [log_ns for topic, log_ns, _, _ in times if topic == "/control/tick"]
     assert ticks == [origin + k * t_s_ns for k in range(scenario.ticks)]
     assert [log_ns for _, log_ns, _, _ in times] == sorted(log_ns for _, log_ns, _, _ in times)
@@ -235,3 +245,28 @@ def test_an_overloaded_sink_drops_and_counts_but_never_blocks():
     assert put_s < 50e-6  # never waits for the stalled worker
     assert q.dropped == Counter({"tick": 900}) and consumer.closed_with == {"tick": 900}
     assert consumer.items == [-1, *range(100), "kept"]
+
+
+def test_the_foxglove_layout_plots_what_a_recording_holds(lockstep_recording):
+    """Every message path of rigctl/telemetry/foxglove_layout.json (Plot, StateTransitions
+    and Log panels) names a channel of the recording and a field its messages have."""
+    path, _, _, _ = lockstep_recording
+    layout = json.loads((ROOT / "rigctl" / "telemetry" / "foxglove_layout.json").read_text())
+    first = {}
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            first.setdefault(channel.topic, json.loads(message.data))
+    panels = layout["configById"]
+    paths = [p["value"] for c in panels.values() for p in c.get("paths", [])]
+    assert len(paths) >= 10 and panels["Log!log"]["topicToRender"] in first
+    for value in paths:
+        topic, *fields = value.split(".")
+        payload = first[topic]
+        for name in fields:
+            payload = payload[name]
+        assert isinstance(payload, float | int | str), value
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(panels)  # every panel placed, once

@@ -13,11 +13,12 @@ read them):
   :mod:`rigctl.replay` reproduces bit for bit;
 - ``/scheduler``: per tick, wake-up lateness, compute time, deadline miss, safety state,
   telemetry records dropped so far;
-- ``/safety/state``: each safety state transition with its cause.
+- ``/safety/state``: each safety state transition with its cause;
+- ``/log``: the same transitions as ``foxglove.Log`` messages (Foxglove's schema, for its
+  Log panel): level WARNING into SAFE_STOP, INFO otherwise.
 
 Metadata (:mod:`rigctl.recording.provenance`): ``rigctl.config``, ``rigctl.run`` and at
-close ``rigctl.summary``. Every message's log time is the wall clock (ns) at which the
-runtime handed it over.
+close ``rigctl.summary``. Log times: see :mod:`rigctl.recording.writer`.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ SCHEDULER_TOPIC = "/scheduler"
 STATE_TOPIC = "/safety/state"
 FRAME_TOPICS = {"rx": "/can/rx", "tx": "/can/tx"}
 SIGNALS_TOPIC = "/can/signals/{}"
+LOG_TOPIC = "/log"
 
 _NUMBER = {"type": "number"}
 
@@ -130,6 +132,35 @@ STATE_SCHEMA = _schema(
         "cause": {"type": "string"},
     },
 )
+
+
+_UINT = {"type": "integer", "minimum": 0}
+LOG_SCHEMA = _schema(
+    "foxglove.Log",
+    "A log message (Foxglove's schema): a safety state transition",
+    {
+        "timestamp": {"type": "object", "properties": {"sec": _UINT, "nsec": _UINT}},
+        "level": {"type": "integer", "minimum": 0, "maximum": 5},  # UNKNOWN .. FATAL
+        "message": {"type": "string"},
+        "name": {"type": "string"},
+        "file": {"type": "string"},
+        "line": _UINT,
+    },
+)
+LOG_INFO, LOG_WARNING = 2, 3  # foxglove.LogLevel
+
+
+def log_message(log_ns: int, old_name: str, new_name: str, cause: str) -> dict[str, Any]:
+    """A state transition as foxglove.Log at ``log_ns``."""
+    sec, nsec = divmod(log_ns, 1_000_000_000)
+    return {
+        "timestamp": {"sec": sec, "nsec": nsec},
+        "level": LOG_WARNING if new_name == "SAFE_STOP" else LOG_INFO,
+        "message": f"{old_name} -> {new_name}: {cause}",
+        "name": "rigctl",
+        "file": "",
+        "line": 0,
+    }
 
 
 def signals_schema(message: Any) -> bytes:

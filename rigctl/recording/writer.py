@@ -36,6 +36,8 @@ from rigctl.recording.provenance import config_files, run_metadata
 from rigctl.recording.schema import (
     FRAME_SCHEMA,
     FRAME_TOPICS,
+    LOG_SCHEMA,
+    LOG_TOPIC,
     SCHEDULER_SCHEMA,
     SCHEDULER_TOPIC,
     SIGNALS_TOPIC,
@@ -43,6 +45,7 @@ from rigctl.recording.schema import (
     STATE_TOPIC,
     TICK_SCHEMA,
     TICK_TOPIC,
+    log_message,
     signals_schema,
     tick_message,
 )
@@ -100,6 +103,7 @@ class _McapWriter:
         self._tick_channel = channel(TICK_TOPIC, "rigctl.ControlTick", TICK_SCHEMA)
         self._sched_channel = channel(SCHEDULER_TOPIC, "rigctl.SchedulerTick", SCHEDULER_SCHEMA)
         self._state_channel = channel(STATE_TOPIC, "rigctl.StateChange", STATE_SCHEMA)
+        self._log_channel = channel(LOG_TOPIC, "foxglove.Log", LOG_SCHEMA)
         self.counts: Counter[str] = Counter()
         self._flushed = time.monotonic()
         self._pending = False
@@ -118,14 +122,17 @@ class _McapWriter:
             self._writer.flush()  # closes the chunk: what a SIGKILL leaves is readable
             self._flushed, self._pending = time.monotonic(), False
 
+    def _log_ns(self, tick: int, wall_ns: int) -> int:
+        """A message's log time: on the scenario clock in virtual time, else ``wall_ns``."""
+        return self._origin_ns + round(tick * self._t_s_s * 1e9) if self._lockstep else wall_ns
+
     def _add(self, channel: int, tick: int, wall_ns: int, message: Any,
              publish_ns: int | None = None) -> None:  # fmt: skip
-        """One message of ``tick``: on the scenario clock in virtual time, else at
-        ``wall_ns`` (published at ``publish_ns``, if given)."""
-        if self._lockstep:
-            wall_ns = publish_ns = self._origin_ns + round(tick * self._t_s_s * 1e9)
-        publish_ns = wall_ns if publish_ns is None else publish_ns
-        self._writer.add_message(channel, wall_ns, _dumps(message), publish_ns)
+        """One message of ``tick`` at its log time (published at ``publish_ns`` in real
+        time, if given)."""
+        log_ns = self._log_ns(tick, wall_ns)
+        publish_ns = log_ns if publish_ns is None or self._lockstep else publish_ns
+        self._writer.add_message(channel, log_ns, _dumps(message), publish_ns)
 
     def _decode(self, msg: can.Message) -> dict[str, Any] | None:
         if msg.arbitration_id not in self._signals or msg.is_extended_id or msg.is_error_frame:
@@ -199,6 +206,10 @@ class _McapWriter:
                 "cause": c.cause,
             },
         )
+        wall_ns = round(c.wall_s * 1e9)
+        self._add(self._log_channel, c.tick, wall_ns,
+                  log_message(self._log_ns(c.tick, wall_ns), state_name(c.old),
+                              state_name(c.new), c.cause))  # fmt: skip
         self.counts["state_changes"] += 1
 
     def close(self, dropped: Mapping[str, int]) -> None:
