@@ -18,7 +18,7 @@ from rigctl.recording.reader import RecordingError, read_recording, recorded_sce
 from rigctl.recording.writer import McapSink
 from rigctl.replay import replay
 
-from .test_telemetry_mcap import ROOT, short_scenario
+from .test_telemetry_mcap import ROOT, assert_rerun_finds_no_issue, short_scenario
 from .virtual_bus import run_over_virtual_bus
 
 
@@ -54,10 +54,15 @@ def test_lockstep_recording_replays_bit_exact(lockstep_run):
 
 
 def test_realtime_recording_replays_bit_exact(tmp_path):
+    """...and Rerun's checker finds no issue in it (frames published at their bus time)."""
     path, _ = record(tmp_path, lockstep=False, duration_s=4.0)
     result = replay(read_recording(path))
     assert result.exit_code == 0, result.report()
     assert (result.ticks, result.frames, result.mode) == (80, 160, "real time")
+    signals = ("DP_SENSOR", "OMEGA_M_SENSOR", "PUMP_DRIVE_SPEED", "SERVO_P_CMD", "SERVO_M_CMD",
+               "RIGCTL_HEARTBEAT", "RIG_STATUS")  # fmt: skip
+    topics = {"/can/rx", "/can/tx", "/control/tick", "/scheduler", "/safety/state", "/log"}
+    assert_rerun_finds_no_issue(path, topics | {f"/can/signals/{n}" for n in signals})
 
 
 def test_a_rearmed_run_replays_bit_exact(tmp_path):

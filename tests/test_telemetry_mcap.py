@@ -86,14 +86,17 @@ def test_lockstep_recording_is_on_the_scenario_clock(lockstep_recording):
     assert [log_ns for _, log_ns, _, _ in times] == sorted(log_ns for _, log_ns, _, _ in times)
     walls = [p["wall_s"] for topic, _, _, p in times if topic == "/scheduler"]
     assert walls[-1] - walls[0] < 0.5 * scenario.duration_s  # lockstep ran faster than that
-    # Rerun's checker finds no timeline issue on any channel
+    assert_rerun_finds_no_issue(path, {t for t, *_ in times})
+
+
+def assert_rerun_finds_no_issue(path, topics):
+    """`rerun mcap check`: every channel (``topics``) "ok", no structural or timeline issue."""
     check = subprocess.run([RERUN, "mcap", "check", path], capture_output=True, text=True,
                            timeout=60)  # fmt: skip
     assert check.returncode == 0, check.stdout + check.stderr
     rows = [r for r in map(str.split, check.stdout.splitlines()) if len(r) > 3 and r[3][0] == "/"]
-    assert len(rows) == len({t for t, *_ in times}) and all(r[0] == "ok" for r in rows), (
-        check.stdout
-    )
+    assert {r[3] for r in rows} == set(topics), check.stdout
+    assert all(r[0] == "ok" for r in rows), check.stdout
 
 
 def test_channels_schemas_and_counts_by_the_mcap_reader(lockstep_recording):
