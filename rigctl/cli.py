@@ -19,6 +19,7 @@ from rigctl.bench import register as register_bench
 from rigctl.campaign import register as register_campaign
 from rigctl.cli_common import add_version, plain_help, run_command, write_output
 from rigctl.compare import register as register_compare
+from rigctl.config_show import register_config
 from rigctl.control.registry import choose as choose_controller
 from rigctl.errors import EXIT_OUTPUT, RigctlError, writing
 from rigctl.export import register_export
@@ -378,6 +379,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=_demo, rerun="auto")
     register_replay(sub)
     register_export(sub)
+    register_config(sub)
     register_compare(sub)
     register_campaign(sub)
     register_bench(sub)
