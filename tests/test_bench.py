@@ -94,6 +94,36 @@ def test_memory_is_locked_on_fault_not_populated():
     assert float(grown_mib) < 32.0
 
 
+HOLD_LATENCY = """
+import sys
+from rigctl.runtime.loop import realtime_setup
+print(realtime_setup(), flush=True)
+sys.stdin.readline()
+"""
+
+
+def current_latency_target_us():
+    fd = os.open("/dev/cpu_dma_latency", os.O_RDONLY)
+    try:
+        return int.from_bytes(os.read(fd, 4), sys.byteorder)
+    finally:
+        os.close(fd)
+
+
+def test_the_loop_holds_a_wake_up_latency_of_0_us_while_it_lives():
+    """PM QoS: while a real-time process lives every CPU is asked to wake within 0 µs (idle
+    CPUs poll instead of halting, which a VM's host wakes late); its end withdraws it."""
+    before = current_latency_target_us()
+    proc = subprocess.Popen([sys.executable, "-c", HOLD_LATENCY], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert "wake-up latency 0 µs" in proc.stdout.readline()
+        assert current_latency_target_us() == 0
+    finally:
+        proc.communicate("\n", timeout=30)
+    assert current_latency_target_us() == before > 0
+
+
 def test_floor_loop_keeps_its_schedule():
     """In a process of its own, as the bench runs it (it changes its policy and CPU)."""
     code = "import json; from rigctl import bench; print(json.dumps(bench.floor_loop(0.5, 0.05, 5e-4)))"

@@ -15,6 +15,7 @@ from rigctl import preflight
 from rigctl.cli_common import add_version, plain_help, run_command, write_output
 from rigctl.errors import EXIT_OUTPUT, RigctlError
 from rigctl.params import MAX_DURATION_S, ConfigError, Fault, Scenario
+from rigctl.runtime.realtime import hold_wakeup_latency
 from rigctl.runtime.signals import StopRequest
 from rigctl.telemetry.queue import TelemetryError
 from rigctl.telemetry.rerun_options import add_rerun_arguments, open_rig_truth
@@ -144,13 +145,15 @@ class LinkError(RigctlError, RuntimeError):
 
 
 def _hardware_priority() -> str:
-    """SCHED_FIFO just below the controller's (50), where permitted: the rig stands for
-    hardware, whose sensor nodes keep their 10 ms cycle whatever else the machine runs."""
+    """SCHED_FIFO just below the controller's (50) and a wake-up latency of 0 µs, where
+    permitted: the rig stands for hardware, whose sensor nodes keep their 10 ms cycle
+    whatever else the machine runs."""
+    latency = hold_wakeup_latency()
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RIG_PRIORITY))
     except OSError as exc:
         return f"real-time: not permitted ({exc.strerror}); the cycle may slip under load"
-    return f"real-time: SCHED_FIFO {RIG_PRIORITY}"
+    return f"real-time: SCHED_FIFO {RIG_PRIORITY}, " + (latency or "wake-up latency 0 µs")
 
 
 def _ip_link(interface: str, up: bool) -> None:

@@ -43,6 +43,7 @@ from rigctl.control.tick import (
 from rigctl.names import ALPHA_M, CONTROL_COLUMNS, Measurements
 from rigctl.params import Scenario
 from rigctl.runtime.monitor import MonitorLimits, SensorMonitor
+from rigctl.runtime.realtime import hold_wakeup_latency
 from rigctl.runtime.rig_io import SENSORS, BusError, RigInterface, sensor_specs
 from rigctl.runtime.safety import (
     Cause,
@@ -152,8 +153,9 @@ GIL_SWITCH_INTERVAL_S = 1e-4
 
 
 def realtime_setup(cpu: int | None = None, priority: int = 50) -> str:
-    """SCHED_FIFO, memory locking and CPU affinity where permitted, and a short GIL switch
-    interval; one line saying what took.
+    """SCHED_FIFO, memory locking, CPU affinity, and a wake-up latency of 0 µs on every
+    CPU (hold_wakeup_latency) where permitted, and a short GIL switch interval; one line
+    saying what took.
 
     Memory is locked on fault (MCL_ONFAULT): every page the process touches stays in RAM,
     but the untouched reserve of thread stacks and allocator arenas is not made resident
@@ -172,6 +174,8 @@ def realtime_setup(cpu: int | None = None, priority: int = 50) -> str:
         refused.append(f"mlockall ({os.strerror(ctypes.get_errno())})")
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     done.append(f"GIL switch {GIL_SWITCH_INTERVAL_S * 1e6:.0f} µs")
+    latency = hold_wakeup_latency()
+    (refused if latency else done).append(latency or "wake-up latency 0 µs")
     if cpu is not None:
         try:
             os.sched_setaffinity(0, {cpu})
