@@ -310,8 +310,37 @@ def add_controller_argument(parser: argparse.ArgumentParser) -> None:
 MAX_RIG_TIMEOUT_S = 3600.0  # longer, and a lost rig is not noticed for an hour
 
 
+def _epilog() -> str:
+    """Examples, and the exit codes: the safe-stop causes from their enum."""
+    from rigctl.errors import EXIT_OUTPUT
+    from rigctl.runtime.safety import Cause
+
+    stops = [c for c in Cause if c not in (Cause.NONE, Cause.INTERNAL)]
+    causes = "\n".join(f"  {int(c):<4} {c.name}" for c in stops)
+    return f"""examples:
+  rigctl demo                                    virtual rig + controller, live in Rerun
+  rigctl sim configs/scenarios/paper.toml --report report.json --record sim.mcap
+  rigctl run --scenario S.toml --bus pcan:PCAN_USBBUS1,bitrate=500000 --record run.mcap
+  rigctl replay run.mcap                         the recording through the controller again
+  rigctl export run.mcap --to run.blf
+  rigctl config show S.toml
+
+exit codes:
+  0    done
+  1    a divergence (replay) or no certificate (verify)
+  2    a bad configuration, option or path, before any work
+{causes}
+       (the cause of a run's safe stop)
+  {int(Cause.INTERNAL):<4} a defect of rigctl (please report it)
+  {EXIT_OUTPUT:<4} the work was done, an output could not be written
+  130  interrupted (Ctrl-C)"""
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="rigctl", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="rigctl", description=__doc__, epilog=_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
     add_version(parser)
     sub = parser.add_subparsers(
         dest="command", required=True, help="what to do (rigctl COMMAND --help: its options)"

@@ -220,3 +220,25 @@ def test_sigint_while_the_campaigns_cluster_starts_ends_it_cleanly(tmp_configs, 
     done = interrupted(["campaign", long_scenario(tmp_configs), "--samples", "2", "--controllers",
                         "full", "--workers", "1", "--out", str(tmp_path)], after_s)  # fmt: skip
     interrupted_in_one_line(done)
+
+
+def test_the_help_gives_examples_that_parse_and_every_exit_code():
+    """`rigctl --help` ends with examples (each a command line rigctl's parser takes) and
+    the exit codes, the safe-stop causes among them by their numbers."""
+    import shlex
+
+    from rigctl.runtime.safety import Cause
+
+    text = build_parser().format_help()
+    examples = text.split("examples:\n")[1].split("\n\n")[0].splitlines()
+    assert len(examples) >= 5
+    for line in examples:
+        argv = shlex.split(line.strip().split("  ")[0])  # the command, not its comment
+        assert argv[0] == "rigctl"
+        build_parser().parse_args(argv[1:])  # exits 2 on a command that does not parse
+    codes = text.split("exit codes:\n")[1]
+    for cause in Cause:
+        if cause is not Cause.NONE:
+            assert f"  {int(cause):<4} " in codes, cause
+    for code in ("0", "1", "2", "74", "130"):
+        assert f"  {code:<4} " in codes
