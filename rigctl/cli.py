@@ -5,6 +5,7 @@ virtual rig), and the tools around it (verify, replay, bench)."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import resource
 import signal
@@ -30,6 +31,18 @@ from rigctl.runtime.signals import die_with_parent
 from rigctl.telemetry.sinks import add_telemetry_arguments
 
 
+def _serve_until_interrupted(mode: str) -> None:
+    """Keep a served run's proxy up for viewers until Ctrl-C (which ends it, exit 0)."""
+    from rigctl.telemetry.rerun_link import parse_rerun_mode
+
+    url = parse_rerun_mode(mode).url
+    print(f"rigctl: the run is served at {url} until Ctrl-C: connect a viewer with "
+          f".venv/bin/rerun {url}", flush=True)  # fmt: skip
+    with contextlib.suppress(KeyboardInterrupt):
+        while True:
+            time.sleep(3600.0)
+
+
 def _sim(args: argparse.Namespace) -> int:
     import numpy as np
     from tqdm import tqdm
@@ -51,55 +64,58 @@ def _sim(args: argparse.Namespace) -> int:
     except (RigctlError, OSError) as exc:
         print(f"rigctl: telemetry: {exc}", file=sys.stderr)
         return 2
-    try:
-        if args.record:  # every frame: through the runtime and the rig, on an in-memory bus
-            result, outcome = simulate_over_bus(scenario, sink, truth)
-            if outcome.exit_code:
-                print(f"rigctl: {outcome.message}", file=sys.stderr)
-                return outcome.exit_code
-        else:
-            with tqdm(total=scenario.ticks, unit="tick", disable=None, leave=False) as bar:
-                result = simulate(scenario, lambda done: bar.update(done - bar.n), sink, truth)
-    except (DareError, np.linalg.LinAlgError) as exc:  # a valid but numerically failing design
-        print(f"rigctl: numerical failure: {exc}", file=sys.stderr)
-        return int(Cause.NUMERICAL)
-    finally:
-        _close_sink(sink)
+    with contextlib.ExitStack() as opened:  # closed last: a served run stays until Ctrl-C
+        opened.callback(_close_sink, sink)
         if truth is not None:
-            _close_sink(truth)
-    rep = report(result)
-    print(
-        f"{rep['scenario']}: {rep['ticks']} ticks ({scenario.controller_name}), torque RMS "
-        f"error after 2 s {rep['torque_rms_error_nm']:.3f} N·m "
-        f"({rep['torque_rms_error_percent_of_range']:.2f} % of {rep['torque_range_nm']:.1f} N·m), "
-        f"max {rep['torque_max_error_nm']:.3f} N·m, "
-        f"α_M RMS error {rep['alpha_m_rms_error']:.4f}, "
-        f"ρ_max {rep['max_closed_loop_spectral_radius']:.3f}, "
-        f"{rep['realtime_factor']:.0f}× real time"
-    )
-    print(
-        f"  whole run: RMS {rep['torque_rms_error_whole_run_nm']:.3f} N·m; settled (outside "
-        f"1 s after the start and each step): RMS {rep['torque_rms_error_settled_nm']:.3f} N·m "
-        f"({rep['torque_rms_error_settled_percent_of_range']:.2f} %), max "
-        f"{rep['torque_max_error_settled_nm']:.3f} N·m; oscillation (high-passed error RMS): "
-        f"{rep['torque_error_highpass_rms_settled_nm']:.3f} settled, "
-        f"{rep['torque_error_highpass_rms_tail_nm']:.3f} last 2 s; ticks saturated: "
-        f"u_P {rep['ticks_u_p_saturated']}, u_M {rep['ticks_u_m_saturated']}"
-    )
-    if rep["steps"]:
+            opened.callback(_close_sink, truth)
+        try:
+            if args.record:  # every frame: through the runtime and the rig, on an in-memory bus
+                result, outcome = simulate_over_bus(scenario, sink, truth)
+                if outcome.exit_code:
+                    print(f"rigctl: {outcome.message}", file=sys.stderr)
+                    return outcome.exit_code
+            else:
+                with tqdm(total=scenario.ticks, unit="tick", disable=None, leave=False) as bar:
+                    result = simulate(scenario, lambda n: bar.update(n - bar.n), sink, truth)
+        except (DareError, np.linalg.LinAlgError) as exc:  # a valid but failing design
+            print(f"rigctl: numerical failure: {exc}", file=sys.stderr)
+            return int(Cause.NUMERICAL)
+        rep = report(result)
         print(
-            f"  {rep['steps']} steps: overshoot ≤ {rep['step_overshoot_max_percent']:.1f} %, "
-            f"2 % settling ≤ {rep['step_settling_max_s']:.2f} s"
+            f"{rep['scenario']}: {rep['ticks']} ticks ({scenario.controller_name}), torque RMS "
+            f"error after 2 s {rep['torque_rms_error_nm']:.3f} N·m "
+            f"({rep['torque_rms_error_percent_of_range']:.2f} % of "
+            f"{rep['torque_range_nm']:.1f} N·m), "
+            f"max {rep['torque_max_error_nm']:.3f} N·m, "
+            f"α_M RMS error {rep['alpha_m_rms_error']:.4f}, "
+            f"ρ_max {rep['max_closed_loop_spectral_radius']:.3f}, "
+            f"{rep['realtime_factor']:.0f}× real time"
         )
-    if args.report:
-        with writing("--report", args.report):
-            args.report.write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
-    if args.plot:
-        from rigctl.plots import write_figures
+        print(
+            f"  whole run: RMS {rep['torque_rms_error_whole_run_nm']:.3f} N·m; settled (outside "
+            f"1 s after the start and each step): RMS {rep['torque_rms_error_settled_nm']:.3f} N·m "
+            f"({rep['torque_rms_error_settled_percent_of_range']:.2f} %), max "
+            f"{rep['torque_max_error_settled_nm']:.3f} N·m; oscillation (high-passed error RMS): "
+            f"{rep['torque_error_highpass_rms_settled_nm']:.3f} settled, "
+            f"{rep['torque_error_highpass_rms_tail_nm']:.3f} last 2 s; ticks saturated: "
+            f"u_P {rep['ticks_u_p_saturated']}, u_M {rep['ticks_u_m_saturated']}"
+        )
+        if rep["steps"]:
+            print(
+                f"  {rep['steps']} steps: overshoot ≤ {rep['step_overshoot_max_percent']:.1f} %, "
+                f"2 % settling ≤ {rep['step_settling_max_s']:.2f} s"
+            )
+        if args.report:
+            with writing("--report", args.report):
+                args.report.write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
+        if args.plot:
+            from rigctl.plots import write_figures
 
-        with writing("--plot", args.plot):
-            for path in write_figures(result, args.plot):
-                print(f"wrote {path}")
+            with writing("--plot", args.plot):
+                for path in write_figures(result, args.plot):
+                    print(f"wrote {path}")
+        if args.rerun and args.rerun.startswith("serve"):
+            _serve_until_interrupted(args.rerun)
     return 0
 
 

@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -28,6 +29,7 @@ from rigctl.telemetry.rerun_options import RECORDING_ID_ENV
 from rigctl.telemetry.rerun_sink import RerunSink
 from rigctl.telemetry.sinks import add_telemetry_arguments, open_sink
 
+from .conftest import SCENARIOS
 from .test_telemetry_mcap import RERUN, ROOT, short_scenario
 from .virtual_bus import run_over_virtual_bus
 
@@ -268,3 +270,31 @@ def test_open_sink_builds_what_the_arguments_ask(tmp_path, paper, monkeypatch):
     assert read_recording(tmp_path / "r.mcap").complete
     with pytest.raises(ValueError, match="expected spawn"):
         open_sink(parser.parse_args(["--rerun", "live"]), paper)
+
+
+def test_sim_served_says_where_and_serves_until_ctrl_c(tmp_path):
+    """`rigctl sim --rerun serve:PORT` ran to its end at once: it now prints its report,
+    the address and keeps the proxy on loopback until Ctrl-C, then exits 0."""
+    port = free_port()
+    scenario = SCENARIOS / "paper_30s.toml"
+    proc = subprocess.Popen([sys.executable, "-m", "rigctl.cli", "sim", str(scenario), "--rerun",
+                             f"serve:{port}"], cwd=ROOT, stdout=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
+    try:
+        lines = [proc.stdout.readline() for _ in range(3)]
+        while "until Ctrl-C" not in lines[-1]:
+            lines.append(proc.stdout.readline())
+            assert len(lines) < 20 and lines[-1], lines
+        assert lines[0].startswith("paper_30s: 600 ticks (full), torque RMS error")
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
+        assert (
+            f"served at {url} until Ctrl-C: connect a viewer with .venv/bin/rerun {url}"
+            in (lines[-1])
+        )
+        time.sleep(0.5)
+        assert proc.poll() is None and listening_addresses(port) == {"0100007F"}
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(30)
+    assert proc.returncode == 0
+    assert not listening_addresses(port)
