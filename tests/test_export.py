@@ -1,12 +1,14 @@
 """`rigctl export`: a recording's frames in the field's log formats, read back by python-can;
 a format it cannot write is refused before anything is written."""
 
+import dataclasses
 import importlib.util
 
 import can
 import pytest
 
 from rigctl.cli import main
+from rigctl.export import export_frames
 from rigctl.recording.reader import read_recording
 
 from .test_replay import record
@@ -66,3 +68,21 @@ def test_a_file_that_is_no_recording_is_one_line_and_exit_2(tmp_path, capsys):
     (tmp_path / "not.mcap").write_text("hello")
     assert main(["export", str(tmp_path / "not.mcap"), "--to", str(tmp_path / "f.log")]) == 2
     assert capsys.readouterr().err == f"rigctl export: {tmp_path / 'not.mcap'}: not an MCAP file\n"
+
+
+@pytest.mark.parametrize(
+    ("bus", "channel"),
+    [("socketcan:vcan0", "vcan0"), ("pcan:PCAN_USBBUS1,bitrate=500000", "PCAN_USBBUS1"),
+     ("udp_multicast:239.74.163.2", "239.74.163.2"), (None, "sim")],
+)  # fmt: skip
+def test_frames_are_exported_on_the_recorded_channel(recording, tmp_path, bus, channel):
+    """Was always "vcan0"."""
+    _, rec = recording
+    run = dict(rec.metadata["rigctl.run"])
+    run.pop("bus", None)
+    if bus:
+        run["bus"] = bus
+    rec = dataclasses.replace(rec, metadata={**rec.metadata, "rigctl.run": run})
+    out = tmp_path / "frames.log"
+    assert export_frames(rec, out) == len(rec.frames)
+    assert {m.channel for m in can.LogReader(out)} == {channel}

@@ -128,3 +128,27 @@ def test_the_trace_is_written_into_memory_allocated_before_the_run(paper):
     for name, allocated in before.items():
         assert getattr(loop.trace, name).base is allocated, name
     assert np.isfinite(loop.trace.timing_s).all()
+
+
+def test_own_frames_echoed_by_the_bus_are_neither_received_nor_a_second_sender():
+    """UDP multicast hands a sender its own frames back: they were recorded as received
+    (every command twice in a recording) and would look like another node's. Here
+    python-can's virtual bus echoes (receive_own_messages), and a rig sends one sample."""
+    channel = "rigctl-echo"
+    ctl_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=True)
+    rig_bus = can.Bus(interface="virtual", channel=channel)
+    seen = []
+    rig = RigInterface(ctl_bus, on_frame=lambda direction, msg: seen.append(
+        (direction, FrameCodec().name(msg.arbitration_id))))  # fmt: skip
+    try:
+        for k in range(3):
+            rig.write(1.0 + k, 2.0)
+            rig.heartbeat(SafetyState.RUNNING, Cause.NONE, k)
+        rig_bus.send(FrameCodec().encode("DP_SENSOR", {"DP_PA": 1e5}))
+        rig.poll(rig.clock() + 0.2, done=lambda: "DP_SENSOR" in rig.samples)
+    finally:
+        for bus in (ctl_bus, rig_bus):
+            bus.shutdown()
+    assert [name for direction, name in seen if direction == "rx"] == ["DP_SENSOR"]
+    assert sum(direction == "tx" for direction, _ in seen) == 9
+    rig.monitor.check_integrity()  # no second sender: raises SafetyFault if it saw one
