@@ -8,7 +8,6 @@ time, the scenario's clock in lockstep and sim) on the recorded channel.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import sys
 from pathlib import Path
 
@@ -17,18 +16,6 @@ import can
 from rigctl import preflight
 from rigctl.errors import writing
 from rigctl.recording.reader import Recording, RecordingError, read_recording
-
-FORMATS = (".log", ".asc", ".blf", ".csv", ".trc", ".mf4")
-
-
-def format_problem(option: str, path: Path) -> str | None:
-    """Why ``path`` cannot be written as a frame log (None if it can)."""
-    suffix = path.suffix.lower()
-    if suffix not in FORMATS:
-        return f"{option} {path}: the format is chosen by the suffix: one of {', '.join(FORMATS)}"
-    if suffix == ".mf4" and importlib.util.find_spec("asammdf") is None:
-        return f"{option} {path}: MDF4 needs asammdf: pip install 'rigctl[mf4]'"
-    return None
 
 
 def recorded_channel(rec: Recording) -> str:
@@ -85,7 +72,7 @@ def register_export(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("recording", type=Path, help="an MCAP file from --record")
-    formats = ", ".join(FORMATS)
+    formats = ", ".join(preflight.FRAME_LOG_FORMATS)
     p.add_argument("--to", type=Path, required=True, metavar="FILE",
                    help=f"the log to write; its suffix picks the format: {formats}")  # fmt: skip
     p.set_defaults(func=run)

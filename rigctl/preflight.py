@@ -100,6 +100,21 @@ def _writable_dir(option: str, path: Path) -> str | None:
     return None
 
 
+# python-can's log writers, chosen by the suffix (MDF4 through asammdf)
+FRAME_LOG_FORMATS = (".log", ".asc", ".blf", ".csv", ".trc", ".mf4")
+
+
+def frame_log_problem(option: str, path: Path) -> str | None:
+    """Why ``path`` cannot be written as a frame log (None if it can)."""
+    suffix = path.suffix.lower()
+    if suffix not in FRAME_LOG_FORMATS:
+        formats = ", ".join(FRAME_LOG_FORMATS)
+        return f"{option} {path}: the format is chosen by the suffix: one of {formats}"
+    if suffix == ".mf4" and importlib.util.find_spec("asammdf") is None:
+        return f"{option} {path}: MDF4 needs asammdf: pip install 'rigctl[mf4]'"
+    return None
+
+
 def outputs(
     args: argparse.Namespace, *, rerun_files: Literal["controller", "rig", "both"] = "controller"
 ) -> list[str]:
@@ -112,9 +127,7 @@ def outputs(
             problems.append(_writable_file(f"--{option}", getattr(args, option)))
     for option in ("export", "to"):  # a frame log: its format by the suffix
         if getattr(args, option, None):
-            from rigctl.export import format_problem
-
-            problems.append(format_problem(f"--{option}", Path(getattr(args, option))))
+            problems.append(frame_log_problem(f"--{option}", Path(getattr(args, option))))
     if getattr(args, "out", None):
         problems.append(_writable_dir("--out", args.out))
     if getattr(args, "plot", None):
