@@ -17,6 +17,7 @@ from pathlib import Path
 from rigctl import preflight
 from rigctl.analysis import verify
 from rigctl.bench import register as register_bench
+from rigctl.bus_monitor import register_monitor
 from rigctl.campaign import register as register_campaign
 from rigctl.cli_common import add_version, plain_help, run_command, write_output
 from rigctl.compare import register as register_compare
@@ -425,6 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
     register_replay(sub)
     register_export(sub)
     register_config(sub)
+    register_monitor(sub)
     register_compare(sub)
     register_campaign(sub)
     register_bench(sub)
