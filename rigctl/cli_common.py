@@ -5,6 +5,7 @@ output: one line, never a traceback."""
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import signal
 import sys
@@ -55,12 +56,17 @@ def add_version(parser: argparse.ArgumentParser) -> None:
 def run_command(prog: str, command: Callable[[], int]) -> int:
     """``command()``'s exit code. Ctrl-C (SIGINT) is one line and 130, the shell's 128 + the
     signal's number; an output that could not be written after the work is one line naming
-    its option, and EXIT_OUTPUT."""
+    its option, and EXIT_OUTPUT. A reader of stdout that went away (``| head``) ends it
+    quietly with 128 + SIGPIPE, as the shell's tools do."""
     try:
         return command()
     except KeyboardInterrupt:
         print(f"{prog}: interrupted (SIGINT)", file=sys.stderr)
         return 128 + signal.SIGINT
+    except BrokenPipeError:
+        # Python would report the pipe again when it flushes stdout at exit
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
     except OutputError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return EXIT_OUTPUT
