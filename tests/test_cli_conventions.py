@@ -247,7 +247,7 @@ def test_the_help_gives_examples_that_parse_and_every_exit_code():
 def test_a_reader_that_goes_away_ends_the_command_quietly():
     """`rigctl monitor | head -1`: a BrokenPipeError traceback; now 141 (128 + SIGPIPE)."""
     proc = subprocess.Popen([sys.executable, "-m", "rigctl.cli", "monitor", "--bus", "virtual:x",
-                             "--duration", "5", "--every", "0.05"], stdout=subprocess.PIPE,
+                             "--duration", "5", "--every", "0.1"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
     assert proc.stdout.readline().startswith("rigctl monitor: on virtual:x, read only")
     proc.stdout.close()
