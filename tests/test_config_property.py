@@ -74,6 +74,7 @@ COUPLED = {
     "omega_p_min_rad_per_s", "omega_p_max_rad_per_s", "omega_m_min_rad_per_s",
     "omega_m_max_rad_per_s", "eps_m", "k_m_per_v", "u_m_limit_v", "v_m_m3_per_rad",
     "alpha_m_max_rad", "dp_max_pa", "t_up_s", "t_um_s", "stale_ticks",
+    "gs_phase_margin_min_deg", "gs_phase_margin_max_deg",
 }  # fmt: skip
 FILE_LEVEL = re.compile(r": (no such configuration file|a directory, not a configuration file|"
                         r"cannot read: .*|not UTF-8 text .*|not valid TOML: .*)$")  # fmt: skip
