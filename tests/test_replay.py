@@ -10,6 +10,7 @@ from collections import Counter
 import can
 import cantools
 import pytest
+from mcap.reader import make_reader
 
 from drivers.codec import DEFAULT_DBC, load_database
 from rigctl.cli import main
@@ -150,6 +151,14 @@ def test_a_sim_recording_has_every_frame_and_replays_and_exports(tmp_path):
     assert main(["replay", str(tmp_path / "sim.mcap"), "--export", str(tmp_path / "s.log")]) == 0
     exported = list(can.LogReader(tmp_path / "s.log"))
     assert len(exported) == len(rec.frames) and {m.channel for m in exported} == {"sim"}
+    signals = {f"/can/signals/{n}" for n in names}
+    topics = {"/can/rx", "/can/tx", "/control/tick", "/scheduler", "/safety/state", "/log"}
+    assert_rerun_finds_no_issue(tmp_path / "sim.mcap", topics | signals)
+    with open(tmp_path / "sim.mcap", "rb") as f:  # the recording spans the scenario's 3 s
+        stamps = [
+            m.log_time for _, c, m in make_reader(f).iter_messages() if c.topic == "/scheduler"
+        ]
+    assert (stamps[-1] - stamps[0]) / 1e9 == pytest.approx(3.0 - 0.05)
 
 
 def test_missing_ticks_stop_the_replay_with_a_clear_error(lockstep_run):
