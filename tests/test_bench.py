@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -112,16 +113,19 @@ def current_latency_target_us():
 
 def test_the_loop_holds_a_wake_up_latency_of_0_us_while_it_lives():
     """PM QoS: while a real-time process lives every CPU is asked to wake within 0 µs (idle
-    CPUs poll instead of halting, which a VM's host wakes late); its end withdraws it."""
+    CPUs poll instead of halting, which a VM's host wakes late); its end withdraws it.
+    (Another process may hold the same request: this one's is told by its open file.)"""
     before = current_latency_target_us()
     proc = subprocess.Popen([sys.executable, "-c", HOLD_LATENCY], stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, text=True)  # fmt: skip
     try:
         assert "wake-up latency 0 µs" in proc.stdout.readline()
         assert current_latency_target_us() == 0
+        fds = Path(f"/proc/{proc.pid}/fd")
+        assert "/dev/cpu_dma_latency" in {os.readlink(fd) for fd in fds.iterdir()}
     finally:
         proc.communicate("\n", timeout=30)
-    assert current_latency_target_us() == before > 0
+    assert current_latency_target_us() == before
 
 
 def test_floor_loop_keeps_its_schedule():
