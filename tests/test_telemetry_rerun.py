@@ -223,6 +223,11 @@ def test_analytics_are_off_before_rerun_starts(tmp_path):
     assert out.returncode == 0, out.stderr
     config = json.loads((tmp_path / "config" / "rerun" / "analytics.json").read_text())
     assert config["analytics_enabled"] is False
+    # said once, where it was written; a second run finds them off and says nothing
+    assert f"switched Rerun's usage analytics off in {tmp_path / 'config'}" in out.stderr
+    again = subprocess.run([sys.executable, "-c", script, scenario, tmp_path / "y.rrd"],
+                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert again.returncode == 0 and "analytics" not in again.stderr, again.stderr
 
 
 @pytest.mark.parametrize(

@@ -29,9 +29,11 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import json
 import os
 import socket
 import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -94,11 +96,28 @@ def rerun_executable() -> Path:
     return Path(rerun_cli.__file__).with_name("rerun")
 
 
+def analytics_config_path() -> Path:
+    """Rerun's analytics configuration (XDG_CONFIG_HOME/rerun/analytics.json)."""
+    base = os.environ.get("XDG_CONFIG_HOME") or str(Path.home() / ".config")
+    return Path(base) / "rerun" / "analytics.json"
+
+
+def _analytics_disabled(path: Path) -> bool:
+    try:
+        return json.loads(path.read_text()).get("analytics_enabled") is False
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 @functools.cache
 def disable_analytics() -> None:
-    """``rerun analytics disable``: Rerun's documented opt-out, persisted in its config
-    (``rerun analytics config`` shows where). Called before any recording stream, viewer
-    or server starts; these machines have no network and the project sends nothing out."""
+    """``rerun analytics disable``: Rerun's documented opt-out, persisted in its config,
+    run only where Rerun's analytics are not already off, and said in one line on stderr
+    (the project sends nothing off the machine). Called before any recording stream,
+    viewer or server starts. Rerun 0.41 has no switch for one process alone."""
+    path = analytics_config_path()
+    if _analytics_disabled(path):
+        return
     try:
         subprocess.run(
             [rerun_executable(), "analytics", "disable"],
@@ -108,6 +127,8 @@ def disable_analytics() -> None:
         )
     except (OSError, subprocess.SubprocessError) as exc:
         raise RerunError(f"could not switch off Rerun's analytics: {exc}") from exc
+    print(f"rigctl: switched Rerun's usage analytics off in {path} (rerun analytics enable "
+          "turns them on again)", file=sys.stderr)  # fmt: skip
 
 
 def _listening(port: int) -> bool:
