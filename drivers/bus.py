@@ -30,6 +30,11 @@ UDP_GROUP = "239.74.163.2"  # python-can's IPv4 default group, routed to lo in o
 INTERFACES = tuple(sorted(can.VALID_INTERFACES))
 SOFTWARE_BUSES = frozenset({"virtual", "udp_multicast"})  # no device behind them
 CONFIG_SPEC = "can"  # python-can's own configuration
+BUS_HELP = (
+    "INTERFACE:CHANNEL[,KEY=VALUE...] of python-can (socketcan:vcan0, "
+    "pcan:PCAN_USBBUS1,bitrate=500000, udp_multicast), can (python-can's "
+    "configuration) or auto"
+)  # the --bus option's help, wherever it is taken
 
 Option = bool | int | float | str
 
@@ -104,8 +109,7 @@ def _configured(text: str, context: str | None) -> BusSpec:
     if channel is None:
         raise BusConfigError(f"bus '{text}': python-can's configuration: no channel {where}")
     options = tuple(sorted((k, v) for k, v in config.items() if v is not None))
-    spec = f"{interface}:{channel}" + "".join(f",{k}={v}" for k, v in options)
-    return parse_bus_spec(spec)
+    return parse_bus_spec(str(BusSpec(str(interface), str(channel), options)))  # checked
 
 
 def default_bus_spec() -> BusSpec:

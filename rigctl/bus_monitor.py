@@ -16,6 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+from drivers.bus import BUS_HELP
 from drivers.codec import FrameCodec, FrameError
 from rigctl import preflight
 
@@ -30,7 +31,6 @@ class ReadOnlyBus:
 
     def __init__(self, bus: can.BusABC) -> None:
         self._bus = bus
-        self.channel_info = bus.channel_info
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         return self._bus.recv(timeout)
@@ -46,7 +46,6 @@ class MessageStats:
     unit_of: dict[str, str]
     values: dict[str, float] = field(default_factory=dict)
     times: deque[float] = field(default_factory=deque)  # valid frames in the rate window
-    frames: int = 0
     errors: int = 0
     last_error: str = ""
     last_s: float | None = None  # the newest valid frame's reception time
@@ -69,7 +68,6 @@ class BusWatch:
         if stats is None:
             self.unknown += 1
             return
-        stats.frames += 1
         try:
             frame = self.codec.decode(msg)
         except FrameError as exc:
@@ -157,7 +155,7 @@ def register_monitor(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("monitor", help="watch the rig's frames, read only",
                               description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    p.add_argument("--bus", default="auto", help="as for rigctl run (default: auto)")
+    p.add_argument("--bus", default="auto", help=BUS_HELP)
     p.add_argument("--duration", type=preflight.seconds(0.0, 86400.0),
                    help="s to watch (default: until Ctrl-C)")  # fmt: skip
     p.add_argument("--every", type=preflight.seconds(0.05, 60.0), default=0.5,

@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+from drivers.bus import BUS_HELP
 from rigctl import preflight
 from rigctl.analysis import verify
 from rigctl.bench import register as register_bench
@@ -376,9 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--bus",
         default="auto",
-        help="INTERFACE:CHANNEL[,KEY=VALUE...] of python-can "
-        "(socketcan:vcan0, pcan:PCAN_USBBUS1,bitrate=500000, udp_multicast), can "
-        "(python-can's configuration) or auto",
+        help=BUS_HELP,
     )
     run.add_argument("--lockstep", action="store_true", help="tick on the rig's samples")
     run.add_argument("--wait-rearm", action="store_true",
@@ -416,9 +415,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--bus",
         default="auto",
-        help="INTERFACE:CHANNEL[,KEY=VALUE...] of python-can "
-        "(socketcan:vcan0, pcan:PCAN_USBBUS1,bitrate=500000, udp_multicast), can "
-        "(python-can's configuration) or auto",
+        help=BUS_HELP,
     )
     demo.add_argument("--lockstep", action="store_true", help="as fast as the CPU allows")
     add_telemetry_arguments(demo)

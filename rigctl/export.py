@@ -13,6 +13,7 @@ from pathlib import Path
 
 import can
 
+from drivers.bus import BusConfigError, parse_bus_spec
 from rigctl import preflight
 from rigctl.errors import writing
 from rigctl.recording.reader import Recording, RecordingError, read_recording
@@ -22,7 +23,12 @@ def recorded_channel(rec: Recording) -> str:
     """The channel the frames went over: the recorded --bus spec's (``vcan0`` of
     ``socketcan:vcan0``), ``sim`` for rigctl sim's in-memory bus."""
     bus = rec.metadata.get("rigctl.run", {}).get("bus")
-    return (bus.partition(":")[2].partition(",")[0] or bus) if bus else "sim"
+    if not bus:
+        return "sim"
+    try:
+        return parse_bus_spec(bus).channel
+    except BusConfigError:  # an interface this python-can does not have: the text as is
+        return bus
 
 
 def export_frames(rec: Recording, path: Path) -> int:

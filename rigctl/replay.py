@@ -234,9 +234,9 @@ def replay_capture(path: Path, sc: Scenario) -> ReplayResult:
     db = load_database()
     by_id = {m.frame_id: m for m in db.messages}
     sensors = {db.get_message_by_name(n).frame_id: (n, sig) for n, sig in SENSORS.items()}
-    mode = "lockstep" if any(by_id.get(m.arbitration_id) is not None
-                             and by_id[m.arbitration_id].name == "LOCKSTEP_SYNC"
-                             for m in frames) else "real time"  # fmt: skip
+    command_signal = {name: sig for name, sig, _ in COMMAND_FRAMES}
+    sync = db.get_message_by_name("LOCKSTEP_SYNC").frame_id
+    mode = "lockstep" if any(m.arbitration_id == sync for m in frames) else "real time"
     result = ReplayResult(path, sc.name, f"capture, {mode}")
     newest: dict[str, float] = {}
     sent: dict[str, float] = {}
@@ -249,8 +249,8 @@ def replay_capture(path: Path, sc: Scenario) -> ReplayResult:
         name = by_id[fid].name
         if fid in sensors:
             newest[sensors[fid][0]] = float(values[sensors[fid][1]])
-        elif name in ("SERVO_P_CMD", "SERVO_M_CMD") and name not in sent:
-            sent[name] = float(values["U_P_V" if name == "SERVO_P_CMD" else "U_M_V"])
+        elif name in command_signal and name not in sent:
+            sent[name] = float(values[command_signal[name]])
             if name == "SERVO_P_CMD":
                 measured = Measurements(*(newest.get(n, math.nan) for n in SENSORS))
         elif name == "RIGCTL_HEARTBEAT":

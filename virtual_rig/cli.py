@@ -10,7 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from drivers.bus import BusConfigError, open_bus
+from drivers.bus import BUS_HELP, BusConfigError, open_bus
 from rigctl import preflight
 from rigctl.cli_common import add_version, plain_help, run_command, write_output
 from rigctl.errors import EXIT_OUTPUT, RigctlError
@@ -36,9 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--bus",
         default="auto",
-        help="INTERFACE:CHANNEL[,KEY=VALUE...] of python-can "
-        "(socketcan:vcan0, pcan:PCAN_USBBUS1,bitrate=500000, udp_multicast), can "
-        "(python-can's configuration) or auto",
+        help=BUS_HELP,
     )
     parser.add_argument("--scenario", type=Path, required=True, help="scenario TOML")
     parser.add_argument("--lockstep", action="store_true",

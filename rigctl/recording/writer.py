@@ -192,10 +192,11 @@ class _McapWriter:
         self.counts["ticks"] += 1
 
     def _state(self, c: StateChange) -> None:
+        wall_ns = round(c.wall_s * 1e9)
         self._add(
             self._state_channel,
             c.tick,
-            round(c.wall_s * 1e9),
+            wall_ns,
             {
                 "tick": c.tick,
                 "wall_s": c.wall_s,
@@ -206,7 +207,6 @@ class _McapWriter:
                 "cause": c.cause,
             },
         )
-        wall_ns = round(c.wall_s * 1e9)
         self._add(self._log_channel, c.tick, wall_ns,
                   log_message(self._log_ns(c.tick, wall_ns), state_name(c.old),
                               state_name(c.new), c.cause))  # fmt: skip

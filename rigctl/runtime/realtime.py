@@ -10,9 +10,9 @@ _LATENCY_REQUESTS: list[int] = []  # open PM QoS requests: closing one withdraws
 
 def hold_wakeup_latency() -> str | None:
     """Ask every CPU for a wake-up latency of 0 µs while this process lives (PM QoS,
-    /dev/cpu_dma_latency): an idle CPU then polls instead of halting. On a VM a halted
-    vCPU is woken by the host: here an idle SCHED_FIFO sleeper woke 46 ms late once in
-    15 min with no steal time counted. None if done, else why not."""
+    /dev/cpu_dma_latency): an idle CPU then polls instead of halting. On a VM the host
+    wakes a halted vCPU, the likeliest reason why an idle SCHED_FIFO sleeper here woke
+    46 ms late once in 15 min with no steal time counted. None if done, else why not."""
     try:
         fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
     except OSError as exc:
