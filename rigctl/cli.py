@@ -26,6 +26,7 @@ from rigctl.config_show import register_config
 from rigctl.control.registry import choose as choose_controller
 from rigctl.errors import EXIT_OUTPUT, RigctlError, writing
 from rigctl.export import register_export
+from rigctl.identify.cli import register as register_identify
 from rigctl.params import CONFIG_DIR, ConfigError
 from rigctl.replay import register_replay
 from rigctl.runtime.loop import DEFAULT_SPIN_S
@@ -427,6 +428,7 @@ def build_parser() -> argparse.ArgumentParser:
     register_compare(sub)
     register_campaign(sub)
     register_bench(sub)
+    register_identify(sub)
     for name in ("verify", "bench"):  # commands that do not check their outputs themselves
         command = sub.choices[name]
         command.set_defaults(func=preflight.outputs_first(command.get_default("func")))

@@ -119,7 +119,7 @@ def outputs(
     args: argparse.Namespace, *, rerun_files: Literal["controller", "rig", "both"] = "controller"
 ) -> list[str]:
     """The problems of every output option ``args`` has: --report, --json, --plot, --out
-    (a directory), --trace, --record, --export, --rerun (its mode, and for save:FILE.rrd
+    (a directory), --trace, --rig-toml, --record, --export, --rerun (its mode, and for save:FILE.rrd
     the files written: the controller's, the rig's beside it, or "both")."""
     problems = []
     for option in ("report", "json", "export", "to"):
@@ -136,6 +136,8 @@ def outputs(
             problems.append("--plot: needs matplotlib (pip install 'rigctl[plot]')")
     if getattr(args, "trace", None):
         problems.append(_writable_file("--trace", args.trace, ".npz"))
+    if getattr(args, "rig_toml", None):
+        problems.append(_writable_file("--rig-toml", args.rig_toml, ".toml"))
     if getattr(args, "record", None):
         problems.append(_writable_file("--record", Path(args.record)))
     if getattr(args, "rerun", None):

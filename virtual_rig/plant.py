@@ -14,7 +14,8 @@ tests/test_plant.py checks a scenario against a ten times finer step.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -26,20 +27,36 @@ MAX_SUBSTEP_S = 0.01
 State = tuple[float, float, float, float]
 
 
+class Ops(NamedTuple):
+    """The functions the model needs, for plain floats (the virtual rig) or for numpy
+    arrays (rigctl identify integrates a batch of parameter sets at once, a RigParams
+    whose fields hold arrays): one eq. (9), two number types."""
+
+    sin: Callable[[Any], Any]
+    tan: Callable[[Any], Any]
+    tanh: Callable[[Any], Any]
+    clip: Callable[[Any, Any, Any], Any]
+
+
+SCALAR = Ops(math.sin, math.tan, math.tanh, lambda v, lo, hi: min(max(v, lo), hi))
+ARRAY = Ops(np.sin, np.tan, np.tanh, np.clip)
+
+
 def hst_vector_field(
-    x: State, u_p: float, u_m: float, omega_p: float, q_u: float, tau_u: float, p: RigParams
-) -> State:
+    x: State, u_p: float, u_m: float, omega_p: float, q_u: float, tau_u: float, p: RigParams,
+    ops: Ops = SCALAR,
+) -> State:  # fmt: skip
     """Eq. (9), with the lag gains as in eq. (7).
 
     docs/paper.md, slip 1: the pump lag uses k_P/T_uP with u_P, the motor lag k_M/T_uM with u_M.
     """
     alpha_p, alpha_m, dp, omega_m = x
-    sin_m = math.sin(p.alpha_m_max_rad * alpha_m)
+    sin_m = ops.sin(p.alpha_m_max_rad * alpha_m)
     return (
         (p.k_p_per_v * u_p - alpha_p) / p.t_up_s,
         (p.k_m_per_v * u_m - alpha_m) / p.t_um_s,
         (
-            2.0 * p.v_p_m3_per_rad * math.tan(p.alpha_p_max_rad * alpha_p) * omega_p
+            2.0 * p.v_p_m3_per_rad * ops.tan(p.alpha_p_max_rad * alpha_p) * omega_p
             - 2.0 * p.v_m_m3_per_rad * sin_m * omega_m
             - q_u
         )
@@ -53,19 +70,46 @@ def leakage_m3_per_s(dp: float, p: RigParams) -> float:
     return p.leak_m3_per_s_pa * dp
 
 
-def friction_nm(omega_m: float, p: RigParams) -> float:
+def friction_nm(omega_m: float, p: RigParams, ops: Ops = SCALAR) -> float:
     """The non-inertial part of τ_U in eq. (43): 7 tanh(ω_M / 0.1) N·m in the paper."""
-    return p.coulomb_nm * math.tanh(omega_m / p.coulomb_omega_rad_per_s)
+    return p.coulomb_nm * ops.tanh(omega_m / p.coulomb_omega_rad_per_s)
 
 
-def plant_derivative(x: State, u_p: float, u_m: float, omega_p: float, p: RigParams) -> State:
+def plant_derivative(
+    x: State, u_p: float, u_m: float, omega_p: float, p: RigParams, ops: Ops = SCALAR
+) -> State:
     """Eq. (9) closed with eq. (43).
 
     τ_U = 0.1 J_V dω_M/dt + τ_f contains the acceleration itself, so it is solved
     algebraically, not lagged: eq. (9)'s last row with τ_U = τ_f, divided by (1 + 0.1).
     """
-    d = hst_vector_field(x, u_p, u_m, omega_p, leakage_m3_per_s(x[2], p), friction_nm(x[3], p), p)
+    q_u, tau_f = leakage_m3_per_s(x[2], p), friction_nm(x[3], p, ops)
+    d = hst_vector_field(x, u_p, u_m, omega_p, q_u, tau_f, p, ops)
     return d[0], d[1], d[2], d[3] / (1.0 + p.tau_u_inertia_ratio)
+
+
+def integrate(
+    x: State, u_p: float, u_m: float, omega_p: float, dt: float, p: RigParams,
+    max_substep_s: float = MAX_SUBSTEP_S, ops: Ops = SCALAR,
+) -> State:  # fmt: skip
+    """x after dt with the inputs held (zero-order hold): RK4 at fixed substeps of at
+    most max_substep_s, the displacement units held at their mechanical stops (below
+    eq. 7)."""
+    n = max(1, math.ceil(dt / max_substep_s - 1e-9))
+    h = dt / n
+    g = h / 6.0
+    for _ in range(n):
+        k1 = plant_derivative(x, u_p, u_m, omega_p, p, ops)
+        k2 = plant_derivative(_axpy(x, 0.5 * h, k1), u_p, u_m, omega_p, p, ops)
+        k3 = plant_derivative(_axpy(x, 0.5 * h, k2), u_p, u_m, omega_p, p, ops)
+        k4 = plant_derivative(_axpy(x, h, k3), u_p, u_m, omega_p, p, ops)
+        x = (
+            ops.clip(x[0] + g * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]), -1.0, 1.0),
+            ops.clip(x[1] + g * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]), p.eps_m, 1.0),
+            x[2] + g * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2]),
+            x[3] + g * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3]),
+        )
+    return x
 
 
 def initial_plant_state(alpha_m0: float) -> State:
@@ -85,25 +129,8 @@ class HstPlant:
         self._rng = np.random.default_rng(seed)
 
     def step(self, u_p: float, u_m: float, omega_p: float, dt: float) -> None:
-        """Advance by dt with the inputs held (zero-order hold), RK4 at fixed substeps."""
-        p = self.p
-        n = max(1, math.ceil(dt / self._max_substep_s - 1e-9))
-        h = dt / n
-        x = self.x
-        for _ in range(n):
-            k1 = plant_derivative(x, u_p, u_m, omega_p, p)
-            k2 = plant_derivative(_axpy(x, 0.5 * h, k1), u_p, u_m, omega_p, p)
-            k3 = plant_derivative(_axpy(x, 0.5 * h, k2), u_p, u_m, omega_p, p)
-            k4 = plant_derivative(_axpy(x, h, k3), u_p, u_m, omega_p, p)
-            g = h / 6.0
-            x = (
-                # the displacement units sit against their mechanical stops (below eq. 7)
-                min(max(x[0] + g * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]), -1.0), 1.0),
-                min(max(x[1] + g * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]), p.eps_m), 1.0),
-                x[2] + g * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2]),
-                x[3] + g * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3]),
-            )
-        self.x = x
+        """Advance by dt with the inputs held (zero-order hold): :func:`integrate`."""
+        self.x = integrate(self.x, u_p, u_m, omega_p, dt, self.p, self._max_substep_s)
 
     def torque_nm(self) -> float:
         """The motor's hydraulic torque V_M sin(α_Mmax α_M) Δp, the controlled output."""
