@@ -163,6 +163,10 @@ class FrameCodec:
         self._tx_counter: dict[int, int] = {}
         self._rx_last: dict[int, tuple[int, bytes]] = {}  # per id: counter and data accepted
 
+    def payload_signals(self) -> dict[str, tuple[str, ...]]:
+        """Per message name, the signals a decoded frame's values hold (no E2E header)."""
+        return {name: tuple(s.name for s in lay.payload) for name, lay in self._by_name.items()}
+
     def forget_received(self) -> None:
         """Forget the alive counters accepted so far: each id's next frame starts its
         sequence anew (frames lost while nobody read are no sign of a second sender)."""

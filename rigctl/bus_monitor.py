@@ -3,12 +3,15 @@
 Per message: its rate over the last second, the age of its newest valid frame, how many
 frames failed a check (CRC, alive counter, DLC, a value out of its DBC range) and why the
 last one did; per signal its newest value and unit. The monitor holds the bus through
-:class:`ReadOnlyBus`, which has no ``send``: it cannot put a frame on the bus.
+:class:`ReadOnlyBus`, which has no ``send``: it cannot put a frame on the bus. With
+``--rerun`` the same goes to Rerun: every valid frame's signals, and each table's rates,
+ages and failed checks (rigctl.telemetry.rerun_monitor).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from collections import deque
@@ -19,9 +22,13 @@ from typing import TYPE_CHECKING
 from drivers.bus import BUS_HELP
 from drivers.codec import FrameCodec, FrameError
 from rigctl import preflight
+from rigctl.errors import RigctlError
+from rigctl.telemetry.rerun_options import add_rerun_arguments
 
 if TYPE_CHECKING:
     import can
+
+    from rigctl.telemetry.rerun_monitor import MonitorView
 
 RATE_WINDOW_S = 1.0
 
@@ -49,6 +56,13 @@ class MessageStats:
     errors: int = 0
     last_error: str = ""
     last_s: float | None = None  # the newest valid frame's reception time
+    valid: int = 0  # valid frames so far
+
+    def rate_hz(self, now_s: float) -> float:
+        return sum(t >= now_s - RATE_WINDOW_S for t in self.times) / RATE_WINDOW_S
+
+    def age_ms(self, now_s: float) -> float:
+        return math.nan if self.last_s is None else 1e3 * (now_s - self.last_s)
 
 
 class BusWatch:
@@ -63,29 +77,32 @@ class BusWatch:
         }
         self.unknown = 0  # frames with an id the DBC does not know
 
-    def take(self, msg: can.Message, now_s: float) -> None:
+    def take(self, msg: can.Message, now_s: float) -> MessageStats | None:
+        """Count the frame; its message's statistics if it was valid, else None."""
         stats = self.messages.get(msg.arbitration_id)
         if stats is None:
             self.unknown += 1
-            return
+            return None
         try:
             frame = self.codec.decode(msg)
         except FrameError as exc:
             stats.errors += 1
             stats.last_error = exc.reason
-            return
+            return None
         stats.values.update(frame.values)
         stats.last_s = now_s
+        stats.valid += 1
         stats.times.append(now_s)
         while stats.times and stats.times[0] < now_s - RATE_WINDOW_S:
             stats.times.popleft()
+        return stats
 
     def rows(self, now_s: float) -> list[tuple[str, ...]]:
         """message, id, rate [Hz], age [ms], errors (the last), then its signals."""
         out = []
         for s in self.messages.values():
-            rate = sum(t >= now_s - RATE_WINDOW_S for t in s.times) / RATE_WINDOW_S
-            age = "-" if s.last_s is None else f"{1e3 * (now_s - s.last_s):.0f}"
+            rate, age_ms = s.rate_hz(now_s), s.age_ms(now_s)
+            age = "-" if math.isnan(age_ms) else f"{age_ms:.0f}"
             errors = f"{s.errors}" + (f" ({s.last_error})" if s.errors else "")
             signals = "  ".join(f"{k} {v:g} {s.unit_of[k]}".rstrip() for k, v in s.values.items())
             out.append((s.name, f"0x{s.frame_id:03X}", f"{rate:.0f}", age, errors, signals))
@@ -106,18 +123,28 @@ def watch(
     every_s: float,
     show: Callable[[str], None],
     clock: Callable[[], float] = time.monotonic,
+    view: MonitorView | None = None,
 ) -> BusWatch:
     """Receive until ``duration_s`` (None: until Ctrl-C), showing the table every
-    ``every_s``; returns the watch."""
+    ``every_s`` (and, with a ``view``, each valid frame and each table's figures in
+    Rerun); returns the watch."""
     w = BusWatch()
     start = clock()
     next_show = start + every_s
+    tables = 0
     while duration_s is None or clock() - start < duration_s:
         msg = bus.recv(timeout=max(0.0, min(next_show - clock(), 0.1)))
         if msg is not None:
-            w.take(msg, clock())
+            now = clock()
+            stats = w.take(msg, now)
+            if stats is not None and view is not None:
+                view.frame(stats.name, stats.valid, now - start, stats.values)
         if clock() >= next_show:
-            show(w.table(clock()))
+            now = clock()
+            show(w.table(now))
+            tables += 1
+            for s in w.messages.values() if view is not None else ():
+                view.health(s.name, tables, now - start, s.rate_hz(now), s.age_ms(now), s.errors)
             next_show += every_s
     return w
 
@@ -126,13 +153,25 @@ def run(args: argparse.Namespace) -> int:
     """The ``monitor`` subcommand."""
     from drivers.bus import BusConfigError, open_bus
 
-    problems: list[str] = []
+    problems = preflight.outputs(args)  # --rerun save:FILE.rrd among them
     spec = preflight.bus(args.bus, problems)
     if spec is None or problems:
         return preflight.refuse("rigctl monitor", problems)
+    view = None
+    if args.rerun:
+        from rigctl.telemetry.rerun_link import parse_rerun_mode
+        from rigctl.telemetry.rerun_monitor import MonitorView
+
+        names = FrameCodec().payload_signals()
+        try:
+            view = MonitorView(parse_rerun_mode(args.rerun), args.rerun_recording_id, names)
+        except (RigctlError, OSError) as exc:
+            return preflight.refuse("rigctl monitor", [f"--rerun {args.rerun}: {exc}"])
     try:
         bus = ReadOnlyBus(open_bus(spec))
     except BusConfigError as exc:
+        if view is not None:
+            view.close()
         return preflight.refuse("rigctl monitor", [str(exc)])
     tty = sys.stdout.isatty()
 
@@ -141,11 +180,13 @@ def run(args: argparse.Namespace) -> int:
 
     print(f"rigctl monitor: on {spec}, read only (nothing is sent)", flush=True)
     try:
-        w = watch(bus, args.duration, args.every, show)
+        w = watch(bus, args.duration, args.every, show, view=view)
     except KeyboardInterrupt:
         w = None
     finally:
         bus.shutdown()
+        if view is not None:
+            view.close()
     if w is not None:
         print(w.table(time.monotonic()))
     return 0
@@ -160,4 +201,5 @@ def register_monitor(subparsers: argparse._SubParsersAction) -> None:
                    help="s to watch (default: until Ctrl-C)")  # fmt: skip
     p.add_argument("--every", type=preflight.seconds(0.05, 60.0), default=0.5,
                    help="s between tables (default 0.5)")  # fmt: skip
+    add_rerun_arguments(p)
     p.set_defaults(func=run)

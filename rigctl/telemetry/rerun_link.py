@@ -185,6 +185,24 @@ def sdk_errors(mode: RerunMode) -> Iterator[None]:
         raise RerunError(f"--rerun {mode}: {exc}") from exc
 
 
+def open_stream(mode: RerunMode, recording_id: str, layout: rrb.Blueprint) -> rr.RecordingStream:
+    """A recording stream of APPLICATION_ID going where ``mode`` says, with ``layout``: a
+    file (save), a proxy this process hosts (serve) or a viewer it spawns or finds (spawn).
+    Raises RerunError."""
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
+    with sdk_errors(mode):
+        if mode.kind == "save":
+            assert mode.path is not None
+            mode.path.parent.mkdir(parents=True, exist_ok=True)
+            rec.save(mode.path, default_blueprint=layout)
+        elif mode.kind == "serve":
+            serve_proxy(rec, mode.port, layout)
+        else:
+            spawn_viewer(mode.port)
+            rec.connect_grpc(mode.url, default_blueprint=layout)
+    return rec
+
+
 def style_series(rec: rr.RecordingStream, series: Sequence[bp.Series]) -> None:
     for s in series:
         rec.log(s.path, rr.SeriesLines(names=list(s.names), colors=list(s.colors)), static=True)

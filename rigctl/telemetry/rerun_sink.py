@@ -14,13 +14,10 @@ from rigctl.telemetry import blueprint as bp
 from rigctl.telemetry.queue import TelemetryQueue
 from rigctl.telemetry.record import StateChange, TickRecord, state_name
 from rigctl.telemetry.rerun_link import (
-    APPLICATION_ID,
     RerunMode,
     StreamWriter,
     disable_analytics,
-    sdk_errors,
-    serve_proxy,
-    spawn_viewer,
+    open_stream,
     style_series,
 )
 
@@ -89,18 +86,7 @@ class RerunSink:
         disable_analytics()
         self.mode = mode
         self.recording_id = recording_id
-        rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
-        layout = bp.blueprint()
-        with sdk_errors(mode):
-            if mode.kind == "save":
-                assert mode.path is not None
-                mode.path.parent.mkdir(parents=True, exist_ok=True)
-                rec.save(mode.path, default_blueprint=layout)
-            elif mode.kind == "serve":
-                serve_proxy(rec, mode.port, layout)
-            else:
-                spawn_viewer(mode.port)
-                rec.connect_grpc(mode.url, default_blueprint=layout)
+        rec = open_stream(mode, recording_id, bp.blueprint())
         rec.send_recording_name(f"{scenario.name} ({recording_id})")
         style_series(rec, bp.CONTROLLER_SERIES)
         self._queue = TelemetryQueue(
