@@ -160,17 +160,20 @@ def test_an_experiment_that_never_moves_the_motor_says_what_it_cannot_see(tmp_pa
     assert result.rig.t_um_s == PRIOR.t_um_s
 
 
-def test_identify_from_a_recording_writes_a_rig_toml_that_loads(tmp_path, capsys):
-    rec_path, out = tmp_path / "paper.mcap", tmp_path / "identified.toml"
-    scenario = CONFIGS / "scenarios" / "paper.toml"
+def test_identify_from_a_recording_finds_the_plant_not_the_model(tmp_path, capsys):
+    """A closed-loop run of the mismatch scenario (its plant has 20 % more C_H and leakage
+    than the controller's model): the fit of its recording finds the plant's values."""
+    rec_path, out = tmp_path / "mismatch.mcap", tmp_path / "identified.toml"
+    scenario = CONFIGS / "scenarios" / "mismatch.toml"
     assert main(["sim", str(scenario), "--record", str(rec_path)]) == 0
     rec = read_recording(rec_path)
     data = from_recording(rec, recorded_scenario(rec).t_s_s)
     assert data.samples == load_scenario(scenario).ticks
     assert main(["identify", "--from", str(rec_path), "--rig-toml", str(out)]) == 0
-    rig = load_rig(out)
-    for name in FITTED:  # the paper run's plant is the shipped rig
-        assert getattr(rig, name) == pytest.approx(getattr(PRIOR, name), rel=0.05), name
+    rig, plant = load_rig(out), load_scenario(scenario).plant
+    assert plant.c_h_m3_per_pa == 1.2 * PRIOR.c_h_m3_per_pa
+    for name in FITTED:
+        assert getattr(rig, name) == pytest.approx(getattr(plant, name), rel=0.05), name
     text = out.read_text()
     assert text.startswith("# Identified by rigctl identify")
     assert f"the recording {rec_path}" in text
