@@ -120,11 +120,11 @@ def test_the_default_experiment_stays_below_its_pressure_limit_over_the_draws():
     assert peaks[0] == max(peaks) and 2.0e7 < peaks[0] < 2.4e7  # the corner, as documented
 
 
-@pytest.fixture(scope="module")
-def identified():
+@pytest.fixture(scope="module", params=[7, 12], ids=lambda seed: f"draw{seed}")
+def identified(request):
     """A plant drawn within ±30 %, the default experiment on it, the fit from the prior."""
-    true = drawn_plant(7)
-    return true, fit(run_on_plant(EXPERIMENT, true, seed=3), PRIOR)
+    true = drawn_plant(request.param)
+    return true, fit(run_on_plant(EXPERIMENT, true, seed=request.param), PRIOR)
 
 
 def test_every_parameter_of_a_drawn_plant_is_identified_within_5_percent(identified):
