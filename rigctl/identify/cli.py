@@ -23,19 +23,23 @@ from pathlib import Path
 
 from rigctl import preflight
 from rigctl.errors import writing
+from rigctl.identify.experiment import (
+    DEFAULT_EXPERIMENT,
+    from_recording,
+    load_experiment,
+    run_on_plant,
+)
 from rigctl.params import CONFIG_DIR, ConfigError, load_rig
+from rigctl.recording.reader import RecordingError, read_recording, recorded_scenario
 
 DEFAULT_RIG = CONFIG_DIR / "rig.toml"
-DEFAULT_EXPERIMENT = CONFIG_DIR / "identify.toml"
 
 
 def _run(args: argparse.Namespace) -> int:
     # imported here: every rigctl process (the real-time controller among them) builds
-    # this parser, and scipy.optimize and the recording reader are not the loop's memory
-    from rigctl.identify.experiment import from_recording, load_experiment, run_on_plant
+    # this parser, and scipy.optimize (the fit's) is not the loop's memory
     from rigctl.identify.fit import fit
     from rigctl.identify.report import rig_toml, table
-    from rigctl.recording.reader import RecordingError, read_recording, recorded_scenario
 
     problems = preflight.outputs(args)
     if args.recording and args.plant:

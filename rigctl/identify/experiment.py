@@ -30,7 +30,7 @@ from rigctl.params import CONFIG_DIR, T_S_RANGE_S, ConfigError, RigParams, read_
 from rigctl.recording.reader import Recording, RecordingError
 from virtual_rig.plant import HstPlant
 
-DEFAULT_EXPERIMENT = CONFIG_DIR / "identify.toml"  # also rigctl.identify.cli's default
+DEFAULT_EXPERIMENT = CONFIG_DIR / "identify.toml"
 
 
 @dataclass(frozen=True)
