@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 
 from drivers.bus import BUS_HELP
 from drivers.codec import FrameCodec, FrameError
-from rigctl import preflight
+from rigctl import interrupt, preflight
 from rigctl.errors import RigctlError
 from rigctl.telemetry.rerun_options import add_rerun_arguments
 
@@ -179,10 +179,10 @@ def run(args: argparse.Namespace) -> int:
         print(("\x1b[H\x1b[2J" if tty else "") + table + ("" if tty else "\n"), flush=True)
 
     print(f"rigctl monitor: on {spec}, read only (nothing is sent)", flush=True)
+    w = None
     try:
-        w = watch(bus, args.duration, args.every, show, view=view)
-    except KeyboardInterrupt:
-        w = None
+        with interrupt.ends_the_block():
+            w = watch(bus, args.duration, args.every, show, view=view)
     finally:
         bus.shutdown()
         if view is not None:

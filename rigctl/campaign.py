@@ -37,7 +37,6 @@ import json
 import logging
 import math
 import os
-import signal
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -47,7 +46,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from rigctl import preflight
+from rigctl import interrupt, preflight
 from rigctl.errors import RigctlError, writing
 from rigctl.params import CONFIG_DIR, ConfigError, RigParams, read_toml
 
@@ -61,6 +60,7 @@ DASK_MISSING = (
     "rigctl campaign runs on Dask, which is not installed: pip install 'rigctl[campaign]' "
     "(scripts/bootstrap dev installs it)"
 )
+POLL_S = 0.1  # how often the wait for the runs looks at them and for a Ctrl-C
 SUMMARY_METRIC = "torque_rms_error_nm"  # after the first 2 s, sim's headline figure
 
 
@@ -183,7 +183,7 @@ def dask_client(workers: int, scheduler: str | None = None) -> Iterator[Any]:
             yield client
         return
     # loopback only, no dashboard; one thread a worker (the runs are CPU-bound numpy)
-    with _sigint_deferred() as interrupted:  # a cluster cut off while it starts cannot close
+    with interrupt.deferred():  # a cluster cut off while it starts cannot close
         cluster = LocalCluster(
             n_workers=workers,
             threads_per_worker=1,
@@ -194,20 +194,8 @@ def dask_client(workers: int, scheduler: str | None = None) -> Iterator[Any]:
             silence_logs=logging.ERROR,
         )
     with cluster, Client(cluster) as client:
-        if interrupted:
-            raise KeyboardInterrupt
+        interrupt.check()
         yield client
-
-
-@contextlib.contextmanager
-def _sigint_deferred() -> Iterator[list[int]]:
-    """A SIGINT in the block does not interrupt it: it is noted in the list yielded."""
-    received: list[int] = []
-    previous = signal.signal(signal.SIGINT, lambda signum, _frame: received.append(signum))
-    try:
-        yield received
-    finally:
-        signal.signal(signal.SIGINT, previous)
 
 
 def run_campaign(
@@ -220,16 +208,24 @@ def run_campaign(
     runner: Runner = run_one,
     progress: bool = True,
 ) -> list[dict[str, Any]]:
-    """Every controller on every draw of every scenario, as rows in task order."""
-    from dask.distributed import as_completed
+    """Every controller on every draw of every scenario, as rows in task order. A Ctrl-C
+    while they run is polled (rigctl.interrupt), never raised inside Dask's callbacks."""
     from tqdm import tqdm
 
     plants = draws(uncertainty, samples, seed)
     tasks = [(sc, name, d) for sc in scenarios for d in plants for name in controllers]
     futures = client.map(runner, *zip(*tasks, strict=True), pure=False) if tasks else []
-    with tqdm(total=len(futures), unit="run", disable=None if progress else True) as bar:
-        for _ in as_completed(futures):
-            bar.update()
+    with (
+        interrupt.deferred(),
+        tqdm(total=len(futures), unit="run", disable=None if progress else True) as bar,
+    ):
+        done = 0
+        while done < len(futures):
+            interrupt.check()
+            time.sleep(POLL_S)
+            finished = sum(f.done() for f in futures)
+            bar.update(finished - done)
+            done = finished
     rows = []
     for (sc, name, d), future in zip(tasks, futures, strict=True):
         try:
@@ -334,6 +330,13 @@ def _integer(lo: int) -> Callable[[str], int]:
 
 
 def _run(args: argparse.Namespace) -> int:
+    """Ctrl-C is polled from the start (rigctl.interrupt): distributed's import, cluster
+    and callbacks are where a raised KeyboardInterrupt was lost."""
+    with interrupt.deferred():
+        return _campaign(args)
+
+
+def _campaign(args: argparse.Namespace) -> int:
     import importlib.util
 
     from rigctl.compare import controller_list
@@ -353,6 +356,7 @@ def _run(args: argparse.Namespace) -> int:
         problems.append(DASK_MISSING)
     if problems:
         return preflight.refuse("rigctl", problems)
+    interrupt.check()
     plot = importlib.util.find_spec("matplotlib") is not None
     start = time.perf_counter()
     try:

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from drivers.bus import BUS_HELP
-from rigctl import preflight
+from rigctl import interrupt, preflight
 from rigctl.analysis import verify
 from rigctl.bench import register as register_bench
 from rigctl.bus_monitor import register_monitor
@@ -41,7 +41,7 @@ def _serve_until_interrupted(mode: str) -> None:
     url = parse_rerun_mode(mode).url
     print(f"rigctl: the run is served at {url} until Ctrl-C: connect a viewer with "
           f".venv/bin/rerun {url}", flush=True)  # fmt: skip
-    with contextlib.suppress(KeyboardInterrupt):
+    with interrupt.ends_the_block():
         while True:
             time.sleep(3600.0)
 

@@ -13,6 +13,7 @@ from collections.abc import Callable
 from importlib.metadata import version
 from pathlib import Path
 
+from rigctl import interrupt
 from rigctl.errors import EXIT_OUTPUT, OutputError, writing
 
 # :role:`target`, :role:`~a.b.name` (shown as name) or :role:`text <target>` (shown as text)
@@ -57,9 +58,13 @@ def run_command(prog: str, command: Callable[[], int]) -> int:
     """``command()``'s exit code. Ctrl-C (SIGINT) is one line and 130, the shell's 128 + the
     signal's number; an output that could not be written after the work is one line naming
     its option, and EXIT_OUTPUT. A reader of stdout that went away (``| head``) ends it
-    quietly with 128 + SIGPIPE, as the shell's tools do."""
+    quietly with 128 + SIGPIPE, as the shell's tools do. A Ctrl-C that a library swallowed
+    (rigctl.interrupt) still ends the command as interrupted."""
     try:
-        return command()
+        with interrupt.handling():
+            code = command()
+            interrupt.check()
+            return code
     except KeyboardInterrupt:
         print(f"{prog}: interrupted (SIGINT)", file=sys.stderr)
         return 128 + signal.SIGINT

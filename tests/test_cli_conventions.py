@@ -213,6 +213,62 @@ def interrupted_in_one_line(done: subprocess.CompletedProcess) -> None:
     assert "Traceback" not in done.stderr and "Exception" not in done.stderr, done.stderr
 
 
+# A command that meets a SIGINT where Python drops its KeyboardInterrupt: inside a gc
+# callback (as distributed's GCDiagnosis), or where a library swallows it. run_command must
+# still end it as interrupted; the SIGINT comes from the command itself, so the case is exact.
+SWALLOWED = {
+    "gc callback": """
+import gc, os, signal
+def callback(phase, info):
+    if phase == "start":
+        gc.callbacks.remove(callback)
+        os.kill(os.getpid(), signal.SIGINT)
+        sum(range(1000))  # the handler runs between these bytecodes, inside the callback
+gc.callbacks.append(callback)
+gc.collect()
+""",
+    "except BaseException": """
+import os, signal, time
+try:
+    os.kill(os.getpid(), signal.SIGINT)
+    time.sleep(1)
+except BaseException:
+    pass
+""",
+    "deferred": """
+import os, signal
+from rigctl import interrupt
+with interrupt.deferred():
+    os.kill(os.getpid(), signal.SIGINT)
+    sum(range(1000))
+""",
+}
+
+
+@pytest.mark.parametrize("where", SWALLOWED)
+def test_a_sigint_that_a_library_swallowed_still_ends_the_command_with_130(where):
+    command = "\n".join(["def command():", *(f"    {line}" for line in
+                         SWALLOWED[where].strip().splitlines()), "    return 0"])  # fmt: skip
+    script = f"import sys\nfrom rigctl.cli_common import run_command\n{command}\n" \
+             "sys.exit(run_command('rigctl', command))"  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=60, preexec_fn=lambda: signal.signal(signal.SIGINT,
+                                                                       signal.SIG_DFL))  # fmt: skip
+    assert done.returncode == 130, done.stderr
+    assert done.stderr.splitlines()[-1] == "rigctl: interrupted (SIGINT)", done.stderr
+
+
+def test_an_ignored_sigint_stays_ignored():
+    """A job started in the background by a shell ignores SIGINT; run_command keeps that."""
+    script = ("import os, signal, sys\nfrom rigctl.cli_common import run_command\n"
+              "def command():\n    os.kill(os.getpid(), signal.SIGINT)\n    return 0\n"
+              "sys.exit(run_command('rigctl', command))")  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=60, preexec_fn=lambda: signal.signal(signal.SIGINT,
+                                                                       signal.SIG_IGN))  # fmt: skip
+    assert (done.returncode, done.stderr) == (0, "")
+
+
 @pytest.mark.parametrize("after_s", [0.1, 0.4, 0.8, 1.2])
 def test_sigint_while_the_campaigns_cluster_starts_ends_it_cleanly(tmp_configs, tmp_path, after_s):
     """A Ctrl-C in the middle of the LocalCluster's start left a cluster that distributed's

@@ -16,7 +16,8 @@ from pathlib import Path
 import can
 import pytest
 
-from drivers.codec import FrameCodec
+from drivers.codec import FrameCodec, FrameError
+from rigctl.runtime.monitor import MonitorLimits
 from rigctl.runtime.safety import Cause, SafetyState
 from virtual_rig.nodes import LOCKSTEP_SILENCE_TIMEOUT_S
 
@@ -163,7 +164,8 @@ def test_signal_puts_safe_commands_on_the_bus_before_exit(tmp_path, sig):
 
 SPOOFER = """
 import sys, time, can
-from drivers.codec import FrameCodec
+from drivers.codec import FrameCodec, FrameError
+from rigctl.runtime.monitor import MonitorLimits
 name, signal, value, from_tick = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
 codec = FrameCodec()
 for _ in range(7):  # a node that has been counting for a while
@@ -189,8 +191,16 @@ bus.shutdown()
 )
 def test_spoofed_frames_with_valid_crcs_on_vcan(tmp_path, name, signal, value):
     """Another node sends frames with the id of a command (or of a sensor) and a valid CRC
-    from tick 80: the controller stops with SECOND_SENDER within 2 ticks, the safe values
-    on the bus."""
+    from tick 80: the controller stops with SECOND_SENDER at the tick that reads the
+    evidence, or the one after, the safe values on the bus.
+
+    The evidence is one frame with a command's id (the controller sends those itself), or
+    the ``sequence_breaks``-th alive-counter break of a sensor's id: when that comes is up
+    to the spoofer, which shares the guest's one vCPU with the rig, the controller and
+    candump (a tick in which it did not run brings no break), so the ticks are counted from
+    it, as the controller's own FrameCodec finds it in candump's log. The bound: a frame
+    logged after tick k's heartbeat is read at tick k + 1, or at k + 2 when it came while
+    tick k + 1 was already past its read."""
     spoof = subprocess.Popen([sys.executable, "-c", SPOOFER, name, signal, str(value),
                               str(FAULT_TICK)], cwd=ROOT, stdout=subprocess.PIPE, text=True)  # fmt: skip
     assert spoof.stdout.readline().strip() == "ready"
@@ -201,10 +211,11 @@ def test_spoofed_frames_with_valid_crcs_on_vcan(tmp_path, name, signal, value):
     assert rig_code == 0, rig_text
     assert ctl_code == Cause.SECOND_SENDER, ctl_text
     assert f"{name} (0x" in ctl_text
-    # from candump's log, by the DBC alone (the counter checks would reject the spoofs)
-    db = FrameCodec().db
-    spoof_id, hb = db.get_message_by_name(name).frame_id, db.get_message_by_name("RIGCTL_HEARTBEAT")
-    last_tick, first_spoof_tick, safe_tick = None, None, None
+    codec = FrameCodec()
+    spoof_id, hb = codec.db.get_message_by_name(name).frame_id, codec.db.get_message_by_name(
+        "RIGCTL_HEARTBEAT")  # fmt: skip
+    is_command = name.startswith("SERVO_")
+    last_tick, first_spoof_tick, evidence_tick, safe_tick, breaks = None, None, None, None, 0
     for m in can.LogReader(str(tmp_path / "bus.log")):
         if m.arbitration_id == hb.frame_id:
             values = hb.decode(m.data, decode_choices=False)
@@ -212,10 +223,23 @@ def test_spoofed_frames_with_valid_crcs_on_vcan(tmp_path, name, signal, value):
             if values["HB_STATE"] == SafetyState.SAFE_STOP and safe_tick is None:
                 assert values["HB_FAULT"] == Cause.SECOND_SENDER
                 safe_tick = last_tick
-        elif (m.arbitration_id == spoof_id and first_spoof_tick is None
-              and db.decode_message(spoof_id, m.data)[signal] == pytest.approx(value)):  # fmt: skip
-            first_spoof_tick = last_tick
-    assert first_spoof_tick is not None and safe_tick is not None
+        elif m.arbitration_id == spoof_id and safe_tick is None:
+            spoofed = codec.db.decode_message(spoof_id, m.data)[signal] == pytest.approx(value)
+            if spoofed and first_spoof_tick is None:
+                first_spoof_tick = last_tick
+            if is_command:
+                breaks += spoofed
+            else:
+                try:
+                    codec.decode(m)
+                except FrameError as exc:
+                    breaks += exc.sequence
+            if evidence_tick is None and breaks == (1 if is_command else
+                                                    MonitorLimits.sequence_breaks):  # fmt: skip
+                evidence_tick = last_tick
+    assert None not in (first_spoof_tick, evidence_tick, safe_tick), (first_spoof_tick,
+                                                                       evidence_tick, safe_tick)  # fmt: skip
     record({"fault": f"spoofed {name}", "cause": "SECOND_SENDER", "exit_code": ctl_code,
-            "ticks_to_safe_stop": safe_tick - first_spoof_tick})  # fmt: skip
-    assert 0 <= safe_tick - first_spoof_tick <= 2
+            "ticks_to_safe_stop": safe_tick - first_spoof_tick,
+            "ticks_from_evidence": safe_tick - evidence_tick})  # fmt: skip
+    assert 1 <= safe_tick - evidence_tick <= 2
