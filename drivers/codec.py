@@ -8,9 +8,11 @@ simulation is bit-for-bit the value that a CAN round trip would give.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import can
 import cantools
@@ -18,6 +20,9 @@ from cantools.autosar.end_to_end import check_profile2_crc, compute_profile2_crc
 from cantools.database.can import Database, Message, Signal
 
 from rigctl.errors import RigctlError
+
+if TYPE_CHECKING:
+    from drivers.profile import FrameSpec
 
 DEFAULT_DBC = Path(__file__).with_name("hst_rig.dbc")
 
@@ -128,9 +133,9 @@ class Frame:
 @dataclass(frozen=True)
 class _Layout:
     message: Message
-    data_id: int
-    crc: str
-    counter: str
+    data_id: int | None  # None: no CRC
+    crc: str | None
+    counter: str | None
     payload: tuple[Signal, ...]
 
 
@@ -149,16 +154,26 @@ class FrameCodec:
     and the last one it accepted per message.
     """
 
-    def __init__(self, db: Database | None = None) -> None:
+    def __init__(
+        self, db: Database | None = None, frames: Mapping[str, FrameSpec] | None = None
+    ) -> None:
+        """``frames`` (a rig profile's, drivers.profile) names each message's CRC and
+        counter signal, or none; a message it leaves out is not this codec's. Without it,
+        every message of ``db`` starts with its CRC and counter (drivers/hst_rig.dbc)."""
         self.db = load_database() if db is None else db
-        self.owner_ids = frozenset(m.frame_id for m in self.db.messages if "RIGCTL" in m.senders)
         self._layouts: dict[int, _Layout] = {}
         for msg in self.db.messages:
-            crc, counter, *payload = msg.signals
-            self._layouts[msg.frame_id] = _Layout(
-                msg, int(msg.dbc.attributes["E2EDataId"].value), crc.name, counter.name,
-                tuple(payload),
-            )  # fmt: skip
+            if frames is None:
+                crc, counter = msg.signals[0].name, msg.signals[1].name
+            elif msg.name in frames:
+                crc, counter = frames[msg.name].crc, frames[msg.name].counter
+            else:
+                continue
+            data_id = None if crc is None else int(msg.dbc.attributes["E2EDataId"].value)
+            payload = tuple(s for s in msg.signals if s.name not in (crc, counter))
+            self._layouts[msg.frame_id] = _Layout(msg, data_id, crc, counter, payload)
+        self.owner_ids = frozenset(fid for fid, lay in self._layouts.items()
+                                   if "RIGCTL" in lay.message.senders)  # fmt: skip
         self._by_name = {lay.message.name: lay for lay in self._layouts.values()}
         self._tx_counter: dict[int, int] = {}
         self._rx_last: dict[int, tuple[int, bytes]] = {}  # per id: counter and data accepted
@@ -189,14 +204,19 @@ class FrameCodec:
         (fault injection only) sends values beyond the range that the signal's bits hold."""
         lay = self._by_name[name]
         fid = lay.message.frame_id
-        counter = self._tx_counter.get(fid, -1) + 1
-        self._tx_counter[fid] = counter % COUNTER_MODULUS
-        signals = {lay.crc: 0, lay.counter: counter % COUNTER_MODULUS}
+        signals: dict[str, float] = {}
+        if lay.counter is not None:
+            counter = self._tx_counter.get(fid, -1) + 1
+            self._tx_counter[fid] = counter % COUNTER_MODULUS
+            signals[lay.counter] = counter % COUNTER_MODULUS
+        if lay.crc is not None:
+            signals[lay.crc] = 0
         for sig in lay.payload:
             value = values[sig.name]
             signals[sig.name] = min(max(value, sig.minimum), sig.maximum) if clip else value
         data = bytearray(lay.message.encode(signals, strict=clip))
-        data[0] = compute_profile2_crc(bytes(data), lay.data_id)
+        if lay.data_id is not None:
+            data[0] = compute_profile2_crc(bytes(data), lay.data_id)
         return can.Message(arbitration_id=fid, data=data, is_extended_id=False)
 
     def decode(self, frame: can.Message) -> Frame:
@@ -208,10 +228,25 @@ class FrameCodec:
         if frame.dlc != lay.message.length or len(frame.data) != lay.message.length:
             raise FrameError(fid, f"DLC {frame.dlc}, expected {lay.message.length}")
         data = bytes(frame.data)
-        if not check_profile2_crc(data, lay.data_id):
+        if lay.data_id is not None and not check_profile2_crc(data, lay.data_id):
             raise FrameError(fid, "CRC mismatch")
         decoded = lay.message.decode(data, decode_choices=False)
-        counter = int(decoded[lay.counter])
+        counter = -1  # a frame without an alive counter
+        if lay.counter is not None:
+            counter = self._check_counter(fid, int(decoded[lay.counter]), data)
+        values = {}
+        for sig in lay.payload:
+            value = float(decoded[sig.name])
+            if not (math.isfinite(value) and sig.minimum <= value <= sig.maximum):
+                raise FrameError(
+                    fid, f"{sig.name} = {value!r} outside [{sig.minimum}, {sig.maximum}]"
+                )
+            values[sig.name] = value
+        return Frame(lay.message.name, values, counter, frame.timestamp)
+
+    def _check_counter(self, fid: int, counter: int, data: bytes) -> int:
+        """The alive counter of a frame that has one: in range, and continuing the
+        sender's sequence (E2E profile 2); raises FrameError."""
         if counter >= COUNTER_MODULUS:
             raise FrameError(fid, f"alive counter {counter} out of range")
         last = self._rx_last.get(fid)
@@ -226,12 +261,4 @@ class FrameCodec:
                 what = "repeated with other data" if delta == 0 else f"after {last[0]}"
                 raise FrameError(fid, f"alive counter {counter} {what}", sequence=True)
         self._rx_last[fid] = (counter, data)  # the sequence holds, whatever the payload
-        values = {}
-        for sig in lay.payload:
-            value = float(decoded[sig.name])
-            if not (math.isfinite(value) and sig.minimum <= value <= sig.maximum):
-                raise FrameError(
-                    fid, f"{sig.name} = {value!r} outside [{sig.minimum}, {sig.maximum}]"
-                )
-            values[sig.name] = value
-        return Frame(lay.message.name, values, counter, frame.timestamp)
+        return counter
