@@ -12,7 +12,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import can
 import cantools
@@ -20,9 +19,6 @@ from cantools.autosar.end_to_end import check_profile2_crc, compute_profile2_crc
 from cantools.database.can import Database, Message, Signal
 
 from rigctl.errors import RigctlError
-
-if TYPE_CHECKING:
-    from drivers.profile import FrameSpec
 
 DEFAULT_DBC = Path(__file__).with_name("hst_rig.dbc")
 
@@ -128,6 +124,17 @@ class Frame:
     values: dict[str, float]
     counter: int
     timestamp_s: float
+
+
+@dataclass(frozen=True)
+class FrameSpec:
+    """A message's integrity header: its CRC and alive-counter signals (None: the device
+    sends none) and its cycle time [s] (0: event-driven)."""
+
+    message: str
+    crc: str | None
+    counter: str | None
+    cycle_s: float
 
 
 @dataclass(frozen=True)

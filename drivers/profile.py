@@ -27,18 +27,18 @@ import math
 import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import cantools
 from cantools.database.can import Database
 
+from drivers.codec import Frame, FrameCodec, FrameSpec, SignalQuantiser
 from rigctl.errors import RigctlError
 
 if TYPE_CHECKING:
     import can
-
-    from drivers.codec import Frame
 
 PROFILE_DIR = Path(__file__).resolve().parent.parent / "configs" / "profiles"
 DEFAULT_PROFILE = PROFILE_DIR / "hst_e2e.toml"
@@ -80,17 +80,6 @@ class SignalMap:
 
     def to_dbc(self, si_value: float) -> float:
         return (self.sign * si_value - self.offset) / self.scale
-
-
-@dataclass(frozen=True)
-class FrameSpec:
-    """A message's integrity header: its CRC and alive-counter signals (None: the device
-    sends none) and its cycle time [s] (0: event-driven)."""
-
-    message: str
-    crc: str | None
-    counter: str | None
-    cycle_s: float
 
 
 @dataclass(frozen=True)
@@ -233,14 +222,22 @@ def load_profile(path: Path = DEFAULT_PROFILE) -> Profile:
     return Profile(path.stem, path, dbc, db, signals, frames)
 
 
+@cache
+def shipped_profile() -> Profile:
+    return load_profile()
+
+
+def default_role_codec() -> RoleCodec:
+    """A fresh codec (its own alive counters) of the shipped profile."""
+    return RoleCodec(shipped_profile())
+
+
 class RoleCodec:
     """Frames <-> the controller's signals in SI units, by a profile: the profile's frames
     checked as it says (drivers.codec.FrameCodec), each role converted by its SignalMap.
     A payload signal that no role maps is sent as 0."""
 
     def __init__(self, profile: Profile) -> None:
-        from drivers.codec import FrameCodec
-
         self.profile = profile
         self.codec = FrameCodec(profile.db, profile.frames)
         self._roles_of: dict[str, list[SignalMap]] = {}
@@ -268,8 +265,6 @@ class RoleCodec:
 
     def quantiser(self, role: str) -> Callable[[float], float]:
         """The SI value as a CAN round trip of ``role`` gives it (range and resolution)."""
-        from drivers.codec import SignalQuantiser
-
         m = self.profile.signals[role]
         q = SignalQuantiser(self.profile.db.get_message_by_name(m.message)
                             .get_signal_by_name(m.signal))  # fmt: skip

@@ -17,6 +17,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from drivers.bus import BUS_HELP
@@ -124,11 +125,12 @@ def watch(
     show: Callable[[str], None],
     clock: Callable[[], float] = time.monotonic,
     view: MonitorView | None = None,
+    codec: FrameCodec | None = None,
 ) -> BusWatch:
     """Receive until ``duration_s`` (None: until Ctrl-C), showing the table every
     ``every_s`` (and, with a ``view``, each valid frame and each table's figures in
     Rerun); returns the watch."""
-    w = BusWatch()
+    w = BusWatch(codec)
     start = clock()
     next_show = start + every_s
     tables = 0
@@ -155,14 +157,15 @@ def run(args: argparse.Namespace) -> int:
 
     problems = preflight.outputs(args)  # --rerun save:FILE.rrd among them
     spec = preflight.bus(args.bus, problems)
-    if spec is None or problems:
+    roles = preflight.role_codec(args.profile, None, problems)
+    if spec is None or roles is None or problems:
         return preflight.refuse("rigctl monitor", problems)
     view = None
     if args.rerun:
         from rigctl.telemetry.rerun_link import parse_rerun_mode
         from rigctl.telemetry.rerun_monitor import MonitorView
 
-        names = FrameCodec().payload_signals()
+        names = roles.codec.payload_signals()
         try:
             view = MonitorView(parse_rerun_mode(args.rerun), args.rerun_recording_id, names)
         except (RigctlError, OSError) as exc:
@@ -180,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
 
     print(f"rigctl monitor: on {spec}, read only (nothing is sent)", flush=True)
     try:
-        w = watch(bus, args.duration, args.every, show, view=view)
+        w = watch(bus, args.duration, args.every, show, view=view, codec=roles.codec)
     except KeyboardInterrupt:
         w = None
     finally:
@@ -197,6 +200,9 @@ def register_monitor(subparsers: argparse._SubParsersAction) -> None:
                               description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     p.add_argument("--bus", default="auto", help=BUS_HELP)
+    p.add_argument("--profile", type=Path, metavar="TOML",
+                   help="the frame layout to decode (configs/profiles/*.toml; default: the "
+                        "shipped hst_e2e.toml)")  # fmt: skip
     p.add_argument("--duration", type=preflight.seconds(0.0, 86400.0),
                    help="s to watch (default: until Ctrl-C)")  # fmt: skip
     p.add_argument("--every", type=preflight.seconds(0.05, 60.0), default=0.5,

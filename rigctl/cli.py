@@ -126,7 +126,6 @@ def _run(args: argparse.Namespace) -> int:
     import os
 
     from drivers.bus import BusConfigError, is_hardware, open_bus
-    from drivers.codec import FrameCodec
     from rigctl.runtime.loop import ControlLoop, realtime_setup
     from rigctl.runtime.rig_io import RigInterface
     from rigctl.runtime.signals import RearmRequest, StopRequest
@@ -134,11 +133,11 @@ def _run(args: argparse.Namespace) -> int:
 
     problems = preflight.outputs(args)
     spec = preflight.bus(args.bus, problems)
-    db = preflight.dbc(args.dbc, problems)
+    codec = preflight.role_codec(args.profile, args.dbc, problems, lockstep=args.lockstep)
     scenario = preflight.scenario(args.scenario, problems)
     if scenario is not None:
         scenario = choose_controller(scenario, getattr(args, "controller", None), problems)
-    if scenario is None or spec is None or db is None or problems:
+    if scenario is None or spec is None or codec is None or problems:
         return preflight.refuse("rigctl", problems)
     # before anything goes on the bus: a real rig runs only a certified configuration
     if (args.require_certificate or is_hardware(spec)) and not args.allow_uncertified:
@@ -161,7 +160,6 @@ def _run(args: argparse.Namespace) -> int:
             f"rigctl: configuration certified (controller γ {cert.controller.rate:.4f}, "
             f"observer γ {cert.observer.rate:.4f})"
         )
-    codec = FrameCodec(db)
     try:
         bus = open_bus(spec)
     except BusConfigError as exc:
@@ -175,7 +173,7 @@ def _run(args: argparse.Namespace) -> int:
     if not args.lockstep:
         print(f"rigctl: {realtime_setup(args.cpu)}")
     try:  # after the real-time setup: the telemetry workers inherit it
-        sink = open_sink(args, scenario)
+        sink = open_sink(args, scenario, codec.profile)
     except (RigctlError, OSError) as exc:
         bus.shutdown()
         print(f"rigctl: telemetry: {exc}", file=sys.stderr)
@@ -277,7 +275,8 @@ def _demo(args: argparse.Namespace) -> int:
               f".venv/bin/rerun {rrd} {truth_path(rrd)}")  # fmt: skip
     common = ["--bus", str(spec), "--scenario", str(args.scenario), "--rerun", args.rerun,
               "--rerun-recording-id", args.rerun_recording_id,
-              *(["--lockstep"] if args.lockstep else [])]  # fmt: skip
+              *(["--lockstep"] if args.lockstep else []),
+              *(["--profile", str(args.profile)] if args.profile else [])]  # fmt: skip
     if private_netns:
         if os.geteuid() != 0:
             print("rigctl: no vcan0 here, and UDP multicast needs a private network namespace,"
@@ -390,9 +389,13 @@ def build_parser() -> argparse.ArgumentParser:
                      default=DEFAULT_SPIN_S * 1e6,
                      help="real time: µs before each deadline spent polling instead of "
                           f"sleeping (default {DEFAULT_SPIN_S * 1e6:g})")  # fmt: skip
-    run.add_argument(
-        "--dbc", type=Path, help="the rig's frame layout (default: drivers/hst_rig.dbc)"
-    )
+    run.add_argument("--profile", type=Path, metavar="TOML",
+                     help="the rig's frame layout: which DBC message and signal carries each "
+                          "signal, units, integrity checks (configs/profiles/*.toml; default: "
+                          "the shipped hst_e2e.toml)")  # fmt: skip
+    run.add_argument("--dbc", type=Path,
+                     help="the shipped layout's messages in another DBC file (instead of "
+                          "--profile)")  # fmt: skip
     run.add_argument(
         "--require-certificate",
         action="store_true",
@@ -419,6 +422,8 @@ def build_parser() -> argparse.ArgumentParser:
         help=BUS_HELP,
     )
     demo.add_argument("--lockstep", action="store_true", help="as fast as the CPU allows")
+    demo.add_argument("--profile", type=Path, metavar="TOML",
+                      help="the frame layout of both (configs/profiles/*.toml)")  # fmt: skip
     add_telemetry_arguments(demo)
     demo.set_defaults(func=_demo, rerun="auto")
     register_replay(sub)

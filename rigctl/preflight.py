@@ -19,9 +19,8 @@ from typing import TYPE_CHECKING, Literal
 from rigctl.params import ConfigError, load_scenario
 
 if TYPE_CHECKING:
-    from cantools.database.can import Database
-
     from drivers.bus import BusSpec
+    from drivers.profile import RoleCodec
     from rigctl.params import Scenario
 
 EXIT_REFUSED = 2
@@ -175,14 +174,32 @@ def bus(text: str, problems: list[str]) -> BusSpec | None:
         return None
 
 
-def dbc(path: Path | None, problems: list[str]) -> Database | None:
-    from drivers.codec import DEFAULT_DBC, DbcError, load_database
+def role_codec(
+    profile: Path | None, dbc: Path | None, problems: list[str], *, lockstep: bool = False
+) -> RoleCodec | None:
+    """The frames of ``--profile`` (default: the shipped layout), or of ``--dbc``: the
+    shipped layout's message and signal names in another DBC file; None with the problems
+    added."""
+    import dataclasses
 
+    from drivers.codec import DbcError, load_database
+    from drivers.profile import ProfileError, RoleCodec, load_profile, shipped_profile
+
+    if profile is not None and dbc is not None:
+        problems.append("--dbc: a profile names its DBC; give --profile or --dbc, not both")
+        return None
     try:
-        return load_database(path or DEFAULT_DBC)
-    except DbcError as exc:
+        if dbc is not None:
+            p = dataclasses.replace(shipped_profile(), dbc=dbc, db=load_database(dbc))
+        else:
+            p = shipped_profile() if profile is None else load_profile(profile)
+    except (DbcError, ProfileError) as exc:
         problems.append(str(exc))
         return None
+    if lockstep and not p.has("sync_tick"):
+        problems.append(f"--lockstep: the profile {p.source} maps no sync_tick")
+        return None
+    return RoleCodec(p)
 
 
 def outputs_first(

@@ -41,6 +41,7 @@ import can
 import numpy as np
 
 from drivers.codec import load_database
+from drivers.profile import SENSOR_ROLES, shipped_profile
 from rigctl import preflight
 from rigctl.control.registry import Controller
 from rigctl.control.tick import control_tick, scenario_controller
@@ -51,7 +52,6 @@ from rigctl.params import ControllerParams, Scenario, load_controller
 from rigctl.recording.provenance import git_revision
 from rigctl.recording.reader import Recording, RecordingError, read_recording, recorded_scenario
 from rigctl.recording.schema import tick_message
-from rigctl.runtime.rig_io import SENSORS
 from rigctl.telemetry.record import state_name
 
 # the commands on the bus, against the replayed tick message's quantised commands
@@ -233,7 +233,10 @@ def replay_capture(path: Path, sc: Scenario) -> ReplayResult:
         raise RecordingError(f"{path}: cannot read as a CAN capture: {exc}") from None
     db = load_database()
     by_id = {m.frame_id: m for m in db.messages}
-    sensors = {db.get_message_by_name(n).frame_id: (n, sig) for n, sig in SENSORS.items()}
+    shipped = shipped_profile()  # a capture of the shipped layout
+    names = [shipped.role(r).message for r in SENSOR_ROLES]
+    sensors = {db.get_message_by_name(shipped.role(r).message).frame_id:
+               (shipped.role(r).message, shipped.role(r).signal) for r in SENSOR_ROLES}  # fmt: skip
     command_signal = {name: sig for name, sig, _ in COMMAND_FRAMES}
     sync = db.get_message_by_name("LOCKSTEP_SYNC").frame_id
     mode = "lockstep" if any(m.arbitration_id == sync for m in frames) else "real time"
@@ -252,7 +255,7 @@ def replay_capture(path: Path, sc: Scenario) -> ReplayResult:
         elif name in command_signal and name not in sent:
             sent[name] = float(values[command_signal[name]])
             if name == "SERVO_P_CMD":
-                measured = Measurements(*(newest.get(n, math.nan) for n in SENSORS))
+                measured = Measurements(*(newest.get(n, math.nan) for n in names))
         elif name == "RIGCTL_HEARTBEAT":
             if state_name(int(values["HB_STATE"])) != "RUNNING":
                 break

@@ -11,7 +11,7 @@ import sys
 import can
 import pytest
 
-from drivers.codec import FrameCodec
+from drivers.profile import default_role_codec
 from rigctl.params import (
     FAULT_PARAMS,
     FAULT_TARGETS,
@@ -155,11 +155,11 @@ def test_every_valid_fault_fires_without_error(fault):
     acts (it is counted) and its frames reach the bus; a burst is at most 100 frames."""
     bus = CountingBus()
     links = []
-    injector = FaultInjector(bus, FrameCodec(), (fault,), set_link=links.append)
+    injector = FaultInjector(bus, default_role_codec(), (fault,), set_link=links.append)
     for step in range(3):
         now = 0.01 * step
-        for name, (_, sig) in FAULT_TARGETS.items():
-            injector.send_sample(name, {sig: 1.0}, now)
+        for name in FAULT_TARGETS:
+            injector.send_sample(name, 1.0, now)
         before = bus.sent
         injector.tick(now)
         assert bus.sent - before <= 100
@@ -174,11 +174,11 @@ def test_every_valid_fault_fires_without_error(fault):
 def test_babble_sends_its_rate_and_ends_on_the_stop_request():
     bus = CountingBus()
     stop_after = 7
-    injector = FaultInjector(bus, FrameCodec(), (parse_fault("babble:DP_SENSOR@0+1=10"),),
+    injector = FaultInjector(bus, default_role_codec(), (parse_fault("babble:DP_SENSOR@0+1=10"),),
                              stop=lambda: bus.sent >= stop_after)  # fmt: skip
     injector.tick(0.0)
     assert bus.received() == stop_after  # not the 100 frames of a full 10 ms step
-    free = FaultInjector(bus, FrameCodec(), (parse_fault("babble:DP_SENSOR@0+1=10"),))
+    free = FaultInjector(bus, default_role_codec(), (parse_fault("babble:DP_SENSOR@0+1=10"),))
     free.tick(0.0)
     assert bus.received() == 100
     bus.shutdown()
@@ -187,10 +187,10 @@ def test_babble_sends_its_rate_and_ends_on_the_stop_request():
 def test_delayed_frames_stop_being_released_on_the_stop_request():
     bus = CountingBus()
     stopping = []
-    injector = FaultInjector(bus, FrameCodec(), (parse_fault("delay:DP_SENSOR@0+1=1"),),
+    injector = FaultInjector(bus, default_role_codec(), (parse_fault("delay:DP_SENSOR@0+1=1"),),
                              stop=lambda: bool(stopping))  # fmt: skip
     for step in range(5):
-        injector.send_sample("DP_SENSOR", {"DP_PA": 1e5}, 0.001 * step)
+        injector.send_sample("DP_SENSOR", 1e5, 0.001 * step)
     assert bus.sent == 0
     stopping.append(True)
     injector.tick(1.0)

@@ -4,13 +4,13 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from drivers.codec import FrameCodec
+from drivers.profile import default_role_codec
 from rigctl.runtime.monitor import MonitorLimits, SensorMonitor
 from rigctl.runtime.rig_io import sensor_specs
 from rigctl.runtime.safety import Cause, SafetyFault
 
 CYCLE_S = 0.01
-SENSORS = sensor_specs(FrameCodec())
+SENSORS = sensor_specs(default_role_codec())
 
 
 def monitor(arm_cycles=5, stale_ticks=2, stuck_frames=25) -> SensorMonitor:

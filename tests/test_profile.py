@@ -4,10 +4,13 @@ says; a bad profile names file:key."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -21,6 +24,10 @@ from drivers.profile import (
     RoleCodec,
     load_profile,
 )
+from rigctl.names import PLANT_COLUMNS
+from rigctl.sim import assemble, report
+
+from .virtual_bus import run_over_virtual_bus
 
 CANOPEN = PROFILE_DIR / "canopen.toml"
 PROFILES = [DEFAULT_PROFILE, CANOPEN]
@@ -139,3 +146,39 @@ def test_a_crc_must_be_byte_0_and_the_required_roles_are_listed(tmp_path):
         load_profile(path)
     assert set(REQUIRED_ROLES) <= set(load_profile(CANOPEN).signals)
     assert Path(load_profile(CANOPEN).dbc).name == "canopen_rig.dbc"
+
+
+@pytest.mark.parametrize("path", PROFILES, ids=lambda p: p.stem)
+def test_the_paper_scenario_meets_its_accuracy_over_the_bus_on_every_profile(paper, path):
+    """Controller and virtual rig in lockstep, both speaking the profile: only its frames
+    are on the bus, and the torque tracks within the paper scenario's 1 %."""
+    profile = load_profile(path)
+    loop, rig, outcome, frames = run_over_virtual_bus(paper, lockstep=True, profile=profile)
+    assert outcome.exit_code == 0, outcome
+    assert {m.arbitration_id for m in frames} <= {m.frame_id for m in profile.db.messages}
+    plant = np.array(rig.log.rows, dtype=float).reshape(-1, len(PLANT_COLUMNS))
+    t = loop.trace
+    rep = report(assemble(paper, t.control, plant, t.a_closed_loop, t.a_observer_error, 0.0))
+    assert rep["torque_rms_error_nm"] <= 0.01 * rep["torque_range_nm"]
+
+
+def test_a_recording_decodes_the_frames_by_the_runs_profile(paper, tmp_path):
+    from mcap.reader import make_reader
+
+    from rigctl.recording.schema import SIGNALS_TOPIC
+    from rigctl.recording.writer import McapSink
+
+    profile = load_profile(CANOPEN)
+    sc = dataclasses.replace(paper, duration_s=1.0)
+    path = tmp_path / "canopen.mcap"
+    sink = McapSink(path, sc, lockstep=True, run_info={"profile": str(CANOPEN)}, db=profile.db)
+    try:
+        _, _, outcome, _ = run_over_virtual_bus(sc, sink, lockstep=True, profile=profile)
+    finally:
+        sink.close()
+    assert outcome.exit_code == 0
+    with open(path, "rb") as f:
+        dp = [json.loads(m.data) for _, _, m in
+              make_reader(f).iter_messages(topics=[SIGNALS_TOPIC.format("PT_TPDO1")])]  # fmt: skip
+    assert len(dp) >= sc.ticks and {"DP_BAR", "PT_STATUS"} <= set(dp[-1])
+    assert 0.0 < abs(dp[-1]["DP_BAR"]) < 450.0  # bar, as the transducer sends it

@@ -10,6 +10,7 @@ import can
 import pytest
 
 from drivers.codec import SYNC_HELLO, FrameCodec
+from drivers.profile import default_role_codec
 from virtual_rig.faults import FaultInjector, parse_fault
 from virtual_rig.nodes import VirtualRig
 
@@ -65,10 +66,10 @@ def test_a_faults_first_action_is_logged_on_the_scenario_clock(caplog, now_s):
     """Was the wall clock's epoch seconds (``fault drop active from 1797301163.194957``)."""
     bus = can.Bus(interface="virtual", channel=f"rigctl-rig-end-{next(_channels)}")
     try:
-        faults = FaultInjector(bus, FrameCodec(), (parse_fault("drop:DP_SENSOR@0+100"),))
+        faults = FaultInjector(bus, default_role_codec(), (parse_fault("drop:DP_SENSOR@0+100"),))
         with caplog.at_level(logging.WARNING, logger="virtual_rig"):
-            faults.send_sample("DP_SENSOR", {"DP_PA": 1e5}, now_s)
-            faults.send_sample("DP_SENSOR", {"DP_PA": 1e5}, now_s + 0.01)
+            faults.send_sample("DP_SENSOR", 1e5, now_s)
+            faults.send_sample("DP_SENSOR", 1e5, now_s + 0.01)
     finally:
         bus.shutdown()
     assert [r.getMessage() for r in caplog.records] == [f"fault drop active from {now_s:.3f} s"]

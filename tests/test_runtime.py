@@ -93,7 +93,7 @@ def test_runtime_sends_only_the_controllers_frames(paper):
     assert {codec.frame_id(n) for n in ("SERVO_P_CMD", "SERVO_M_CMD", "RIGCTL_HEARTBEAT")} <= sent
     rig_io = RigInterface(can.Bus(interface="virtual", channel="owner-check"))
     with pytest.raises(ValueError, match=r"0x100 \(DP_SENSOR\) is not the controller's"):
-        rig_io._send("DP_SENSOR", {"DP_PA": 1.0})
+        rig_io._send("DP_SENSOR", {"dp_pa": 1.0})
     rig_io.bus.shutdown()
 
 

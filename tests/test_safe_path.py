@@ -227,8 +227,8 @@ def test_spoofed_frames_with_valid_crcs_are_a_safe_stop_within_two_ticks(paper, 
     replayed = VirtualRig(can.Bus(interface="virtual", channel="replay"), short(paper, 6.0))
     for msg in frames:
         frame = replayed._handle(msg, msg.timestamp)
-        if frame is not None and frame.name == "RIGCTL_HEARTBEAT":
-            replayed._controller_stopped(frame, msg.timestamp)
+        if frame is not None and frame[0] == "RIGCTL_HEARTBEAT":
+            replayed._controller_stopped(frame[1], msg.timestamp)
     replayed.bus.shutdown()
     assert replayed.servo_p.latched is not None
     assert replayed.servo_p.output(frames[-1].timestamp, 0.01) == 0.0

@@ -343,16 +343,15 @@ def test_the_rig_resumes_its_cycle_after_a_stall_without_a_burst(paper, caplog):
 
 @given(st.floats(0.0, 0.0099), st.floats(0.05, 0.5))
 def test_amplifier_falls_back_within_its_timeout_of_the_last_command(phase_s, timeout_s):
-    amp = ServoAmplifier("U_P_V", timeout_s, hold_on_timeout=False)
-    frame = CODEC.decode(CODEC.encode("SERVO_P_CMD", {"U_P_V": 4.0}))
-    amp.accept(frame, phase_s)
+    amp = ServoAmplifier("u_p_v", timeout_s, hold_on_timeout=False)
+    amp.accept({"u_p_v": 4.0}, phase_s)
     j = 1
     while not amp.events:
         assert amp.output(j * PLANT_STEP_S, PLANT_STEP_S) == 4.0 or amp.events
         j += 1
     ((when, what),) = amp.events
     assert timeout_s - PLANT_STEP_S < when - phase_s <= timeout_s + 1e-12
-    assert what.startswith("U_P_V fallback: no valid command for")
+    assert what.startswith("u_p_v fallback: no valid command for")
     assert amp.output(when + PLANT_STEP_S, PLANT_STEP_S) == 0.0  # pump valve to neutral
 
 
@@ -381,7 +380,7 @@ def test_interleaved_commands_latch_the_amplifier_to_its_fallback(paper):
 def test_the_rig_trace_holds_the_applied_commands_and_the_fallback(paper, tmp_path):
     bus = can.Bus(interface="virtual", channel="trace-check")
     rig = VirtualRig(bus, short(paper, 1.0))
-    rig.servo_p.accept(CODEC.decode(CODEC.encode("SERVO_P_CMD", {"U_P_V": 2.0})), 0.0)
+    rig.servo_p.accept({"u_p_v": 2.0}, 0.0)
     for j in range(20):
         rig.servo_p.output(j * PLANT_STEP_S, PLANT_STEP_S)
         rig.log.record(j, tuple(float(j) for _ in range(8)), rig._applied())

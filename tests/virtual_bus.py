@@ -11,6 +11,7 @@ from collections.abc import Iterator
 
 import can
 
+from drivers.profile import RoleCodec
 from rigctl.runtime.loop import ControlLoop
 from rigctl.runtime.rig_io import RigInterface
 from virtual_rig.nodes import VirtualRig
@@ -38,7 +39,7 @@ def realtime_thread(priority: int) -> Iterator[None]:
 def run_over_virtual_bus(
     scenario, sink=None, *, lockstep, faults=(), rig_stops_after_s=None, wait_rearm=False,
     rearm=None, rig_hook=None, rig_timeout_s=10.0, rig_starts=((0.0, None),), stop=None,
-    loop_hook=None,
+    loop_hook=None, profile=None,
 ):  # fmt: skip
     """Run ``scenario`` through ControlLoop (telemetry to ``sink``, which the caller closes)
     against a VirtualRig with ``faults``; ``rig_hook(rig)`` may wrap the rig before it
@@ -46,14 +47,19 @@ def run_over_virtual_bus(
     ``rig_stops_after_s``. ``rig_starts`` lists (delay after the previous start ended, run
     time or None) for a rig started late or restarted: a new rig process each time. With
     ``rearm`` the loop waits in a safe stop for it; ``stop`` is the loop's stop request.
-    Returns loop, the last rig, outcome, and every frame the listener saw."""
+    Both speak ``profile`` (drivers.profile; the shipped layout if None). Returns loop, the
+    last rig, outcome, and every frame the listener saw."""
+
+    def codec():
+        return None if profile is None else RoleCodec(profile)
+
     channel = f"rigctl-test-{next(_channels)}"
     ctl_bus, spy = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
     done = threading.Event()
     rigs: list[VirtualRig] = []
 
     def new_rig() -> VirtualRig:
-        rig = VirtualRig(can.Bus(interface="virtual", channel=channel), scenario,
+        rig = VirtualRig(can.Bus(interface="virtual", channel=channel), scenario, codec(),
                          faults=tuple(faults))  # fmt: skip
         if rig_hook is not None:
             rig_hook(rig)
@@ -78,7 +84,7 @@ def run_over_virtual_bus(
 
     thread = threading.Thread(target=rig_life, daemon=True)
     thread.start()
-    loop = ControlLoop(RigInterface(ctl_bus), scenario, sink=sink, lockstep=lockstep,
+    loop = ControlLoop(RigInterface(ctl_bus, codec()), scenario, sink=sink, lockstep=lockstep,
                        wait_rearm=wait_rearm or rearm is not None,
                        rig_timeout_s=rig_timeout_s)  # fmt: skip
     if loop_hook is not None:

@@ -39,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
         help=BUS_HELP,
     )
     parser.add_argument("--scenario", type=Path, required=True, help="scenario TOML")
+    parser.add_argument("--profile", type=Path, metavar="TOML",
+                        help="the frame layout the rig speaks (configs/profiles/*.toml; "
+                             "default: the shipped hst_e2e.toml)")  # fmt: skip
     parser.add_argument("--lockstep", action="store_true",
                         help="advance on LOCKSTEP_SYNC; end with the controller (its SAFE_STOP "
                              f"heartbeat), or {LOCKSTEP_SILENCE_TIMEOUT_S:g} s after its last "
@@ -60,12 +63,13 @@ def _run(args: argparse.Namespace) -> int:
     log = logging.getLogger("virtual_rig")
     problems = preflight.outputs(args, rerun_files="rig")
     spec = preflight.bus(args.bus, problems)
+    codec = preflight.role_codec(args.profile, None, problems, lockstep=args.lockstep)
     scenario = preflight.scenario(args.scenario, problems)
     faults = _faults(args.fault, scenario, args.duration, problems)
     losses = any(f.name == "bus_loss" for f in (scenario.faults if scenario else ()) + faults)
     if spec is not None and spec.interface != "socketcan" and losses:
         problems.append(f"fault bus_loss needs a SocketCAN interface, not {spec}")
-    if spec is None or scenario is None or problems:
+    if spec is None or scenario is None or codec is None or problems:
         return preflight.refuse("virtual-rig", problems)
     try:
         bus = open_bus(spec)
@@ -80,7 +84,7 @@ def _run(args: argparse.Namespace) -> int:
             print(f"virtual-rig: --rerun: {exc}", file=sys.stderr)
             bus.shutdown()
             return 2
-    rig = VirtualRig(bus, scenario, faults=faults, truth=truth,
+    rig = VirtualRig(bus, scenario, codec, faults=faults, truth=truth,
                      set_link=lambda up: _ip_link(spec.channel, up))  # fmt: skip
     log.info("on %s, %s, scenario %s", spec, "lockstep" if args.lockstep else "real time",
              scenario.name)  # fmt: skip

@@ -1,13 +1,14 @@
 """Named fault injections on the virtual rig's frames, each with a start time and duration.
 
-A fault acts on one sensor frame (its DBC message name) between ``start_s`` and
-``start_s + duration_s`` of the rig's clock:
+A fault acts on one sensor frame between ``start_s`` and ``start_s + duration_s`` of the
+rig's clock. The target names the sensor by its frame in the shipped layout (DP_SENSOR,
+OMEGA_M_SENSOR, PUMP_DRIVE_SPEED), whatever frame the rig's profile sends it in:
 
 ==============  =====================================================================
 drop            the frames are not sent
 delay           each frame is sent ``param`` ms late (default 200, in (0, 10000] ms)
 freeze          the last frame before the fault is repeated unchanged (same counter)
-corrupt_crc     the CRC byte is flipped
+corrupt_crc     byte 0 is flipped (the CRC, where the frame has one)
 corrupt_payload a payload bit is flipped after the CRC was computed
 out_of_range    the signal is sent at ``param``: beyond its DBC range, within what its bits
                 hold (default: its raw maximum)
@@ -37,11 +38,15 @@ from collections.abc import Callable
 
 import can
 
-from drivers.codec import FrameCodec
+from drivers.profile import RoleCodec
 from rigctl.params import FAULT_TARGETS as TARGETS
 from rigctl.params import FAULTS, ConfigError, Fault, fault_problems
 
 log = logging.getLogger("virtual_rig")
+
+# the sensor a fault target names, by its role in a rig profile
+TARGET_ROLES = {"DP_SENSOR": "dp_pa", "OMEGA_M_SENSOR": "omega_m_rad_per_s",
+                "PUMP_DRIVE_SPEED": "omega_p_rad_per_s"}  # fmt: skip
 
 
 _SPEC = re.compile(
@@ -77,7 +82,7 @@ class FaultInjector:
     def __init__(
         self,
         bus: can.BusABC,
-        codec: FrameCodec,
+        codec: RoleCodec,
         faults: tuple[Fault, ...],
         set_link: Callable[[bool], None] = lambda up: None,
         stop: Callable[[], bool] = lambda: False,
@@ -89,7 +94,8 @@ class FaultInjector:
         self.codec = codec
         self.faults = faults
         self._set_link = set_link
-        self._ids = {name: codec.frame_id(name) for name in TARGETS}
+        self._message = {name: codec.message_of(TARGET_ROLES[name]) for name in TARGETS}
+        self._ids = {name: codec.codec.frame_id(m) for name, m in self._message.items()}
         self._last: dict[int, can.Message] = {}  # the newest frame sent, per id
         self._stuck_value: dict[int, float] = {}
         self._delayed: deque[tuple[float, can.Message]] = deque()
@@ -101,24 +107,22 @@ class FaultInjector:
         return [f for f in self.faults if f.active(now_s)
                 and (frame_id is None or self._ids.get(f.target) == frame_id)]  # fmt: skip
 
-    def send_sample(self, name: str, values: dict[str, float], now_s: float) -> None:
-        """Encode a sensor frame and send it through whatever faults are active on it."""
+    def send_sample(self, name: str, value: float, now_s: float) -> None:
+        """Encode sensor ``name``'s frame (a target name) with ``value`` (SI) and send it
+        through whatever faults are active on it."""
         fid = self._ids[name]
         faults = self._active(now_s, fid)
-        signal = next(iter(values))
         for f in faults:
             if f.name == "stuck":
-                values = {signal: self._stuck_value.setdefault(fid, values[signal])}
+                value = self._stuck_value.setdefault(fid, value)
         if not any(f.name == "stuck" for f in faults):
             self._stuck_value.pop(fid, None)
         if any(f.name == "out_of_range" for f in faults):
-            msg = self._out_of_range(
-                name, signal, next(f for f in faults if f.name == "out_of_range")
-            )
+            msg = self._out_of_range(name, next(f for f in faults if f.name == "out_of_range"))
         elif any(f.name == "freeze" for f in faults) and fid in self._last:
             msg = self._last[fid]
         else:
-            msg = self.codec.encode(name, values)
+            msg = self.codec.encode(self._message[name], {TARGET_ROLES[name]: value})
         for f in faults:
             if f.name == "corrupt_crc":
                 msg = _with_byte(msg, 0, msg.data[0] ^ 0xFF)
@@ -136,9 +140,13 @@ class FaultInjector:
         self._last[fid] = msg
         self.send(msg)
 
-    def _out_of_range(self, name: str, signal: str, fault: Fault) -> can.Message:
+    def _out_of_range(self, name: str, fault: Fault) -> can.Message:
+        """The target's signal at ``param`` in its DBC unit (TODO with another profile
+        than the shipped one: the default and the check of param are the shipped DBC's)."""
         assert fault.param is not None  # Fault fills in the default: the raw maximum
-        return self.codec.encode(name, {signal: fault.param}, clip=False)
+        role = TARGET_ROLES[name]
+        return self.codec.encode(self._message[name], {role: self.codec.profile.role(role).to_si(
+            fault.param)}, clip=False)  # fmt: skip
 
     def tick(self, now_s: float) -> None:
         """Time-driven faults: delayed frames due, babbling, and the bus going down or up.

@@ -26,7 +26,8 @@ from typing import Protocol
 import can
 import numpy as np
 
-from drivers.codec import SYNC_HELLO, Frame, FrameCodec, FrameError
+from drivers.codec import SYNC_HELLO, FrameError
+from drivers.profile import RoleCodec, default_role_codec
 from rigctl.names import PLANT_COLUMNS
 from rigctl.params import Fault, Scenario
 from virtual_rig.faults import FaultInjector
@@ -63,7 +64,7 @@ class ServoAmplifier:
     amplifier latches its fallback and ignores every command until the rig restarts.
     """
 
-    signal: str
+    role: str  # the command it takes: "u_p_v" or "u_m_v" (drivers.profile)
     timeout_s: float
     hold_on_timeout: bool  # True: keep the last command; False: go to 0 V
     command_v: float = 0.0
@@ -73,10 +74,11 @@ class ServoAmplifier:
     events: list[tuple[float, str]] = field(default_factory=list)  # (rig time, what)
     _breaks: deque[float] = field(default_factory=deque)
 
-    def accept(self, frame: Frame, now_s: float) -> None:
+    def accept(self, roles: Mapping[str, float], now_s: float) -> None:
+        """A valid command frame's values (by role) at rig time ``now_s``."""
         if self.latched is not None:
             return
-        self.command_v = frame.values[self.signal]
+        self.command_v = roles[self.role]
         self.last_valid_s = now_s
         self.timed_out = False
 
@@ -97,8 +99,8 @@ class ServoAmplifier:
         self.timed_out = True
         if not self.hold_on_timeout:
             self.command_v = 0.0
-        self.events.append((now_s, f"{self.signal} fallback: {why}"))
-        log.warning("%s at %.3f s: fallback (%s)", self.signal, now_s, why)
+        self.events.append((now_s, f"{self.role} fallback: {why}"))
+        log.warning("%s at %.3f s: fallback (%s)", self.role, now_s, why)
 
     def output(self, now_s: float, step_s: float = 0.0) -> float:
         """The command over the plant step [now_s, now_s + step_s]."""
@@ -156,14 +158,14 @@ class VirtualRig:
     Parameters
     ----------
     bus : can.BusABC
-        The rig's bus handle: it receives SERVO_P_CMD, SERVO_M_CMD, RIGCTL_HEARTBEAT and
-        LOCKSTEP_SYNC, and sends DP_SENSOR, OMEGA_M_SENSOR, PUMP_DRIVE_SPEED and
-        RIG_STATUS.
+        The rig's bus handle: it receives the servo commands, the controller's heartbeat
+        and the lockstep sync, and sends the Δp, ω_M and pump speed frames and its status
+        (SERVO_P_CMD, ..., RIG_STATUS in the shipped profile).
     scenario : Scenario
         The plant (``scenario.plant``: the model with the scenario's overrides), the pump
         speed ω_P(t) [rad/s], the noise seed, T_s [s] (lockstep) and the scenario's faults.
-    codec : FrameCodec, optional
-        Frames <-> values by the DBC; a fresh one by default.
+    codec : RoleCodec, optional
+        Frames <-> values by a rig profile (drivers.profile); the shipped one by default.
     faults : tuple of Fault
         Injected besides the scenario's (virtual_rig/faults.py).
     set_link : callable(bool), optional
@@ -183,35 +185,43 @@ class VirtualRig:
         self,
         bus: can.BusABC,
         scenario: Scenario,
-        codec: FrameCodec | None = None,
+        codec: RoleCodec | None = None,
         faults: tuple[Fault, ...] = (),
         set_link: Callable[[bool], None] | None = None,
         truth: TruthLogger | None = None,
     ):
         self.bus = bus
         self.scenario = scenario
-        self.codec = FrameCodec() if codec is None else codec
+        self.codec = default_role_codec() if codec is None else codec
         self.faults = FaultInjector(
             bus, self.codec, scenario.faults + faults, set_link or (lambda up: None)
         )
         self.plant = HstPlant(
             scenario.plant, initial_plant_state(scenario.alpha_m_ref(0.0)), seed=scenario.seed
         )
-        timeout_s = self._alive_timeout_s("SERVO_P_CMD")
-        self.servo_p = ServoAmplifier("U_P_V", timeout_s, hold_on_timeout=False)
-        self.servo_m = ServoAmplifier("U_M_V", self._alive_timeout_s("SERVO_M_CMD"), True)
+        self.servo_p = ServoAmplifier("u_p_v", self._alive_timeout_s("u_p_v"), False)
+        self.servo_m = ServoAmplifier("u_m_v", self._alive_timeout_s("u_m_v"), True)
         # The motor amplifier starts at the command that holds the initial angle.
         self.servo_m.command_v = scenario.alpha_m_ref(0.0) / scenario.plant.k_m_per_v
         self.log = RigLog(scenario.t_s_s, truth)
-        self._safe_stop = _choice(self.codec, "HB_STATE", "SAFE_STOP")
-        self._second_sender = _choice(self.codec, "HB_FAULT", "SECOND_SENDER")
-        self._amplifiers = {self.codec.frame_id("SERVO_P_CMD"): self.servo_p,
-                            self.codec.frame_id("SERVO_M_CMD"): self.servo_m}  # fmt: skip
+        self._safe_stop = _choice(self.codec, "hb_state", "SAFE_STOP")
+        self._second_sender = (_choice(self.codec, "hb_fault", "SECOND_SENDER")
+                               if self.codec.profile.has("hb_fault") else None)  # fmt: skip
+        frames = self.codec.codec
+        # per command frame id, the amplifiers it commands (one frame may carry both)
+        self._amplifiers: dict[int, list[ServoAmplifier]] = {}
+        for amp in (self.servo_p, self.servo_m):
+            fid = frames.frame_id(self.codec.message_of(amp.role))
+            self._amplifiers.setdefault(fid, []).append(amp)
+        self._heartbeat = self.codec.message_of("hb_state")
+        self._sync = (
+            self.codec.message_of("sync_tick") if self.codec.profile.has("sync_tick") else None
+        )
         self.frame_errors = 0
         self._samples: tuple[float, float, float] | None = None
 
-    def _alive_timeout_s(self, name: str) -> float:
-        msg = self.codec.db.get_message_by_name(name)
+    def _alive_timeout_s(self, role: str) -> float:
+        msg = self.codec.profile.db.get_message_by_name(self.codec.message_of(role))
         return 1e-3 * float(msg.dbc.attributes["AliveTimeoutMs"].value)
 
     # ----------------------------------------------------------------- frames
@@ -223,48 +233,46 @@ class VirtualRig:
             dp, om = self.plant.measure()
             self._samples = (dp, om, omega_p)
         dp, om, op = self._samples
-        for name, signal, value in (
-            ("DP_SENSOR", "DP_PA", dp),
-            ("OMEGA_M_SENSOR", "OMEGA_M_RAD_PER_S", om),
-            ("PUMP_DRIVE_SPEED", "OMEGA_P_RAD_PER_S", op),
-        ):
-            self.faults.send_sample(name, {signal: value}, now_s)
+        for target, value in (("DP_SENSOR", dp), ("OMEGA_M_SENSOR", om), ("PUMP_DRIVE_SPEED", op)):
+            self.faults.send_sample(target, value, now_s)
 
     def _status(self, tick: int) -> None:
+        if not self.codec.profile.has("rig_tick"):
+            return  # a profile without the virtual rig's status frame
         neutral = self.servo_p.timed_out
         latched = self.servo_p.latched is not None or self.servo_m.latched is not None
-        self.faults.send(self.codec.encode("RIG_STATUS", {
-            "RIG_VALVES_NEUTRAL": float(neutral), "RIG_FAULT_ACTIVE": float(latched),
-            "RIG_TICK": tick,
+        self.faults.send(self.codec.encode(self.codec.message_of("rig_tick"), {
+            "rig_valves_neutral": float(neutral), "rig_fault_active": float(latched),
+            "rig_tick": tick,
         }))  # fmt: skip
 
-    def _handle(self, msg: can.Message, now_s: float) -> Frame | None:
-        """Servo commands go to their amplifiers; other valid frames are returned."""
+    def _handle(self, msg: can.Message, now_s: float) -> tuple[str, dict[str, float]] | None:
+        """Servo commands go to their amplifiers; other valid frames are returned as their
+        message name and role values."""
+        amplifiers = self._amplifiers.get(msg.arbitration_id)
         try:
-            frame = self.codec.decode(msg)
+            frame, roles = self.codec.decode(msg)
         except FrameError as exc:
-            amplifier = self._amplifiers.get(msg.arbitration_id)
-            if amplifier is not None:
+            if amplifiers is not None:
                 self.frame_errors += 1
                 log.warning("%s", exc)
                 if exc.sequence:
-                    amplifier.sequence_break(msg.arbitration_id, now_s)
+                    for amplifier in amplifiers:
+                        amplifier.sequence_break(msg.arbitration_id, now_s)
             return None
-        if frame.name == "SERVO_P_CMD":
-            self.servo_p.accept(frame, now_s)
-        elif frame.name == "SERVO_M_CMD":
-            self.servo_m.accept(frame, now_s)
-        else:
-            return frame
+        if amplifiers is None:
+            return frame.name, roles
+        for amplifier in amplifiers:
+            amplifier.accept(roles, now_s)
         return None
 
-    def _controller_stopped(self, heartbeat: Frame, now_s: float) -> bool:
+    def _controller_stopped(self, heartbeat: dict[str, float], now_s: float) -> bool:
         """Whether the controller's heartbeat says SAFE_STOP. If it stopped for a second
         sender, the amplifiers latch their fallback: the frames that follow may be the other
         sender's, in a sequence of their own that no counter check can tell apart."""
-        if heartbeat.values["HB_STATE"] != self._safe_stop:
+        if heartbeat["hb_state"] != self._safe_stop:
             return False
-        if heartbeat.values["HB_FAULT"] == self._second_sender:
+        if self._second_sender is not None and heartbeat["hb_fault"] == self._second_sender:
             for amplifier in (self.servo_p, self.servo_m):
                 amplifier.latch("the controller reported a second sender", now_s)
         return True
@@ -304,10 +312,10 @@ class VirtualRig:
                 msg = self.bus.recv(timeout=remaining)
                 if msg is not None:
                     frame = self._handle(msg, time.monotonic() - t0)
-                    if frame is not None and frame.name == "RIGCTL_HEARTBEAT":
-                        tick = int(frame.values["HB_TICK"])
+                    if frame is not None and frame[0] == self._heartbeat:
+                        tick = int(frame[1].get("hb_tick", j * PLANT_STEP_S / sc.t_s_s))
                         self.log.record(tick, plant_row(self.plant, omega_p), self._applied())
-                        self._controller_stopped(frame, time.monotonic() - t0)
+                        self._controller_stopped(frame[1], time.monotonic() - t0)
             due = max(1, math.floor((time.monotonic() - t0) / PLANT_STEP_S) - j)
             if due > STALL_STEPS:
                 usage = _stalled(usage, due, j * PLANT_STEP_S)
@@ -357,14 +365,14 @@ class VirtualRig:
             last_heard, timeout_s = time.monotonic(), silence_timeout_s
             # In lockstep, amplifier time is tick time: a command is valid for its tick.
             frame = self._handle(msg, k * sc.t_s_s)
-            if frame is not None and frame.name == "RIGCTL_HEARTBEAT":
-                if self._controller_stopped(frame, k * sc.t_s_s):
+            if frame is not None and frame[0] == self._heartbeat:
+                if self._controller_stopped(frame[1], k * sc.t_s_s):
                     log.info("lockstep: the controller stopped at tick %d", k)
                     return
                 continue
-            if frame is None or frame.name != "LOCKSTEP_SYNC":
+            if frame is None or frame[0] != self._sync:
                 continue
-            tick = int(frame.values["SYNC_TICK"])
+            tick = int(frame[1]["sync_tick"])
             if tick == SYNC_HELLO and k == 0:
                 self._publish(omega_p, 0.0, draw=self._samples is None)
                 self._status(0)
@@ -392,7 +400,8 @@ def _stalled(before: resource.struct_rusage, due: int, at_s: float) -> resource.
     return now
 
 
-def _choice(codec: FrameCodec, signal: str, name: str) -> int:
+def _choice(codec: RoleCodec, role: str, name: str) -> int:
     """The value of a heartbeat signal's named choice in the DBC's value table."""
-    sig = codec.db.get_message_by_name("RIGCTL_HEARTBEAT").get_signal_by_name(signal)
+    m = codec.profile.role(role)
+    sig = codec.profile.db.get_message_by_name(m.message).get_signal_by_name(m.signal)
     return next(int(value) for value, label in (sig.choices or {}).items() if str(label) == name)

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import can
+from cantools.database.can import Database
 from cantools.database.errors import DecodeError
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
@@ -69,13 +70,14 @@ class _McapWriter:
         lockstep: bool,
         run_info: Mapping[str, str],
         flush_s: float,
+        db: Database | None = None,
     ) -> None:
         self._stream = stream
         self._t_s_s = scenario.t_s_s
         self._lockstep = lockstep
         self._flush_s = flush_s
         self._origin_ns = time.time_ns()  # the scenario clock's t = 0 (lockstep, sim)
-        self._db = load_database()
+        self._db = load_database() if db is None else db  # the rig profile's frames
         w = self._writer = Writer(stream, chunk_size=256 * 1024, compression=CompressionType.LZ4)
         w.start(profile="", library="rigctl")
         scenario_file, texts = config_files(scenario.source)
@@ -240,12 +242,15 @@ class McapSink:
         run_info: Mapping[str, str] | None = None,
         flush_s: float = 0.25,
         capacity: int = 1 << 16,
+        db: Database | None = None,
     ) -> None:
+        """``db``: the DBC whose messages the frames are decoded by (the rig profile's;
+        the shipped layout's by default)."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         stream = open(self.path, "wb")  # noqa: SIM115 (closed by the writer's close)
         try:
-            writer = _McapWriter(stream, scenario, lockstep, run_info or {}, flush_s)
+            writer = _McapWriter(stream, scenario, lockstep, run_info or {}, flush_s, db)
         except BaseException:
             stream.close()
             raise

@@ -44,7 +44,7 @@ from rigctl.names import ALPHA_M, CONTROL_COLUMNS, Measurements
 from rigctl.params import Scenario
 from rigctl.runtime.monitor import MonitorLimits, SensorMonitor
 from rigctl.runtime.realtime import hold_wakeup_latency
-from rigctl.runtime.rig_io import SENSORS, BusError, RigInterface, sensor_specs
+from rigctl.runtime.rig_io import BusError, RigInterface, sensor_specs
 from rigctl.runtime.safety import (
     Cause,
     SafeStop,
@@ -498,7 +498,7 @@ class ControlLoop:
         if self.lockstep:
 
             def armed() -> bool:
-                heard = all(name in self.monitor.samples for name in SENSORS)
+                heard = all(name in self.monitor.samples for name in self.monitor.sensors)
                 return heard and self.rig.rig_tick == 0
         else:
             self.rig.discard_backlog()  # what queued up before the warm-up...

@@ -11,18 +11,11 @@ from collections.abc import Callable
 
 import can
 
-from drivers.codec import FrameCodec, FrameError
+from drivers.codec import FrameError
+from drivers.profile import COMMAND_ROLES, SENSOR_ROLES, RoleCodec, default_role_codec
 from rigctl.errors import RigctlError
 from rigctl.runtime.monitor import MonitorLimits, Sample, SensorMonitor, SensorSpec
 
-# sensor frame -> its signal, in the order of rigctl.names.Measurements
-SENSORS = {
-    "DP_SENSOR": "DP_PA",
-    "OMEGA_M_SENSOR": "OMEGA_M_RAD_PER_S",
-    "PUMP_DRIVE_SPEED": "OMEGA_P_RAD_PER_S",
-}
-# transducers whose noise makes a long run of equal values a fault (the drive speed is not)
-NOISY = ("DP_SENSOR", "OMEGA_M_SENSOR")
 # frames read after a late tick's deadline at most: a full 1 Mbit/s bus carries ~400 per
 # 50 ms tick, so this drains any honest backlog and bounds a babbling node's hold on us
 DRAIN_LIMIT = 4000
@@ -34,9 +27,15 @@ class BusError(RigctlError, RuntimeError):
     turns it into the safe stop with Cause.BUS_ERROR."""
 
 
-def sensor_specs(codec: FrameCodec) -> dict[str, SensorSpec]:
-    return {name: SensorSpec(codec.frame_id(name), codec.cycle_time_s(name), name in NOISY)
-            for name in SENSORS}  # fmt: skip
+def sensor_specs(codec: RoleCodec) -> dict[str, SensorSpec]:
+    """The sensor frames by message name, in the order of rigctl.names.Measurements: id,
+    cycle, and whether noise makes a long run of equal values a fault (the profile's)."""
+    specs = {}
+    for role in SENSOR_ROLES:
+        m = codec.profile.role(role)
+        specs[m.message] = SensorSpec(codec.codec.frame_id(m.message),
+                                      codec.profile.frames[m.message].cycle_s, m.stuck)  # fmt: skip
+    return specs
 
 
 def reception_s(msg: can.Message, now_s: float) -> float:
@@ -65,8 +64,9 @@ class RigInterface:
     ----------
     bus : can.BusABC
         The controller's bus handle.
-    codec : FrameCodec, optional
-        Frames <-> values by the DBC, with the E2E checks; a fresh one by default.
+    codec : RoleCodec, optional
+        Frames <-> the controller's signals by a rig profile (drivers.profile), with the
+        integrity checks the profile gives each frame; the shipped layout's by default.
     clock : callable() -> float
         The monotonic time [s] that ``poll``'s deadlines and the samples' reception
         times are on (CLOCK_MONOTONIC by default); the loop reads the same clock.
@@ -84,13 +84,13 @@ class RigInterface:
     def __init__(
         self,
         bus: can.BusABC,
-        codec: FrameCodec | None = None,
+        codec: RoleCodec | None = None,
         *,
         clock: Callable[[], float] = time.monotonic,
         on_frame: Callable[[str, can.Message], None] | None = None,
     ) -> None:
         self.bus = bus
-        self.codec = FrameCodec() if codec is None else codec
+        self.codec = default_role_codec() if codec is None else codec
         self.clock = clock
         # every frame received ("rx") or sent ("tx"), for telemetry
         self.on_frame: Callable[[str, can.Message], None] = on_frame or _ignore
@@ -99,7 +99,15 @@ class RigInterface:
         self.rig_tick: int | None = None  # the newest RIG_STATUS tick
         self.frame_errors = 0
         self.last_error: str | None = None
-        self._inbound = frozenset(self.codec.frame_id(n) for n in (*SENSORS, "RIG_STATUS"))
+        profile, frames = self.codec.profile, self.codec.codec
+        self._sensor_of = {profile.role(r).message: r for r in SENSOR_ROLES}
+        status = profile.role("rig_tick").message if profile.has("rig_tick") else None
+        self._status_id = None if status is None else frames.frame_id(status)
+        self._inbound = frozenset(
+            {frames.frame_id(n) for n in self._sensor_of} | {self._status_id} - {None}
+        )
+        # the command frames in the order they go out, each with every role it carries
+        self._command_messages = list(dict.fromkeys(profile.role(r).message for r in COMMAND_ROLES))
         self._sent: deque[tuple[int, bytes]] = deque(maxlen=ECHOES_KEPT)
 
     @property
@@ -140,7 +148,7 @@ class RigInterface:
         while taken < DRAIN_LIMIT and (msg := self._recv(0.0)) is not None:
             self.on_frame("rx", msg)
             taken += 1
-        self.codec.forget_received()
+        self.codec.codec.forget_received()
         return taken
 
     def _recv(self, timeout_s: float) -> can.Message | None:
@@ -152,13 +160,14 @@ class RigInterface:
 
     def _take(self, msg: can.Message) -> None:
         fid = msg.arbitration_id
-        if fid in self.codec.owner_ids and not msg.is_error_frame:
+        frames = self.codec.codec
+        if fid in frames.owner_ids and not msg.is_error_frame:
             key = (fid, bytes(msg.data))
             if key in self._sent:
                 self._sent.remove(key)  # our own frame, echoed by the bus
             else:
                 self.on_frame("rx", msg)
-                self.monitor.foreign_frame(f"{self.codec.name(fid)} (0x{fid:03X})")
+                self.monitor.foreign_frame(f"{frames.name(fid)} (0x{fid:03X})")
             return
         self.on_frame("rx", msg)
         if msg.is_error_frame:
@@ -166,22 +175,23 @@ class RigInterface:
         if fid not in self._inbound:
             return  # other nodes' traffic is not ours to check
         try:
-            frame = self.codec.decode(msg)
+            frame, roles = self.codec.decode(msg)
         except FrameError as exc:
             self.frame_errors += 1
             self.last_error = str(exc)
-            if exc.sequence and fid != self.codec.frame_id("RIG_STATUS"):
-                self.monitor.sequence_break(self.codec.name(fid), reception_s(msg, self.clock()))
+            if exc.sequence and fid != self._status_id:
+                self.monitor.sequence_break(frames.name(fid), reception_s(msg, self.clock()))
             return
-        if frame.name in SENSORS:  # a float: cantools decodes an integer scale to an int
-            value = float(frame.values[SENSORS[frame.name]])
-            self.monitor.observe(frame.name, value, reception_s(msg, self.clock()))
-        elif frame.name == "RIG_STATUS":
-            self.rig_tick = int(frame.values["RIG_TICK"])
+        role = self._sensor_of.get(frame.name)
+        if role is not None:  # a float: cantools decodes an integer scale to an int
+            self.monitor.observe(frame.name, float(roles[role]), reception_s(msg, self.clock()))
+        elif fid == self._status_id:
+            self.rig_tick = int(roles["rig_tick"])
 
     def _send(self, name: str, values: dict[str, float]) -> None:
+        """Message ``name`` with the roles it carries from ``values`` (SI units)."""
         msg = self.codec.encode(name, values)
-        if msg.arbitration_id not in self.codec.owner_ids:
+        if msg.arbitration_id not in self.codec.codec.owner_ids:
             raise ValueError(f"frame 0x{msg.arbitration_id:03X} ({name}) is not the controller's")
         try:
             self.bus.send(msg)
@@ -191,15 +201,20 @@ class RigInterface:
         self.on_frame("tx", msg)
 
     def write(self, u_p_v: float, u_m_v: float) -> None:
-        """The servo commands: u_P [V] in SERVO_P_CMD, then u_M [V] in SERVO_M_CMD (the
-        DBC quantises them); raises BusError."""
-        self._send("SERVO_P_CMD", {"U_P_V": u_p_v})
-        self._send("SERVO_M_CMD", {"U_M_V": u_m_v})
+        """The servo commands: u_P [V], then u_M [V], in the profile's command frames (the
+        DBC quantises them; SERVO_P_CMD and SERVO_M_CMD in the shipped layout); raises
+        BusError."""
+        values = {"u_p_v": u_p_v, "u_m_v": u_m_v}
+        for message in self._command_messages:
+            self._send(message, values)
 
     def heartbeat(self, state: int, fault: int, tick: int) -> None:
-        """RIGCTL_HEARTBEAT: the SafetyState, the Cause and the tick; raises BusError."""
-        self._send("RIGCTL_HEARTBEAT", {"HB_STATE": state, "HB_FAULT": fault, "HB_TICK": tick})
+        """The heartbeat (RIGCTL_HEARTBEAT): the SafetyState, the Cause and the tick where
+        the profile carries them; raises BusError."""
+        values = {"hb_state": state, "hb_fault": fault, "hb_tick": tick}
+        self._send(self.codec.message_of("hb_state"), values)
 
     def sync(self, tick: int) -> None:
-        """LOCKSTEP_SYNC(tick): the virtual rig advances by T_s; raises BusError."""
-        self._send("LOCKSTEP_SYNC", {"SYNC_TICK": tick})
+        """The lockstep sync (LOCKSTEP_SYNC) of ``tick``: the virtual rig advances by T_s;
+        raises BusError."""
+        self._send(self.codec.message_of("sync_tick"), {"sync_tick": tick})

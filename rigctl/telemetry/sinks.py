@@ -19,6 +19,7 @@ from rigctl.telemetry.record import NullSink, Sink, StateChange, TickRecord
 from rigctl.telemetry.rerun_options import add_rerun_arguments
 
 if TYPE_CHECKING:
+    from drivers.profile import Profile
     from rigctl.params import Scenario
 
 
@@ -62,9 +63,10 @@ def add_telemetry_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def open_sink(args: argparse.Namespace, scenario: Scenario) -> Sink:
-    """The sinks ``args`` ask for (NullSink if none); close it after the run. Raises
-    ConfigError for a malformed ``--rerun``, RerunError/OSError if a sink cannot open."""
+def open_sink(args: argparse.Namespace, scenario: Scenario, profile: Profile | None = None) -> Sink:
+    """The sinks ``args`` ask for (NullSink if none); close it after the run; a recording
+    decodes the frames by ``profile``'s DBC and names the profile. Raises ConfigError for
+    a malformed ``--rerun``, RerunError/OSError if a sink cannot open."""
     sinks: list[Sink] = []
     rerun_mode = None
     if getattr(args, "rerun", None):
@@ -81,7 +83,10 @@ def open_sink(args: argparse.Namespace, scenario: Scenario) -> Sink:
         run_info = {"mode": "simulation"} if simulated else {}
         if getattr(args, "bus", None):
             run_info["bus"] = str(args.bus)
-        sinks.append(McapSink(args.record, scenario, lockstep=lockstep, run_info=run_info))
+        if profile is not None:
+            run_info["profile"] = str(profile.source)
+        db = None if profile is None else profile.db
+        sinks.append(McapSink(args.record, scenario, lockstep=lockstep, run_info=run_info, db=db))
     if rerun_mode is not None:
         try:
             sinks.append(RerunSink(rerun_mode, args.rerun_recording_id, scenario))
