@@ -243,6 +243,7 @@ class RoleCodec:
         self._roles_of: dict[str, list[SignalMap]] = {}
         for m in profile.signals.values():
             self._roles_of.setdefault(m.message, []).append(m)
+        self._payload = self.codec.payload_signals()
 
     def message_of(self, role: str) -> str:
         return self.profile.signals[role].message
@@ -251,7 +252,7 @@ class RoleCodec:
         self, message: str, values_si: dict[str, float], *, clip: bool = True
     ) -> can.Message:
         """A frame of ``message`` from role values (every role it carries)."""
-        dbc = dict.fromkeys(self.codec.payload_signals()[message], 0.0)
+        dbc = dict.fromkeys(self._payload[message], 0.0)
         for m in self._roles_of.get(message, ()):
             dbc[m.signal] = m.to_dbc(values_si[m.role])
         return self.codec.encode(message, dbc, clip=clip)
