@@ -97,10 +97,6 @@ class SignalQuantiser:
         return float(conv.raw_to_scaled(conv.numeric_scaled_to_raw(clipped)))
 
 
-def quantiser(message_and_signal: tuple[str, str], path: Path = DEFAULT_DBC) -> SignalQuantiser:
-    return SignalQuantiser(signal(*message_and_signal, path=path))
-
-
 class FrameError(RigctlError, ValueError):
     """A received frame failed a check; the message names the frame id and the reason.
 

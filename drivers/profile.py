@@ -23,7 +23,6 @@ and the alive counter only where the device sends them.
 
 from __future__ import annotations
 
-import math
 import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -36,6 +35,7 @@ from cantools.database.can import Database
 
 from drivers.codec import Frame, FrameCodec, FrameSpec, SignalQuantiser
 from rigctl.errors import RigctlError
+from rigctl.params import finite_number
 
 if TYPE_CHECKING:
     import can
@@ -100,11 +100,11 @@ class Profile:
 
 def _number(table: dict[str, Any], key: str, default: float, where: str,
             problems: list[str]) -> float:  # fmt: skip
-    value = table.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        problems.append(f"{where}.{key}: {value!r} is not a finite number")
+    value = finite_number(table.get(key, default))
+    if value is None:
+        problems.append(f"{where}.{key}: {table[key]!r} is not a finite number")
         return default
-    return float(value)
+    return value
 
 
 def _signal(
@@ -227,6 +227,24 @@ def shipped_profile() -> Profile:
     return load_profile()
 
 
+@dataclass(frozen=True)
+class Quantisers:
+    """What a CAN round trip makes of each value the controller reads or sends, in SI
+    units, by one profile's ranges and resolutions: ``rigctl sim`` and a tick's commands
+    are quantised as the bus of that profile quantises them."""
+
+    dp_pa: Callable[[float], float]
+    omega_m_rad_per_s: Callable[[float], float]
+    omega_p_rad_per_s: Callable[[float], float]
+    u_p_v: Callable[[float], float]
+    u_m_v: Callable[[float], float]
+
+
+@cache
+def shipped_quantisers() -> Quantisers:
+    return RoleCodec(shipped_profile()).quantisers()
+
+
 def default_role_codec() -> RoleCodec:
     """A fresh codec (its own alive counters) of the shipped profile."""
     return RoleCodec(shipped_profile())
@@ -270,3 +288,6 @@ class RoleCodec:
         q = SignalQuantiser(self.profile.db.get_message_by_name(m.message)
                             .get_signal_by_name(m.signal))  # fmt: skip
         return lambda value: m.to_si(q(m.to_dbc(value)))
+
+    def quantisers(self) -> Quantisers:
+        return Quantisers(*(self.quantiser(r) for r in (*SENSOR_ROLES, *COMMAND_ROLES)))

@@ -7,12 +7,15 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import resource
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from drivers.bus import BUS_HELP
 from rigctl import interrupt, preflight
@@ -27,11 +30,18 @@ from rigctl.control.registry import choose as choose_controller
 from rigctl.errors import EXIT_OUTPUT, RigctlError, writing
 from rigctl.export import register_export
 from rigctl.identify.cli import register as register_identify
+from rigctl.jog import register as register_jog
 from rigctl.params import CONFIG_DIR, ConfigError
 from rigctl.replay import register_replay
 from rigctl.runtime.loop import DEFAULT_SPIN_S
 from rigctl.runtime.signals import die_with_parent
 from rigctl.telemetry.sinks import add_telemetry_arguments
+
+if TYPE_CHECKING:
+    from drivers.bus import BusSpec
+    from drivers.profile import RoleCodec
+    from rigctl.control.registry import Controller
+    from rigctl.params import Scenario
 
 
 def _serve_until_interrupted(mode: str) -> None:
@@ -57,13 +67,14 @@ def _sim(args: argparse.Namespace) -> int:
     from rigctl.telemetry.sinks import open_sink
 
     problems = preflight.outputs(args)
+    codec = preflight.role_codec(args.profile, None, problems)
     scenario = preflight.scenario(args.scenario, problems)
     if scenario is not None:
         scenario = choose_controller(scenario, args.controller, problems)
-    if scenario is None or problems:
+    if scenario is None or codec is None or problems:
         return preflight.refuse("rigctl", problems)
     try:
-        sink, truth = open_sink(args, scenario), open_rig_truth(args)
+        sink, truth = open_sink(args, scenario, codec.profile), open_rig_truth(args)
     except (RigctlError, OSError) as exc:
         print(f"rigctl: telemetry: {exc}", file=sys.stderr)
         return 2
@@ -73,13 +84,14 @@ def _sim(args: argparse.Namespace) -> int:
             opened.callback(_close_sink, truth)
         try:
             if args.record:  # every frame: through the runtime and the rig, on an in-memory bus
-                result, outcome = simulate_over_bus(scenario, sink, truth)
+                result, outcome = simulate_over_bus(scenario, sink, truth, codec.profile)
                 if outcome.exit_code:
                     print(f"rigctl: {outcome.message}", file=sys.stderr)
                     return outcome.exit_code
             else:
                 with tqdm(total=scenario.ticks, unit="tick", disable=None, leave=False) as bar:
-                    result = simulate(scenario, lambda n: bar.update(n - bar.n), sink, truth)
+                    result = simulate(scenario, lambda n: bar.update(n - bar.n), sink, truth,
+                                      codec.quantisers())  # fmt: skip
         except (DareError, np.linalg.LinAlgError) as exc:  # a valid but failing design
             print(f"rigctl: numerical failure: {exc}", file=sys.stderr)
             return int(Cause.NUMERICAL)
@@ -123,13 +135,7 @@ def _sim(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    import os
-
-    from drivers.bus import BusConfigError, is_hardware, open_bus
-    from rigctl.runtime.loop import ControlLoop, realtime_setup
-    from rigctl.runtime.rig_io import RigInterface
-    from rigctl.runtime.signals import RearmRequest, StopRequest
-    from rigctl.telemetry.sinks import open_sink
+    from drivers.bus import is_hardware
 
     problems = preflight.outputs(args)
     spec = preflight.bus(args.bus, problems)
@@ -160,6 +166,33 @@ def _run(args: argparse.Namespace) -> int:
             f"rigctl: configuration certified (controller γ {cert.controller.rate:.4f}, "
             f"observer γ {cert.observer.rate:.4f})"
         )
+    return run_on_bus(args, spec, codec, scenario)
+
+
+def run_on_bus(
+    args: argparse.Namespace,
+    spec: BusSpec,
+    codec: RoleCodec,
+    scenario: Scenario,
+    *,
+    controller: Controller | None = None,
+    guard: Callable[[], None] | None = None,
+    dp_abort_pa: float = math.inf,
+    run_info: dict[str, str] | None = None,
+) -> int:
+    """The loop on the bus ``spec`` after the checks: ``rigctl run``'s, and ``rigctl jog``'s
+    with its ``controller`` (a sequence player), its ``guard`` (the deadman, asked with
+    every stop request; it raises SafetyFault to stop) and its abort limit. The outputs of
+    ``args`` (--record, --rerun, --trace, --report) as ``rigctl run`` writes them."""
+    import os
+
+    from drivers.bus import BusConfigError, open_bus
+    from rigctl.runtime.loop import ControlLoop, realtime_setup
+    from rigctl.runtime.rig_io import RigInterface
+    from rigctl.runtime.signals import RearmRequest, StopRequest
+    from rigctl.telemetry.sinks import open_sink
+
+    wait_rearm = getattr(args, "wait_rearm", False)
     try:
         bus = open_bus(spec)
     except BusConfigError as exc:
@@ -173,7 +206,7 @@ def _run(args: argparse.Namespace) -> int:
     if not args.lockstep:
         print(f"rigctl: {realtime_setup(args.cpu)}")
     try:  # after the real-time setup: the telemetry workers inherit it
-        sink = open_sink(args, scenario, codec.profile)
+        sink = open_sink(args, scenario, codec.profile, run_info)
     except (RigctlError, OSError) as exc:
         bus.shutdown()
         print(f"rigctl: telemetry: {exc}", file=sys.stderr)
@@ -186,14 +219,21 @@ def _run(args: argparse.Namespace) -> int:
             print(f"rigctl: connect a viewer: .venv/bin/rerun {parse_rerun_mode(args.rerun).url}")
     spin_s = 0.0 if args.lockstep else min(args.spin_us * 1e-6, 0.5 * scenario.t_s_s)
     loop = ControlLoop(RigInterface(bus, codec), scenario, sink=sink, lockstep=args.lockstep,
-                       wait_rearm=args.wait_rearm, keep_trace=args.trace is not None,
-                       rig_timeout_s=args.rig_timeout, spin_s=spin_s)  # fmt: skip
-    if args.wait_rearm:
+                       wait_rearm=wait_rearm, keep_trace=args.trace is not None,
+                       rig_timeout_s=args.rig_timeout, spin_s=spin_s, controller=controller,
+                       dp_abort_pa=dp_abort_pa)  # fmt: skip
+
+    def stop_requested() -> bool:
+        if guard is not None:
+            guard()
+        return stop()
+
+    if wait_rearm:
         print(f"rigctl: after a safe stop, re-arm with: kill -USR1 {os.getpid()}")
     started = time.monotonic()
     written = True  # every output (checked before the run; the disk may still fill up)
     try:
-        outcome = loop.run(stop=stop, rearm=RearmRequest())
+        outcome = loop.run(stop=stop_requested, rearm=RearmRequest())
     finally:
         loop_wall_s = time.monotonic() - started
         bus.shutdown()
@@ -354,6 +394,29 @@ exit codes:
   130  interrupted (Ctrl-C)"""
 
 
+def add_bus_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of a loop on a bus, ``rigctl run``'s and ``rigctl jog``'s."""
+    p.add_argument("--bus", default="auto", help=BUS_HELP)
+    p.add_argument("--lockstep", action="store_true", help="tick on the rig's samples")
+    p.add_argument("--rig-timeout", type=preflight.seconds(0.0, MAX_RIG_TIMEOUT_S),
+                   default=10.0, help="s to wait for the rig")  # fmt: skip
+    p.add_argument("--cpu", type=preflight.cpu_index, help="pin the loop to this CPU")
+    p.add_argument("--spin-us", type=preflight.microseconds(1e4),
+                   default=DEFAULT_SPIN_S * 1e6,
+                   help="real time: µs before each deadline spent polling instead of "
+                        f"sleeping (default {DEFAULT_SPIN_S * 1e6:g})")  # fmt: skip
+    p.add_argument("--profile", type=Path, metavar="TOML",
+                   help="the rig's frame layout: which DBC message and signal carries each "
+                        "signal, units, integrity checks (configs/profiles/*.toml; default: "
+                        "the shipped hst_e2e.toml)")  # fmt: skip
+    p.add_argument("--dbc", type=Path,
+                   help="the shipped layout's messages in another DBC file (instead of "
+                        "--profile)")  # fmt: skip
+    p.add_argument("--trace", type=Path, help="write the controller's trace here (.npz)")
+    p.add_argument("--report", type=Path, help="write the run's statistics here (.json)")
+    add_telemetry_arguments(p)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rigctl", description=__doc__, epilog=_epilog(),
@@ -367,6 +430,10 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("scenario", type=Path, help="a scenario TOML (configs/scenarios/*.toml)")
     sim.add_argument("--report", type=Path, help="write the JSON report here")
     sim.add_argument("--plot", type=Path, metavar="DIR", help="write PNGs like Figs. 7-13 here")
+    sim.add_argument("--profile", type=Path, metavar="TOML",
+                     help="quantise the measurements and commands as this rig profile's frames "
+                          "do (configs/profiles/*.toml; default: the shipped hst_e2e.toml); "
+                          "with --record both sides speak it")  # fmt: skip
     add_controller_argument(sim)
     add_telemetry_arguments(sim)
     sim.set_defaults(func=_sim)
@@ -374,28 +441,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="the controller on a CAN bus (real time or lockstep)")
     run.add_argument("--scenario", type=Path, required=True, help="a scenario TOML")
-    run.add_argument(
-        "--bus",
-        default="auto",
-        help=BUS_HELP,
-    )
-    run.add_argument("--lockstep", action="store_true", help="tick on the rig's samples")
     run.add_argument("--wait-rearm", action="store_true",
                      help="after a fault, hold the safe values and wait for SIGUSR1")  # fmt: skip
-    run.add_argument("--rig-timeout", type=preflight.seconds(0.0, MAX_RIG_TIMEOUT_S),
-                     default=10.0, help="s to wait for the rig")  # fmt: skip
-    run.add_argument("--cpu", type=preflight.cpu_index, help="pin the loop to this CPU")
-    run.add_argument("--spin-us", type=preflight.microseconds(1e4),
-                     default=DEFAULT_SPIN_S * 1e6,
-                     help="real time: µs before each deadline spent polling instead of "
-                          f"sleeping (default {DEFAULT_SPIN_S * 1e6:g})")  # fmt: skip
-    run.add_argument("--profile", type=Path, metavar="TOML",
-                     help="the rig's frame layout: which DBC message and signal carries each "
-                          "signal, units, integrity checks (configs/profiles/*.toml; default: "
-                          "the shipped hst_e2e.toml)")  # fmt: skip
-    run.add_argument("--dbc", type=Path,
-                     help="the shipped layout's messages in another DBC file (instead of "
-                          "--profile)")  # fmt: skip
     run.add_argument(
         "--require-certificate",
         action="store_true",
@@ -403,11 +450,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--allow-uncertified", action="store_true",
                      help="arm even if the configuration is not certified")  # fmt: skip
-    run.add_argument("--trace", type=Path, help="write the controller's trace here (.npz)")
-    run.add_argument("--report", type=Path, help="write the run's statistics here (.json)")
     add_controller_argument(run)
-    add_telemetry_arguments(run)
+    add_bus_arguments(run)
     run.set_defaults(func=_run)
+    register_jog(sub, add_bus_arguments)
 
     demo = sub.add_parser("demo", help="virtual rig + controller on the default bus")
     demo.add_argument(

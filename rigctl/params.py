@@ -311,7 +311,7 @@ def out_of_range_values(target: str) -> tuple[tuple[float, float], tuple[float, 
     return (float(sig.minimum), float(sig.maximum)), held, sig.unit or ""
 
 
-def _number(value: Any) -> float | None:
+def finite_number(value: Any) -> float | None:
     """``value`` as a finite float, None if it is not a finite number (booleans are not)."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         return None
@@ -331,10 +331,10 @@ def fault_problems(
         out.append(("target", f"expected a frame name ({targets}), got {_show(target)}"))
     elif target not in FAULT_TARGETS and not (name == "bus_loss" and target == ""):
         out.append(("target", f"{target!r} is not one of {targets}"))
-    start = _number(start_s)
+    start = finite_number(start_s)
     if start is None or start < 0:
         out.append(("start_s", f"expected a number of seconds in [0, ∞), got {_show(start_s)}"))
-    duration = _number(duration_s)
+    duration = finite_number(duration_s)
     longest = MAX_BUS_LOSS_S if name == "bus_loss" else math.inf
     if duration is None or not 0 < duration <= longest:
         allowed = _interval(0, longest, open_lo=True)
@@ -342,7 +342,7 @@ def fault_problems(
                                   f"got {_show(duration_s)}"))  # fmt: skip
     if param is None:
         return out
-    value = _number(param)
+    value = finite_number(param)
     if name in FAULT_PARAMS:
         spec = FAULT_PARAMS[name]
         if value is None or not spec.allows(value):
@@ -642,7 +642,7 @@ def _number_list(value: Any, where: str, what: str, problems: _Problems) -> list
     if not isinstance(value, list) or not value:
         problems.add(where, f"expected a non-empty list of {what}, got {_show(value)}")
         return None
-    bad = [i for i, x in enumerate(value) if _number(x) is None]
+    bad = [i for i, x in enumerate(value) if finite_number(x) is None]
     if bad:
         problems.add(f"{where}[{bad[0]}]", f"expected a finite number ({what}), got "
                                            f"{_show(value[bad[0]])}")  # fmt: skip
@@ -900,7 +900,7 @@ def _scenario_number(head: dict[str, Any], key: str, lo: float, hi: float, where
     if key not in head:
         problems.add(f"{where}.{key}", f"missing (a number in {allowed})")
         return None
-    value = _number(head[key])
+    value = finite_number(head[key])
     if value is None or not lo <= value <= hi:
         problems.add(f"{where}.{key}", f"expected a number in {allowed}, got {_show(head[key])}")
         return None

@@ -41,7 +41,7 @@ import can
 import numpy as np
 
 from drivers.codec import load_database
-from drivers.profile import SENSOR_ROLES, shipped_profile
+from drivers.profile import SENSOR_ROLES, Profile, Quantisers, RoleCodec, SignalMap, shipped_profile
 from rigctl import preflight
 from rigctl.control.registry import Controller
 from rigctl.control.tick import control_tick, scenario_controller
@@ -50,12 +50,24 @@ from rigctl.export import export_frames
 from rigctl.names import X_HAT_NAMES, Measurements
 from rigctl.params import ControllerParams, Scenario, load_controller
 from rigctl.recording.provenance import git_revision
-from rigctl.recording.reader import Recording, RecordingError, read_recording, recorded_scenario
+from rigctl.recording.reader import (
+    Recording,
+    RecordingError,
+    read_recording,
+    recorded_profile,
+    recorded_scenario,
+)
 from rigctl.recording.schema import tick_message
 from rigctl.telemetry.record import state_name
 
-# the commands on the bus, against the replayed tick message's quantised commands
-COMMAND_FRAMES = (("SERVO_P_CMD", "U_P_V", "u_p_sent_v"), ("SERVO_M_CMD", "U_M_V", "u_m_sent_v"))
+# the commands on the bus (their roles in the rig profile), against the replayed tick
+# message's quantised commands
+COMMANDS = (("u_p_v", "u_p_sent_v"), ("u_m_v", "u_m_sent_v"))
+
+
+def _frame_label(profile: Profile, role: str) -> str:
+    m = profile.role(role)
+    return f"{m.message}.{m.signal} (frame)"
 
 
 def _show(value: Any) -> str:
@@ -130,16 +142,20 @@ class ReplayResult:
         return "\n".join([head + body, *(f"  note: {n}" for n in self.notes)])
 
 
-def _command_frames(rec: Recording) -> dict[tuple[int, str], float]:
-    """The first SERVO_P_CMD / SERVO_M_CMD value sent in each tick, decoded by the DBC."""
-    db = load_database()
-    ids = {db.get_message_by_name(name).frame_id: (name, sig) for name, sig, _ in COMMAND_FRAMES}
+def _command_frames(rec: Recording, profile: Profile) -> dict[tuple[int, str], float]:
+    """Per tick and command role, the first value sent, decoded by the profile (SI)."""
+    db = profile.db
+    maps: dict[int, list[SignalMap]] = {}
+    for role, _ in COMMANDS:
+        m = profile.role(role)
+        maps.setdefault(db.get_message_by_name(m.message).frame_id, []).append(m)
     values: dict[tuple[int, str], float] = {}
     for f in rec.frames:
-        if f.direction == "tx" and f.message.arbitration_id in ids:
-            name, sig = ids[f.message.arbitration_id]
-            decoded = db.decode_message(f.message.arbitration_id, bytes(f.message.data))
-            values.setdefault((f.tick, name), float(decoded[sig]))
+        if f.direction == "tx" and f.message.arbitration_id in maps:
+            decoded = db.decode_message(f.message.arbitration_id, bytes(f.message.data),
+                                        decode_choices=False)  # fmt: skip
+            for m in maps[f.message.arbitration_id]:
+                values.setdefault((f.tick, m.role), m.to_si(float(decoded[m.signal])))
     return values
 
 
@@ -149,12 +165,14 @@ def _controller(sc: Scenario, recorded: dict[str, Any], restart: bool) -> Contro
     return scenario_controller(sc, recorded["tick"], x_hat0)
 
 
-def _step(ctl: Controller, sc: Scenario, recorded: dict[str, Any]) -> dict[str, Any]:
+def _step(
+    ctl: Controller, sc: Scenario, recorded: dict[str, Any], quantisers: Quantisers
+) -> dict[str, Any]:
     """One tick as the loop runs it, on the recorded samples; its tick message."""
     measured = Measurements(
         recorded["dp_pa"], recorded["omega_m_rad_per_s"], recorded["omega_p_rad_per_s"]
     )
-    return tick_message(control_tick(ctl, sc, recorded["tick"], measured))
+    return tick_message(control_tick(ctl, sc, recorded["tick"], measured, quantisers))
 
 
 def _notes(rec: Recording, controller_file: Path | None) -> list[str]:
@@ -182,13 +200,20 @@ def replay(
     rec: Recording, controller: ControllerParams | None = None, controller_file: Path | None = None
 ) -> ReplayResult:
     """Replay ``rec`` (optionally with other controller weights); see the module's docstring."""
+    jog = rec.meta("rigctl.run").get("jog")
+    if jog is not None:
+        raise RecordingError(f"{rec.path}: a jog of {jog}: its commands came from the sequence, "
+                             "not from a controller; nothing to replay (rigctl identify --from "
+                             "fits its data)")  # fmt: skip
     sc = recorded_scenario(rec)
     if controller is not None:
         sc = dataclasses.replace(sc, controller=controller)
     run = rec.meta("rigctl.run")
     mode = run.get("mode", "?")
     result = ReplayResult(rec.path, sc.name, mode, notes=_notes(rec, controller_file))
-    commands = _command_frames(rec)
+    profile = recorded_profile(rec)
+    quantisers = RoleCodec(profile).quantisers()
+    commands = _command_frames(rec, profile)
     restarts = {s["tick"] for s in rec.states if state_name(s["new"]) == "RUNNING"}
     ctl: Controller | None = None
     previous: int | None = None
@@ -206,16 +231,16 @@ def replay(
             result.segments += 1
         assert ctl is not None
         previous = k
-        replayed = _step(ctl, sc, recorded)
+        replayed = _step(ctl, sc, recorded, quantisers)
         mine, theirs = dict(_leaves(replayed)), dict(_leaves(recorded))
         diffs = [(s, theirs.get(s), v) for s, v in mine.items() if not _same(theirs.get(s), v)]
         diffs += [(s, v, None) for s, v in theirs.items() if s not in mine]
-        for name, sig, key in COMMAND_FRAMES:
-            sent = commands.get((k, name))
+        for role, key in COMMANDS:
+            sent = commands.get((k, role))
             if sent is not None:
                 result.frames += 1
                 if not _same(sent, replayed[key]):
-                    diffs.append((f"{name}.{sig} (frame)", sent, replayed[key]))
+                    diffs.append((_frame_label(profile, role), sent, replayed[key]))
         result.values += len(mine)
         if diffs:
             signal, a, b = diffs[0]
@@ -237,7 +262,7 @@ def replay_capture(path: Path, sc: Scenario) -> ReplayResult:
     names = [shipped.role(r).message for r in SENSOR_ROLES]
     sensors = {db.get_message_by_name(shipped.role(r).message).frame_id:
                (shipped.role(r).message, shipped.role(r).signal) for r in SENSOR_ROLES}  # fmt: skip
-    command_signal = {name: sig for name, sig, _ in COMMAND_FRAMES}
+    commands = {shipped.role(r).message: (r, shipped.role(r).signal) for r, _ in COMMANDS}
     sync = db.get_message_by_name("LOCKSTEP_SYNC").frame_id
     mode = "lockstep" if any(m.arbitration_id == sync for m in frames) else "real time"
     result = ReplayResult(path, sc.name, f"capture, {mode}")
@@ -252,9 +277,10 @@ def replay_capture(path: Path, sc: Scenario) -> ReplayResult:
         name = by_id[fid].name
         if fid in sensors:
             newest[sensors[fid][0]] = float(values[sensors[fid][1]])
-        elif name in command_signal and name not in sent:
-            sent[name] = float(values[command_signal[name]])
-            if name == "SERVO_P_CMD":
+        elif name in commands and commands[name][0] not in sent:
+            role, sig = commands[name]
+            sent[role] = float(values[sig])  # the shipped layout's signals are in SI units
+            if role == "u_p_v":
                 measured = Measurements(*(newest.get(n, math.nan) for n in names))
         elif name == "RIGCTL_HEARTBEAT":
             if state_name(int(values["HB_STATE"])) != "RUNNING":
@@ -264,11 +290,11 @@ def replay_capture(path: Path, sc: Scenario) -> ReplayResult:
                 result.unusable = f"tick {result.ticks}: its commands or heartbeat are missing"
                 return result
             tick = control_tick(ctl, sc, k, measured)
-            for frame, sig, key in COMMAND_FRAMES:
+            for role, key in COMMANDS:
                 result.frames += 1
                 value = getattr(tick, key)
-                if not _same(sent[frame], value):
-                    result.divergence = Divergence(k, f"{frame}.{sig} (frame)", sent[frame],
+                if not _same(sent[role], value):
+                    result.divergence = Divergence(k, _frame_label(shipped, role), sent[role],
                                                    value, 0)  # fmt: skip
                     return result
             result.ticks += 1

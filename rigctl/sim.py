@@ -1,7 +1,8 @@
 """The closed loop of Fig. 6 around the virtual plant, in virtual time (no sleeping).
 
-Measurements and commands are quantised by the DBC's resolutions, exactly as a CAN round
-trip would quantise them, so a run over the bus in lockstep gives the same numbers.
+Measurements and commands are quantised by the rig profile's ranges and resolutions,
+exactly as a CAN round trip of its frames would quantise them, so a run over the bus in
+lockstep on that profile gives the same numbers.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from drivers.codec import DP_SIGNAL, OMEGA_M_SIGNAL, OMEGA_P_SIGNAL, quantiser
+from drivers.profile import Profile, Quantisers, RoleCodec, shipped_profile, shipped_quantisers
 from rigctl.control.sdc import f_c
 from rigctl.control.tick import control_tick, scenario_controller
 from rigctl.names import COL, CONTROL_COLUMNS, PLANT_COLUMNS, TRACE_COLUMNS, Measurements
@@ -52,12 +53,15 @@ def simulate(
     progress: Callable[[int], None] | None = None,
     sink: Sink | None = None,
     truth: RigTruthLogger | None = None,
+    quantisers: Quantisers | None = None,
 ) -> SimResult:
     """Run the scenario's closed loop; ``progress(ticks_done)`` is called now and then.
-    A telemetry ``sink`` gets every tick as the runtime's would, ``truth`` the plant's."""
+    A telemetry ``sink`` gets every tick as the runtime's would, ``truth`` the plant's;
+    measurements and commands are quantised by ``quantisers`` (a rig profile's; the
+    shipped layout's by default)."""
     sc = scenario
     t_s = sc.t_s_s
-    q_dp, q_om, q_op = quantiser(DP_SIGNAL), quantiser(OMEGA_M_SIGNAL), quantiser(OMEGA_P_SIGNAL)
+    q = shipped_quantisers() if quantisers is None else quantisers
 
     plant = HstPlant(sc.plant, initial_plant_state(sc.alpha_m_ref(0.0)), seed=sc.seed)
     ctrl = scenario_controller(sc)
@@ -69,7 +73,9 @@ def simulate(
     for k in range(sc.ticks):
         omega_p = sc.omega_p_rad_per_s(k * t_s)
         dp_meas, om_meas = plant.measure()
-        tick = control_tick(ctrl, sc, k, Measurements(q_dp(dp_meas), q_om(om_meas), q_op(omega_p)))
+        measured = Measurements(q.dp_pa(dp_meas), q.omega_m_rad_per_s(om_meas),
+                                q.omega_p_rad_per_s(omega_p))  # fmt: skip
+        tick = control_tick(ctrl, sc, k, measured, q)
         out = tick.output
 
         truth_row = plant_row(plant, omega_p)
@@ -86,12 +92,16 @@ def simulate(
 
 
 def simulate_over_bus(
-    scenario: Scenario, sink: Sink, truth: RigTruthLogger | None = None
+    scenario: Scenario,
+    sink: Sink,
+    truth: RigTruthLogger | None = None,
+    profile: Profile | None = None,
 ) -> tuple[SimResult, Outcome]:
     """``simulate`` through the runtime, for a recording with every CAN frame: the loop in
     lockstep against the virtual rig (in a thread) over python-can's in-memory bus, both
     encoding and checking their frames as over a real one. The numbers are simulate's to
-    the last bit (tests/test_runtime.py); a fault ends it as the runtime's loop does."""
+    the last bit (tests/test_runtime.py); a fault ends it as the runtime's loop does.
+    Both sides speak ``profile`` (the shipped layout by default), each with its own codec."""
     import can
 
     from rigctl.runtime.loop import ControlLoop
@@ -99,14 +109,17 @@ def simulate_over_bus(
     from virtual_rig.nodes import VirtualRig
 
     channel = f"rigctl-sim-{id(sink)}"
-    rig = VirtualRig(can.Bus(interface="virtual", channel=channel), scenario, truth=truth)
+    profile = shipped_profile() if profile is None else profile
+    rig = VirtualRig(can.Bus(interface="virtual", channel=channel), scenario, RoleCodec(profile),
+                     truth=truth)  # fmt: skip
     ctl_bus = can.Bus(interface="virtual", channel=channel)
     done = threading.Event()
     thread = threading.Thread(target=rig.run_lockstep, args=(done.is_set,), daemon=True)
     thread.start()
     start = time.perf_counter()
     try:
-        loop = ControlLoop(RigInterface(ctl_bus), scenario, sink=sink, lockstep=True)
+        loop = ControlLoop(RigInterface(ctl_bus, RoleCodec(profile)), scenario, sink=sink,
+                           lockstep=True)  # fmt: skip
         outcome = loop.run()
     finally:
         done.set()

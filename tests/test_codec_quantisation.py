@@ -1,29 +1,27 @@
-"""The simulation's quantisation is the DBC's encoding, bit for bit."""
+"""The simulation's quantisation is the bus's encoding, bit for bit, on every profile."""
 
 import numpy as np
 import pytest
 
-from drivers.codec import (
-    DP_SIGNAL,
-    OMEGA_M_SIGNAL,
-    OMEGA_P_SIGNAL,
-    U_M_SIGNAL,
-    U_P_SIGNAL,
-    load_database,
-    quantiser,
-)
+from drivers.profile import COMMAND_ROLES, PROFILE_DIR, SENSOR_ROLES, RoleCodec, load_profile
+
+PROFILES = sorted(PROFILE_DIR.glob("*.toml"))
 
 
-@pytest.mark.parametrize("sig", [DP_SIGNAL, OMEGA_M_SIGNAL, OMEGA_P_SIGNAL, U_P_SIGNAL, U_M_SIGNAL])
-def test_quantiser_equals_cantools_round_trip(sig):
-    db = load_database()
-    msg = db.get_message_by_name(sig[0])
-    q = quantiser(sig)
-    rng = np.random.default_rng(0)
-    span = q.maximum - q.minimum
-    for x in rng.uniform(q.minimum - 0.1 * span, q.maximum + 0.1 * span, 500):
-        expected = min(max(x, q.minimum), q.maximum)
-        data = {s.name: 0 for s in msg.signals} | {sig[1]: expected}
-        decoded = db.decode_message(msg.frame_id, db.encode_message(msg.frame_id, data))
-        assert q(float(x)) == decoded[sig[1]]
-        assert abs(q(float(x)) - expected) <= q.resolution / 2 + 1e-9 * abs(expected)
+@pytest.mark.parametrize("path", PROFILES, ids=lambda p: p.stem)
+@pytest.mark.parametrize("role", [*SENSOR_ROLES, *COMMAND_ROLES])
+def test_quantiser_equals_the_profiles_frame_round_trip(path, role):
+    """``rigctl sim`` quantises by Quantisers; the runtime sends and receives frames: the
+    two agree to the last bit over the signal's range and beyond it (clipped)."""
+    codec = RoleCodec(load_profile(path))
+    q = getattr(codec.quantisers(), role)
+    m = codec.profile.role(role)
+    sig = codec.profile.db.get_message_by_name(m.message).get_signal_by_name(m.signal)
+    lo, hi = sorted((m.to_si(sig.minimum), m.to_si(sig.maximum)))
+    span = hi - lo
+    others = {r.role: 0.0 for r in codec.profile.signals.values() if r.message == m.message}
+    for x in np.random.default_rng(0).uniform(lo - 0.1 * span, hi + 0.1 * span, 300):
+        _, roles = codec.decode(codec.encode(m.message, others | {role: float(x)}))
+        assert q(float(x)) == roles[role]
+        expected = min(max(float(x), lo), hi)
+        assert abs(q(float(x)) - expected) <= abs(m.scale) * sig.scale / 2 + 1e-9 * abs(expected)

@@ -4,7 +4,6 @@ says; a bad profile names file:key."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 from pathlib import Path
@@ -15,7 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.codec import DP_SIGNAL, FrameCodec, FrameError, quantiser
+from drivers.codec import FrameCodec, FrameError
 from drivers.profile import (
     DEFAULT_PROFILE,
     PROFILE_DIR,
@@ -25,8 +24,10 @@ from drivers.profile import (
     load_profile,
 )
 from rigctl.names import PLANT_COLUMNS
-from rigctl.sim import assemble, report
+from rigctl.params import load_scenario
+from rigctl.sim import assemble, report, simulate
 
+from .test_cli import short
 from .virtual_bus import run_over_virtual_bus
 
 CANOPEN = PROFILE_DIR / "canopen.toml"
@@ -52,14 +53,11 @@ def test_every_role_round_trips_in_si_units(path):
 
 def test_the_shipped_profile_is_the_shipped_codec_bit_for_bit():
     """The default layout as a profile: the same frames as the codec built from the DBC
-    alone, and the same quantisation the simulation uses."""
+    alone."""
     plain, rc = FrameCodec(), RoleCodec(load_profile())
     a = plain.encode("DP_SENSOR", {"DP_PA": 1.234e7})
     b = rc.encode("DP_SENSOR", {"dp_pa": 1.234e7})
     assert (a.arbitration_id, bytes(a.data)) == (b.arbitration_id, bytes(b.data))
-    q_sim, q_role = quantiser(DP_SIGNAL), rc.quantiser("dp_pa")
-    for x in (-5e7, -1.0, 0.0, 999.0, 1001.0, 3.3e7, 5e7):
-        assert q_sim(x) == q_role(x)
     assert plain.owner_ids == rc.codec.owner_ids
 
 
@@ -151,27 +149,33 @@ def test_a_crc_must_be_byte_0_and_the_required_roles_are_listed(tmp_path):
 @pytest.mark.parametrize("path", PROFILES, ids=lambda p: p.stem)
 def test_the_paper_scenario_meets_its_accuracy_over_the_bus_on_every_profile(paper, path):
     """Controller and virtual rig in lockstep, both speaking the profile: only its frames
-    are on the bus, and the torque tracks within the paper scenario's 1 %."""
+    are on the bus, the torque tracks within the paper scenario's 1 %, and every number is
+    ``rigctl sim --profile``'s to the last bit (the sim quantises as the profile's frames)."""
     profile = load_profile(path)
     loop, rig, outcome, frames = run_over_virtual_bus(paper, lockstep=True, profile=profile)
     assert outcome.exit_code == 0, outcome
     assert {m.arbitration_id for m in frames} <= {m.frame_id for m in profile.db.messages}
     plant = np.array(rig.log.rows, dtype=float).reshape(-1, len(PLANT_COLUMNS))
     t = loop.trace
-    rep = report(assemble(paper, t.control, plant, t.a_closed_loop, t.a_observer_error, 0.0))
+    over_bus = assemble(paper, t.control, plant, t.a_closed_loop, t.a_observer_error, 0.0)
+    rep = report(over_bus)
     assert rep["torque_rms_error_nm"] <= 0.01 * rep["torque_range_nm"]
+    alone = simulate(paper, quantisers=RoleCodec(profile).quantisers())
+    np.testing.assert_array_equal(over_bus.trace, alone.trace)
 
 
-def test_a_recording_decodes_the_frames_by_the_runs_profile(paper, tmp_path):
+def test_a_recording_decodes_the_frames_by_the_runs_profile(tmp_configs, tmp_path):
     from mcap.reader import make_reader
 
+    from rigctl.recording.reader import read_recording, recorded_profile
     from rigctl.recording.schema import SIGNALS_TOPIC
     from rigctl.recording.writer import McapSink
+    from rigctl.replay import replay
 
     profile = load_profile(CANOPEN)
-    sc = dataclasses.replace(paper, duration_s=1.0)
+    sc = load_scenario(short(tmp_configs, 1.0))  # a file: replay rebuilds it from its text
     path = tmp_path / "canopen.mcap"
-    sink = McapSink(path, sc, lockstep=True, run_info={"profile": str(CANOPEN)}, db=profile.db)
+    sink = McapSink(path, sc, lockstep=True, profile=profile)
     try:
         _, _, outcome, _ = run_over_virtual_bus(sc, sink, lockstep=True, profile=profile)
     finally:
@@ -182,3 +186,9 @@ def test_a_recording_decodes_the_frames_by_the_runs_profile(paper, tmp_path):
               make_reader(f).iter_messages(topics=[SIGNALS_TOPIC.format("PT_TPDO1")])]  # fmt: skip
     assert len(dp) >= sc.ticks and {"DP_BAR", "PT_STATUS"} <= set(dp[-1])
     assert 0.0 < abs(dp[-1]["DP_BAR"]) < 450.0  # bar, as the transducer sends it
+    # replay rebuilds the profile from the recording alone, and quantises by it
+    rec = read_recording(path)
+    assert recorded_profile(rec).signals == profile.signals
+    result = replay(rec)
+    assert result.exit_code == 0, result.report()
+    assert result.ticks == sc.ticks and result.frames == 2 * sc.ticks

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from drivers.codec import FrameCodec
-from rigctl.control.tick import quantised_u_m
+from drivers.profile import shipped_quantisers
 from rigctl.runtime.rig_io import RigInterface
 from rigctl.runtime.safety import Cause, SafetyState
 from rigctl.sim import CONTROL_COLUMNS, assemble, report, report_text, simulate
@@ -76,7 +76,7 @@ def test_lost_rig_is_noticed_within_two_ticks(paper):
     # u_M holds the last plausible estimate of α_M, as the DBC quantises it
     u_m_last = [f for _, f in decoded_commands(decoded, "SERVO_M_CMD")][-1].values["U_M_V"]
     alpha_m_est = loop.trace.control[-1][CONTROL_COLUMNS.index("alpha_m_est")]
-    assert u_m_last == quantised_u_m(alpha_m_est / sc.model.k_m_per_v)
+    assert u_m_last == shipped_quantisers().u_m_v(alpha_m_est / sc.model.k_m_per_v)
 
 
 def decoded_commands(decoded, name):

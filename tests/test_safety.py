@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from drivers.codec import FrameCodec
-from rigctl.control.tick import control_tick, quantised_u_m, scenario_controller
+from drivers.profile import shipped_quantisers
+from rigctl.control.tick import control_tick, scenario_controller
 from rigctl.names import ALPHA_M, ALPHA_P, DP, OMEGA_M, Measurements
 from rigctl.runtime.loop import ControlLoop
 from rigctl.runtime.rig_io import RigInterface
@@ -114,7 +115,7 @@ def test_u_p_ramps_to_zero_one_step_a_tick_and_u_m_holds_the_estimate():
     stop.sent(6.0)
     sent = [stop.commands(k) for k in range(5)]
     assert [u_p for u_p, _ in sent] == [3.5, 1.0, 0.0, 0.0, 0.0]
-    assert {u_m for _, u_m in sent} == {quantised_u_m(0.9 / 0.1)}
+    assert {u_m for _, u_m in sent} == {shipped_quantisers().u_m_v(0.9 / 0.1)}
     assert stop.at_zero
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import math
 import os
 import threading
 from collections.abc import Iterator
@@ -39,7 +40,7 @@ def realtime_thread(priority: int) -> Iterator[None]:
 def run_over_virtual_bus(
     scenario, sink=None, *, lockstep, faults=(), rig_stops_after_s=None, wait_rearm=False,
     rearm=None, rig_hook=None, rig_timeout_s=10.0, rig_starts=((0.0, None),), stop=None,
-    loop_hook=None, profile=None,
+    loop_hook=None, profile=None, controller=None, dp_abort_pa=math.inf,
 ):  # fmt: skip
     """Run ``scenario`` through ControlLoop (telemetry to ``sink``, which the caller closes)
     against a VirtualRig with ``faults``; ``rig_hook(rig)`` may wrap the rig before it
@@ -47,8 +48,9 @@ def run_over_virtual_bus(
     ``rig_stops_after_s``. ``rig_starts`` lists (delay after the previous start ended, run
     time or None) for a rig started late or restarted: a new rig process each time. With
     ``rearm`` the loop waits in a safe stop for it; ``stop`` is the loop's stop request.
-    Both speak ``profile`` (drivers.profile; the shipped layout if None). Returns loop, the
-    last rig, outcome, and every frame the listener saw."""
+    Both speak ``profile`` (drivers.profile; the shipped layout if None). ``controller``
+    and ``dp_abort_pa`` go to the loop (a jog's). Returns loop, the last rig, outcome, and
+    every frame the listener saw."""
 
     def codec():
         return None if profile is None else RoleCodec(profile)
@@ -86,7 +88,8 @@ def run_over_virtual_bus(
     thread.start()
     loop = ControlLoop(RigInterface(ctl_bus, codec()), scenario, sink=sink, lockstep=lockstep,
                        wait_rearm=wait_rearm or rearm is not None,
-                       rig_timeout_s=rig_timeout_s)  # fmt: skip
+                       rig_timeout_s=rig_timeout_s, controller=controller,
+                       dp_abort_pa=dp_abort_pa)  # fmt: skip
     if loop_hook is not None:
         loop_hook(loop)
     with realtime_thread(LOOP_PRIORITY):

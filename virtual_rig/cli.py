@@ -39,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
         help=BUS_HELP,
     )
     parser.add_argument("--scenario", type=Path, required=True, help="scenario TOML")
+    parser.add_argument("--jog", type=Path, metavar="SEQUENCE",
+                        help="the rig of `rigctl jog SEQUENCE`: the scenario's plant at the "
+                             "sequence's tick, duration and pump speeds")  # fmt: skip
     parser.add_argument("--profile", type=Path, metavar="TOML",
                         help="the frame layout the rig speaks (configs/profiles/*.toml; "
                              "default: the shipped hst_e2e.toml)")  # fmt: skip
@@ -65,6 +68,8 @@ def _run(args: argparse.Namespace) -> int:
     spec = preflight.bus(args.bus, problems)
     codec = preflight.role_codec(args.profile, None, problems, lockstep=args.lockstep)
     scenario = preflight.scenario(args.scenario, problems)
+    if args.jog is not None and scenario is not None:
+        scenario = _jogged(scenario, args.jog, problems)
     faults = _faults(args.fault, scenario, args.duration, problems)
     losses = any(f.name == "bus_loss" for f in (scenario.faults if scenario else ()) + faults)
     if spec is not None and spec.interface != "socketcan" and losses:
@@ -122,6 +127,18 @@ def _run(args: argparse.Namespace) -> int:
              "%.3f N·m after 2 s", len(rig.log.ticks), rig.frame_errors,
              rig.log.torque_rms_error_nm(scenario))  # fmt: skip
     return code
+
+
+def _jogged(scenario: Scenario, sequence: Path, problems: list[str]) -> Scenario | None:
+    from rigctl.identify.experiment import load_experiment
+    from rigctl.jog import jog_scenario
+    from rigctl.params import ConfigError
+
+    try:
+        return jog_scenario(scenario, load_experiment(sequence))[0]
+    except ConfigError as exc:
+        problems.extend(exc.problems)
+        return None
 
 
 def _faults(specs: list[str], scenario: Scenario | None, duration_s: float | None,

@@ -2,8 +2,9 @@
 
 :func:`scenario_controller` builds the controller of a scenario, :func:`control_tick`
 runs tick k on its measurements: the scenario's references at k·T_s, the step of
-Fig. 6, and the commands as the DBC quantises them on the bus. Its :class:`ControlTick`
-is the tick's record: the trace row and the recording's tick message are made from it.
+Fig. 6, and the commands as the rig profile's frames quantise them on the bus. Its
+:class:`ControlTick` is the tick's record: the trace row and the recording's tick message
+are made from it.
 """
 
 from __future__ import annotations
@@ -14,15 +15,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drivers.codec import U_M_SIGNAL, U_P_SIGNAL, quantiser
+from drivers.profile import Quantisers, shipped_quantisers
 from rigctl.control.controller import ControlOutput
 from rigctl.control.registry import Controller, make_controller
 from rigctl.names import ALPHA_M, DP, OMEGA_M, X_HAT_SIZE, Measurements
 
 if TYPE_CHECKING:
     from rigctl.params import Scenario
-
-_Q_U_P, _Q_U_M = quantiser(U_P_SIGNAL), quantiser(U_M_SIGNAL)
 
 
 def scenario_controller(
@@ -44,11 +43,6 @@ def rearm_estimate(alpha_m: float, measured: Measurements) -> np.ndarray:
     return x
 
 
-def quantised_u_m(u_m_v: float) -> float:
-    """u_M as SERVO_M_CMD carries it (the DBC's range and resolution)."""
-    return _Q_U_M(u_m_v)
-
-
 @dataclass(frozen=True)
 class ControlTick:
     """Tick k: its inputs, the controller's internals and the commands."""
@@ -57,20 +51,21 @@ class ControlTick:
     t_s: float  # k·T_s, the scenario's clock
     tau_ref_nm: float  # the scenario's references at t_s
     alpha_m_ref: float
-    measured: Measurements  # as the controller got them (DBC-quantised)
+    measured: Measurements  # as the controller got them (quantised by the bus)
     output: ControlOutput
+    quantisers: Quantisers  # the rig profile's: what its command frames carry
 
     # Quantised on first use: a non-finite command has no DBC value, and the runtime
     # judges it (a NUMERICAL fault) before anything is sent.
     @cached_property
     def u_p_sent_v(self) -> float:
-        """u_P as SERVO_P_CMD carries it."""
-        return _Q_U_P(self.output.u_p_v)
+        """u_P as the profile's command frame carries it."""
+        return self.quantisers.u_p_v(self.output.u_p_v)
 
     @cached_property
     def u_m_sent_v(self) -> float:
-        """u_M as SERVO_M_CMD carries it."""
-        return _Q_U_M(self.output.u_m_v)
+        """u_M as the profile's command frame carries it."""
+        return self.quantisers.u_m_v(self.output.u_m_v)
 
     def row(self) -> tuple[float, ...]:
         """The tick's CONTROL_COLUMNS (rigctl.names), the commands as sent; plain floats
@@ -83,7 +78,13 @@ class ControlTick:
                 o.w_nm_s, o.u_m_wanted_v)  # fmt: skip
 
 
-def control_tick(ctrl: Controller, sc: Scenario, k: int, measured: Measurements) -> ControlTick:
+def control_tick(
+    ctrl: Controller,
+    sc: Scenario,
+    k: int,
+    measured: Measurements,
+    quantisers: Quantisers | None = None,
+) -> ControlTick:
     """Tick ``k`` of scenario ``sc``: the references at k·T_s and one step of ``ctrl``
     (which advances its observer, integrator and filters by one tick).
 
@@ -97,6 +98,9 @@ def control_tick(ctrl: Controller, sc: Scenario, k: int, measured: Measurements)
         The tick; t = k·T_s [s].
     measured : Measurements
         Δp [Pa], ω_M [rad/s], ω_P [rad/s] as received.
+    quantisers : Quantisers, optional
+        The rig profile's (drivers.profile), by which the commands are quantised as its
+        frames carry them; the shipped layout's by default.
 
     Returns
     -------
@@ -111,4 +115,5 @@ def control_tick(ctrl: Controller, sc: Scenario, k: int, measured: Measurements)
     t = k * sc.t_s_s
     tau_ref, alpha_ref = sc.tau_m_ref_nm(t), sc.alpha_m_ref(t)
     out = ctrl.step(*measured, tau_ref, alpha_ref)
-    return ControlTick(k, t, tau_ref, alpha_ref, measured, out)
+    q = shipped_quantisers() if quantisers is None else quantisers
+    return ControlTick(k, t, tau_ref, alpha_ref, measured, out, q)

@@ -17,14 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.codec import (
-    DP_SIGNAL,
-    OMEGA_M_SIGNAL,
-    OMEGA_P_SIGNAL,
-    U_M_SIGNAL,
-    U_P_SIGNAL,
-    quantiser,
-)
+from drivers.profile import shipped_quantisers
 from rigctl.identify.sequence import Limits, Segment, commands, number, parse_segments
 from rigctl.params import CONFIG_DIR, T_S_RANGE_S, ConfigError, RigParams, read_toml
 from rigctl.recording.reader import Recording, RecordingError
@@ -116,8 +109,7 @@ def load_experiment(path: Path = DEFAULT_EXPERIMENT) -> Experiment:
 def run_on_plant(exp: Experiment, plant_params: RigParams, seed: int) -> IdentData:
     """The experiment on the virtual plant in virtual time: its sensors (with their noise)
     and commands quantised by the DBC, as over the bus."""
-    q_dp, q_om, q_op = quantiser(DP_SIGNAL), quantiser(OMEGA_M_SIGNAL), quantiser(OMEGA_P_SIGNAL)
-    q_up, q_um = quantiser(U_P_SIGNAL), quantiser(U_M_SIGNAL)
+    q = shipped_quantisers()
     u = exp.commands()
     # at rest, each servo at the position its first command holds
     first = (u[0, 0] * plant_params.k_p_per_v, u[0, 1] * plant_params.k_m_per_v)
@@ -126,8 +118,8 @@ def run_on_plant(exp: Experiment, plant_params: RigParams, seed: int) -> IdentDa
     rows = np.empty((len(u), 5))
     for k, (u_p, u_m, omega_p) in enumerate(u):
         dp, om = plant.measure()
-        sent = (q_up(u_p), q_um(u_m))
-        rows[k] = (*sent, q_op(omega_p), q_dp(dp), q_om(om))
+        sent = (q.u_p_v(u_p), q.u_m_v(u_m))
+        rows[k] = (*sent, q.omega_p_rad_per_s(omega_p), q.dp_pa(dp), q.omega_m_rad_per_s(om))
         plant.step(sent[0], sent[1], omega_p, exp.t_s_s)
     return IdentData(f"{exp.source} on the virtual plant (seed {seed})", exp.t_s_s,
                      *rows.T)  # fmt: skip

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from rigctl.params import ConfigError
+from rigctl.params import ConfigError, finite_number
 
 SEGMENT_KEYS = frozenset({"s", "u_p_v", "u_m_v", "ramp", "chirp_v", "chirp_hz"})
 
@@ -52,10 +52,11 @@ def number(
     value = table.get(key)
     if value is None and not required:
         return None
-    if isinstance(value, bool) or not isinstance(value, int | float) or not lo <= value <= hi:
+    number = finite_number(value)
+    if number is None or not lo <= number <= hi:
         problems.append(f"{where}.{key}: {value!r} is not a number in [{lo:g}, {hi:g}]")
         return None
-    return float(value)
+    return number
 
 
 def parse_segments(items: Any, where: str) -> tuple[Segment, ...]:

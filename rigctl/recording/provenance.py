@@ -16,10 +16,14 @@ import platform
 import subprocess
 from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from rigctl.params import Scenario, read_toml
+
+if TYPE_CHECKING:
+    from drivers.profile import Profile
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -40,6 +44,19 @@ def config_files(scenario_path: Path) -> tuple[str, dict[str, str]]:
     # relative to the top file, with load_scenario's defaults (a base's keys merge into it)
     top = scenario_path.parent
     files = [*chain, top / (rig or "../rig.toml"), top / (controller or "../controller.toml")]
+    return _in_one_tree(files)
+
+
+def profile_files(profile: Profile) -> tuple[str, dict[str, str]]:
+    """The rig profile's TOML and its DBC as (the profile's name, {name: text}), in their
+    layout relative to the directory that holds both (the profile names its DBC by a
+    relative path)."""
+    return _in_one_tree([profile.source, profile.dbc])
+
+
+def _in_one_tree(files: list[Path]) -> tuple[str, dict[str, str]]:
+    """The first file's name and every file's text, each named by its path relative to
+    the directory that holds them all."""
     resolved = [p.resolve() for p in files]
     common = resolved[0].parent
     while not all(p.is_relative_to(common) for p in resolved):

@@ -18,6 +18,7 @@ from mcap.records import Channel, Footer, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import MCAP0_MAGIC
 
+from drivers.profile import Profile, ProfileError, load_profile, shipped_profile
 from rigctl.errors import RigctlError
 from rigctl.params import Scenario, load_scenario
 from rigctl.recording.provenance import resolved_config
@@ -120,16 +121,36 @@ def _first_difference(a: Any, b: Any, where: str = "") -> str:
     return f"{where or 'value'}: recorded {b!r}, rebuilt {a!r}"
 
 
+def _written_out(rec: Recording, files: dict[str, str], tmp: str) -> None:
+    """The recorded files in ``tmp``, in their recorded layout."""
+    for name, text in files.items():
+        target = Path(tmp, _safe_name(rec.path, name))
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_text(text)
+
+
+def recorded_profile(rec: Recording) -> Profile:
+    """The rig profile the run spoke, rebuilt from its recorded TOML and DBC texts; the
+    shipped layout for a recording that holds none (made before profiles were recorded)."""
+    if "rigctl.profile" not in rec.metadata:
+        return shipped_profile()
+    name = rec.meta("rigctl.run").get("profile_file", "")
+    with tempfile.TemporaryDirectory(prefix="rigctl-replay-") as tmp:
+        _written_out(rec, rec.meta("rigctl.profile"), tmp)
+        try:
+            profile = load_profile(Path(tmp, _safe_name(rec.path, name)))
+        except ProfileError as exc:
+            raise RecordingError(f"{rec.path}: the recorded rig profile: {exc}") from None
+    return dataclasses.replace(profile, source=Path(name), dbc=Path(profile.dbc.name))
+
+
 def recorded_scenario(rec: Recording) -> Scenario:
     """The scenario of the run, rebuilt by ``load_scenario`` from the recorded TOML texts
     (in a temporary directory, in their recorded layout) and checked against the run's
     resolved values."""
     run, files = rec.meta("rigctl.run"), rec.meta("rigctl.config")
     with tempfile.TemporaryDirectory(prefix="rigctl-replay-") as tmp:
-        for name, text in files.items():
-            target = Path(tmp, _safe_name(rec.path, name))
-            target.parent.mkdir(parents=True, exist_ok=True)
-            target.write_text(text)
+        _written_out(rec, files, tmp)
         scenario = load_scenario(Path(tmp, _safe_name(rec.path, run["scenario_file"])))
     # the controller may have been chosen by --controller, not by the files
     recorded_name = json.loads(run["resolved_config"]).get("controller_name", "full")

@@ -26,14 +26,13 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import can
-from cantools.database.can import Database
 from cantools.database.errors import DecodeError
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
-from drivers.codec import load_database
+from drivers.profile import Profile, shipped_profile
 from rigctl.params import Scenario
-from rigctl.recording.provenance import config_files, run_metadata
+from rigctl.recording.provenance import config_files, profile_files, run_metadata
 from rigctl.recording.schema import (
     FRAME_SCHEMA,
     FRAME_TOPICS,
@@ -70,20 +69,23 @@ class _McapWriter:
         lockstep: bool,
         run_info: Mapping[str, str],
         flush_s: float,
-        db: Database | None = None,
+        profile: Profile | None = None,
     ) -> None:
         self._stream = stream
         self._t_s_s = scenario.t_s_s
         self._lockstep = lockstep
         self._flush_s = flush_s
         self._origin_ns = time.time_ns()  # the scenario clock's t = 0 (lockstep, sim)
-        self._db = load_database() if db is None else db  # the rig profile's frames
+        profile = shipped_profile() if profile is None else profile
+        self._db = profile.db  # the frames are decoded by the rig profile's DBC
         w = self._writer = Writer(stream, chunk_size=256 * 1024, compression=CompressionType.LZ4)
         w.start(profile="", library="rigctl")
         scenario_file, texts = config_files(scenario.source)
         w.add_metadata("rigctl.config", texts)
+        profile_file, profile_texts = profile_files(profile)
+        w.add_metadata("rigctl.profile", profile_texts)  # what replay decodes and quantises by
         clock = {"log_time": "scenario clock" if lockstep else "wall clock",
-                 "clock_origin_ns": str(self._origin_ns)}  # fmt: skip
+                 "clock_origin_ns": str(self._origin_ns), "profile_file": profile_file}  # fmt: skip
         run = run_metadata(scenario, scenario_file, lockstep, {**clock, **run_info})
         w.add_metadata("rigctl.run", run)
         schemas: dict[str, int] = {}
@@ -242,15 +244,15 @@ class McapSink:
         run_info: Mapping[str, str] | None = None,
         flush_s: float = 0.25,
         capacity: int = 1 << 16,
-        db: Database | None = None,
+        profile: Profile | None = None,
     ) -> None:
-        """``db``: the DBC whose messages the frames are decoded by (the rig profile's;
-        the shipped layout's by default)."""
+        """``profile``: the rig profile the run speaks (the shipped layout by default): its
+        DBC decodes the frames, and its files are recorded for replay."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         stream = open(self.path, "wb")  # noqa: SIM115 (closed by the writer's close)
         try:
-            writer = _McapWriter(stream, scenario, lockstep, run_info or {}, flush_s, db)
+            writer = _McapWriter(stream, scenario, lockstep, run_info or {}, flush_s, profile)
         except BaseException:
             stream.close()
             raise

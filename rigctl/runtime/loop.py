@@ -35,6 +35,7 @@ import numpy as np
 
 from drivers.codec import SYNC_HELLO
 from rigctl.control.dare import DareError
+from rigctl.control.registry import Controller
 from rigctl.control.tick import (
     control_tick,
     rearm_estimate,
@@ -229,11 +230,16 @@ class ControlLoop:
     spin_s : float
         Real time: the last ``spin_s`` [s] before each deadline are spent polling the bus
         without sleeping, so the tick starts within microseconds of it (0: sleep until it).
+    controller : Controller, optional
+        Instead of the scenario's (rigctl.control.registry): e.g. a jog's sequence player
+        (rigctl.control.jog); not with ``wait_rearm``.
+    dp_abort_pa : float
+        A measured |Δp| [Pa] beyond it is a DP_LIMIT safe stop (default: none).
 
     Raises
     ------
     ValueError
-        A ``rig_timeout_s`` that is not finite and > 0.
+        A ``rig_timeout_s`` that is not finite and > 0; a ``controller`` with ``wait_rearm``.
 
     Notes
     -----
@@ -260,7 +266,11 @@ class ControlLoop:
         rig_timeout_s: float = 10.0,
         sink: Sink | None = None,
         spin_s: float = 0.0,
+        controller: Controller | None = None,
+        dp_abort_pa: float = math.inf,
     ) -> None:
+        if controller is not None and wait_rearm:
+            raise ValueError("a given controller cannot be re-armed (it is not the scenario's)")
         if not (math.isfinite(rig_timeout_s) and rig_timeout_s > 0.0):
             raise ValueError(f"rig timeout {rig_timeout_s!r} s: must be finite and > 0")
         if not (0.0 <= spin_s < scenario.t_s_s):
@@ -280,14 +290,17 @@ class ControlLoop:
             sensor_specs(rig.codec), MonitorLimits.of(scenario.t_s_s, scenario.safety)
         )
         rig.monitor = self.monitor
-        self.controller = scenario_controller(scenario)
+        self.controller = scenario_controller(scenario) if controller is None else controller
+        self.dp_abort_pa = dp_abort_pa
         self.state = SafetyState.INIT
         self.cause = Cause.NONE
         self.stats = TickStats()
         self.trace = Trace(scenario.ticks if keep_trace else 0)
         self.transitions: list[StateChange] = []
+        self.quantisers = rig.codec.quantisers()  # the commands as the profile's frames hold them
         self.safe_stop = SafeStop(scenario.safety.safe_ramp_u_p_v_per_s, scenario.t_s_s,
-                                  scenario.model.k_m_per_v, scenario.alpha_m_ref(0.0))  # fmt: skip
+                                  scenario.model.k_m_per_v, scenario.alpha_m_ref(0.0),
+                                  self.quantisers.u_m_v)  # fmt: skip
         # what failed on the way to the safe state (a bus that refused the safe frames, a
         # telemetry sink that raised): reported in the outcome, never raised
         self.safe_path_errors: list[str] = []
@@ -382,7 +395,8 @@ class ControlLoop:
         sc = self.scenario
         try:
             tick = control_tick(copy.deepcopy(self.controller), sc, 0,
-                                Measurements(0.0, 0.0, sc.omega_p_rad_per_s(0.0)))  # fmt: skip
+                                Measurements(0.0, 0.0, sc.omega_p_rad_per_s(0.0)),
+                                self.quantisers)  # fmt: skip
             _ = tick.u_p_sent_v, tick.u_m_sent_v  # the quantisers' first calls, too
         except CONTROLLER_ERRORS as exc:
             raise SafetyFault(Cause.NUMERICAL, f"warm-up step failed: {exc}") from exc
@@ -415,7 +429,7 @@ class ControlLoop:
         if measured is None:
             measured = self._read(now)
         try:
-            tick = control_tick(self.controller, sc, k, measured)
+            tick = control_tick(self.controller, sc, k, measured, self.quantisers)
         except CONTROLLER_ERRORS as exc:
             raise SafetyFault(Cause.NUMERICAL, f"controller failed: {exc}") from exc
         out = tick.output
@@ -434,8 +448,14 @@ class ControlLoop:
                                                           self.state)  # fmt: skip
 
     def _read(self, now: float) -> Measurements:
-        """The newest valid samples; SafetyFault from the monitor."""
-        return Measurements(*self.monitor.check(now, by_ticks=self.lockstep))
+        """The newest valid samples; SafetyFault from the monitor, or for a |Δp| beyond
+        the abort limit."""
+        measured = Measurements(*self.monitor.check(now, by_ticks=self.lockstep))
+        if abs(measured.dp_pa) > self.dp_abort_pa:
+            dp_mpa, limit_mpa = 1e-6 * abs(measured.dp_pa), 1e-6 * self.dp_abort_pa
+            raise SafetyFault(Cause.DP_LIMIT, f"|Δp| {dp_mpa:.2f} MPa beyond the abort limit "
+                                              f"{limit_mpa:.2f} MPa")  # fmt: skip
+        return measured
 
     # ----------------------------------------------------------------- safe stop
 

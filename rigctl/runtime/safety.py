@@ -10,11 +10,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from rigctl.control.tick import quantised_u_m
+from drivers.profile import shipped_quantisers
 from rigctl.errors import RigctlError
 from rigctl.names import ALPHA_M, ALPHA_P, DP, OMEGA_M
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from rigctl.control.controller import ControlOutput
     from rigctl.params import RigParams
 
@@ -57,6 +59,8 @@ class Cause(enum.IntEnum):
     NUMERICAL = 5  # observer or SDRE failure, or an implausible estimate
     BUS_ERROR = 6
     SECOND_SENDER = 7  # another node sends with the controller's or a sensor's frame id
+    DP_LIMIT = 8  # a measured |Δp| beyond the run's abort limit (a jog's dp_abort_pa)
+    DEADMAN = 9  # a jog's operator stopped confirming (rigctl jog --deadman-s)
     INTERNAL = 70  # a defect of rigctl itself (sysexits' EX_SOFTWARE), caught in the loop
 
 
@@ -113,13 +117,22 @@ class SafeStop:
         The bent-axis servo's gain [1/V], from angle to u_M.
     alpha_m : float
         The bent-axis angle held until the first plausible estimate (normalised).
+    quantise_u_m : callable, optional
+        u_M [V] as the rig profile's command frame carries it (the shipped layout's by
+        default), so that the safe u_M is exactly what goes on the bus.
     """
 
     def __init__(
-        self, ramp_u_p_v_per_s: float, t_s_s: float, k_m_per_v: float, alpha_m: float
+        self,
+        ramp_u_p_v_per_s: float,
+        t_s_s: float,
+        k_m_per_v: float,
+        alpha_m: float,
+        quantise_u_m: Callable[[float], float] | None = None,
     ) -> None:
         self._step_v = ramp_u_p_v_per_s * t_s_s
         self._k_m_per_v = k_m_per_v
+        self._quantise_u_m = shipped_quantisers().u_m_v if quantise_u_m is None else quantise_u_m
         self.u_p_v = 0.0  # the ramping safe u_P, from the last u_P sent
         self.alpha_m = alpha_m  # the last estimate of α_M that passed the plausibility check
         self._last: tuple[int, float] | None = None  # (tick, u_P) of the last safe commands
@@ -142,7 +155,7 @@ class SafeStop:
         step = self._step_v
         self.u_p_v = 0.0 if step == 0.0 or abs(u_p) <= step else u_p - step * np.sign(u_p)
         self._last = (tick, self.u_p_v)
-        return self.u_p_v, quantised_u_m(self.alpha_m / self._k_m_per_v)
+        return self.u_p_v, self._quantise_u_m(self.alpha_m / self._k_m_per_v)
 
     @property
     def at_zero(self) -> bool:

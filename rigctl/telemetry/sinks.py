@@ -63,9 +63,15 @@ def add_telemetry_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def open_sink(args: argparse.Namespace, scenario: Scenario, profile: Profile | None = None) -> Sink:
+def open_sink(
+    args: argparse.Namespace,
+    scenario: Scenario,
+    profile: Profile | None = None,
+    run_info: dict[str, str] | None = None,
+) -> Sink:
     """The sinks ``args`` ask for (NullSink if none); close it after the run; a recording
-    decodes the frames by ``profile``'s DBC and names the profile. Raises ConfigError for
+    decodes the frames by ``profile``'s DBC and records its files, and ``run_info`` with
+    the run's metadata. Raises ConfigError for
     a malformed ``--rerun``, RerunError/OSError if a sink cannot open."""
     sinks: list[Sink] = []
     rerun_mode = None
@@ -80,13 +86,11 @@ def open_sink(args: argparse.Namespace, scenario: Scenario, profile: Profile | N
         # rigctl sim runs in virtual time: no deadlines, as in lockstep
         simulated = getattr(args, "command", None) == "sim"
         lockstep = simulated or bool(getattr(args, "lockstep", False))
-        run_info = {"mode": "simulation"} if simulated else {}
+        run_info = ({"mode": "simulation"} if simulated else {}) | (run_info or {})
         if getattr(args, "bus", None):
             run_info["bus"] = str(args.bus)
-        if profile is not None:
-            run_info["profile"] = str(profile.source)
-        db = None if profile is None else profile.db
-        sinks.append(McapSink(args.record, scenario, lockstep=lockstep, run_info=run_info, db=db))
+        sinks.append(McapSink(args.record, scenario, lockstep=lockstep, run_info=run_info,
+                              profile=profile))  # fmt: skip
     if rerun_mode is not None:
         try:
             sinks.append(RerunSink(rerun_mode, args.rerun_recording_id, scenario))
