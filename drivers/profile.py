@@ -35,7 +35,7 @@ from cantools.database.can import Database
 
 from drivers.codec import Frame, FrameCodec, FrameSpec, SignalQuantiser
 from rigctl.errors import RigctlError
-from rigctl.params import finite_number
+from rigctl.numbers import finite_number
 
 if TYPE_CHECKING:
     import can

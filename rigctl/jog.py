@@ -28,56 +28,19 @@ and tick, for ``rigctl identify --from``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-import numpy as np
-
 from rigctl import preflight
-from rigctl.identify.experiment import Experiment, load_experiment
-from rigctl.params import ConfigError, Reference, Scenario
+from rigctl.identify.plan import jog_scenario, load_experiment, passes
+from rigctl.params import ConfigError
 from rigctl.runtime.safety import Cause, SafetyFault
 
 DEFAULT_DEADMAN_S = 2.0
 DEADMAN_RANGE_S = (0.2, 30.0)
-
-
-def jog_scenario(base: Scenario, exp: Experiment) -> tuple[Scenario, np.ndarray]:
-    """The scenario a jog of ``exp`` runs (``base``'s rig, weights, safety, plant, seed
-    and faults; the sequence's tick, duration and pump speeds) and its (ticks, 2)
-    commands u_P, u_M [V]."""
-    u = exp.commands()
-    t_s = exp.t_s_s
-    # the pump speed of each pass, changing within one tick between passes
-    knots, values = [0.0], [float(u[0, 2])]
-    for k in np.flatnonzero(np.diff(u[:, 2])) + 1:
-        knots += [(k - 1) * t_s, k * t_s]
-        values += [float(u[k - 1, 2]), float(u[k, 2])]
-    p = base.model
-    # the motor angle the first u_M holds: the rig's start and the safe u_M until the
-    # observer's first plausible estimate
-    alpha_m0 = min(max(float(u[0, 1]) * p.k_m_per_v, p.eps_m), 1.0)
-    scenario = dataclasses.replace(
-        base,
-        name=f"jog {exp.source.stem}",
-        duration_s=len(u) * t_s,
-        t_s_s=t_s,
-        alpha_m_ref=Reference.constant(alpha_m0),
-        tau_m_ref_nm=Reference.constant(0.0),
-        omega_p_rad_per_s=Reference(tuple(knots), tuple(values)),
-        controller_name="jog",
-    )
-    return scenario, u[:, :2]
-
-
-def passes(exp: Experiment) -> list[tuple[float, float]]:
-    """(start [s], ω_P [rad/s]) of each pass of the sequence."""
-    n = len(exp.commands()) // len(exp.omega_p_rad_per_s)
-    return [(i * n * exp.t_s_s, w) for i, w in enumerate(exp.omega_p_rad_per_s)]
 
 
 class Deadman:
@@ -117,7 +80,7 @@ class Deadman:
 def run(args: argparse.Namespace) -> int:
     """The ``jog`` subcommand."""
     from drivers.bus import is_hardware
-    from rigctl.cli import run_on_bus
+    from rigctl.bus_run import run_on_bus
     from rigctl.control.jog import SequencePlayer
 
     problems = preflight.outputs(args)
@@ -154,7 +117,8 @@ def run(args: argparse.Namespace) -> int:
                       dp_abort_pa=exp.dp_abort_pa, run_info=info)  # fmt: skip
 
 
-def register(subparsers: argparse._SubParsersAction, add_bus_arguments: Callable) -> None:
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from rigctl.bus_run import add_bus_arguments
     from rigctl.params import CONFIG_DIR
 
     p = subparsers.add_parser(

@@ -31,6 +31,7 @@ import numpy as np
 from drivers.codec import DP_SIGNAL, OMEGA_M_SIGNAL, OMEGA_P_SIGNAL, U_M_SIGNAL, U_P_SIGNAL
 from drivers.codec import signal as dbc_signal
 from rigctl.errors import RigctlError
+from rigctl.numbers import finite_number
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
@@ -309,13 +310,6 @@ def out_of_range_values(target: str) -> tuple[tuple[float, float], tuple[float, 
     raw_hi = 2 ** (sig.length - 1 if sig.is_signed else sig.length) - 1
     held = (raw_lo * sig.scale + sig.offset, raw_hi * sig.scale + sig.offset)
     return (float(sig.minimum), float(sig.maximum)), held, sig.unit or ""
-
-
-def finite_number(value: Any) -> float | None:
-    """``value`` as a finite float, None if it is not a finite number (booleans are not)."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return None
-    return float(value) if math.isfinite(value) else None
 
 
 def fault_problems(

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import io
 import itertools
+import os
 import signal
 import subprocess
 import threading
@@ -82,6 +83,20 @@ def _watching(watched: Watched) -> Iterator[None]:
 Rig = tuple[threading.Thread, threading.Event]
 
 
+@contextlib.contextmanager
+def _scheduling_kept() -> Iterator[None]:
+    """The calling thread's scheduling as before the block: a command run in real time
+    (virtual-rig, rigctl run) takes SCHED_FIFO and a CPU for its process, which here is
+    the test run's; left so, its main thread would starve every later test's threads
+    (and threads it starts, BLAS's spinning workers among them, inherit the policy)."""
+    policy, param, cpus = os.sched_getscheduler(0), os.sched_getparam(0), os.sched_getaffinity(0)
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, policy, param)
+        os.sched_setaffinity(0, cpus)
+
+
 def watch(command: Callable[[list[str]], int], argv: list[str], channel: str,
           rig: Rig | None = None) -> Watched:  # fmt: skip
     """Run ``command(argv)`` (rigctl.cli.main or virtual_rig.cli.main) with stdout and stderr
@@ -92,7 +107,8 @@ def watch(command: Callable[[list[str]], int], argv: list[str], channel: str,
     out, err = io.StringIO(), io.StringIO()
     watched = Watched(0, "", "")
     try:
-        with _watching(watched), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        with (_watching(watched), _scheduling_kept(), contextlib.redirect_stdout(out),
+              contextlib.redirect_stderr(err)):  # fmt: skip
             if rig is not None:
                 rig[0].start()
             try:

@@ -1,3 +1,4 @@
+import os
 from pathlib import Path
 
 import pytest
@@ -25,3 +26,20 @@ def tmp_configs(tmp_path: Path) -> Path:
     dst = tmp_path / "configs"
     shutil.copytree(CONFIG_DIR, dst)
     return dst
+
+
+@pytest.fixture(autouse=True)
+def _no_real_time_left_behind():
+    """No test leaves a thread of the test run at a real-time policy: such a thread (or a
+    main thread a command switched to SCHED_FIFO in-process) starves the threads of every
+    later test, whose timing then fails far from the cause."""
+    yield
+    left = []
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            policy = os.sched_getscheduler(int(tid))
+        except OSError:  # the thread ended meanwhile
+            continue
+        if policy not in (os.SCHED_OTHER, os.SCHED_BATCH, os.SCHED_IDLE):
+            left.append(int(tid))
+    assert not left, f"threads {left} left at a real-time scheduling policy"

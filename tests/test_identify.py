@@ -12,8 +12,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rigctl.cli import main
-from rigctl.identify.experiment import from_recording, load_experiment, run_on_plant
+from rigctl.identify.experiment import from_recording, run_on_plant
 from rigctl.identify.fit import FITTED, fit
+from rigctl.identify.plan import load_experiment
 from rigctl.identify.sequence import Limits, commands, parse_segments
 from rigctl.params import ConfigError, load_rig, load_scenario
 from rigctl.recording.reader import read_recording, recorded_scenario

@@ -14,6 +14,7 @@ PACKAGES = ("rigctl", "drivers", "virtual_rig")
 LAYER_OF = {
     "rigctl.names": "base",
     "rigctl.errors": "base",
+    "rigctl.numbers": "base",
     "drivers": "drivers",
     "rigctl.params": "config",
     "rigctl.control": "control",

@@ -17,9 +17,10 @@ from hypothesis import strategies as st
 from drivers.codec import load_database
 from drivers.profile import shipped_quantisers
 from rigctl.control.jog import SequencePlayer
-from rigctl.identify.experiment import from_recording, load_experiment
+from rigctl.identify.experiment import from_recording
 from rigctl.identify.fit import fit
-from rigctl.jog import Deadman, jog_scenario
+from rigctl.identify.plan import jog_scenario, load_experiment
+from rigctl.jog import Deadman
 from rigctl.names import CONTROL_COLUMNS
 from rigctl.params import Fault, load_scenario
 from rigctl.recording.reader import read_recording

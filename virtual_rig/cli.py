@@ -130,8 +130,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _jogged(scenario: Scenario, sequence: Path, problems: list[str]) -> Scenario | None:
-    from rigctl.identify.experiment import load_experiment
-    from rigctl.jog import jog_scenario
+    from rigctl.identify.plan import jog_scenario, load_experiment
     from rigctl.params import ConfigError
 
     try:

@@ -23,12 +23,8 @@ from pathlib import Path
 
 from rigctl import preflight
 from rigctl.errors import writing
-from rigctl.identify.experiment import (
-    DEFAULT_EXPERIMENT,
-    from_recording,
-    load_experiment,
-    run_on_plant,
-)
+from rigctl.identify.experiment import from_recording, run_on_plant
+from rigctl.identify.plan import DEFAULT_EXPERIMENT, load_experiment
 from rigctl.params import CONFIG_DIR, ConfigError, load_rig
 from rigctl.recording.reader import RecordingError, read_recording, recorded_scenario
 

@@ -1,5 +1,6 @@
-"""Identification experiments: what to command (configs/identify.toml), and the data an
-experiment yields, from the virtual plant or from a recording of any run.
+"""Identification experiments: the data an experiment (rigctl.identify.plan, what to
+command) yields, from the virtual plant or from a recording of any run (a jog of it over
+the bus among them).
 
 The default experiment is designed for the model of eq. (9) with only Δp, ω_M and ω_P
 measured (docs/identification.md): at every pump speed, first with the motor at its
@@ -10,40 +11,15 @@ viscous and Coulomb friction) and a chirp (T_uP); then u_M steps at a held u_P (
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from drivers.profile import shipped_quantisers
-from rigctl.identify.sequence import Limits, Segment, commands, number, parse_segments
-from rigctl.params import CONFIG_DIR, T_S_RANGE_S, ConfigError, RigParams, read_toml
+from rigctl.identify.plan import Experiment
+from rigctl.params import RigParams
 from rigctl.recording.reader import Recording, RecordingError
 from virtual_rig.plant import HstPlant
-
-DEFAULT_EXPERIMENT = CONFIG_DIR / "identify.toml"
-
-
-@dataclass(frozen=True)
-class Experiment:
-    """configs/identify.toml: the sequence, run once at every pump speed, within limits."""
-
-    source: Path
-    t_s_s: float
-    omega_p_rad_per_s: tuple[float, ...]
-    limits: Limits
-    segments: tuple[Segment, ...]
-    dp_abort_pa: float  # a run on a rig stops (servos to safe values) beyond this |Δp|
-
-    def commands(self) -> np.ndarray:
-        """(ticks, 3): u_P, u_M, ω_P of the whole experiment, pass after pass."""
-        passes = []
-        for omega_p in self.omega_p_rad_per_s:
-            u = commands(self.segments, self.t_s_s, self.limits, start=(0.0, 0.0))
-            passes.append(np.column_stack((u, np.full(len(u), omega_p))))
-        return np.vstack(passes)
 
 
 @dataclass(frozen=True)
@@ -62,48 +38,6 @@ class IdentData:
     @property
     def samples(self) -> int:
         return len(self.dp_pa)
-
-
-def _required(table: dict[str, Any], key: str, where: str, problems: list[str],
-              lo: float, hi: float) -> float:  # fmt: skip
-    value = number(table, key, where, problems, lo, hi, required=True)
-    return math.nan if value is None else value
-
-
-def load_experiment(path: Path = DEFAULT_EXPERIMENT) -> Experiment:
-    """Read an experiment TOML; one ConfigError listing every problem as file:key."""
-    data = read_toml(path)
-    problems: list[str] = []
-    for key in sorted(data.keys() - {"experiment", "limits", "segment"}):
-        problems.append(f"{path}:{key}: unknown table (experiment, limits, segment)")
-    head, lim = data.get("experiment", {}), data.get("limits", {})
-    where, lw = f"{path}:experiment", f"{path}:limits"
-    t_s = _required(head, "t_s", where, problems, *T_S_RANGE_S)
-    speeds = head.get("omega_p_rad_per_s")
-    if not (isinstance(speeds, list) and speeds and all(
-            isinstance(w, int | float) and not isinstance(w, bool) and 1.0 <= w <= 400.0
-            for w in speeds)):  # fmt: skip
-        problems.append(f"{where}.omega_p_rad_per_s: {speeds!r} is not a list of pump speeds "
-                        "in [1, 400] rad/s")  # fmt: skip
-        speeds = []
-    limits = Limits(
-        u_p_max_v=_required(lim, "u_p_max_v", lw, problems, 0.0, 10.0),
-        u_m_min_v=_required(lim, "u_m_min_v", lw, problems, -10.0, 10.0),
-        u_m_max_v=_required(lim, "u_m_max_v", lw, problems, -10.0, 10.0),
-        u_p_rate_v_per_s=_required(lim, "u_p_rate_v_per_s", lw, problems, 1e-3, 1e4),
-        u_m_rate_v_per_s=_required(lim, "u_m_rate_v_per_s", lw, problems, 1e-3, 1e4),
-    )
-    if limits.u_m_min_v > limits.u_m_max_v:
-        problems.append(f"{lw}.u_m_min_v: {limits.u_m_min_v:g} is above u_m_max_v")
-    dp_abort = _required(lim, "dp_abort_pa", lw, problems, 1e5, 4.5e7)
-    try:
-        segments = parse_segments(data.get("segment"), f"{path}:segment")
-    except ConfigError as exc:
-        problems += exc.problems
-        segments = ()
-    if problems:
-        raise ConfigError(*problems)
-    return Experiment(path, t_s, tuple(float(w) for w in speeds), limits, segments, dp_abort)
 
 
 def run_on_plant(exp: Experiment, plant_params: RigParams, seed: int) -> IdentData:

@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from rigctl.params import ConfigError, finite_number
+from rigctl.numbers import finite_number
+from rigctl.params import ConfigError
 
 SEGMENT_KEYS = frozenset({"s", "u_p_v", "u_m_v", "ramp", "chirp_v", "chirp_hz"})
 
