@@ -117,18 +117,12 @@ def run(args: argparse.Namespace) -> int:
                       dp_abort_pa=exp.dp_abort_pa, run_info=info)  # fmt: skip
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def add_jog_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of a sequence played on a bus: ``rigctl jog``'s, and ``rigctl identify
+    --on-rig``'s (the identification experiment is such a sequence)."""
     from rigctl.bus_run import add_bus_arguments
     from rigctl.params import CONFIG_DIR
 
-    p = subparsers.add_parser(
-        "jog",
-        help="scripted servo commands for commissioning, with the runtime's safety",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("sequence", type=Path, metavar="SEQUENCE",
-                   help="a sequence TOML (configs/jog/*.toml, configs/identify.toml)")  # fmt: skip
     p.add_argument("--scenario", type=Path, default=CONFIG_DIR / "scenarios" / "paper.toml",
                    help="the rig, observer weights and safety settings (default: the "
                         "package's configs/scenarios/paper.toml, references unused)")  # fmt: skip
@@ -139,4 +133,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--unattended", action="store_true",
                    help="no deadman (on a software bus only: vcan, UDP, virtual)")  # fmt: skip
     add_bus_arguments(p)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "jog",
+        help="scripted servo commands for commissioning, with the runtime's safety",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("sequence", type=Path, metavar="SEQUENCE",
+                   help="a sequence TOML (configs/jog/*.toml, configs/identify.toml)")  # fmt: skip
+    add_jog_arguments(p)
     p.set_defaults(func=run)

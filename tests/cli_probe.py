@@ -22,7 +22,9 @@ import can
 
 import drivers.bus
 from rigctl.cli import main as rigctl_main
+from rigctl.params import Scenario
 from virtual_rig.cli import main as rig_main
+from virtual_rig.nodes import VirtualRig
 
 _channels = itertools.count()
 
@@ -62,7 +64,11 @@ def _watching(watched: Watched) -> Iterator[None]:
         watched.realtime_setups += 1
         return "real-time: none (test)"
 
-    def start(argv, *_args, **_kwargs):
+    real_popen = subprocess.Popen
+
+    def start(argv, *args, **kwargs):
+        if list(argv)[:1] in (["git"], ["uname"]):  # a recording's provenance: the
+            return real_popen(argv, *args, **kwargs)  # revision and the machine it ran on
         watched.processes.append(list(argv))
         raise RuntimeError("a process would have started")
 
@@ -81,6 +87,20 @@ def _watching(watched: Watched) -> Iterator[None]:
 
 
 Rig = tuple[threading.Thread, threading.Event]
+
+
+def lockstep_rig(scenario: Scenario, channel: str) -> Rig:
+    """A lockstep virtual rig of ``scenario`` on virtual bus ``channel``, for ``rig=``."""
+    bus = can.Bus(interface="virtual", channel=channel)
+    rig, stop = VirtualRig(bus, scenario), threading.Event()
+
+    def run() -> None:
+        try:
+            rig.run_lockstep(stop=stop.is_set, start_timeout_s=30.0)
+        finally:
+            bus.shutdown()
+
+    return threading.Thread(target=run, daemon=True), stop
 
 
 @contextlib.contextmanager

@@ -31,12 +31,10 @@ import re
 import subprocess
 import sys
 import tempfile
-import threading
 import tomllib
 from pathlib import Path
 from typing import Any
 
-import can
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
@@ -52,7 +50,6 @@ from rigctl.params import (
     load_scenario,
 )
 from rigctl.runtime.safety import Cause
-from virtual_rig.nodes import VirtualRig
 
 from . import cli_probe
 
@@ -380,19 +377,9 @@ SAFETY_EXITS = {int(c) for c in Cause if c != Cause.NONE}
 def rig_thread(example: Example, channel: str) -> cli_probe.Rig | None:
     """A lockstep virtual rig on ``channel`` if the files load (else no rig to run against)."""
     try:
-        scenario = load_scenario(example.scenario)
+        return cli_probe.lockstep_rig(load_scenario(example.scenario), channel)
     except ConfigError:
         return None
-    bus = can.Bus(interface="virtual", channel=channel)
-    rig, stop = VirtualRig(bus, scenario), threading.Event()
-
-    def run() -> None:
-        try:
-            rig.run_lockstep(stop=stop.is_set, start_timeout_s=30.0)
-        finally:
-            bus.shutdown()
-
-    return threading.Thread(target=run, daemon=True), stop
 
 
 def check_command(example: Example, watched: cli_probe.Watched, prog: str,

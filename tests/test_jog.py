@@ -17,12 +17,11 @@ from hypothesis import strategies as st
 from drivers.codec import load_database
 from drivers.profile import shipped_quantisers
 from rigctl.control.jog import SequencePlayer
-from rigctl.identify.experiment import from_recording
-from rigctl.identify.fit import fit
+from rigctl.identify.fit import FITTED
 from rigctl.identify.plan import jog_scenario, load_experiment
 from rigctl.jog import Deadman
 from rigctl.names import CONTROL_COLUMNS
-from rigctl.params import Fault, load_scenario
+from rigctl.params import Fault, load_rig, load_scenario
 from rigctl.recording.reader import read_recording
 from rigctl.recording.writer import McapSink
 from rigctl.runtime.safety import Cause, SafetyFault
@@ -30,7 +29,7 @@ from rigctl.runtime.safety import Cause, SafetyFault
 from . import cli_probe
 from .conftest import SCENARIOS
 from .test_cli import refused
-from .test_identify import PRIOR, drawn_plant
+from .test_identify import drawn_plant
 from .virtual_bus import run_over_virtual_bus
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -145,26 +144,42 @@ def test_a_jog_without_confirmations_stops_on_the_deadman():
     assert len(u_p) == 0 or u_p[-1] == 0.0
 
 
-def test_the_identification_experiment_over_the_bus_identifies_the_plant(tmp_path):
-    """configs/identify.toml jogged on a drawn plant, recorded, then fitted from the
-    recording: within 5 %, as from the experiment in virtual time."""
+def test_identify_on_the_rig_runs_the_experiment_records_and_fits_it(tmp_path):
+    """``rigctl identify --on-rig`` on a virtual rig whose plant is drawn within ±30 %
+    (lockstep, unattended on the software bus): configs/identify.toml jogged over the bus,
+    recorded, fitted; the rig TOML it writes holds every parameter within 5 %."""
     exp = load_experiment(CONFIGS / "identify.toml")
     true = drawn_plant(7)
-    base = dataclasses.replace(PAPER, plant=true)
-    sc, commands = jog_scenario(base, exp)
-    player = SequencePlayer(sc.model, sc.controller, sc.t_s_s, commands, sc.alpha_m_ref(0.0))
-    path = tmp_path / "experiment.mcap"
-    sink = McapSink(path, sc, lockstep=True, run_info={"jog": "identify.toml"})
-    try:
-        _, _, outcome, _ = run_over_virtual_bus(sc, sink, lockstep=True, controller=player,
-                                                dp_abort_pa=exp.dp_abort_pa)  # fmt: skip
-    finally:
-        sink.close()
-    assert outcome.exit_code == 0, outcome
-    result = fit(from_recording(read_recording(path), exp.t_s_s), PRIOR)
-    for e in result.estimates:
-        assert e.verdict == "identified", e
-        assert abs(e.value / getattr(true, e.name) - 1) <= 0.05, e
+    rig_scenario = jog_scenario(dataclasses.replace(PAPER, plant=true), exp)[0]
+    channel = cli_probe.new_channel()
+    toml, rec = tmp_path / "identified.toml", tmp_path / "experiment.mcap"
+    w = cli_probe.rigctl(["identify", "--on-rig", "--bus", f"virtual:{channel}", "--lockstep",
+                          "--unattended", "--record", str(rec), "--rig-toml", str(toml)],
+                         channel, rig=cli_probe.lockstep_rig(rig_scenario, channel))  # fmt: skip
+    assert w.code == 0, w.stderr
+    assert f"recorded in {rec}" in w.stdout
+    assert read_recording(rec).meta("rigctl.run")["jog"] == str(CONFIGS / "identify.toml")
+    identified = load_rig(toml)
+    for name in FITTED:
+        assert abs(getattr(identified, name) / getattr(true, name) - 1) <= 0.05, name
+
+
+def test_identify_on_the_rig_is_refused_without_a_recording_and_fits_nothing_after_a_stop(
+    tmp_path,
+):
+    refused(cli_probe.rigctl(["identify", "--on-rig", "--bus", "virtual:x", "--unattended"]),
+            "--on-rig: needs --record")  # fmt: skip
+    refused(cli_probe.rigctl(["identify", "--simulate", "--record", str(tmp_path / "r.mcap")]),
+            "--record: only with --on-rig")  # fmt: skip
+    # no rig on the bus: the jog's own exit (no sensor frames: not armed), no fit
+    toml = tmp_path / "identified.toml"
+    w = cli_probe.rigctl(["identify", "--on-rig", "--bus", "virtual:nobody", "--lockstep",
+                          "--unattended", "--rig-timeout", "0.5", "--record",
+                          str(tmp_path / "r.mcap"), "--rig-toml", str(toml)])  # fmt: skip
+    assert w.code == Cause.RIG_LOST, w
+    assert "not armed within 0.5 s" in w.stderr
+    assert "did not end normally (exit 3): nothing fitted" in w.stderr
+    assert not toml.exists()
 
 
 def test_a_bad_sequence_is_refused_with_file_and_key(tmp_path):

@@ -144,6 +144,15 @@ def recorded_profile(rec: Recording) -> Profile:
     return dataclasses.replace(profile, source=Path(name), dbc=Path(profile.dbc.name))
 
 
+def recorded_period_s(rec: Recording) -> float:
+    """The run's tick T_s as it ran, from its resolved values: any run's, a jog's among them
+    (whose scenario, the sequence's, the recorded config files alone do not rebuild)."""
+    try:
+        return float(json.loads(rec.meta("rigctl.run")["resolved_config"])["t_s_s"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise RecordingError(f"{rec.path}: rigctl.run: no resolved t_s_s ({exc!r})") from exc
+
+
 def recorded_scenario(rec: Recording) -> Scenario:
     """The scenario of the run, rebuilt by ``load_scenario`` from the recorded TOML texts
     (in a temporary directory, in their recorded layout) and checked against the run's
