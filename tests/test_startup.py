@@ -319,7 +319,8 @@ def test_the_rig_resumes_its_cycle_after_a_stall_without_a_burst(paper, caplog):
     stalls = [r.getMessage() for r in caplog.records if "stalled" in r.getMessage()]
     assert len(stalls) == 1, stalls
     m = re.fullmatch(r"the cycle stalled at (\S+) s: (\d+) plant steps fell due at once \(in it "
-                     r"(\S+) ms of CPU, \d+ page faults, \d+ involuntary switches\)", stalls[0])  # fmt: skip
+                     r"(\S+) ms of CPU, \d+ page faults, \d+ involuntary switches\); the "
+                     r"controller's last heartbeat: tick -1", stalls[0])  # fmt: skip
     assert m, stalls[0]
     assert 0.0 < float(m.group(1)) < 1.5 and int(m.group(2)) >= 25  # 300 ms: 30 steps
     assert float(m.group(3)) < 100.0  # of the 300 ms

@@ -1,6 +1,7 @@
 """Virtual rig and controller as two processes over python-can's UDP multicast, in a
 private network namespace with loopback alone (nothing leaves the host)."""
 
+import re
 import sys
 
 import can
@@ -43,21 +44,51 @@ def test_lockstep_over_udp_equals_simulation(tmp_path):
 STALL_S = 0.020
 RECOVERY_S = 1.0
 MAX_STALLS = 2
+# The virtual rig stands in for the hardware, and on this VM its process can be held for
+# ~100 ms too (seen: 94-110 ms, once in 10-20 runs with the other core busy; its log line
+# says so). Sensors silent that long are a lost rig by the spec (2 ticks), so the run ends
+# in RIG_LOST, rightly. Such a run is judged on that: the stop is the rig's own stall (its
+# log line: at least STALE_STEPS plant steps, while the controller's last heartbeat it had
+# heard was 3 or 4 ticks before the RIG_LOST tick K, derived below), and the ticks before
+# the stall track within the same margin.
+STALE_STEPS = 9  # no frame for > 100 ms: the rig stalled for > 90 ms (one 10 ms cycle less)
+STALL_LINE = re.compile(r"the cycle stalled at (\S+) s: (\d+) plant steps fell due at once "
+                        r"\(.*\); the controller's last heartbeat: tick (-?\d+)")  # fmt: skip
+RIG_LOST_LINE = re.compile(r"rigctl: error: RIG_LOST at tick (\d+): \w+ \(0x[0-9A-F]+\) "
+                           r"without a new valid frame for 2 ticks")  # fmt: skip
+
+
+def rig_stall_before(logs: str, tick: int) -> str | None:
+    """The rig's stall line that explains RIG_LOST at ``tick`` K, if there is one.
+
+    RIG_LOST at K is the first tick whose newest frame f is more than 2 ticks old, so
+    t_(K-1) - f <= 2 T_s: f lies in [t_(K-3), t_(K-2)), and the stall began right after it.
+    The rig had then heard the heartbeat of tick K-3 (sent at t_(K-3)), or K-4 if K-3's
+    was still unread in its socket; never K-2's, sent after f."""
+    for m in STALL_LINE.finditer(logs):
+        if int(m.group(2)) >= STALE_STEPS and tick - 4 <= int(m.group(3)) <= tick - 3:
+            return m.group(0)
+    return None
 
 
 def test_realtime_over_udp_tracks_within_margin_of_simulation(tmp_path):
     """30 s of the paper scenario at 20 Hz. Margin against the in-process simulation: the
     asynchronous 10 ms sensor cycle and plant step add up to 20 ms of dead time, which on
     the reference's RMS slope is the extra torque error allowed, plus 20 % for another
-    noise realisation. Ticks after a machine stall are judged apart (STALL_S)."""
+    noise realisation. Ticks after a machine stall are judged apart (STALL_S); a run that
+    the rig's own stall ended is judged on its stop and the ticks before (STALE_STEPS)."""
     path = SCENARIOS / "paper_30s.toml"
     out = in_netns(rig_and_controller_script("udp_multicast", path, tmp_path, lockstep=False), 300)
     logs = (tmp_path / "ctl.log").read_text() + (tmp_path / "rig.log").read_text()
-    assert out.returncode == 0, logs
+    lost, rig_stall = RIG_LOST_LINE.search(logs), None
+    if out.returncode == Cause.RIG_LOST and lost:
+        rig_stall = rig_stall_before(logs, int(lost.group(1)))
+    assert out.returncode == 0 or rig_stall, logs
     result, run_report = merged_result(path, tmp_path)
     sc = result.scenario
     stats = run_report["scheduler"]
-    assert stats["ticks"] == sc.ticks == 600
+    ticks = int(lost.group(1)) - 4 if rig_stall else sc.ticks  # those before the stall
+    assert stats["ticks"] == sc.ticks == 600 or rig_stall
     for key in (
         "lateness_p50_ms",
         "lateness_p99_ms",
@@ -69,7 +100,7 @@ def test_realtime_over_udp_tracks_within_margin_of_simulation(tmp_path):
     ):
         assert key in stats
     t_s = result.column("t_s")
-    settled = t_s >= 2.0
+    settled = (t_s >= 2.0) & (np.arange(len(t_s)) < ticks)
     logged = ~np.isnan(result.column("tau_true_nm"))
     assert logged[settled].mean() > 0.95  # the rig saw nearly every heartbeat
     lateness = np.load(tmp_path / "ctl.npz")["timing_s"][:, 0]
@@ -83,9 +114,13 @@ def test_realtime_over_udp_tracks_within_margin_of_simulation(tmp_path):
     sim_rms = report(simulate(sc))["torque_rms_error_nm"]
     t = np.arange(2.0, sc.duration_s, 0.01)
     slope_rms = np.sqrt(np.mean(np.gradient([sc.tau_m_ref_nm(x) for x in t], t) ** 2))
-    print(f"real time over UDP: torque RMS {rt_rms:.3f} N·m (sim {sim_rms:.3f}), stalls at "
-          f"{stalls.tolist()} s, {stats}")  # fmt: skip
+    print(f"real time over UDP: torque RMS {rt_rms:.3f} N·m (sim {sim_rms:.3f}) on "
+          f"{int(judged.sum())} ticks, stalls at {stalls.tolist()} s, {stats}")  # fmt: skip
+    if rig_stall:
+        print(f"ended by the rig's own stall, RIG_LOST at tick {lost.group(1)}: {rig_stall}")
     assert len(stalls) <= MAX_STALLS, f"{len(stalls)} ticks woke > {STALL_S * 1e3:g} ms late"
+    if judged.sum() == 0:
+        return  # the rig stalled within the first 2 s: its stop was judged above
     worst = np.argsort(-np.abs(err))[:5]
     assert rt_rms <= 1.2 * sim_rms + slope_rms * 0.020, (
         f"largest errors {err[worst].round(2).tolist()} N·m at {t_s[judged][worst].tolist()} s\n"

@@ -306,6 +306,7 @@ class VirtualRig:
         omega_p = sc.omega_p_rad_per_s(0.0)
         self._publish(omega_p, 0.0)
         usage = resource.getrusage(resource.RUSAGE_THREAD)
+        heard = -1  # the tick of the controller's last heartbeat, for the stall's log line
         while not stop() and (duration_s is None or j * PLANT_STEP_S < duration_s):
             deadline = t0 + (j + 1) * PLANT_STEP_S
             while (remaining := deadline - time.monotonic()) > 0:
@@ -314,11 +315,12 @@ class VirtualRig:
                     frame = self._handle(msg, time.monotonic() - t0)
                     if frame is not None and frame[0] == self._heartbeat:
                         tick = int(frame[1].get("hb_tick", j * PLANT_STEP_S / sc.t_s_s))
+                        heard = tick
                         self.log.record(tick, plant_row(self.plant, omega_p), self._applied())
                         self._controller_stopped(frame[1], time.monotonic() - t0)
             due = max(1, math.floor((time.monotonic() - t0) / PLANT_STEP_S) - j)
             if due > STALL_STEPS:
-                usage = _stalled(usage, due, j * PLANT_STEP_S)
+                usage = _stalled(usage, due, j * PLANT_STEP_S, heard)
             else:
                 usage = resource.getrusage(resource.RUSAGE_THREAD)
             for _ in range(due):
@@ -387,16 +389,20 @@ class VirtualRig:
                     self._status(k)
 
 
-def _stalled(before: resource.struct_rusage, due: int, at_s: float) -> resource.struct_rusage:
+def _stalled(
+    before: resource.struct_rusage, due: int, at_s: float, heard: int
+) -> resource.struct_rusage:
     """Log a stall of the real-time cycle with the thread's CPU time, page faults and
-    context switches in it: little CPU and no involuntary switch say the machine held the
-    thread (on a VM, a first touch of memory can wait tens of ms on the hypervisor)."""
+    context switches in it (little CPU and no involuntary switch say the machine held the
+    thread: on a VM, a first touch of memory can wait tens of ms on the hypervisor), and
+    the controller's tick last heard, which places the stall among the controller's ticks."""
     now = resource.getrusage(resource.RUSAGE_THREAD)
     cpu_ms = (now.ru_utime + now.ru_stime - before.ru_utime - before.ru_stime) * 1e3
     log.warning("the cycle stalled at %.3f s: %d plant steps fell due at once (in it %.1f ms "
-                "of CPU, %d page faults, %d involuntary switches)", at_s, due, cpu_ms,
+                "of CPU, %d page faults, %d involuntary switches); the controller's last "
+                "heartbeat: tick %d", at_s, due, cpu_ms,
                 now.ru_minflt + now.ru_majflt - before.ru_minflt - before.ru_majflt,
-                now.ru_nivcsw - before.ru_nivcsw)  # fmt: skip
+                now.ru_nivcsw - before.ru_nivcsw, heard)  # fmt: skip
     return now
 
 
