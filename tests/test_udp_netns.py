@@ -45,12 +45,12 @@ STALL_S = 0.020
 RECOVERY_S = 1.0
 MAX_STALLS = 2
 # The virtual rig stands in for the hardware, and on this VM its process can be held for
-# ~100 ms too (seen: 94-110 ms, once in 10-20 runs with the other core busy; its log line
-# says so). Sensors silent that long are a lost rig by the spec (2 ticks), so the run ends
-# in RIG_LOST, rightly. Such a run is judged on that: the stop is the rig's own stall (its
-# log line: at least STALE_STEPS plant steps, while the controller's last heartbeat it had
-# heard was 3 or 4 ticks before the RIG_LOST tick K, derived below), and the ticks before
-# the stall track within the same margin.
+# ~100 ms too (seen: 94-146 ms, once in 10-20 runs with the other core busy; its log says
+# so). Sensors silent that long are a lost rig by the spec (2 ticks), so the run ends in
+# RIG_LOST, rightly. Such a run is judged on that: the stop is the rig's own outage (its
+# stall lines: at least STALE_STEPS plant steps in a row, while the controller's last
+# heartbeat it had heard was 3 or 4 ticks before the RIG_LOST tick K, derived below), and
+# the ticks before it track within the same margin.
 STALE_STEPS = 9  # no frame for > 100 ms: the rig stalled for > 90 ms (one 10 ms cycle less)
 STALL_LINE = re.compile(r"the cycle stalled at (\S+) s: (\d+) plant steps fell due at once "
                         r"\(.*\); the controller's last heartbeat: tick (-?\d+)")  # fmt: skip
@@ -58,16 +58,30 @@ RIG_LOST_LINE = re.compile(r"rigctl: error: RIG_LOST at tick (\d+): \w+ \(0x[0-9
                            r"without a new valid frame for 2 ticks")  # fmt: skip
 
 
-def rig_stall_before(logs: str, tick: int) -> str | None:
-    """The rig's stall line that explains RIG_LOST at ``tick`` K, if there is one.
+def rig_outages(logs: str) -> list[tuple[float, int, int]]:
+    """The rig's stall lines as outages (start s, plant steps, last heartbeat heard): a stall
+    that begins at the step where the one before ended is the same outage (the rig went
+    from one to the next without reading a frame, and what it sent between them was late)."""
+    outages: list[tuple[float, int, int]] = []
+    for m in STALL_LINE.finditer(logs):
+        at_s, steps, heard = float(m.group(1)), int(m.group(2)), int(m.group(3))
+        if outages and abs(outages[-1][0] + 0.01 * outages[-1][1] - at_s) < 5e-4:
+            start_s, before, _ = outages.pop()
+            at_s, steps = start_s, before + steps
+        outages.append((at_s, steps, heard))
+    return outages
+
+
+def rig_stall_before(logs: str, tick: int) -> tuple[float, int, int] | None:
+    """The rig's outage that explains RIG_LOST at ``tick`` K, if there is one.
 
     RIG_LOST at K is the first tick whose newest frame f is more than 2 ticks old, so
-    t_(K-1) - f <= 2 T_s: f lies in [t_(K-3), t_(K-2)), and the stall began right after it.
+    t_(K-1) - f <= 2 T_s: f lies in [t_(K-3), t_(K-2)), and the outage began right after it.
     The rig had then heard the heartbeat of tick K-3 (sent at t_(K-3)), or K-4 if K-3's
     was still unread in its socket; never K-2's, sent after f."""
-    for m in STALL_LINE.finditer(logs):
-        if int(m.group(2)) >= STALE_STEPS and tick - 4 <= int(m.group(3)) <= tick - 3:
-            return m.group(0)
+    for outage in rig_outages(logs):
+        if outage[1] >= STALE_STEPS and tick - 4 <= outage[2] <= tick - 3:
+            return outage
     return None
 
 
@@ -102,7 +116,8 @@ def test_realtime_over_udp_tracks_within_margin_of_simulation(tmp_path):
     t_s = result.column("t_s")
     settled = (t_s >= 2.0) & (np.arange(len(t_s)) < ticks)
     logged = ~np.isnan(result.column("tau_true_nm"))
-    assert logged[settled].mean() > 0.95  # the rig saw nearly every heartbeat
+    # the rig saw nearly every heartbeat (none to see when it stalled in the first 2 s)
+    assert not settled.any() or logged[settled].mean() > 0.95
     lateness = np.load(tmp_path / "ctl.npz")["timing_s"][:, 0]
     stalls = t_s[lateness > STALL_S]
     after_stall = np.zeros_like(settled)
@@ -126,6 +141,26 @@ def test_realtime_over_udp_tracks_within_margin_of_simulation(tmp_path):
         f"largest errors {err[worst].round(2).tolist()} N·m at {t_s[judged][worst].tolist()} s\n"
         + logs
     )
+
+
+# run 13 of a flake-check at 3ba80c9 (RIG_LOST at tick 35, the newest frame 146 ms old),
+# and a third line made up
+RUN_13 = """\
+virtual-rig: the cycle stalled at 1.730 s: 8 plant steps fell due at once (in it 28.7 ms of CPU, 0 page faults, 0 involuntary switches); the controller's last heartbeat: tick 32
+virtual-rig: the cycle stalled at 1.810 s: 6 plant steps fell due at once (in it 62.3 ms of CPU, 0 page faults, 0 involuntary switches); the controller's last heartbeat: tick 32
+virtual-rig: the cycle stalled at 5.000 s: 12 plant steps fell due at once (in it 0.6 ms of CPU, 0 page faults, 0 involuntary switches); the controller's last heartbeat: tick 96
+"""
+
+
+def test_only_the_rig_s_own_outage_before_the_lost_tick_explains_a_rig_lost():
+    assert rig_outages(RUN_13) == [(1.73, 14, 32), (5.0, 12, 96)]  # 8 + 6 steps in a row
+    assert rig_stall_before(RUN_13, 35) == (1.73, 14, 32)
+    assert rig_stall_before(RUN_13, 36) == (1.73, 14, 32)  # K-4 heard: K-3's still unread
+    for tick in (34, 37, 60):  # heard K-2 (sent after the last frame), or K-5 and before
+        assert rig_stall_before(RUN_13, tick) is None
+    assert rig_stall_before(RUN_13, 100) == (5.0, 12, 96)
+    short = RUN_13.splitlines()[0] + "\n"  # 8 steps alone: 80 ms, not a lost rig
+    assert rig_stall_before(short, 35) is None
 
 
 def test_killed_rig_is_noticed_within_two_ticks_over_udp(tmp_path):
