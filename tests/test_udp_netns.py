@@ -13,6 +13,7 @@ from drivers.codec import FrameCodec
 from rigctl.params import load_scenario
 from rigctl.runtime.safety import Cause, SafetyState
 from rigctl.sim import report, report_text, simulate
+from virtual_rig.nodes import PLANT_STEP_S
 
 from .conftest import SCENARIOS
 from .processes import merged_result, rig_and_controller_script, run
@@ -35,12 +36,15 @@ def test_lockstep_over_udp_equals_simulation(tmp_path):
     assert report_text(result) == report_text(simulate(load_scenario(path)))
 
 
-# A tick that wakes more than the margin's 20 ms of dead time late is a stall of the
-# machine, not of the loop: this VM's hypervisor takes its vCPU away for up to 40 ms now and
-# then, even from a SCHED_FIFO loop pinned to a core (steal time in /proc/stat; README
-# "Figures"). Such a tick and the recovery after it (the amplifiers may have fallen back to
-# neutral: 0.65 s to recover from saturation, README) are left out of the comparison; more
-# than MAX_STALLS of them in 30 s is a failure.
+# A tick whose command goes out more than the margin's 20 ms of dead time after its
+# deadline (lateness + compute), or an outage of the rig of more than 20 ms (its stall
+# lines), is a stall of the machine, not of the loop: this VM's hypervisor holds a process,
+# or both at once, for up to ~150 ms now and then, even a SCHED_FIFO loop pinned to a core
+# (the time is counted as CPU of the thread it held: 59 ms of "compute" in one tick, 67 ms
+# of the rig's "CPU" in the same 60 ms, at once; README "Figures"). Such a stall and the
+# recovery after it (the amplifiers may have fallen back to neutral: 0.65 s to recover
+# from saturation, README) are left out of the comparison; more than MAX_STALLS of them in
+# 30 s is a failure.
 STALL_S = 0.020
 RECOVERY_S = 1.0
 MAX_STALLS = 2
@@ -70,6 +74,27 @@ def rig_outages(logs: str) -> list[tuple[float, int, int]]:
             at_s, steps = start_s, before + steps
         outages.append((at_s, steps, heard))
     return outages
+
+
+def stall_windows(t_s: np.ndarray, timing_s: np.ndarray, logs: str,
+                  t_s_s: float) -> list[tuple[float, float]]:  # fmt: skip
+    """The machine's stalls as windows of controller time judged apart: from a tick whose
+    command went out more than STALL_S after its deadline, and from the controller's tick
+    the rig had last heard before an outage of more than STALL_S (the outage began within
+    2 ticks of it), each for its length and RECOVERY_S; overlapping windows are one."""
+    late = timing_s[:, 0] + timing_s[:, 1] > STALL_S
+    windows = [(t, t + RECOVERY_S) for t in t_s[late]]
+    for _, steps, heard in rig_outages(logs):
+        if steps * PLANT_STEP_S > STALL_S and heard >= 0:
+            start = heard * t_s_s
+            windows.append((start, start + 2 * t_s_s + steps * PLANT_STEP_S + RECOVERY_S))
+    merged: list[tuple[float, float]] = []
+    for lo, hi in sorted(windows):
+        if merged and lo <= merged[-1][1]:
+            merged[-1] = (merged[-1][0], max(hi, merged[-1][1]))
+        else:
+            merged.append((lo, hi))
+    return merged
 
 
 def rig_stall_before(logs: str, tick: int) -> tuple[float, int, int] | None:
@@ -118,11 +143,10 @@ def test_realtime_over_udp_tracks_within_margin_of_simulation(tmp_path):
     logged = ~np.isnan(result.column("tau_true_nm"))
     # the rig saw nearly every heartbeat (none to see when it stalled in the first 2 s)
     assert not settled.any() or logged[settled].mean() > 0.95
-    lateness = np.load(tmp_path / "ctl.npz")["timing_s"][:, 0]
-    stalls = t_s[lateness > STALL_S]
+    stalls = stall_windows(t_s, np.load(tmp_path / "ctl.npz")["timing_s"], logs, sc.t_s_s)
     after_stall = np.zeros_like(settled)
-    for start in stalls:
-        after_stall |= (t_s >= start) & (t_s < start + RECOVERY_S)
+    for lo, hi in stalls:
+        after_stall |= (t_s >= lo) & (t_s < hi)
     judged = settled & logged & ~after_stall
     err = (result.column("tau_true_nm") - result.column("tau_ref_nm"))[judged]
     rt_rms = float(np.sqrt(np.mean(err**2)))
@@ -130,10 +154,10 @@ def test_realtime_over_udp_tracks_within_margin_of_simulation(tmp_path):
     t = np.arange(2.0, sc.duration_s, 0.01)
     slope_rms = np.sqrt(np.mean(np.gradient([sc.tau_m_ref_nm(x) for x in t], t) ** 2))
     print(f"real time over UDP: torque RMS {rt_rms:.3f} N·m (sim {sim_rms:.3f}) on "
-          f"{int(judged.sum())} ticks, stalls at {stalls.tolist()} s, {stats}")  # fmt: skip
+          f"{int(judged.sum())} ticks, stalls judged apart {stalls} s, {stats}")  # fmt: skip
     if rig_stall:
         print(f"ended by the rig's own stall, RIG_LOST at tick {lost.group(1)}: {rig_stall}")
-    assert len(stalls) <= MAX_STALLS, f"{len(stalls)} ticks woke > {STALL_S * 1e3:g} ms late"
+    assert len(stalls) <= MAX_STALLS, f"{len(stalls)} stalls of > {STALL_S * 1e3:g} ms: {stalls}"
     if judged.sum() == 0:
         return  # the rig stalled within the first 2 s: its stop was judged above
     worst = np.argsort(-np.abs(err))[:5]
@@ -152,12 +176,23 @@ virtual-rig: the cycle stalled at 5.000 s: 12 plant steps fell due at once (in i
 """
 
 
-def test_only_the_rig_s_own_outage_before_the_lost_tick_explains_a_rig_lost():
+def test_the_stalls_judged_apart_and_the_outage_behind_a_rig_lost_are_read_from_the_logs():
     assert rig_outages(RUN_13) == [(1.73, 14, 32), (5.0, 12, 96)]  # 8 + 6 steps in a row
     assert rig_stall_before(RUN_13, 35) == (1.73, 14, 32)
     assert rig_stall_before(RUN_13, 36) == (1.73, 14, 32)  # K-4 heard: K-3's still unread
     for tick in (34, 37, 60):  # heard K-2 (sent after the last frame), or K-5 and before
         assert rig_stall_before(RUN_13, tick) is None
+    # the rig's outages from the controller's tick it last heard (32, 96), and a tick whose
+    # command went out 75 ms late (run 14 at 9f017ff: 59 ms of compute at 9.1 s)
+    t_s = np.arange(600) * 0.05
+    timing = np.zeros((600, 2))
+    timing[182] = (0.0154, 0.0593)
+    expected = [(1.6, 1.6 + 0.1 + 0.14 + RECOVERY_S), (4.8, 4.8 + 0.1 + 0.12 + RECOVERY_S),
+                (9.1, 9.1 + RECOVERY_S)]  # fmt: skip
+    np.testing.assert_allclose(stall_windows(t_s, timing, RUN_13, 0.05), expected)
+    timing[20] = (0.005, 0.010)  # 15 ms: within the margin's dead time
+    timing[190] = (0.030, 0.001)  # within the first one's recovery: the same stall
+    np.testing.assert_allclose(stall_windows(t_s, timing, "", 0.05), [(9.1, 9.5 + RECOVERY_S)])
     assert rig_stall_before(RUN_13, 100) == (5.0, 12, 96)
     short = RUN_13.splitlines()[0] + "\n"  # 8 steps alone: 80 ms, not a lost rig
     assert rig_stall_before(short, 35) is None
