@@ -3,8 +3,10 @@ The same faults run on a real vcan0 in tests/vcan/test_faults_vcan.py."""
 
 import dataclasses
 import itertools
+import re
 import threading
 import time
+from types import SimpleNamespace
 
 import can
 import pytest
@@ -90,12 +92,53 @@ def test_fault_leads_to_safe_stop(paper, spec, cause, max_ticks):
     assert loop.safe_stop.at_zero
 
 
+def rig_was_silent(sent, loop, outcome, slack_s=0.001):
+    """Whether the RIG_LOST that ended ``outcome`` is the rig's own: no valid frame of the
+    sensor it names left the rig in the stale window before the stop (all-zero data is the
+    babble's junk). The window ends ``slack_s`` before the tick's start, which the check
+    follows within microseconds, so a frame sent as it ran does not count as missed."""
+    fid = int(re.search(r"\(0x([0-9A-Fa-f]+)\)", outcome.message).group(1), 16)
+    stop = next(c for c in loop.transitions if c.new == SafetyState.SAFE_STOP).wall_s
+    window_s = loop.scenario.safety.stale_ticks * loop.scenario.t_s_s
+    return not [t for t, m in sent if m.arbitration_id == fid and bytes(m.data) != bytes(8)
+                and stop - window_s < t <= stop - slack_s]  # fmt: skip
+
+
 def test_babbling_node_is_survived(paper):
-    """A flood of junk frames on the Δp id: all rejected and counted, the loop runs on."""
-    loop, rig, outcome = run_with_faults(paper, [parse_fault(f"babble:DP_SENSOR@{FAULT_AT_S}+1")])
-    assert outcome.exit_code == 0, outcome.message
-    assert loop.rig.frame_errors >= 1000
-    assert rig.faults.injected["babble"] >= 90
+    """A flood of junk frames on the Δp id: every one rejected and counted, the loop runs on.
+
+    The rig here is a thread of this process: when the machine holds it for over 2 ticks
+    (the flake-checks saw it about once in 20 runs of this file, 50 ms of the rig's cycle
+    with 1 ms of CPU: docs/flake-history.md) a RIG_LOST is the right outcome. Such a run
+    passes only if the rig's send log shows that silence; a stop while its valid frames
+    kept coming fails, as does any other cause."""
+    sent = []
+    loop, rig, outcome = run_with_faults(paper, [parse_fault(f"babble:DP_SENSOR@{FAULT_AT_S}+1")],
+                                         rig_hook=record_sends(sent))  # fmt: skip
+    if outcome.exit_code == Cause.RIG_LOST:
+        assert rig_was_silent(sent, loop, outcome), outcome.message
+    else:
+        assert outcome.exit_code == 0, outcome.message
+        dp = CODEC.frame_id("DP_SENSOR")
+        junk = [m for _, m in sent if m.arbitration_id == dp and bytes(m.data) == bytes(8)]
+        assert loop.rig.frame_errors == len(junk) >= 1000
+        assert rig.faults.injected["babble"] >= 90
+
+
+def test_rig_silence_rule_needs_the_whole_window_silent(paper):
+    """The rule above on constructed send logs: a valid frame 60 ms before the stop (in the
+    2-tick window) refutes the rig's silence; junk there, or the frame 110 ms before, does
+    not."""
+    stop_wall = 1000.0
+    loop = SimpleNamespace(scenario=paper, transitions=[SimpleNamespace(
+        new=SafetyState.SAFE_STOP, wall_s=stop_wall)])  # fmt: skip
+    outcome = SimpleNamespace(message="RIG_LOST at tick 60: DP_SENSOR (0x100) without a new "
+                              "valid frame for 2 ticks, the last 113 ms ago")  # fmt: skip
+    dp = CODEC.frame_id("DP_SENSOR")
+    valid = can.Message(arbitration_id=dp, data=bytes([1] * 8), is_extended_id=False)
+    junk = can.Message(arbitration_id=dp, data=bytes(8), is_extended_id=False)
+    assert rig_was_silent([(stop_wall - 0.110, valid), (stop_wall - 0.060, junk)], loop, outcome)
+    assert not rig_was_silent([(stop_wall - 0.060, valid)], loop, outcome)
 
 
 def test_numerical_failure_is_a_safe_stop_not_a_crash(paper, monkeypatch):
