@@ -53,9 +53,13 @@ def record_sends(sent):
     return hook
 
 
+def first_safe_stop(loop):
+    """The loop's first change of state into SAFE_STOP."""
+    return next(c for c in loop.transitions if c.new == SafetyState.SAFE_STOP)
+
+
 def ticks_to_safe_stop(loop, rig, name):
-    safe = next(c for c in loop.transitions if c.new == SafetyState.SAFE_STOP)
-    return (safe.wall_s - rig.faults.first_wall_s[name]) / loop.scenario.t_s_s
+    return (first_safe_stop(loop).wall_s - rig.faults.first_wall_s[name]) / loop.scenario.t_s_s
 
 
 @pytest.mark.parametrize(
@@ -83,7 +87,7 @@ def test_fault_leads_to_safe_stop(paper, spec, cause, max_ticks):
         stuck = [
             t for t, m in sent if m.arbitration_id == dp and t >= rig.faults.first_wall_s[name]
         ]
-        safe = next(c for c in loop.transitions if c.new == SafetyState.SAFE_STOP)
+        safe = first_safe_stop(loop)
         assert 0 < (safe.wall_s - stuck[STUCK_FRAMES - 2]) / paper.t_s_s <= 1.5
     else:
         ticks = ticks_to_safe_stop(loop, rig, name)
@@ -98,7 +102,7 @@ def rig_was_silent(sent, loop, outcome, slack_s=0.001):
     babble's junk). The window ends ``slack_s`` before the tick's start, which the check
     follows within microseconds, so a frame sent as it ran does not count as missed."""
     fid = int(re.search(r"\(0x([0-9A-Fa-f]+)\)", outcome.message).group(1), 16)
-    stop = next(c for c in loop.transitions if c.new == SafetyState.SAFE_STOP).wall_s
+    stop = first_safe_stop(loop).wall_s
     window_s = loop.scenario.safety.stale_ticks * loop.scenario.t_s_s
     return not [t for t, m in sent if m.arbitration_id == fid and bytes(m.data) != bytes(8)
                 and stop - window_s < t <= stop - slack_s]  # fmt: skip
