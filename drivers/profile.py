@@ -97,6 +97,20 @@ class Profile:
     def has(self, role: str) -> bool:
         return role in self.signals
 
+    @property
+    def sensor_cycle_s(self) -> float:
+        """The fastest sensor frame's cycle [s]: the virtual rig's plant step, on which it
+        publishes every sensor."""
+        return min(self.frames[self.signals[r].message].cycle_s for r in SENSOR_ROLES
+                   if r in self.signals)  # fmt: skip
+
+    @property
+    def slowest_sensor(self) -> FrameSpec:
+        """The sensor frame with the longest cycle: a real-time tick shorter than it would
+        find that sensor without a new frame."""
+        return max((self.frames[self.signals[r].message] for r in SENSOR_ROLES
+                    if r in self.signals), key=lambda f: f.cycle_s)  # fmt: skip
+
 
 def _number(table: dict[str, Any], key: str, default: float, where: str,
             problems: list[str]) -> float:  # fmt: skip
@@ -176,24 +190,52 @@ def _frame(
     return FrameSpec(name, crc, counter, max(cycle, 0.0))
 
 
-def load_profile(path: Path = DEFAULT_PROFILE) -> Profile:
-    """Read and check a profile against its DBC; ProfileError listing every problem."""
-    path = Path(path)
+PROFILE_TABLES = frozenset({"profile", "signals", "frames"})
+
+
+def _read_profile_tables(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """The profile's tables over those of its ``profile.base`` file if it names one (a
+    profile that differs from another in a few keys says only those): ``signals`` merged
+    role by role, ``frames`` message by message and key by key, ``profile`` key by key.
+    ``profile.dbc`` comes back resolved against the file that names it."""
+    if path.resolve() in seen:
+        raise ProfileError(f"{path}:profile.base: circular base")
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise ProfileError(f"{path}: cannot read: {exc.strerror or exc}") from None
     except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise ProfileError(f"{path}: not a TOML file: {exc}") from None
-    tables = {"profile", "signals", "frames"}
+    for table in PROFILE_TABLES & data.keys():
+        if not isinstance(data[table], dict):
+            raise ProfileError(f"{path}:{table}: expected a table")
+    head = data.setdefault("profile", {})
+    if isinstance(head.get("dbc"), str):
+        head["dbc"] = (path.parent / head["dbc"]).resolve()
+    base = head.pop("base", None)
+    if base is None:
+        return data
+    if not isinstance(base, str) or not base:
+        raise ProfileError(f"{path}:profile.base: expected a file name, got {base!r}")
+    merged = _read_profile_tables(path.parent / base, (*seen, path.resolve()))
+    for table, entries in data.items():
+        below = merged.setdefault(table, {})
+        for key, value in entries.items():
+            both_tables = isinstance(value, dict) and isinstance(below.get(key), dict)
+            below[key] = below[key] | value if table == "frames" and both_tables else value
+    return merged
+
+
+def load_profile(path: Path = DEFAULT_PROFILE) -> Profile:
+    """Read and check a profile against its DBC; ProfileError listing every problem."""
+    path = Path(path)
+    data = _read_profile_tables(path)
     problems = [f"{path}:{k}: unknown table (profile, signals, frames)"
-                for k in sorted(data.keys() - tables)]  # fmt: skip
-    head = data.get("profile", {})
-    dbc_name = head.get("dbc") if isinstance(head, dict) else None
-    if not isinstance(dbc_name, str):
+                for k in sorted(data.keys() - PROFILE_TABLES)]  # fmt: skip
+    dbc = data["profile"].get("dbc")
+    if not isinstance(dbc, Path):
         raise ProfileError(*problems, f"{path}:profile.dbc: missing (the DBC file, relative to "
                                       "the profile)")  # fmt: skip
-    dbc = (path.parent / dbc_name).resolve()
     try:
         db = cantools.database.load_file(str(dbc))
     except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
@@ -217,6 +259,10 @@ def load_profile(path: Path = DEFAULT_PROFILE) -> Profile:
             spec = _frame(m.message, {}, db, f"{path}:frames.{m.message}", problems)
             if spec is not None:
                 frames[m.message] = spec
+    for role in SENSOR_ROLES:  # the monitor judges a sensor on its cycle, the rig keeps it
+        if role in signals and frames[(message := signals[role].message)].cycle_s <= 0.0:
+            problems.append(f"{path}:frames.{message}.cycle_s: the {role} sensor needs its cycle "
+                            "time (here or the DBC's GenMsgCycleTime)")  # fmt: skip
     if problems:
         raise ProfileError(*problems)
     return Profile(path.stem, path, dbc, db, signals, frames)

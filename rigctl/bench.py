@@ -1,6 +1,6 @@
 """``rigctl bench``: the runtime's speed and footprint, side by side in one run.
 
-    rigctl bench [--lateness-s 60] [--floor-s 60] [--rate-s 60] [--rates 20,50,100]
+    rigctl bench [--lateness-s 60] [--floor-s 60] [--rate-s 60] [--rates 20,100,250,500,1000]
                  [--skip STEP,...] [--json F]
 
 Measured, in this order, on this machine (described in the output):
@@ -15,7 +15,10 @@ Measured, in this order, on this machine (described in the output):
 - lateness: 20 Hz real time with telemetry on (MCAP recording, Rerun traces) for
   ``--lateness-s``, the other core idle, then loaded by a busy process the bench starts
   and stops; the controller's wake-up lateness, deadline misses and peak resident memory;
-- rate: the highest loop rate of ``--rates`` that runs ``--rate-s`` with 0 misses.
+- rates: the highest loop rate of ``--rates`` that runs ``--rate-s`` with 0 misses and exit
+  0, the other core idle; rates_loaded: the same with it loaded. A period shorter than the
+  shipped profile's 10 ms sensor cycle runs on configs/profiles/hst_e2e_1ms.toml (the same
+  frames, sensors every 1 ms), both processes speaking it.
 
 Each process run is the user's: ``virtual-rig`` and ``rigctl run`` on the embedded default
 bus (vcan0, else UDP multicast in a private network namespace, which needs root). The
@@ -27,6 +30,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import platform
 import subprocess
@@ -36,12 +40,17 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+from drivers.profile import DEFAULT_PROFILE
 from rigctl import preflight
 from rigctl.errors import writing
 from rigctl.runtime.signals import die_with_parent
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 PAPER = CONFIGS / "scenarios" / "paper.toml"
+FAST_PROFILE = CONFIGS / "profiles" / "hst_e2e_1ms.toml"
+# the rate runs' shortest stale window (configs/scenarios/paper_1khz.toml's): at 1 kHz
+# the shipped 2 ticks would be 2 ms, less than this VM holds a process now and then (7 ms)
+RATE_BLIND_S = 0.01
 CONTROLLER_CPU = 0
 
 
@@ -72,12 +81,16 @@ def machine() -> dict[str, object]:
             "python": platform.python_version(), "load_1min": os.getloadavg()[0]}  # fmt: skip
 
 
-def scenario_file(directory: Path, name: str, duration_s: float, t_s_s: float) -> Path:
-    """The paper scenario with another duration and period."""
+def scenario_file(
+    directory: Path, name: str, duration_s: float, t_s_s: float, stale_ticks: int | None = None
+) -> Path:
+    """The paper scenario with another duration and period (and stale window, if given)."""
     path = directory / f"{name}.toml"
+    safety = "" if stale_ticks is None else f"[safety]\nstale_ticks = {stale_ticks}\n"
     path.write_text(
         f'[scenario]\nbase = "{PAPER}"\nname = "{name}"\nduration_s = {duration_s}\n'
         f't_s_s = {t_s_s}\nrig = "{CONFIGS}/rig.toml"\ncontroller = "{CONFIGS}/controller.toml"\n'
+        + safety
     )
     return path
 
@@ -92,7 +105,8 @@ def steal_s(cpu: int = CONTROLLER_CPU) -> float:
 
 def floor_loop(duration_s: float, period_s: float, spin_s: float) -> dict[str, float]:
     """The wake-up lateness of an empty loop scheduled as the controller's is (SCHED_FIFO,
-    its CPU, absolute deadlines, sleep then spin): what the machine allows at best."""
+    its CPU, absolute deadlines, sleep then spin): what the machine allows at best. Its
+    deadline misses are the wake-ups later than the next deadline."""
     from rigctl.runtime.loop import realtime_setup
 
     realtime_setup(CONTROLLER_CPU)  # the loop's own set-up: its CPU, SCHED_FIFO, locking
@@ -108,26 +122,38 @@ def floor_loop(duration_s: float, period_s: float, spin_s: float) -> dict[str, f
     late.sort()
     return {"lateness_p50_ms": 1e3 * late[len(late) // 2],
             "lateness_p99_ms": 1e3 * late[int(0.99 * len(late))],
-            "lateness_max_ms": 1e3 * late[-1], "ticks": len(late)}  # fmt: skip
+            "lateness_max_ms": 1e3 * late[-1], "ticks": len(late),
+            "deadline_misses": sum(x > period_s for x in late)}  # fmt: skip
 
 
-def bench_floor(duration_s: float, loaded: bool) -> dict[str, float]:
-    """:func:`floor_loop` in a process of its own, and the steal time meanwhile."""
-    from rigctl.runtime.loop import DEFAULT_SPIN_S
+def bench_floor(duration_s: float, loaded: bool, rates_hz: list[float]) -> dict[str, dict]:
+    """:func:`floor_loop` in a process of its own at 20 Hz and at the fastest of
+    ``rates_hz``, spinning as ``rigctl run`` does (spin_time_s), and the steal
+    time meanwhile; keyed by the rate."""
+    from rigctl.runtime.loop import spin_time_s
 
-    code = (f"import json; from rigctl.bench import floor_loop; "
-            f"print(json.dumps(floor_loop({duration_s}, 0.05, {DEFAULT_SPIN_S})))")  # fmt: skip
-    stolen = steal_s()
-    with busy_core(loaded):
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                             check=True)  # fmt: skip
-    return json.loads(out.stdout) | {"steal_s": steal_s() - stolen}
+    runs = {}
+    for rate in sorted({20.0, max(rates_hz)}):
+        period_s = 1.0 / rate
+        spin_s = spin_time_s(period_s)
+        code = (f"import json; from rigctl.bench import floor_loop; "
+                f"print(json.dumps(floor_loop({duration_s}, {period_s}, {spin_s})))")  # fmt: skip
+        stolen = steal_s()
+        with busy_core(loaded):
+            out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                 check=True)  # fmt: skip
+        runs[f"{rate:g}"] = json.loads(out.stdout) | {"steal_s": steal_s() - stolen}
+    return runs
 
 
-def run_pair(scenario: Path, out: Path, *, lockstep: bool, record: bool = False) -> dict:
-    """``virtual-rig`` and ``rigctl run`` on the default bus; the controller's report
-    (``exit_code`` added, and ``wall_s``: the controller process from start to exit)."""
+def run_pair(
+    scenario: Path, out: Path, *, lockstep: bool, record: bool = False, profile: Path | None = None
+) -> dict:
+    """``virtual-rig`` and ``rigctl run`` on the default bus, both on ``profile`` if given;
+    the controller's report (``exit_code`` added, and ``wall_s``: the controller process from
+    start to exit)."""
     mode = ["--lockstep"] if lockstep else []
+    mode += ["--profile", str(profile)] if profile is not None else []
     py = sys.executable
     rig = subprocess.Popen([py, "-m", "virtual_rig.cli", "--scenario", str(scenario), *mode],
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -182,14 +208,33 @@ def bench_lateness(tmp: Path, duration_s: float, loaded: bool) -> dict:
             "steal_s": steal_s() - stolen} | rep["scheduler"]  # fmt: skip
 
 
-def bench_rates(tmp: Path, rates_hz: list[float], duration_s: float) -> dict:
-    """Each rate in turn, the other core loaded; the highest with 0 misses and exit 0."""
+def rate_settings(period_s: float) -> tuple[Path | None, int]:
+    """The profile (None: the shipped one) and stale_ticks of a rate run: FAST_PROFILE for
+    a period below the shipped sensors' cycle; a sensor may be silent for RATE_BLIND_S
+    before it is lost, and for at least the shipped stale_ticks."""
+    from drivers.profile import shipped_profile
+    from rigctl.params import load_scenario
+
+    profile = FAST_PROFILE if period_s < shipped_profile().slowest_sensor.cycle_s else None
+    shipped_stale_ticks = load_scenario(PAPER).safety.stale_ticks
+    return profile, max(shipped_stale_ticks, math.ceil(RATE_BLIND_S / period_s - 1e-9))
+
+
+def bench_rates(tmp: Path, rates_hz: list[float], duration_s: float, loaded: bool) -> dict:
+    """Each rate in turn, the other core ``loaded`` or idle; the highest with 0 misses and
+    exit 0, on :func:`rate_settings`."""
     runs = {}
-    with busy_core():
+    with busy_core(loaded):
         for rate in sorted(rates_hz):
-            path = scenario_file(tmp, f"rate_{rate:g}hz", duration_s, 1.0 / rate)
-            rep = run_pair(path, tmp, lockstep=False)
-            runs[f"{rate:g}"] = {"exit_code": rep["exit_code"]} | rep["scheduler"]
+            period_s = 1.0 / rate
+            profile, stale = rate_settings(period_s)
+            path = scenario_file(tmp, f"rate_{rate:g}hz", duration_s, period_s, stale)
+            stolen = steal_s()
+            rep = run_pair(path, tmp, lockstep=False, profile=profile)
+            name = (profile or DEFAULT_PROFILE).name
+            head = {"exit_code": rep["exit_code"], "profile": name, "steal_s": steal_s() - stolen,
+                    "frame_errors": rep["frame_errors"]}  # fmt: skip
+            runs[f"{rate:g}"] = head | rep["scheduler"]
     held = [float(r) for r, v in runs.items() if v["exit_code"] == 0 and not v["deadline_misses"]]
     return {"runs": runs, "highest_hz_without_misses": max(held, default=None)}
 
@@ -239,11 +284,11 @@ def table(results: dict) -> str:
                      f"{r['x_real_time']:.1f}x / {r['x_real_time_with_start']:.1f}x real time",
                      ">= 40x"))  # fmt: skip
     for key, label in (("floor_idle", "other core idle"), ("floor_loaded", "other core busy")):
-        if key in results:
-            r = results[key]
-            rows.append((f"empty loop's lateness p50 / p99 / max ms, {label}",
+        for rate, r in results.get(key, {}).items():
+            rows.append((f"empty loop at {rate} Hz: lateness p50 / p99 / max ms, {label}",
                          f"{r['lateness_p50_ms']:.3f} / {r['lateness_p99_ms']:.3f} / "
-                         f"{r['lateness_max_ms']:.3f}, steal {r['steal_s']:.2f} s",
+                         f"{r['lateness_max_ms']:.3f}, misses {r['deadline_misses']} of "
+                         f"{r['ticks']}, steal {r['steal_s']:.2f} s",
                          "the machine's floor"))  # fmt: skip
     for key, label in (
         ("lateness_idle", "other core idle"),
@@ -258,9 +303,16 @@ def table(results: dict) -> str:
                          "p99 <= 0.1, max <= 1, 0 misses"))  # fmt: skip
             rows.append((f"controller peak RSS, {label}", f"{r['rss_max_mib']:.0f} MiB",
                          "<= 200"))  # fmt: skip
-    if "rates" in results:
-        rows.append(("highest loop rate with 0 misses",
-                     f"{results['rates']['highest_hz_without_misses']} Hz", "1000 Hz"))  # fmt: skip
+    for step, label in (("rates", "other core idle"), ("rates_loaded", "other core busy")):
+        if step not in results:
+            continue
+        for rate, r in results[step]["runs"].items():
+            rows.append((f"loop at {rate} Hz: misses, lateness p99 / max ms, {label}",
+                         f"{r['deadline_misses']} of {r['ticks']}, {r['lateness_p99_ms']:.3f} / "
+                         f"{r['lateness_max_ms']:.3f}, steal {r['steal_s']:.2f} s, exit "
+                         f"{r['exit_code']}", "0 misses at 1000 Hz"))  # fmt: skip
+        held = results[step]["highest_hz_without_misses"]
+        rows.append((f"highest loop rate with 0 misses, {label}", f"{held} Hz", "1000 Hz"))
     width = max(len(r[0]) for r in rows)
     return "\n".join(f"{a:<{width}}  {b}   (goal: {c})" for a, b, c in rows)
 
@@ -281,11 +333,12 @@ def _run(args: argparse.Namespace) -> int:
         tmp = Path(tmp_name)
         steps += [
             ("lockstep", lambda: bench_lockstep(tmp)),
-            ("floor_idle", lambda: bench_floor(args.floor_s, loaded=False)),
-            ("floor_loaded", lambda: bench_floor(args.floor_s, loaded=True)),
+            ("floor_idle", lambda: bench_floor(args.floor_s, False, args.rates)),
+            ("floor_loaded", lambda: bench_floor(args.floor_s, True, args.rates)),
             ("lateness_idle", lambda: bench_lateness(tmp, args.lateness_s, loaded=False)),
             ("lateness_loaded", lambda: bench_lateness(tmp, args.lateness_s, loaded=True)),
-            ("rates", lambda: bench_rates(tmp, args.rates, args.rate_s)),
+            ("rates", lambda: bench_rates(tmp, args.rates, args.rate_s, loaded=False)),
+            ("rates_loaded", lambda: bench_rates(tmp, args.rates, args.rate_s, loaded=True)),
         ]
         for name, step in steps:
             if name in args.skip:
@@ -319,6 +372,7 @@ STEPS = (
     "lateness_idle",
     "lateness_loaded",
     "rates",
+    "rates_loaded",
 )
 
 
@@ -340,8 +394,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="s of the empty loop per floor run (default 60)")  # fmt: skip
     p.add_argument("--rate-s", type=preflight.seconds(0.0, 3600.0), default=60.0,
                    help="s per loop rate (default 60)")  # fmt: skip
-    p.add_argument("--rates", type=_rates, default=[20.0, 50.0, 100.0],
-                   help="loop rates to try, Hz (default 20,50,100)")  # fmt: skip
+    p.add_argument("--rates", type=_rates, default=[20.0, 100.0, 250.0, 500.0, 1000.0],
+                   help="loop rates to try, Hz (default 20,100,250,500,1000)")  # fmt: skip
     p.add_argument("--skip", type=_steps, default=[],
                    help=f"steps to leave out, of {','.join(STEPS)}")  # fmt: skip
     p.add_argument("--json", type=Path, help="write every figure here")

@@ -138,6 +138,9 @@ def _run(args: argparse.Namespace) -> int:
     scenario = preflight.scenario(args.scenario, problems)
     if scenario is not None:
         scenario = choose_controller(scenario, getattr(args, "controller", None), problems)
+    if scenario is not None and codec is not None:
+        preflight.sensor_cycle(scenario.t_s_s, f"{args.scenario}:scenario.t_s_s", codec,
+                                problems, lockstep=args.lockstep)  # fmt: skip
     if scenario is None or spec is None or codec is None or problems:
         return preflight.refuse("rigctl", problems)
     # before anything goes on the bus: a real rig runs only a certified configuration

@@ -95,6 +95,9 @@ def run(args: argparse.Namespace) -> int:
     if args.unattended and spec is not None and is_hardware(spec):
         problems.append(f"--unattended: not on a CAN adapter ({spec}): a jog of a real rig "
                         "needs its operator's deadman")  # fmt: skip
+    if exp is not None and codec is not None:
+        preflight.sensor_cycle(exp.t_s_s, f"{exp.source}:experiment.t_s", codec, problems,
+                               lockstep=args.lockstep)  # fmt: skip
     if base is None or exp is None or spec is None or codec is None or problems:
         return preflight.refuse("rigctl", problems)
     scenario, commands = jog_scenario(base, exp)

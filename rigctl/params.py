@@ -407,9 +407,10 @@ class Scenario:
         return round(self.duration_s / self.t_s_s)
 
 
-# The scenario's own numbers: T_s from the sensors' 10 ms DBC cycle (GenMsgCycleTime) to
+# The scenario's own numbers: T_s from 1 ms (1 kHz; a real-time run needs sensors at least
+# that fast, which the rig profile's cycles decide: rigctl.preflight.sensor_cycle) to
 # MAX_BLIND_S (a longer tick leaves the rig unwatched); a run of at most a day.
-T_S_RANGE_S = (0.01, MAX_BLIND_S)
+T_S_RANGE_S = (0.001, MAX_BLIND_S)
 MAX_DURATION_S = 86_400.0
 
 
@@ -527,7 +528,7 @@ def _build(cls: type[T], items: list[tuple[str, str, Any]], path: Path,
            problems: _Problems) -> T | None:  # fmt: skip
     """A parameter dataclass from (name, dotted key, value) items: every unknown,
     misplaced, missing and invalid key is a problem; None if there is any."""
-    fields = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
+    fields = [f.name for f in dataclasses.fields(cls)]
     table_of = {name: _field(cls, name)[1]["table"] for name in fields}
     values: dict[str, Any] = {}
     seen: set[str] = set()
@@ -697,7 +698,8 @@ def _check_torque(alpha: Reference, tau: Reference, model: RigParams, end_s: flo
 
 
 _SCENARIO_KEYS = {"name", "duration_s", "t_s_s", "seed", "rig", "controller", "base"}
-_SECTIONS = {"scenario": dict, "reference": dict, "plant": dict, "fault": list, "controller": dict}
+_SECTIONS = {"scenario": dict, "reference": dict, "plant": dict, "fault": list, "controller": dict,
+             "safety": dict}  # fmt: skip
 _REFERENCES = {"alpha_m": "", "tau_m_nm": "N·m", "omega_p_rad_per_s": "rad/s"}
 
 
@@ -789,7 +791,7 @@ def load_scenario(path: Path | str) -> Scenario:
         if section not in _SECTIONS:
             problems.add(
                 f"{path}:{_key(section)}",
-                "unknown section (scenario, reference, plant, fault, controller)",
+                f"unknown section ({', '.join(_SECTIONS)})",
             )
         elif not isinstance(value, _SECTIONS[section]):
             shape = "[[fault]] tables" if section == "fault" else f"a [{section}] table"
@@ -806,11 +808,14 @@ def load_scenario(path: Path | str) -> Scenario:
     controller, safety = _load_controller_file(ctl_path, problems) if ctl_path else (None, None)
     alpha, tau, omega_p = _references(section["reference"], path, problems)
     plant = _plant(section["plant"] or {}, model, path, problems)
+    own_safety = section["safety"] or {}
+    safety = _overrides(SafetyParams, "safety", own_safety, safety, path, problems)
     faults = tuple(_fault(f, f"{path}:fault[{i}]", duration, problems)
                    for i, f in enumerate(section["fault"] or []))  # fmt: skip
     controller_name = _controller_name(section["controller"] or {}, path, problems)
     if safety is not None and t_s is not None:
-        _check_blind_time(safety, t_s, f"{ctl_path}:safety.", problems)
+        blind_file = path if "stale_ticks" in own_safety else ctl_path
+        _check_blind_time(safety, t_s, f"{blind_file}:safety.", problems)
     if model is not None:
         if t_s is not None:
             _check_sampling(model, t_s, where, problems)
@@ -910,21 +915,30 @@ def _check_sampling(model: RigParams, t_s: float, where: str, problems: _Problem
                      f"{limit:g} s (beyond, Euler's servo pole is unstable)")  # fmt: skip
 
 
+def _overrides(cls: type[T], section: str, table: dict[str, Any], base: T | None, path: Path,
+               problems: _Problems) -> T | None:  # fmt: skip
+    """``base`` with the scenario's ``[section]`` overrides (flat keys of ``cls``, each
+    checked as in its own file); None if any is invalid or there is no base."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    overrides: dict[str, Any] = {}
+    for key, value in table.items():
+        where = f"{path}:{section}.{_key(key)}"
+        if key not in names:
+            problems.add(where, f"unknown {section} parameter")
+        elif (checked := _check_value(cls, key, value, where, problems)) is not None:
+            overrides[key] = checked
+    if base is None or len(overrides) != len(table):
+        return None
+    return dataclasses.replace(base, **overrides)
+
+
 def _plant(table: dict[str, Any], model: RigParams | None, path: Path,
            problems: _Problems) -> RigParams | None:  # fmt: skip
     """The model with the scenario's ``[plant]`` overrides (flat keys of RigParams)."""
-    names = {f.name for f in dataclasses.fields(RigParams)}
-    overrides: dict[str, Any] = {}
-    for key, value in table.items():
-        where = f"{path}:plant.{_key(key)}"
-        if key not in names:
-            problems.add(where, "unknown plant parameter")
-        elif (checked := _check_value(RigParams, key, value, where, problems)) is not None:
-            overrides[key] = checked
-    if model is None or len(overrides) != len(table):
-        return None
-    plant = dataclasses.replace(model, **overrides)
-    return plant if _rig_consistent(plant, f"{path}:plant.", problems) else None
+    plant = _overrides(RigParams, "plant", table, model, path, problems)
+    return (
+        plant if plant is not None and _rig_consistent(plant, f"{path}:plant.", problems) else None
+    )
 
 
 _FAULT_KEYS = {"name", "target", "start_s", "duration_s", "param"}

@@ -202,6 +202,23 @@ def role_codec(
     return RoleCodec(p)
 
 
+def sensor_cycle(
+    t_s_s: float, where: str, codec: RoleCodec, problems: list[str], *, lockstep: bool
+) -> None:
+    """Adds a problem (at ``where``, the file:key T_s came from) unless a real-time tick is
+    at least the slowest sensor frame's cycle of the profile: a shorter tick would find that
+    sensor without a new frame (stale, by the monitor's rule). Lockstep is exempt: the rig
+    publishes once per tick."""
+    slowest = codec.profile.slowest_sensor
+    if not lockstep and t_s_s < slowest.cycle_s * (1.0 - 1e-9):
+        problems.append(
+            f"{where}: {t_s_s:g} s is shorter than the {1e3 * slowest.cycle_s:g} ms cycle of "
+            f"{slowest.message} in the profile {codec.profile.source} (a tick would find no "
+            f"new frame): give a profile with faster sensors (--profile "
+            f"configs/profiles/hst_e2e_1ms.toml: 1 ms)"
+        )
+
+
 def outputs_first(
     command: Callable[[argparse.Namespace], int],
 ) -> Callable[[argparse.Namespace], int]:

@@ -15,9 +15,12 @@ from rigctl.sim import SimResult, assemble
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def rig_and_controller_script(bus: str, scenario: Path, out: Path, *, lockstep: bool) -> str:
-    """A shell script starting both, the rig first; it exits with the controller's code."""
-    mode = "--lockstep" if lockstep else ""
+def rig_and_controller_script(
+    bus: str, scenario: Path, out: Path, *, lockstep: bool, profile: Path | None = None
+) -> str:
+    """A shell script starting both, the rig first, both on ``profile`` if given; it exits
+    with the controller's code."""
+    mode = ("--lockstep" if lockstep else "") + (f" --profile {profile}" if profile else "")
     py = sys.executable
     return (
         f"{py} -m virtual_rig.cli --bus {bus} --scenario {scenario} {mode} "

@@ -26,7 +26,7 @@ from .conftest import SCENARIOS
 def test_shipped_scenarios_load(path):
     sc = load_scenario(path)
     assert sc.ticks * sc.t_s_s == pytest.approx(sc.duration_s)
-    assert sc.t_s_s == 0.05
+    assert sc.t_s_s == (0.001 if sc.name == "paper_1khz" else 0.05)
 
 
 @pytest.mark.parametrize("name", ["paper", "mismatch", "mismatch_low"])
@@ -121,7 +121,7 @@ def test_duration_true_is_refused_not_taken_as_one_second(tmp_configs):
 def test_t_s_s_true_is_refused(tmp_configs):
     path = scenario_case(tmp_configs, "t_s_s = 0.05", "t_s_s = true")
     assert only(refusal(path)).startswith(
-        f"{path}:scenario.t_s_s: expected a number in [0.01, 0.5] s"
+        f"{path}:scenario.t_s_s: expected a number in [0.001, 0.5] s"
     )
 
 
@@ -255,7 +255,8 @@ def test_t_s_of_1_s_is_refused_before_the_design_diverges(tmp_configs):
     unit circle."""
     path = scenario_case(tmp_configs, "t_s_s = 0.05", "t_s_s = 1.0")
     assert (
-        only(refusal(path)) == f"{path}:scenario.t_s_s: expected a number in [0.01, 0.5] s, got 1.0"
+        only(refusal(path))
+        == f"{path}:scenario.t_s_s: expected a number in [0.001, 0.5] s, got 1.0"
     )
     edit(path, "t_s_s = 1.0", "t_s_s = 0.2")
     assert (
@@ -310,7 +311,7 @@ def test_every_problem_is_reported_in_one_pass(tmp_configs):
         ("seed = 1", "seed = -1", r"paper\.toml:scenario\.seed: expected an integer >= 0, got -1"),
         ("seed = 1", "seed = 1.5", r"paper\.toml:scenario\.seed: expected an integer >= 0"),
         ('name = "paper"', "name = 7", r"paper\.toml:scenario\.name: expected a non-empty string, got 7"),
-        ("t_s_s = 0.05", "", r"paper\.toml:scenario\.t_s_s: missing \(a number in \[0\.01, 0\.5\] s\)"),
+        ("t_s_s = 0.05", "", r"paper\.toml:scenario\.t_s_s: missing \(a number in \[0\.001, 0\.5\] s\)"),
         ("[reference.alpha_m]", "[reference.alpha_p]", r"paper\.toml:reference\.alpha_p: unknown reference"),
         ("value = [0.95, 0.95, 0.7,", "value = [0.95, 0.7,", r"reference\.alpha_m\.value: 9 values for 10 knot times"),
         ("t_s   = [0.0, 8.0, 12.0,", "t_s   = [0.0, 12.0, 8.0,", r"reference\.alpha_m\.t_s\[2\]: knot times must increase strictly"),

@@ -18,11 +18,14 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from drivers.codec import FrameCodec
+from drivers.profile import shipped_profile
 from rigctl.runtime.safety import Cause, SafetyState
 from virtual_rig.faults import parse_fault
-from virtual_rig.nodes import PLANT_STEP_S, ServoAmplifier, VirtualRig
+from virtual_rig.nodes import ServoAmplifier, VirtualRig
 
 from .virtual_bus import run_over_virtual_bus
+
+PLANT_STEP_S = shipped_profile().sensor_cycle_s  # the virtual rig's real-time step
 
 CODEC = FrameCodec()
 

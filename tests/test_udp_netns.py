@@ -1,6 +1,7 @@
 """Virtual rig and controller as two processes over python-can's UDP multicast, in a
 private network namespace with loopback alone (nothing leaves the host)."""
 
+import dataclasses
 import re
 import sys
 
@@ -10,14 +11,17 @@ import pytest
 
 from drivers.bus import UDP_GROUP, private_netns_argv
 from drivers.codec import FrameCodec
+from drivers.profile import PROFILE_DIR, load_profile, shipped_profile
 from rigctl.params import load_scenario
 from rigctl.runtime.safety import Cause, SafetyState
 from rigctl.sim import report, report_text, simulate
-from virtual_rig.nodes import PLANT_STEP_S
 
-from .conftest import SCENARIOS
+from .conftest import CONFIG_DIR, SCENARIOS
 from .processes import merged_result, rig_and_controller_script, run
 from .test_telemetry_mcap import RERUN
+
+PLANT_STEP_S = shipped_profile().sensor_cycle_s  # the virtual rig's real-time step
+FAST_PROFILE = PROFILE_DIR / "hst_e2e_1ms.toml"
 
 pytestmark = pytest.mark.slow
 
@@ -52,42 +56,43 @@ MAX_STALLS = 2
 # ~100 ms too (seen: 94-146 ms, once in 10-20 runs with the other core busy; its log says
 # so). Sensors silent that long are a lost rig by the spec (2 ticks), so the run ends in
 # RIG_LOST, rightly. Such a run is judged on that: the stop is the rig's own outage (its
-# stall lines: at least STALE_STEPS plant steps in a row, while the controller's last
-# heartbeat it had heard was 3 or 4 ticks before the RIG_LOST tick K, derived below), and
-# the ticks before it track within the same margin.
-STALE_STEPS = 9  # no frame for > 100 ms: the rig stalled for > 90 ms (one 10 ms cycle less)
+# stall lines: at least 9 plant steps in a row (no frame for > 100 ms) while the
+# controller's last heartbeat it had heard was 3 or 4 ticks before the RIG_LOST tick K;
+# rig_stall_before derives it for any stale window), and the ticks before it track within
+# the same margin.
 STALL_LINE = re.compile(r"the cycle stalled at (\S+) s: (\d+) plant steps fell due at once "
                         r"\(.*\); the controller's last heartbeat: tick (-?\d+)")  # fmt: skip
 RIG_LOST_LINE = re.compile(r"rigctl: error: RIG_LOST at tick (\d+): \w+ \(0x[0-9A-F]+\) "
-                           r"without a new valid frame for 2 ticks")  # fmt: skip
+                           r"without a new valid frame for \d+ ticks")  # fmt: skip
 
 
-def rig_outages(logs: str) -> list[tuple[float, int, int]]:
-    """The rig's stall lines as outages (start s, plant steps, last heartbeat heard): a stall
-    that begins at the step where the one before ended is the same outage (the rig went
-    from one to the next without reading a frame, and what it sent between them was late)."""
+def rig_outages(logs: str, step_s: float = PLANT_STEP_S) -> list[tuple[float, int, int]]:
+    """The rig's stall lines as outages (start s, plant steps of ``step_s``, last heartbeat
+    heard): a stall that begins at the step where the one before ended is the same outage
+    (the rig went from one to the next without reading a frame, and what it sent between
+    them was late)."""
     outages: list[tuple[float, int, int]] = []
     for m in STALL_LINE.finditer(logs):
         at_s, steps, heard = float(m.group(1)), int(m.group(2)), int(m.group(3))
-        if outages and abs(outages[-1][0] + 0.01 * outages[-1][1] - at_s) < 5e-4:
+        if outages and abs(outages[-1][0] + step_s * outages[-1][1] - at_s) < 0.05 * step_s:
             start_s, before, _ = outages.pop()
             at_s, steps = start_s, before + steps
         outages.append((at_s, steps, heard))
     return outages
 
 
-def stall_windows(t_s: np.ndarray, timing_s: np.ndarray, logs: str,
-                  t_s_s: float) -> list[tuple[float, float]]:  # fmt: skip
+def stall_windows(t_s: np.ndarray, timing_s: np.ndarray, logs: str, t_s_s: float,
+                  step_s: float = PLANT_STEP_S) -> list[tuple[float, float]]:  # fmt: skip
     """The machine's stalls as windows of controller time judged apart: from a tick whose
     command went out more than STALL_S after its deadline, and from the controller's tick
     the rig had last heard before an outage of more than STALL_S (the outage began within
     2 ticks of it), each for its length and RECOVERY_S; overlapping windows are one."""
     late = timing_s[:, 0] + timing_s[:, 1] > STALL_S
     windows = [(t, t + RECOVERY_S) for t in t_s[late]]
-    for _, steps, heard in rig_outages(logs):
-        if steps * PLANT_STEP_S > STALL_S and heard >= 0:
+    for _, steps, heard in rig_outages(logs, step_s):
+        if steps * step_s > STALL_S and heard >= 0:
             start = heard * t_s_s
-            windows.append((start, start + 2 * t_s_s + steps * PLANT_STEP_S + RECOVERY_S))
+            windows.append((start, start + 2 * t_s_s + steps * step_s + RECOVERY_S))
     merged: list[tuple[float, float]] = []
     for lo, hi in sorted(windows):
         if merged and lo <= merged[-1][1]:
@@ -97,37 +102,48 @@ def stall_windows(t_s: np.ndarray, timing_s: np.ndarray, logs: str,
     return merged
 
 
-def rig_stall_before(logs: str, tick: int) -> tuple[float, int, int] | None:
+def rig_stall_before(logs: str, tick: int, stale_ticks: int = 2, t_s_s: float = 0.05,
+                     step_s: float = PLANT_STEP_S) -> tuple[float, int, int] | None:  # fmt: skip
     """The rig's outage that explains RIG_LOST at ``tick`` K, if there is one.
 
-    RIG_LOST at K is the first tick whose newest frame f is more than 2 ticks old, so
-    t_(K-1) - f <= 2 T_s: f lies in [t_(K-3), t_(K-2)), and the outage began right after it.
-    The rig had then heard the heartbeat of tick K-3 (sent at t_(K-3)), or K-4 if K-3's
-    was still unread in its socket; never K-2's, sent after f."""
-    for outage in rig_outages(logs):
-        if outage[1] >= STALE_STEPS and tick - 4 <= outage[2] <= tick - 3:
+    RIG_LOST at K is the first tick whose newest frame f is more than S = ``stale_ticks``
+    ticks old, so t_(K-1) - f <= S T_s: f lies in [t_(K-S-1), t_(K-S)), and the outage
+    began right after it, lasting over S T_s less one plant step. The rig had then heard
+    the heartbeat of tick K-S-1 (sent at t_(K-S-1)), or K-S-2 if that one was still unread
+    in its socket; never K-S's, sent after f. Where a tick is no longer than the rig's step
+    (1 kHz), the rig reads heartbeats once a step, so one tick earlier is allowed too."""
+    min_steps = round(stale_ticks * t_s_s / step_s) - 1
+    earliest = tick - stale_ticks - (3 if t_s_s <= step_s else 2)
+    for outage in rig_outages(logs, step_s):
+        if outage[1] >= min_steps and earliest <= outage[2] <= tick - stale_ticks - 1:
             return outage
     return None
 
 
-def test_realtime_over_udp_tracks_within_margin_of_simulation(tmp_path):
-    """30 s of the paper scenario at 20 Hz. Margin against the in-process simulation: the
-    asynchronous 10 ms sensor cycle and plant step add up to 20 ms of dead time, which on
-    the reference's RMS slope is the extra torque error allowed, plus 20 % for another
-    noise realisation. Ticks after a machine stall are judged apart (STALL_S); a run that
-    the rig's own stall ended is judged on its stop and the ticks before (STALE_STEPS)."""
-    path = SCENARIOS / "paper_30s.toml"
-    out = in_netns(rig_and_controller_script("udp_multicast", path, tmp_path, lockstep=False), 300)
-    logs = (tmp_path / "ctl.log").read_text() + (tmp_path / "rig.log").read_text()
+def run_realtime_and_judge(path, out_dir, *, bound_scenario=None, profile=None,
+                           step_s=PLANT_STEP_S, margin=1.0) -> float:  # fmt: skip
+    """Scenario ``path`` in real time over UDP, both sides on ``profile`` (whose sensor
+    cycle is the rig's ``step_s``), judged: it completes, or the rig's own outage ended it
+    (RIG_LOST by its stale window, rig_stall_before); the rig logged nearly every tick;
+    at most MAX_STALLS machine stalls, the ticks after them judged apart (STALL_S); and
+    the true torque's RMS error after 2 s within a margin of ``bound_scenario``'s (the same
+    scenario by default) in-process simulation: 1.2 × its RMS (another noise draw) plus
+    the reference's RMS slope × 20 ms (the 20 Hz loop's asynchronous sensor cycle and plant
+    step: 20 ms of dead time), times ``margin``. Returns the RMS."""
+    script = rig_and_controller_script("udp_multicast", path, out_dir, lockstep=False,
+                                       profile=profile)  # fmt: skip
+    out = in_netns(script, 300)
+    logs = (out_dir / "ctl.log").read_text() + (out_dir / "rig.log").read_text()
+    result, run_report = merged_result(path, out_dir)
+    sc = result.scenario
     lost, rig_stall = RIG_LOST_LINE.search(logs), None
     if out.returncode == Cause.RIG_LOST and lost:
-        rig_stall = rig_stall_before(logs, int(lost.group(1)))
+        rig_stall = rig_stall_before(logs, int(lost.group(1)), sc.safety.stale_ticks, sc.t_s_s,
+                                     step_s)  # fmt: skip
     assert out.returncode == 0 or rig_stall, logs
-    result, run_report = merged_result(path, tmp_path)
-    sc = result.scenario
     stats = run_report["scheduler"]
-    ticks = int(lost.group(1)) - 4 if rig_stall else sc.ticks  # those before the stall
-    assert stats["ticks"] == sc.ticks == 600 or rig_stall
+    ticks = int(lost.group(1)) - sc.safety.stale_ticks - 2 if rig_stall else sc.ticks
+    assert stats["ticks"] == sc.ticks or rig_stall
     for key in (
         "lateness_p50_ms",
         "lateness_p99_ms",
@@ -143,14 +159,15 @@ def test_realtime_over_udp_tracks_within_margin_of_simulation(tmp_path):
     logged = ~np.isnan(result.column("tau_true_nm"))
     # the rig saw nearly every heartbeat (none to see when it stalled in the first 2 s)
     assert not settled.any() or logged[settled].mean() > 0.95
-    stalls = stall_windows(t_s, np.load(tmp_path / "ctl.npz")["timing_s"], logs, sc.t_s_s)
+    stalls = stall_windows(t_s, np.load(out_dir / "ctl.npz")["timing_s"], logs, sc.t_s_s,
+                           step_s)  # fmt: skip
     after_stall = np.zeros_like(settled)
     for lo, hi in stalls:
         after_stall |= (t_s >= lo) & (t_s < hi)
     judged = settled & logged & ~after_stall
     err = (result.column("tau_true_nm") - result.column("tau_ref_nm"))[judged]
-    rt_rms = float(np.sqrt(np.mean(err**2)))
-    sim_rms = report(simulate(sc))["torque_rms_error_nm"]
+    rt_rms = float(np.sqrt(np.mean(err**2))) if judged.any() else 0.0
+    sim_rms = report(simulate(bound_scenario or sc))["torque_rms_error_nm"]
     t = np.arange(2.0, sc.duration_s, 0.01)
     slope_rms = np.sqrt(np.mean(np.gradient([sc.tau_m_ref_nm(x) for x in t], t) ** 2))
     print(f"real time over UDP: torque RMS {rt_rms:.3f} N·m (sim {sim_rms:.3f}) on "
@@ -159,12 +176,38 @@ def test_realtime_over_udp_tracks_within_margin_of_simulation(tmp_path):
         print(f"ended by the rig's own stall, RIG_LOST at tick {lost.group(1)}: {rig_stall}")
     assert len(stalls) <= MAX_STALLS, f"{len(stalls)} stalls of > {STALL_S * 1e3:g} ms: {stalls}"
     if judged.sum() == 0:
-        return  # the rig stalled within the first 2 s: its stop was judged above
+        return rt_rms  # the rig stalled within the first 2 s: its stop was judged above
     worst = np.argsort(-np.abs(err))[:5]
-    assert rt_rms <= 1.2 * sim_rms + slope_rms * 0.020, (
+    assert rt_rms <= margin * (1.2 * sim_rms + slope_rms * 0.020), (
         f"largest errors {err[worst].round(2).tolist()} N·m at {t_s[judged][worst].tolist()} s\n"
         + logs
     )
+    return rt_rms
+
+
+def test_realtime_over_udp_tracks_within_margin_of_simulation(tmp_path):
+    """30 s of the paper scenario at 20 Hz, judged against its own simulation."""
+    run_realtime_and_judge(SCENARIOS / "paper_30s.toml", tmp_path)
+
+
+def test_1_khz_in_real_time_over_udp_on_the_1_ms_profile(tmp_path):
+    """5 s of paper_1khz (T_s 1 ms, a 10-tick stale window), both sides on the 1 ms
+    profile: the rig steps and publishes every 1 ms (arming needs 5 frames in a row at
+    most 1.5 ms apart), the loop computes 5000 ticks in 5 s, and the torque tracks within
+    twice the margin the 20 Hz loop is held to on the same 5 s (its simulation's). Not
+    within the 1 kHz simulation's: with tick and sensor cycle equal, asynchronous real time
+    lets a sample be read twice or a command miss the rig's step, as the two clocks' phase
+    falls (RMS 0.047-0.203 N·m in 6 runs, the 1 kHz simulation 0.02, the 20 Hz margin
+    0.22; README "1 kHz")."""
+    path = tmp_path / "paper_1khz_5s.toml"
+    path.write_text(f'[scenario]\nbase = "{SCENARIOS / "paper_1khz.toml"}"\nname = "paper_1khz_5s"\n'
+                    f'duration_s = 5.0\nrig = "{CONFIG_DIR / "rig.toml"}"\n'
+                    f'controller = "{CONFIG_DIR / "controller.toml"}"\n')  # fmt: skip
+    twenty_hz = dataclasses.replace(load_scenario(SCENARIOS / "paper.toml"), duration_s=5.0)
+    profile = load_profile(FAST_PROFILE)
+    assert profile.sensor_cycle_s == load_scenario(path).t_s_s == 0.001
+    run_realtime_and_judge(path, tmp_path, bound_scenario=twenty_hz, profile=FAST_PROFILE,
+                           step_s=profile.sensor_cycle_s, margin=2.0)  # fmt: skip
 
 
 # run 13 of a flake-check at 3ba80c9 (RIG_LOST at tick 35, the newest frame 146 ms old),

@@ -70,6 +70,9 @@ def _run(args: argparse.Namespace) -> int:
     scenario = preflight.scenario(args.scenario, problems)
     if args.jog is not None and scenario is not None:
         scenario = _jogged(scenario, args.jog, problems)
+    if scenario is not None and codec is not None:
+        preflight.sensor_cycle(scenario.t_s_s, f"{args.scenario}:scenario.t_s_s", codec,
+                                problems, lockstep=args.lockstep)  # fmt: skip
     faults = _faults(args.fault, scenario, args.duration, problems)
     losses = any(f.name == "bus_loss" for f in (scenario.faults if scenario else ()) + faults)
     if spec is not None and spec.interface != "socketcan" and losses:

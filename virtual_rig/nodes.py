@@ -1,7 +1,8 @@
 """The rig's nodes on the bus: sensors, pump drive and servo amplifiers around the plant.
 
-Real time: the plant advances on absolute 10 ms deadlines; the Δp and ω_M transducers
-and the pump drive publish every 10 ms (their DBC cycle time); the servo amplifiers take
+Real time: the plant advances on absolute deadlines one sensor cycle apart (the rig
+profile's fastest sensor frame: 10 ms, the DBC's cycle time, in the shipped profile), after
+each of which the Δp and ω_M transducers and the pump drive publish; the servo amplifiers take
 the newest valid command and, with none for AliveTimeoutMs (100 ms), fall back: the pump
 valve to 0 V (swashplate to neutral), the motor valve holds its last command.
 
@@ -43,13 +44,13 @@ class TruthLogger(Protocol):
 
 log = logging.getLogger("virtual_rig")
 
-PLANT_STEP_S = 0.01  # the sensors' cycle time in the DBC
+STATUS_PERIOD_S = 0.1  # RIG_STATUS in real time
 # Lockstep: how long the rig waits for the controller's first frame (its imports, warm-up
 # and certificate gate come first), and how long it may fall silent after it (it sends
 # a heartbeat at least every 0.5 s while it waits for the rig, rigctl.runtime.loop)
 LOCKSTEP_START_TIMEOUT_S = 60.0
 LOCKSTEP_SILENCE_TIMEOUT_S = 5.0
-STALL_STEPS = 2  # a real-time cycle that falls this many plant steps behind is logged
+STALL_STEPS = 2  # a real-time cycle that falls more than this many plant steps behind is logged
 SECOND_SOURCE_BREAKS = 3  # alive-counter breaks of one command id within 1 s
 
 
@@ -219,6 +220,7 @@ class VirtualRig:
         )
         self.frame_errors = 0
         self._samples: tuple[float, float, float] | None = None
+        self.step_s = self.codec.profile.sensor_cycle_s  # real time's plant step [s]
 
     def _alive_timeout_s(self, role: str) -> float:
         msg = self.codec.profile.db.get_message_by_name(self.codec.message_of(role))
@@ -288,7 +290,7 @@ class VirtualRig:
     # ----------------------------------------------------------------- modes
 
     def run_realtime(self, duration_s: float | None = None, stop=lambda: False) -> None:
-        """Advance on absolute deadlines t_j = t_0 + j·10 ms until ``stop()`` or the end.
+        """Advance on absolute deadlines t_j = t_0 + j·``step_s`` until ``stop()`` or the end.
 
         After a stall of the rig's own process, the plant takes every step that fell due
         (its physics does not pause), but the sensors publish once, the newest state, and
@@ -298,7 +300,7 @@ class VirtualRig:
         sc = self.scenario
         self.faults.stop = stop  # a burst of fault frames ends on the stop request too
         # as the controller's loop does: no full collection over the libraries' objects
-        # (tens of ms) in the 10 ms cycle
+        # (tens of ms) in the sensor cycle
         gc.collect()
         gc.freeze()
         t0 = time.monotonic()
@@ -307,33 +309,35 @@ class VirtualRig:
         self._publish(omega_p, 0.0)
         usage = resource.getrusage(resource.RUSAGE_THREAD)
         heard = -1  # the tick of the controller's last heartbeat, for the stall's log line
-        while not stop() and (duration_s is None or j * PLANT_STEP_S < duration_s):
-            deadline = t0 + (j + 1) * PLANT_STEP_S
+        step_s = self.step_s
+        status_steps = max(1, round(STATUS_PERIOD_S / step_s))
+        while not stop() and (duration_s is None or j * step_s < duration_s):
+            deadline = t0 + (j + 1) * step_s
             while (remaining := deadline - time.monotonic()) > 0:
                 msg = self.bus.recv(timeout=remaining)
                 if msg is not None:
                     frame = self._handle(msg, time.monotonic() - t0)
                     if frame is not None and frame[0] == self._heartbeat:
-                        tick = int(frame[1].get("hb_tick", j * PLANT_STEP_S / sc.t_s_s))
+                        tick = int(frame[1].get("hb_tick", j * step_s / sc.t_s_s))
                         heard = tick
                         self.log.record(tick, plant_row(self.plant, omega_p), self._applied())
                         self._controller_stopped(frame[1], time.monotonic() - t0)
-            due = max(1, math.floor((time.monotonic() - t0) / PLANT_STEP_S) - j)
+            due = max(1, math.floor((time.monotonic() - t0) / step_s) - j)
             if due > STALL_STEPS:
-                usage = _stalled(usage, due, j * PLANT_STEP_S, heard)
+                usage = _stalled(usage, due, j * step_s, heard)
             else:
                 usage = resource.getrusage(resource.RUSAGE_THREAD)
             for _ in range(due):
-                start_s = j * PLANT_STEP_S
-                u_p = self.servo_p.output(start_s, PLANT_STEP_S)
-                u_m = self.servo_m.output(start_s, PLANT_STEP_S)
-                self.plant.step(u_p, u_m, omega_p, PLANT_STEP_S)
+                start_s = j * step_s
+                u_p = self.servo_p.output(start_s, step_s)
+                u_m = self.servo_m.output(start_s, step_s)
+                self.plant.step(u_p, u_m, omega_p, step_s)
                 j += 1
-                omega_p = sc.omega_p_rad_per_s(j * PLANT_STEP_S)
-                self.faults.tick(j * PLANT_STEP_S)
-                if j % 10 == 0:
+                omega_p = sc.omega_p_rad_per_s(j * step_s)
+                self.faults.tick(j * step_s)
+                if j % status_steps == 0:
                     self._status(j)
-            self._publish(omega_p, j * PLANT_STEP_S)
+            self._publish(omega_p, j * step_s)
 
     def run_lockstep(
         self,

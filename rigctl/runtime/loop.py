@@ -190,6 +190,18 @@ def realtime_setup(cpu: int | None = None, priority: int = 50) -> str:
 # the last part of each real-time period spent polling: longer than the scheduler's wake-up
 # latency under load (p99 0.3-0.4 ms measured here when sleeping to the deadline)
 DEFAULT_SPIN_S = 500e-6
+# at most this share of a period is spun: a SCHED_FIFO thread that keeps its CPU for over
+# sched_rt_runtime_us (950 ms) of a second is throttled by the kernel for the rest of it
+# (at 1 kHz a 500 µs spin and 350 µs of compute did that: stalls of 25-45 ms every 1-2 s)
+MAX_SPIN_SHARE = 0.1
+
+
+def spin_time_s(t_s_s: float, spin_s: float = DEFAULT_SPIN_S) -> float:
+    """The real-time loop's spin at the end of each period T_s: ``spin_s``, at most
+    MAX_SPIN_SHARE of T_s."""
+    return min(spin_s, MAX_SPIN_SHARE * t_s_s)
+
+
 # longest single wait: a stop request is honoured within it even when no frame arrives
 WAIT_SLICE_S = 0.05
 LOCKSTEP_HEARTBEAT_S = 0.5  # while waiting for the rig in lockstep
