@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from rigctl import bench
 from rigctl.runtime.rig_io import RigInterface
 
 from .processes import run
@@ -149,10 +150,11 @@ def test_options_name_what_is_wrong():
 def test_bench_measures_sim_and_lockstep_and_writes_json(tmp_path):
     """The steps that need no minutes of real time, as a user runs them."""
     report = tmp_path / "bench.json"
-    skip = "compute,floor_idle,floor_loaded,lateness_idle,lateness_loaded,rates"
+    skip = ",".join(step for step in bench.STEPS if step not in ("sim", "lockstep"))
     out = rigctl(["bench", "--skip", skip, "--json", str(report)], timeout_s=600)
     assert out.returncode == 0, out.stderr
     results = json.loads(report.read_text())
+    assert results.keys() == {"machine", "sim", "lockstep"}  # every other step skipped
     assert results["lockstep"]["exit_code"] == 0
     for step in ("sim", "lockstep"):
         assert results[step]["x_real_time"] > 1.0
