@@ -219,7 +219,10 @@ def _read_profile_tables(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, A
         raise ProfileError(f"{path}:profile.base: expected a file name, got {base!r}")
     merged = _read_profile_tables(path.parent / base, (*seen, path.resolve()))
     for table, entries in data.items():
-        below = merged.setdefault(table, {})
+        below = merged.get(table)
+        if table not in PROFILE_TABLES or below is None:  # an unknown one is told by the loader
+            merged[table] = entries
+            continue
         for key, value in entries.items():
             both_tables = isinstance(value, dict) and isinstance(below.get(key), dict)
             below[key] = below[key] | value if table == "frames" and both_tables else value

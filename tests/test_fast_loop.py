@@ -69,6 +69,8 @@ def test_a_base_is_read_relative_to_the_file_that_names_it(tmp_path):
          "a.toml:frames.x: 'x' is not a message of the DBC"),
         ({"a": f'frames = [1]\n[profile]\nbase = "{DEFAULT_PROFILE}"\n'},
          "a.toml:frames: expected a table"),
+        ({"a": f'foo = 1\n[profile]\nbase = "{DEFAULT_PROFILE}"\n'},
+         "a.toml:foo: unknown table (profile, signals, frames)"),
         ({"a": f'[profile]\nbase = "{DEFAULT_PROFILE}"\n[frames]\n'
                'DP_SENSOR = { cycle_s = 0.0 }\n'},
          "a.toml:frames.DP_SENSOR.cycle_s: the dp_pa sensor needs its cycle time"),
