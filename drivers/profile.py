@@ -98,18 +98,21 @@ class Profile:
         return role in self.signals
 
     @property
+    def sensor_frames(self) -> list[FrameSpec]:
+        """The frames of the sensor roles the profile maps."""
+        return [self.frames[self.signals[r].message] for r in SENSOR_ROLES if r in self.signals]
+
+    @property
     def sensor_cycle_s(self) -> float:
         """The fastest sensor frame's cycle [s]: the virtual rig's plant step, on which it
         publishes every sensor."""
-        return min(self.frames[self.signals[r].message].cycle_s for r in SENSOR_ROLES
-                   if r in self.signals)  # fmt: skip
+        return min(f.cycle_s for f in self.sensor_frames)
 
     @property
     def slowest_sensor(self) -> FrameSpec:
         """The sensor frame with the longest cycle: a real-time tick shorter than it would
         find that sensor without a new frame."""
-        return max((self.frames[self.signals[r].message] for r in SENSOR_ROLES
-                    if r in self.signals), key=lambda f: f.cycle_s)  # fmt: skip
+        return max(self.sensor_frames, key=lambda f: f.cycle_s)
 
 
 def _number(table: dict[str, Any], key: str, default: float, where: str,
