@@ -56,14 +56,14 @@ def gain(a: np.ndarray, b: np.ndarray, r: np.ndarray, p: np.ndarray) -> np.ndarr
 def _gain_m(b: np.ndarray, r: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """B'P and M = S^-1 B'P for the SPD S = R + B'PB: a division for one input, Cramer's
     rule for two (the observer's two outputs), not a LAPACK call."""
-    bt_p = b.T @ p
-    s = r + bt_p @ b
+    bt_p = b.T.dot(p)
+    s = r + bt_p.dot(b)
     if s.shape[0] == 1:
         return bt_p, bt_p / s[0, 0]
     if s.shape[0] == 2:
         (s00, s01), (s10, s11) = s.tolist()
         det = s00 * s11 - s01 * s10
-        return bt_p, np.array(((s11 / det, -s01 / det), (-s10 / det, s00 / det))) @ bt_p
+        return bt_p, np.array(((s11 / det, -s01 / det), (-s10 / det, s00 / det))).dot(bt_p)
     return bt_p, np.linalg.solve(s, bt_p)
 
 
@@ -71,8 +71,10 @@ def _iterate(a, b, q, r, p) -> tuple[np.ndarray, np.ndarray, float]:
     """K and M of P, and its relative residual, from the DARE in its filter form
     A'(P - PB S^-1 B'P)A + Q - P (the same as `residual`'s, with the products shared)."""
     bt_p, m = _gain_m(b, r, p)
-    res = a.T @ (p - bt_p.T @ m) @ a + q - p
-    return m @ a, m, math.sqrt(np.vdot(res, res) / np.vdot(p, p))
+    res = a.T.dot(p - bt_p.T.dot(m)).dot(a)
+    res += q
+    res -= p
+    return m.dot(a), m, math.sqrt(np.vdot(res, res) / np.vdot(p, p))
 
 
 def residual(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, p: np.ndarray) -> float:
@@ -126,7 +128,7 @@ def _newton(a, b, q, r, k, tol, max_iter, definite_near=None) -> DareSolution | 
     steps = 0
     while steps < max_iter:
         steps += 1
-        p = _stein(a - b @ k, q + k.T @ r @ k)
+        p = _stein(a - b.dot(k), q + k.T.dot(r).dot(k))
         if p is None:
             return None
         k, m, rel = _iterate(a, b, q, r, p)
@@ -154,9 +156,9 @@ def _definite(p: np.ndarray, near: tuple[np.ndarray, float] | None = None) -> bo
 class _SteinTables(NamedTuple):
     """Index tables of the Stein equation X - A_c' X A_c = C in the unknowns X_st, s <= t."""
 
-    first: np.ndarray  # (N, N) flat index of A_c[s,i] A_c[t,j] in outer(A_c, A_c), row (i, j)
-    second: np.ndarray  # (N, N) likewise of A_c[t,i] A_c[s,j]
-    weight: np.ndarray  # (N,) 1/2 on the diagonal unknowns, where the two products are one
+    products: np.ndarray  # (2, N, N) flat indices in outer(A_c, A_c), row (i, j), column (s, t):
+    # of A_c[s,i] A_c[t,j], then of A_c[t,i] A_c[s,j]
+    minus_weight: np.ndarray  # (N,) -1/2 on the diagonal unknowns (the two products are one), -1
     eye: np.ndarray  # (N, N)
     upper: np.ndarray  # (N,) flat index of C_ij, i <= j, in the n×n C
     full: np.ndarray  # (n, n) index of X_ij among the unknowns
@@ -171,9 +173,8 @@ def _stein_tables(n: int) -> _SteinTables:
     full = np.empty((n, n), dtype=np.intp)
     full[rows, cols] = full[cols, rows] = np.arange(len(rows))
     tables = _SteinTables(
-        first=(s * n + i) * nn + t * n + j,
-        second=(t * n + i) * nn + s * n + j,
-        weight=np.where(rows == cols, 0.5, 1.0),
+        products=np.stack(((s * n + i) * nn + t * n + j, (t * n + i) * nn + s * n + j)),
+        minus_weight=np.where(rows == cols, -0.5, -1.0),
         eye=np.eye(len(rows)),
         upper=rows * n + cols,
         full=full,
@@ -188,12 +189,14 @@ def _stein(a_c: np.ndarray, c: np.ndarray) -> np.ndarray | None:
     reciprocal eigenvalues (the equation is singular).
 
     (A_c' X A_c)_ij = sum_st A_c[s,i] X_st A_c[t,j]: for s < t the unknown X_st = X_ts
-    takes both products, for s = t one (the weight halves their sum there).
+    takes both products, for s = t one (the weight halves their sum there). Few, large
+    numpy calls (``dot``, not ``@``, in the iteration: half the call's cost at these sizes).
     """
     t = _stein_tables(a_c.shape[0])
     flat = a_c.ravel()
-    products = flat[:, None] * flat  # take() indexes it flat
-    lhs = t.eye - (products.take(t.first) + products.take(t.second)) * t.weight
+    lhs = (flat[:, None] * flat).take(t.products).sum(axis=0)  # take() indexes it flat
+    lhs *= t.minus_weight
+    lhs += t.eye
     try:
         x = np.linalg.solve(lhs, c.take(t.upper))
     except np.linalg.LinAlgError:
@@ -279,7 +282,7 @@ class DareTracker:
     def _predict(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """ΔA as a vector, and K_0."""
         step = (a - self._a).ravel()
-        return step, self._k + self._jac @ step
+        return step, self._k + self._jac.dot(step)
 
     def solve(self, a: np.ndarray, b: np.ndarray) -> DareSolution:
         """The stabilising solution for (a, b), from the predicted start; see the class."""
@@ -289,7 +292,7 @@ class DareTracker:
             step, k0 = self._predict(a)
             sol = solve_dare(a, b, self.q, self.r, k0=k0, definite_near=self._near,
                              tol=self.tol, max_iter=self.max_iter)  # fmt: skip
-            size = step @ step
+            size = step.dot(step)
             if not sol.warm:
                 self.cold_solves += 1
                 self._jac[:] = 0.0

@@ -140,11 +140,11 @@ class SdreObserver:
         a_ed, b_ed = observer_model(self.x_hat, omega_p, self._t_s, self._p)
         h, m = self.gains(a_ed)
         innovation = y_m - self.x_hat[DP : OMEGA_M + 1]
-        return Correction(self.x_hat + m @ innovation, innovation, a_ed, b_ed, h)
+        return Correction(self.x_hat + m.dot(innovation), innovation, a_ed, b_ed, h)
 
     def predict(self, c: Correction, u: np.ndarray) -> np.ndarray:
         """Advance the estimate to x̂(k+1) by eq. (39); returns A_ed - H C_m of this step."""
-        x_next = c.a_ed @ self.x_hat + c.b_ed @ u + c.h @ c.innovation
+        x_next = c.a_ed.dot(self.x_hat) + c.b_ed.dot(u) + c.h.dot(c.innovation)
         x_next[Q_U] += leakage_change(x_next[DP] - self.x_hat[DP], self._p)
         self.x_hat = x_next
-        return c.a_ed - c.h @ C_M
+        return c.a_ed - c.h.dot(C_M)
