@@ -7,8 +7,12 @@ Measured, in this order, on this machine (described in the output):
 
 - compute: the warm-started Riccati solves of eq. (23) and (41) against scipy's
   ``solve_discrete_are`` and ``control.dlqr`` on the matrices of a paper-scenario run
-  (ratios and residuals), and ``control_tick`` (the whole tick's laws) p50/p99/max;
+  (ratios and residuals), and ``control_tick`` (the whole tick's laws) p50/p99/max,
+  beside plain Python of the tick's p50 timed alike (what the machine adds to any
+  computation that long);
 - sim: ``rigctl sim`` of the paper scenario, in multiples of real time;
+- campaign: ``rigctl campaign`` of every controller on 4 draws of it on one Dask worker,
+  in simulated seconds per wall second (per core);
 - lockstep: the virtual rig and the controller as two processes on the default bus;
 - floor: the same wake-up schedule in an empty loop, and the time the hypervisor took the
   controller's CPU away (steal): the best lateness this machine allows;
@@ -187,6 +191,41 @@ def bench_sim() -> dict[str, float]:
     return {"scenario_s": sc.duration_s, "wall_s": wall_s, "x_real_time": sc.duration_s / wall_s}
 
 
+CAMPAIGN_SAMPLES = 4  # draws: 16 runs of the paper scenario's 80 s, 1280 simulated s
+
+
+def bench_campaign(scenario: Path = PAPER, samples: int = CAMPAIGN_SAMPLES) -> dict:
+    """``rigctl campaign`` of every controller on ``samples`` draws of ``scenario`` on one
+    Dask worker (one core), timed from the submission of the runs to the last result, the
+    cluster started and warmed up first (rigctl.campaign.warm_worker); without Dask, the
+    reason."""
+    from rigctl.campaign import (
+        CampaignError,
+        dask_client,
+        load_uncertainty,
+        run_campaign,
+        simulated_s,
+        warm_worker,
+    )
+    from rigctl.control.registry import CONTROLLERS
+    from rigctl.params import load_scenario
+
+    sc, names = load_scenario(scenario), list(CONTROLLERS)
+    try:
+        with dask_client(1) as client:
+            client.run(warm_worker, str(scenario))
+            start = time.perf_counter()
+            rows = run_campaign(client, [sc], names, samples, 0, load_uncertainty(),
+                                progress=False)  # fmt: skip
+            wall_s = time.perf_counter() - start
+    except CampaignError as exc:
+        return {"error": str(exc)}
+    sim_s = simulated_s([sc], names, samples)
+    return {"workers": 1, "runs": len(rows), "failed": sum(r["status"] != "ok" for r in rows),
+            "simulated_s": sim_s, "wall_s": wall_s,
+            "simulated_s_per_wall_s_per_core": sim_s / wall_s}  # fmt: skip
+
+
 def bench_lockstep(tmp: Path) -> dict[str, float]:
     from rigctl.params import load_scenario
 
@@ -275,9 +314,18 @@ def table(results: dict) -> str:
         rows.append(("control_tick p50 / p99 / max µs",
                      f"{t['p50_us']:.0f} / {t['p99_us']:.0f} / {t['max_us']:.0f}",
                      "p99 <= 250"))  # fmt: skip
+        rows.append(("plain Python of the tick's p50 (the floor): p50 / p99 / max µs",
+                     f"{t['floor_p50_us']:.0f} / {t['floor_p99_us']:.0f} / "
+                     f"{t['floor_max_us']:.0f}", "the machine's floor"))  # fmt: skip
     if "sim" in results:
         speed = results["sim"]["x_real_time"]
         rows.append(("rigctl sim, paper scenario", f"{speed:.0f}x real time", ">= 500x"))
+    if "campaign" in results:
+        r = results["campaign"]
+        rows.append(("rigctl campaign on one worker: simulated s per wall s",
+                     r["error"] if "error" in r else
+                     f"{r['simulated_s_per_wall_s_per_core']:.0f} ({r['runs']} runs, "
+                     f"{r['failed']} failed, {r['wall_s']:.1f} s)", ">= 2000"))  # fmt: skip
     if "lockstep" in results:
         r = results["lockstep"]
         rows.append(("lockstep over the bus (the loop; the processes from their start)",
@@ -328,7 +376,7 @@ def _run(args: argparse.Namespace) -> int:
         return subprocess.call(private_netns_argv([sys.executable, "-m", "rigctl.cli",
                                                    *sys.argv[1:]]))  # fmt: skip
     results: dict = {"machine": machine()}
-    steps = [("compute", bench_compute), ("sim", bench_sim)]
+    steps = [("compute", bench_compute), ("sim", bench_sim), ("campaign", bench_campaign)]
     with tempfile.TemporaryDirectory(prefix="rigctl-bench-") as tmp_name:
         tmp = Path(tmp_name)
         steps += [
@@ -366,6 +414,7 @@ def _rates(text: str) -> list[float]:
 STEPS = (
     "compute",
     "sim",
+    "campaign",
     "lockstep",
     "floor_idle",
     "floor_loaded",

@@ -235,6 +235,21 @@ def run_campaign(
     return rows
 
 
+def simulated_s(scenarios: Sequence[Scenario], controllers: Sequence[str], samples: int) -> float:
+    """The simulated seconds of a campaign: every controller on every draw of each scenario."""
+    return samples * len(controllers) * sum(sc.duration_s for sc in scenarios)
+
+
+def warm_worker(scenario_path: str) -> None:
+    """In a worker (``client.run``), before a timed campaign: the imports and the
+    gain-scheduled PI's table for the scenario's model, which the worker then caches."""
+    from rigctl.control.gain_scheduled_pi import PiTuning, gain_schedule
+    from rigctl.params import load_scenario
+
+    sc = load_scenario(scenario_path)
+    gain_schedule(sc.model, sc.t_s_s, PiTuning.of(sc.controller))
+
+
 def write_table(rows: list[dict[str, Any]], path: Path) -> None:
     """runs.csv: floats as repr (round-trip exact), so equal runs give equal bytes."""
     if not rows:
@@ -371,7 +386,11 @@ def _campaign(args: argparse.Namespace) -> int:
     with writing("--out", args.out):
         doc = write_outputs(rows, args.out, plot)
     print(format_summary(doc))
-    print(f"rigctl: {len(rows)} runs in {wall:.1f} s; wrote {args.out}/runs.csv, summary.json"
+    sim_s = simulated_s(scenarios, names, args.samples)
+    workers = "" if args.scheduler else f", {sim_s / wall / args.workers:.0f} per worker"
+    print(f"rigctl: {len(rows)} runs in {wall:.1f} s ({sim_s:.0f} simulated s, "
+          f"{sim_s / wall:.0f} per wall s{workers}, the cluster's start included)")  # fmt: skip
+    print(f"rigctl: wrote {args.out}/runs.csv, summary.json"
           + (", hist_*.png" if plot else " (no histograms: needs matplotlib)"))  # fmt: skip
     return 0
 

@@ -25,18 +25,15 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from rigctl.campaign import dask_client, load_uncertainty, run_campaign, write_table  # noqa: E402
+from rigctl.campaign import (  # noqa: E402
+    dask_client,
+    load_uncertainty,
+    run_campaign,
+    warm_worker,
+    write_table,
+)
 from rigctl.control.registry import CONTROLLERS  # noqa: E402
 from rigctl.params import load_scenario  # noqa: E402
-
-
-def _warm(scenario_path: str) -> None:
-    """In a worker: the imports and the PI's gain table, before the clock starts."""
-    from rigctl.control.gain_scheduled_pi import PiTuning, gain_schedule
-    from rigctl.params import load_scenario
-
-    sc = load_scenario(scenario_path)
-    gain_schedule(sc.model, sc.t_s_s, PiTuning.of(sc.controller))
 
 
 def main() -> int:
@@ -52,7 +49,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for i, workers in enumerate((1, 2, 2, 1)):
             with dask_client(workers) as client:
-                client.run(_warm, str(args.scenario))
+                client.run(warm_worker, str(args.scenario))
                 start = time.perf_counter()
                 rows = run_campaign(client, [sc], list(CONTROLLERS), args.samples, args.seed,
                                     uncertainty, progress=False)  # fmt: skip

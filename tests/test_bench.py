@@ -162,6 +162,19 @@ def test_bench_measures_sim_and_lockstep_and_writes_json(tmp_path):
     assert "lockstep over the bus" in out.stdout and "rigctl sim" in out.stdout
 
 
+def test_bench_campaign_times_every_controller_on_one_worker(tmp_path):
+    from rigctl.control.registry import CONTROLLERS
+
+    path = bench.scenario_file(tmp_path, "short", 2.5, 0.05)
+    out = bench.bench_campaign(path, samples=2)
+    assert out["workers"] == 1 and out["runs"] == 2 * len(CONTROLLERS) and out["failed"] == 0
+    assert out["simulated_s"] == pytest.approx(2 * len(CONTROLLERS) * 2.5)
+    assert out["simulated_s_per_wall_s_per_core"] == pytest.approx(
+        out["simulated_s"] / out["wall_s"]
+    )
+    assert "rigctl campaign on one worker" in bench.table({"campaign": out})
+
+
 BUSY_FROM_A_REAL_TIME_CALLER = """
 import json, os, subprocess, time
 from rigctl import bench

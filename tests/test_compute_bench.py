@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from rigctl.analysis.compute_bench import KINDS, bench_dare, bench_tick, dare_cases
+from rigctl.analysis.compute_bench import KINDS, bench_dare, bench_tick, dare_cases, work_floor
 from rigctl.control.dare import residual
 
 
@@ -61,6 +61,16 @@ def test_bench_tick_over_the_replayed_run(few_ticks):
     assert out["ticks"] == 40 and out["cold_solves"] == 0
     assert 0 < out["p50_us"] <= out["p99_us"] <= out["max_us"] < math.inf
     assert 0 < out["cpu_p50_us"] <= out["cpu_p99_us"] <= out["cpu_max_us"] < math.inf
+    assert 0 < out["floor_p50_us"] <= out["floor_p99_us"] <= out["floor_max_us"] < math.inf
+
+
+def test_work_floor_is_sized_by_the_time_asked_for():
+    """The floor's work grows with the time it is to take (a ratio in one run, ~4 for 4x:
+    its time is linear in its size), and its figures are ordered."""
+    short, long = work_floor(50.0, 200), work_floor(200.0, 200)
+    assert 2.0 < long["n"] / short["n"] < 8.0
+    for out in (short, long):
+        assert 0 < out["p50_us"] <= out["p99_us"] <= out["max_us"] < math.inf
 
 
 def test_a_replay_that_differs_from_the_run_is_refused(few_ticks, monkeypatch):

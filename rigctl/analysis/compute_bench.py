@@ -232,9 +232,11 @@ def bench_tick(scenario: Scenario) -> dict[str, Any]:
     replayed on a fresh controller: wall time (``perf_counter_ns``), and the thread's CPU
     time (``thread_time_ns``), which leaves out the time the process was preempted and
     so tells the tick's compute from the machine's other load. Also the ticks, and the
-    warm starts the controller had to solve cold."""
+    warm starts the controller had to solve cold. ``floor_*``: :func:`work_floor` of the
+    tick's p50, this machine's p99 and max for a computation that long."""
     held: list[Controller] = []
     wall, cpu = (np.array(ns, dtype=float) / 1e3 for ns in _replay(scenario, held.append))
+    floor = work_floor(float(np.median(wall)), len(wall))
     return {
         "ticks": len(wall),
         "p50_us": float(np.median(wall)),
@@ -244,4 +246,41 @@ def bench_tick(scenario: Scenario) -> dict[str, Any]:
         "cpu_p99_us": float(np.percentile(cpu, 99)),
         "cpu_max_us": float(cpu.max()),
         "cold_solves": int(getattr(held[0], "cold_solves", 0)),
-    }
+    } | {f"floor_{key}": value for key, value in floor.items()}
+
+
+def _spin(n: int) -> int:
+    """A fixed piece of plain Python: n additions, no allocation, no numpy."""
+    total = 0
+    for i in range(n):
+        total += i
+    return total
+
+
+def work_floor(us: float, count: int) -> dict[str, float]:
+    """The machine's floor for a computation of ``us`` µs: :func:`_spin`, sized to take
+    ``us`` at its median, timed ``count`` times as the ticks are (gc frozen). What its
+    p99 and max add to its p50 is what this machine adds to any computation of that length:
+    on this VM an interrupt every 10 ms that costs ~80 µs, which falls on ~1 % of 130 µs
+    ticks and so sets the tick's p99. Returns the size, and p50/p99/max µs."""
+    clock = time.perf_counter_ns
+
+    def timed(n: int, times: int) -> np.ndarray:
+        out = np.empty(times)
+        for i in range(times):
+            t0 = clock()
+            _spin(n)
+            out[i] = clock() - t0
+        return out / 1e3
+
+    n = 1000
+    for _ in range(3):  # the time is linear in n; three rounds settle a noisy first guess
+        n = max(1, round(n * us / float(np.median(timed(n, 50)))))
+    gc.collect()
+    gc.freeze()
+    try:
+        t = timed(n, count)
+    finally:
+        gc.unfreeze()
+    return {"n": n, "p50_us": float(np.median(t)), "p99_us": float(np.percentile(t, 99)),
+            "max_us": float(t.max())}  # fmt: skip
