@@ -36,6 +36,7 @@ from cantools.database.can import Database
 from drivers.codec import Frame, FrameCodec, FrameSpec, SignalQuantiser
 from rigctl.errors import RigctlError
 from rigctl.numbers import finite_number
+from rigctl.toml_base import read_over_base
 
 if TYPE_CHECKING:
     import can
@@ -196,13 +197,8 @@ def _frame(
 PROFILE_TABLES = frozenset({"profile", "signals", "frames"})
 
 
-def _read_profile_tables(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
-    """The profile's tables over those of its ``profile.base`` file if it names one (a
-    profile that differs from another in a few keys says only those): ``signals`` merged
-    role by role, ``frames`` message by message and key by key, ``profile`` key by key.
-    ``profile.dbc`` comes back resolved against the file that names it."""
-    if path.resolve() in seen:
-        raise ProfileError(f"{path}:profile.base: circular base")
+def _read_profile_file(path: Path) -> dict[str, Any]:
+    """One profile file's tables, its ``profile.dbc`` resolved against it."""
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
@@ -215,21 +211,29 @@ def _read_profile_tables(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, A
     head = data.setdefault("profile", {})
     if isinstance(head.get("dbc"), str):
         head["dbc"] = (path.parent / head["dbc"]).resolve()
-    base = head.pop("base", None)
-    if base is None:
-        return data
-    if not isinstance(base, str) or not base:
-        raise ProfileError(f"{path}:profile.base: expected a file name, got {base!r}")
-    merged = _read_profile_tables(path.parent / base, (*seen, path.resolve()))
+    return data
+
+
+def _merge_profile_tables(merged: dict[str, Any], data: dict[str, Any]) -> dict[str, Any]:
+    """``signals`` role by role, ``frames`` message by message and key by key, ``profile``
+    key by key; any other key is carried over for load_profile to tell."""
     for table, entries in data.items():
         below = merged.get(table)
-        if table not in PROFILE_TABLES or below is None:  # an unknown one is told by the loader
+        if table not in PROFILE_TABLES or below is None:
             merged[table] = entries
             continue
         for key, value in entries.items():
             both_tables = isinstance(value, dict) and isinstance(below.get(key), dict)
             below[key] = below[key] | value if table == "frames" and both_tables else value
     return merged
+
+
+def _read_profile_tables(path: Path) -> dict[str, Any]:
+    """The profile's tables over those of its ``profile.base`` file if it names one (a
+    profile that differs from another in a few keys says only those), merged by
+    :func:`_merge_profile_tables`; ``profile.dbc`` resolved against the file that names it."""
+    return read_over_base(path, "profile", _read_profile_file, _merge_profile_tables,
+                          ProfileError)  # fmt: skip
 
 
 def load_profile(path: Path = DEFAULT_PROFILE) -> Profile:

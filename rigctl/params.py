@@ -32,6 +32,7 @@ from drivers.codec import DP_SIGNAL, OMEGA_M_SIGNAL, OMEGA_P_SIGNAL, U_M_SIGNAL,
 from drivers.codec import signal as dbc_signal
 from rigctl.errors import RigctlError
 from rigctl.numbers import finite_number
+from rigctl.toml_base import read_over_base
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
@@ -703,26 +704,20 @@ _SECTIONS = {"scenario": dict, "reference": dict, "plant": dict, "fault": list, 
 _REFERENCES = {"alpha_m": "", "tau_m_nm": "N·m", "omega_p_rad_per_s": "rad/s"}
 
 
-def _read_scenario_tables(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
-    """The scenario's tables, merged over those of its ``scenario.base`` file if it names one
-    (tables are merged key by key; a key given here replaces the base's)."""
-    if path.resolve() in seen:
-        raise ConfigError(f"{path}:scenario.base: circular base")
-    data = read_toml(path)
-    head = data.get("scenario")
-    base = head.get("base") if isinstance(head, dict) else None
-    if base is None:
-        return data
-    if not isinstance(base, str) or not base:
-        raise ConfigError(f"{path}:scenario.base: expected a file name, got {_show(base)}")
-    merged = _read_scenario_tables(path.parent / base, (*seen, path.resolve()))
+def _merge_scenario_tables(merged: dict[str, Any], data: dict[str, Any]) -> dict[str, Any]:
+    """Tables key by key (a key given here replaces the base's); anything else replaced."""
     for section, table in data.items():
         if isinstance(table, dict) and isinstance(merged.get(section), dict):
             merged[section] = {**merged[section], **table}
         else:
             merged[section] = table
-    merged["scenario"].pop("base", None)
     return merged
+
+
+def _read_scenario_tables(path: Path) -> dict[str, Any]:
+    """The scenario's tables, merged over those of its ``scenario.base`` file if it names one
+    (tables are merged key by key; a key given here replaces the base's)."""
+    return read_over_base(path, "scenario", read_toml, _merge_scenario_tables, ConfigError)
 
 
 def _file_name(head: dict[str, Any], key: str, default: str, path: Path,

@@ -61,10 +61,6 @@ def test_a_base_is_read_relative_to_the_file_that_names_it(tmp_path):
 @pytest.mark.parametrize(
     ("files", "problem"),
     [
-        ({"a": '[profile]\nbase = "b.toml"\n', "b": '[profile]\nbase = "a.toml"\n'},
-         "profile.base: circular base"),
-        ({"a": "[profile]\nbase = 3\n"}, "profile.base: expected a file name, got 3"),
-        ({"a": '[profile]\nbase = "none.toml"\n'}, "none.toml: cannot read"),
         ({"a": f'[profile]\nbase = "{DEFAULT_PROFILE}"\n[frames]\nx = {{ cycle_s = 0.1 }}\n'},
          "a.toml:frames.x: 'x' is not a message of the DBC"),
         ({"a": f'frames = [1]\n[profile]\nbase = "{DEFAULT_PROFILE}"\n'},
@@ -76,7 +72,8 @@ def test_a_base_is_read_relative_to_the_file_that_names_it(tmp_path):
          "a.toml:frames.DP_SENSOR.cycle_s: the dp_pa sensor needs its cycle time"),
     ],
 )  # fmt: skip
-def test_a_bad_base_or_cycle_names_file_and_key(tmp_path, files, problem):
+def test_a_bad_table_or_cycle_over_a_base_names_file_and_key(tmp_path, files, problem):
+    """(The base chain itself: tests/test_toml_base.py.)"""
     for name, text in files.items():
         (tmp_path / f"{name}.toml").write_text(text)
     with pytest.raises(ProfileError) as err:

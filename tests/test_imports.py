@@ -15,6 +15,7 @@ LAYER_OF = {
     "rigctl.names": "base",
     "rigctl.errors": "base",
     "rigctl.numbers": "base",
+    "rigctl.toml_base": "base",
     "drivers": "drivers",
     "rigctl.params": "config",
     "rigctl.control": "control",

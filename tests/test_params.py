@@ -432,3 +432,17 @@ def test_shipped_values_lie_inside_their_ranges(cls):
         meta = {f.name: f.metadata for f in dataclasses.fields(cls)}[name]
         assert inside[0] <= value <= inside[1] or (meta["or_zero"] and value == 0), name
         assert math.isfinite(value)
+
+
+def test_a_scenario_base_chain_merges_key_by_key_down_the_chain(tmp_path):
+    """Three files: each key from the nearest file that gives it, [safety] merged too."""
+    (tmp_path / "b.toml").write_text(
+        f'[scenario]\nbase = "{SCENARIOS / "paper.toml"}"\nname = "b"\nduration_s = 3\n'
+        f'rig = "{SCENARIOS.parent / "rig.toml"}"\n'
+        f'controller = "{SCENARIOS.parent / "controller.toml"}"\n[safety]\nstale_ticks = 4\n'
+    )
+    (tmp_path / "a.toml").write_text('[scenario]\nbase = "b.toml"\nname = "a"\n')
+    sc = load_scenario(tmp_path / "a.toml")
+    paper = load_scenario(SCENARIOS / "paper.toml")
+    assert (sc.name, sc.duration_s, sc.t_s_s) == ("a", 3.0, paper.t_s_s)
+    assert sc.safety.stale_ticks == 4

@@ -74,10 +74,12 @@ def _run(args: argparse.Namespace) -> int:
             data = from_recording(rec, recorded_period_s(rec))
         except (RecordingError, ConfigError) as exc:
             return preflight.refuse("rigctl identify", [str(exc)])
-        source = f"the recording {args.recording}"
-        if args.on_rig:
-            source = f"the experiment {args.experiment} on the rig ({args.bus}), recorded in " \
-                     f"{args.recording}"  # fmt: skip
+        source = (
+            f"the experiment {args.experiment} on the rig ({args.bus}), recorded in "
+            f"{args.recording}"
+            if args.on_rig
+            else f"the recording {args.recording}"
+        )
     else:
         data = run_on_plant(exp, plant, args.seed)
         source = (f"the experiment {args.experiment} on the virtual plant "
