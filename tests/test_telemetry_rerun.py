@@ -206,6 +206,40 @@ def test_serve_listens_on_loopback_only_and_takes_the_rig_truth(tmp_path):
         assert counts[entity] == 100, entity
 
 
+SERVING_A_LOT = """
+import sys, numpy as np, rerun as rr, rerun.blueprint as rrb
+from rigctl.telemetry.rerun_link import serve_proxy
+
+def rss_mib():
+    return next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmRSS")) / 1024
+
+rec = rr.RecordingStream("rigctl-test", recording_id="memory", send_properties=False)
+serve_proxy(rec, int(sys.argv[1]), rrb.Blueprint())
+n, samples = 25_000, []
+for i in range(800):  # 160 MB of scalars, no viewer connected; RSS after every 10 MB
+    rec.send_columns("big", indexes=[rr.TimeColumn("tick", sequence=np.arange(i * n, (i + 1) * n))],
+                     columns=rr.Scalars.columns(scalars=np.random.default_rng(i).random(n)))
+    if i % 50 == 49:
+        rec.flush()
+        samples.append(rss_mib())
+print(*samples)
+"""
+
+
+def test_a_served_run_keeps_a_bounded_backlog_for_late_viewers():
+    """What the proxy keeps for viewers that connect late is capped (SERVE_MEMORY_LIMIT):
+    160 MB sent with no viewer, the process's peak RSS is as high after the first 80 MB as
+    after all of it (it fluctuates by ±40 MiB as Rerun evicts), where
+    Rerun's 1 GiB default kept all of it (+100 MiB every 40 MB sent; an hour of the paper
+    scenario served passed 200 MB)."""
+    out = subprocess.run([sys.executable, "-c", SERVING_A_LOT, str(free_port())], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    rss = [float(x) for x in out.stdout.split()]
+    # the peak of the second 80 MB over that of the first: ~0-30 MiB (uncapped: +200)
+    assert max(rss[8:]) - max(rss[:8]) < 80.0, rss
+
+
 def test_analytics_are_off_before_rerun_starts(tmp_path):
     """In a fresh Rerun configuration (its own XDG directories), opening a sink leaves
     Rerun's analytics disabled, by its documented opt-out."""

@@ -54,6 +54,11 @@ from rigctl.telemetry.queue import TelemetryQueue
 APPLICATION_ID = "rigctl"
 DEFAULT_PORT = 9876
 LOOPBACK = "127.0.0.1"
+# What a served run keeps for viewers that connect late (Rerun drops the oldest beyond it);
+# a viewer connected from the start gets every message as it is sent. With Rerun's 1 GiB
+# default the process grew with all it sent: an hour of the paper scenario served (rigctl
+# sim --rerun serve) peaked at 272 MiB, 245 with this cap, 200 saved to a file.
+SERVE_MEMORY_LIMIT = "16MiB"
 
 
 class RerunError(RigctlError):
@@ -168,10 +173,12 @@ def spawn_viewer(port: int, timeout_s: float = 10.0) -> None:
 
 
 def serve_proxy(rec: rr.RecordingStream, port: int, layout: rrb.Blueprint) -> None:
-    """Rerun's gRPC proxy on loopback (its own default binds every interface)."""
+    """Rerun's gRPC proxy on loopback (its own default binds every interface), keeping
+    SERVE_MEMORY_LIMIT for late viewers."""
     if _listening(port):  # Rerun would only log its bind failure
         raise RerunError(f"{LOOPBACK}:{port} is in use (another viewer or proxy?): serve:PORT")
-    rec.set_sinks(rr.GrpcServerSink(bind_ip=LOOPBACK, port=port), default_blueprint=layout)
+    sink = rr.GrpcServerSink(bind_ip=LOOPBACK, port=port, server_memory_limit=SERVE_MEMORY_LIMIT)
+    rec.set_sinks(sink, default_blueprint=layout)
     if not _await_listening(port, 5.0, lambda: True):
         raise RerunError(f"Rerun's gRPC proxy did not start listening on {LOOPBACK}:{port}")
 
