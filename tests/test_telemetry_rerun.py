@@ -240,6 +240,23 @@ def test_a_served_run_keeps_a_bounded_backlog_for_late_viewers():
     assert max(rss[8:]) - max(rss[:8]) < 80.0, rss
 
 
+def test_a_file_is_written_in_chunks_of_seconds_a_viewer_in_fifths(tmp_path):
+    """Saved, each entity's samples go out every SAVE_FLUSH_S (2 s), since a file sink keeps
+    an entry per chunk until it closes; 3 s of 20 Hz samples are 2 chunks an entity (at the
+    viewers' 0.2 s, 15), every sample in them."""
+    truth = RigTruthLogger(uuid.uuid4().hex, f"save:{tmp_path / 'run.rrd'}")
+    start = time.monotonic()
+    for k in range(60):
+        time.sleep(max(0.0, start + 0.05 * k - time.monotonic()))
+        truth.log(k, 0.05 * k, {"tau_true_nm": float(k)})
+    truth.close()
+    chunks = [c for c in RrdReader(truth.path).stream() if c.entity_path == "/rig/truth/tau_true_nm"
+              and not c.is_static]  # fmt: skip
+    assert len(chunks) == 2 and sum(c.num_rows for c in chunks) == 60
+    assert parse_rerun_mode("save:x.rrd").flush_s == 2.0
+    assert parse_rerun_mode("spawn").flush_s == parse_rerun_mode("serve:9000").flush_s == 0.2
+
+
 def test_analytics_are_off_before_rerun_starts(tmp_path):
     """In a fresh Rerun configuration (its own XDG directories), opening a sink leaves
     Rerun's analytics disabled, by its documented opt-out."""

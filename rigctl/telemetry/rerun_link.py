@@ -22,7 +22,8 @@ Rerun's usage analytics are switched off with its documented opt-out, ``rerun an
 disable``, before any recording stream, viewer or server exists.
 
 Logging is off the hot path: records go through a :class:`TelemetryQueue`, and the worker
-sends each entity's scalars gathered over up to ``flush_s`` with one ``send_columns`` call.
+sends each entity's scalars gathered over up to the mode's ``flush_s`` (0.2 s to a viewer
+or proxy, 2 s to a file) with one ``send_columns`` call.
 """
 
 from __future__ import annotations
@@ -59,6 +60,12 @@ LOOPBACK = "127.0.0.1"
 # default the process grew with all it sent: an hour of the paper scenario served (rigctl
 # sim --rerun serve) peaked at 272 MiB, 245 with this cap, 200 saved to a file.
 SERVE_MEMORY_LIMIT = "16MiB"
+# How long the sinks gather each entity's samples before one send_columns: live, 0.2 s; to
+# a file, which nobody watches as it grows, 2 s. A file sink keeps an entry for every chunk
+# until the file is closed (its footer): ~2.5 KiB per send of the controller's 12 entities,
+# +25 MiB in 10 000 sends, where a viewer's gRPC client stays flat; 2 s sends 10x fewer.
+LIVE_FLUSH_S = 0.2
+SAVE_FLUSH_S = 2.0
 
 
 class RerunError(RigctlError):
@@ -78,6 +85,11 @@ class RerunMode:
 
     def __str__(self) -> str:
         return f"save:{self.path}" if self.kind == "save" else f"{self.kind}:{self.port}"
+
+    @property
+    def flush_s(self) -> float:
+        """How long a sink of this mode gathers samples before it sends them."""
+        return SAVE_FLUSH_S if self.kind == "save" else LIVE_FLUSH_S
 
 
 def parse_rerun_mode(text: str) -> RerunMode:
@@ -318,7 +330,6 @@ class RigTruthLogger:
         recording_id: str,
         mode: RerunMode | str,
         *,
-        flush_s: float = 0.2,
         join_timeout_s: float = 60.0,
     ) -> None:
         mode = parse_rerun_mode(mode) if isinstance(mode, str) else mode
@@ -335,7 +346,7 @@ class RigTruthLogger:
             self.path = None
         style_series(rec, tuple(bp.TRUTH_SERIES.values()))
         join = None if mode.kind == "save" else mode
-        writer = StreamWriter(rec, flush_s, join, join_timeout_s)
+        writer = StreamWriter(rec, mode.flush_s, join, join_timeout_s)
         self._queue: TelemetryQueue[Truth] = TelemetryQueue(writer, name=f"rerun truth {mode}")
 
     @property

@@ -66,15 +66,14 @@ class MonitorView:
     """The monitor's Rerun stream: ``frame`` for each valid frame, ``health`` per table."""
 
     def __init__(
-        self, mode: RerunMode, recording_id: str, messages: Mapping[str, Sequence[str]],
-        flush_s: float = 0.2,
-    ) -> None:  # fmt: skip
+        self, mode: RerunMode, recording_id: str, messages: Mapping[str, Sequence[str]]
+    ) -> None:
         disable_analytics()
         rec = open_stream(mode, recording_id, layout(messages))
         rec.send_recording_name(f"rigctl monitor ({recording_id})")
         for name in messages:
             rec.log(health_path(name), rr.SeriesLines(names=list(HEALTH)), static=True)
-        writer = _Writer(rec, flush_s)
+        writer = _Writer(rec, mode.flush_s)
         self._queue: TelemetryQueue[Sample] = TelemetryQueue(writer, name=f"rerun monitor {mode}")
 
     def frame(self, message: str, count: int, t_s: float, values: Mapping[str, float]) -> None:

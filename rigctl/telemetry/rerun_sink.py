@@ -80,7 +80,6 @@ class RerunSink:
         recording_id: str,
         scenario: Scenario,
         *,
-        flush_s: float = 0.2,
         capacity: int = 1 << 16,
     ) -> None:
         disable_analytics()
@@ -90,7 +89,7 @@ class RerunSink:
         rec.send_recording_name(f"{scenario.name} ({recording_id})")
         style_series(rec, bp.CONTROLLER_SERIES)
         self._queue = TelemetryQueue(
-            _SinkWriter(rec, scenario.t_s_s, flush_s), name=f"rerun {mode}", capacity=capacity
+            _SinkWriter(rec, scenario.t_s_s, mode.flush_s), name=f"rerun {mode}", capacity=capacity
         )
 
     @property
