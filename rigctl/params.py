@@ -134,6 +134,11 @@ class RigParams:
     dp_max_pa: float = _bounds(1e6, 4.5e7, "Pa", "envelope", dbc=DP_SIGNAL, symmetric=True)
 
 
+# The observer's process noise (configs/controller.toml [observer]) is given per step of
+# this length, the paper's T_s; another T_s scales its variance (q_observer).
+OBSERVER_NOISE_STEP_S = 0.05
+
+
 @dataclass(frozen=True)
 class ControllerParams:
     """Weights of the SDRE PI feedback (eq. 22) and of the SDRE observer (eq. 40).
@@ -197,21 +202,21 @@ class ControllerParams:
         """R in eq. (22)."""
         return 1.0 / self.dev_u_fb_v**2
 
-    def q_observer(self) -> np.ndarray:
-        """Diagonal of Q_e in eq. (40)."""
-        return (
-            np.array(
-                [
-                    self.sigma_alpha_p,
-                    self.sigma_alpha_m,
-                    self.sigma_dp_pa,
-                    self.sigma_omega_m_rad_per_s,
-                    self.sigma_q_u_m3_per_s,
-                    self.sigma_tau_u_nm,
-                ]
-            )
-            ** 2
+    def q_observer(self, t_s_s: float) -> np.ndarray:
+        """Diagonal of Q_e in eq. (40) for steps of ``t_s_s``: the σ are given per step of
+        OBSERVER_NOISE_STEP_S, and a random walk's variance grows with the time it walks,
+        so σ² is scaled by t_s_s / OBSERVER_NOISE_STEP_S (1 at the paper's 20 Hz)."""
+        sigma = np.array(
+            [
+                self.sigma_alpha_p,
+                self.sigma_alpha_m,
+                self.sigma_dp_pa,
+                self.sigma_omega_m_rad_per_s,
+                self.sigma_q_u_m3_per_s,
+                self.sigma_tau_u_nm,
+            ]
         )
+        return sigma**2 * (t_s_s / OBSERVER_NOISE_STEP_S)
 
     def r_observer(self) -> np.ndarray:
         """Diagonal of R_e in eq. (40)."""

@@ -38,20 +38,33 @@ def test_feedback_gain_equals_dlqr(rig, paper):
         np.testing.assert_allclose(k_w, k_ref[0], rtol=1e-7)
 
 
-def test_observer_gain_equals_dual_dlqr(rig, paper):
+@pytest.mark.parametrize("t_s", [T_S, 0.01, 0.001])
+def test_observer_gain_equals_dual_dlqr(rig, paper, t_s):
     """H of eq. (42), predictor form: dlqr on (A_ed', C_m') gives K = H' and P_e, and the
-    filter gain of the corrected estimate is M = P_e C'(R_e + C P_e C')^-1."""
+    filter gain of the corrected estimate is M = P_e C'(R_e + C P_e C')^-1; at any T_s with
+    the process noise configured per 50 ms step scaled to it (a random walk's variance
+    grows with time: Q_e T_s / 50 ms), the measurement noise per sample as configured."""
     w = paper.controller
     x0 = np.zeros(6)
-    obs = SdreObserver(rig, w, T_S, x0)
+    obs = SdreObserver(rig, w, t_s, x0)
     r_e = np.diag(w.r_observer())
+    q_e = np.diag(w.q_observer(0.05)) * (t_s / 0.05)
+    # the shorter T_s, the nearer 1 the random walks' poles and the worse conditioned the
+    # gain: both solvers, each within its residual, differ by 1e-6 at 10 ms and at 1 ms by
+    # 8e-6, but for entries ~1e-10 of their column's largest (2e-4 there)
+    rtol = 1e-6 if t_s == T_S else 3e-5
+
+    def assert_gain_close(actual, desired):
+        atol = 1e-14 if t_s == T_S else 1e-9 * np.abs(desired).max(axis=0)
+        assert np.all(np.abs(actual - desired) <= rtol * np.abs(desired) + atol), (actual, desired)
+
     for ap, am, dp, om, wp in operating_points(rig):
-        a_ed, _ = observer_model(np.array([ap, am, dp, om, 0, 0]), wp, T_S, rig)
+        a_ed, _ = observer_model(np.array([ap, am, dp, om, 0, 0]), wp, t_s, rig)
         h, m = obs.gains(a_ed)
-        k_ref, p_e, _ = control.dlqr(a_ed.T, C_M.T, np.diag(w.q_observer()), r_e)
-        np.testing.assert_allclose(h, k_ref.T, rtol=1e-6, atol=1e-14)
+        k_ref, p_e, _ = control.dlqr(a_ed.T, C_M.T, q_e, r_e)
+        assert_gain_close(h, k_ref.T)
         m_ref = p_e @ C_M.T @ np.linalg.inv(r_e + C_M @ p_e @ C_M.T)
-        np.testing.assert_allclose(m, m_ref, rtol=1e-6, atol=1e-14)
+        assert_gain_close(m, m_ref)
         np.testing.assert_allclose(a_ed @ m, h, rtol=1e-9, atol=1e-14)
         assert np.abs(np.linalg.eigvals(a_ed - h @ C_M)).max() < 1.0
 
@@ -162,8 +175,8 @@ def test_warm_solves_over_the_envelope_equal_dlqr_and_scipy(rig, paper, walk):
     lo, hi = np.array(envelope(rig)).T
     fb = SdrePiFeedback(w, T_S)
     obs = SdreObserver(rig, w, T_S, np.zeros(6))
-    q_e, r_e = np.diag(w.q_observer()), np.diag(w.r_observer())
-    h_scale = np.sqrt(w.q_observer())[:, None] / np.sqrt(w.r_observer())[None, :]
+    q_e, r_e = np.diag(w.q_observer(T_S)), np.diag(w.r_observer())
+    h_scale = np.sqrt(w.q_observer(T_S))[:, None] / np.sqrt(w.r_observer())[None, :]
     for u in walk:
         ap, wp, am, om = lo + (hi - lo) * np.array(u)
         m = design_model(ap, am, wp, T_S, rig)

@@ -119,7 +119,7 @@ class SdreObserver:
     ) -> None:
         self._p = p
         self._t_s = t_s_s
-        s = np.sqrt(weights.q_observer())  # x = S x_s, S = diag(σ)
+        s = np.sqrt(weights.q_observer(t_s_s))  # x = S x_s, S = diag(σ)
         t = np.sqrt(weights.r_observer())  # y = T y_s, T = diag(σ_meas)
         self._similarity = s[None, :] / s[:, None]  # S^-1 A S element-wise
         self._c_scaled = (C_M * s[None, :] / t[:, None]).T  # (T^-1 C S)'
