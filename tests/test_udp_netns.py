@@ -197,8 +197,9 @@ def test_1_khz_in_real_time_over_udp_on_the_1_ms_profile(tmp_path):
     twice the margin the 20 Hz loop is held to on the same 5 s (its simulation's). Not
     within the 1 kHz simulation's: with tick and sensor cycle equal, asynchronous real time
     lets a sample be read twice or a command miss the rig's step, as the two clocks' phase
-    falls (RMS 0.047-0.203 N·m in 6 runs, the 1 kHz simulation 0.02, the 20 Hz margin
-    0.22; README "1 kHz")."""
+    falls (RMS 0.030-0.117 N·m in 9 runs of 8 s at ff06a4b, 0.035-0.218 before the
+    observer's noise was scaled to T_s; the 1 kHz simulation 0.02, the 20 Hz margin 0.22;
+    README "1 kHz")."""
     path = tmp_path / "paper_1khz_5s.toml"
     path.write_text(f'[scenario]\nbase = "{SCENARIOS / "paper_1khz.toml"}"\nname = "paper_1khz_5s"\n'
                     f'duration_s = 5.0\nrig = "{CONFIG_DIR / "rig.toml"}"\n'
