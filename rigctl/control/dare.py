@@ -19,7 +19,8 @@ at most ``tol`` (and never above :data:`RESIDUAL_BOUND`) and P > 0, which for Q 
 it the stabilising solution. Otherwise, and on a cold start, the structured doubling algorithm
 (Chu, Fan & Lin 2005) solves it, which needs no stabilising initial gain; its result is
 checked against the same bound. Both are plain numpy on small dense matrices: no scipy
-import on the runtime's path.
+import on the runtime's path; products by ``ndarray.dot``, which costs about half of
+``@``'s call at these sizes.
 """
 
 from __future__ import annotations
@@ -158,7 +159,7 @@ class _SteinTables(NamedTuple):
 
     products: np.ndarray  # (2, N, N) flat indices in outer(A_c, A_c), row (i, j), column (s, t):
     # of A_c[s,i] A_c[t,j], then of A_c[t,i] A_c[s,j]
-    minus_weight: np.ndarray  # (N,) -1/2 on the diagonal unknowns (the two products are one), -1
+    minus_weight: np.ndarray  # (N,) -1/2 on the diagonal unknowns (one product), else -1
     eye: np.ndarray  # (N, N)
     upper: np.ndarray  # (N,) flat index of C_ij, i <= j, in the n×n C
     full: np.ndarray  # (n, n) index of X_ij among the unknowns
@@ -189,8 +190,7 @@ def _stein(a_c: np.ndarray, c: np.ndarray) -> np.ndarray | None:
     reciprocal eigenvalues (the equation is singular).
 
     (A_c' X A_c)_ij = sum_st A_c[s,i] X_st A_c[t,j]: for s < t the unknown X_st = X_ts
-    takes both products, for s = t one (the weight halves their sum there). Few, large
-    numpy calls (``dot``, not ``@``, in the iteration: half the call's cost at these sizes).
+    takes both products, for s = t one (the weight halves their sum there).
     """
     t = _stein_tables(a_c.shape[0])
     flat = a_c.ravel()
