@@ -61,8 +61,8 @@ LOOPBACK = "127.0.0.1"
 # sim --rerun serve) peaked at 272 MiB, 245 with this cap, 200 saved to a file.
 SERVE_MEMORY_LIMIT = "16MiB"
 # How long the sinks gather each entity's samples before one send_columns: live, 0.2 s; to
-# a file, which nobody watches as it grows, 2 s. A file sink keeps an entry for every chunk
-# until the file is closed (its footer): ~2.5 KiB per send of the controller's 12 entities,
+# a file, which nobody watches as it grows, 2 s. A file sink holds something per chunk
+# until the file is closed (likely its footer's index): ~2.5 KiB per send of 12 entities,
 # +25 MiB in 10 000 sends, where a viewer's gRPC client stays flat; 2 s sends 10x fewer.
 LIVE_FLUSH_S = 0.2
 SAVE_FLUSH_S = 2.0
