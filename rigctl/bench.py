@@ -203,24 +203,19 @@ def bench_campaign(scenario: Path = PAPER, samples: int = CAMPAIGN_SAMPLES) -> d
         CampaignError,
         dask_client,
         load_uncertainty,
-        run_campaign,
         simulated_s,
-        warm_worker,
+        timed_campaign,
     )
     from rigctl.control.registry import CONTROLLERS
     from rigctl.params import load_scenario
 
-    sc, names = load_scenario(scenario), list(CONTROLLERS)
+    names = list(CONTROLLERS)
     try:
         with dask_client(1) as client:
-            client.run(warm_worker, str(scenario))
-            start = time.perf_counter()
-            rows = run_campaign(client, [sc], names, samples, 0, load_uncertainty(),
-                                progress=False)  # fmt: skip
-            wall_s = time.perf_counter() - start
+            rows, wall_s = timed_campaign(client, scenario, names, samples, 0, load_uncertainty())
     except CampaignError as exc:
         return {"error": str(exc)}
-    sim_s = simulated_s([sc], names, samples)
+    sim_s = simulated_s([load_scenario(scenario)], names, samples)
     return {"workers": 1, "runs": len(rows), "failed": sum(r["status"] != "ok" for r in rows),
             "simulated_s": sim_s, "wall_s": wall_s,
             "simulated_s_per_wall_s_per_core": sim_s / wall_s}  # fmt: skip

@@ -250,6 +250,25 @@ def warm_worker(scenario_path: str) -> None:
     gain_schedule(sc.model, sc.t_s_s, PiTuning.of(sc.controller))
 
 
+def timed_campaign(
+    client: Any,
+    scenario_path: Path,
+    controllers: Sequence[str],
+    samples: int,
+    seed: int,
+    uncertainty: dict[str, float],
+) -> tuple[list[dict[str, Any]], float]:
+    """The campaign of one scenario on ``client``'s workers, warmed up first
+    (:func:`warm_worker`), and the seconds from submitting its runs to the last result."""
+    from rigctl.params import load_scenario
+
+    sc = load_scenario(scenario_path)
+    client.run(warm_worker, str(scenario_path))
+    start = time.perf_counter()
+    rows = run_campaign(client, [sc], controllers, samples, seed, uncertainty, progress=False)
+    return rows, time.perf_counter() - start
+
+
 def write_table(rows: list[dict[str, Any]], path: Path) -> None:
     """runs.csv: floats as repr (round-trip exact), so equal runs give equal bytes."""
     if not rows:

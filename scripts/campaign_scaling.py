@@ -19,21 +19,13 @@ import argparse
 import os
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from rigctl.campaign import (  # noqa: E402
-    dask_client,
-    load_uncertainty,
-    run_campaign,
-    warm_worker,
-    write_table,
-)
+from rigctl.campaign import dask_client, load_uncertainty, timed_campaign, write_table  # noqa: E402
 from rigctl.control.registry import CONTROLLERS  # noqa: E402
-from rigctl.params import load_scenario  # noqa: E402
 
 
 def main() -> int:
@@ -42,18 +34,14 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--scenario", type=Path, default=ROOT / "configs/scenarios/paper.toml")
     args = parser.parse_args()
-    sc = load_scenario(args.scenario)
     uncertainty = load_uncertainty()
     times, tables = {1: 0.0, 2: 0.0}, []
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         for i, workers in enumerate((1, 2, 2, 1)):
             with dask_client(workers) as client:
-                client.run(warm_worker, str(args.scenario))
-                start = time.perf_counter()
-                rows = run_campaign(client, [sc], list(CONTROLLERS), args.samples, args.seed,
-                                    uncertainty, progress=False)  # fmt: skip
-                elapsed = time.perf_counter() - start
+                rows, elapsed = timed_campaign(client, args.scenario, list(CONTROLLERS),
+                                               args.samples, args.seed, uncertainty)  # fmt: skip
             times[workers] += elapsed
             path = Path(tmp, f"runs{i}.csv")
             write_table(rows, path)
