@@ -4,15 +4,18 @@ parameter uncertainty of configs/uncertainty.toml, on Dask.
 Draws. ``np.random.SeedSequence(seed).spawn(N)`` gives draw i its own generator: it draws
 δ uniform in [-r, r] for every parameter of ``[relative]`` (in sorted order) and the plant
 runs with the scenario plant's value × (1 + δ), and the seed of its sensor noise. The
-controllers keep the nominal design model. Every controller runs on every draw (the same
-plant, the same noise), each run one ``rigctl sim`` of the scenario, judged by the figures
-of ``rigctl compare`` (rigctl.compare.run_metrics, i.e. sim's report).
+controllers keep the nominal design model, unless ``--identify [EXPERIMENT]`` commissions
+each plant first, as on a rig: the identification experiment (configs/identify.toml by
+default) runs on the drawn plant and every controller of that draw is designed on the
+model ``rigctl identify`` fits to it (docs/identification.md). Every controller runs on
+every draw (the same plant, the same noise), each run one ``rigctl sim`` of the scenario,
+judged by the figures of ``rigctl compare`` (rigctl.compare.run_metrics, i.e. sim's report).
 
 A run is *stable* when it finished with finite values and the torque error high-passed
 at 2 Hz (sim's oscillation indicator) has an RMS of at most STABLE_OSCILLATION_NM over the
 last 2 s; *out of saturation* when u_P was never clipped. A run that raises (a Riccati
-equation without a solution, a worker lost) is a row with status ``failed`` and its error,
-and counts as neither.
+equation without a solution, a worker lost, its plant's identification) is a row with
+status ``failed`` and its error, and counts as neither.
 
 Execution. Each run is one Dask task, a pure function of (scenario, controller, draw): the
 table is the same for a given seed whatever the number of workers (its rows are in task
@@ -21,7 +24,8 @@ single-threaded worker processes, on 127.0.0.1 only and without a dashboard, unl
 ``--scheduler ADDRESS`` names a running one (its workers need rigctl installed).
 
 Outputs in ``--out DIR``: ``runs.csv`` (one row a run: the draw's factors and plant
-values, the noise seed, status, error and figures), ``summary.json`` (per scenario and
+values, the noise seed, with ``--identify`` the design model's fitted values
+``model_NAME``, status, error and figures), ``summary.json`` (per scenario and
 controller: runs, failed, median / p95 / worst torque RMS error after 2 s, fraction stable,
 fraction out of saturation; the ratios of the full structure's median and p95 to the
 gain-scheduled PI's) and ``hist_SCENARIO.png`` (the torque RMS error of each controller).
@@ -51,6 +55,7 @@ from rigctl.errors import RigctlError, writing
 from rigctl.params import CONFIG_DIR, ConfigError, RigParams, read_toml
 
 if TYPE_CHECKING:
+    from rigctl.identify.plan import Experiment
     from rigctl.params import Scenario
 
 UNCERTAINTY_FILE = CONFIG_DIR / "uncertainty.toml"
@@ -115,43 +120,73 @@ def draws(uncertainty: dict[str, float], samples: int, seed: int) -> list[Draw]:
     return out
 
 
-def drawn_scenario(sc: Scenario, draw: Draw, controller: str) -> Scenario:
-    """The scenario on draw's plant with its noise seed, run by ``controller``."""
-    plant = dataclasses.replace(sc.plant, **{n: getattr(sc.plant, n) * f for n, f in draw.factors})
-    return dataclasses.replace(sc, plant=plant, seed=draw.noise_seed, controller_name=controller)
+def drawn_plant(sc: Scenario, draw: Draw) -> RigParams:
+    """The scenario's plant with draw's factors."""
+    return dataclasses.replace(sc.plant, **{n: getattr(sc.plant, n) * f for n, f in draw.factors})
 
 
-def _row_head(sc: Scenario, controller: str, draw: Draw) -> dict[str, Any]:
+def drawn_scenario(
+    sc: Scenario, draw: Draw, controller: str, model: RigParams | None = None
+) -> Scenario:
+    """The scenario on draw's plant with its noise seed, run by ``controller`` designed on
+    ``model`` (the scenario's own by default)."""
+    return dataclasses.replace(sc, plant=drawn_plant(sc, draw), seed=draw.noise_seed,
+                               controller_name=controller, model=model or sc.model)  # fmt: skip
+
+
+def commission(sc: Scenario, draw: Draw, experiment: Experiment) -> RigParams:
+    """The design model draw's plant is commissioned with: the scenario's model with what
+    ``rigctl identify --simulate`` fits from ``experiment`` run on the plant, its sensor
+    noise seeded by the draw (a Dask task: pure, no I/O)."""
+    from rigctl.identify.experiment import run_on_plant
+    from rigctl.identify.fit import fit
+
+    return fit(run_on_plant(experiment, drawn_plant(sc, draw), draw.noise_seed), sc.model).rig
+
+
+def _row_head(
+    sc: Scenario, controller: str, draw: Draw, model: RigParams | None = None
+) -> dict[str, Any]:
+    from rigctl.identify.fit import FITTED
+
     row: dict[str, Any] = {"scenario": sc.name, "draw": draw.index, "controller": controller,
                            "noise_seed": draw.noise_seed}  # fmt: skip
     for name, factor in draw.factors:
         row[f"factor_{name}"] = factor
         row[name] = getattr(sc.plant, name) * factor
+    if model is not None:
+        row.update({f"model_{name}": getattr(model, name) for name in FITTED})
     return row
 
 
-def failed_row(sc: Scenario, controller: str, draw: Draw, exc: BaseException) -> dict[str, Any]:
-    """The row of a run that raised: its error, NaN figures."""
+def failed_row(
+    sc: Scenario, controller: str, draw: Draw, exc: BaseException, stage: str = ""
+) -> dict[str, Any]:
+    """The row of a run that raised (in ``stage``, when not the run itself): its error,
+    NaN figures."""
     from rigctl.compare import METRIC_KEYS
 
     row = _row_head(sc, controller, draw)
-    row.update(status="failed", error=f"{type(exc).__name__}: {exc}", stable=False,
+    row.update(status="failed", error=f"{stage}{type(exc).__name__}: {exc}", stable=False,
                unsaturated=False)  # fmt: skip
     row.update(dict.fromkeys(METRIC_KEYS, math.nan))
     return row
 
 
-def run_one(sc: Scenario, controller: str, draw: Draw) -> dict[str, Any]:
-    """One run of the campaign as a table row (a Dask task: pure, no I/O)."""
+def run_one(
+    sc: Scenario, controller: str, draw: Draw, model: RigParams | None = None
+) -> dict[str, Any]:
+    """One run of the campaign as a table row, the controller designed on ``model`` (the
+    scenario's by default; a Dask task: pure, no I/O)."""
     from rigctl.compare import run_metrics
     from rigctl.sim import simulate
 
     try:
-        result = simulate(drawn_scenario(sc, draw, controller))
+        result = simulate(drawn_scenario(sc, draw, controller, model))
         metrics = run_metrics(result)
     except Exception as exc:  # recorded, not fatal (module docstring)
         return failed_row(sc, controller, draw, exc)
-    row = _row_head(sc, controller, draw)
+    row = _row_head(sc, controller, draw, model)
     finite = bool(np.isfinite(result.trace).all())
     row.update(
         status="ok",
@@ -163,7 +198,8 @@ def run_one(sc: Scenario, controller: str, draw: Draw) -> dict[str, Any]:
     return row
 
 
-Runner = Callable[["Scenario", str, Draw], dict[str, Any]]
+Runner = Callable[["Scenario", str, Draw, "RigParams | None"], dict[str, Any]]
+IDENTIFICATION_FAILED = "identification: "  # the error's prefix when the plant's fit raised
 
 
 @contextlib.contextmanager
@@ -207,14 +243,22 @@ def run_campaign(
     uncertainty: dict[str, float],
     runner: Runner = run_one,
     progress: bool = True,
+    experiment: Experiment | None = None,
 ) -> list[dict[str, Any]]:
-    """Every controller on every draw of every scenario, as rows in task order. A Ctrl-C
-    while they run is polled (rigctl.interrupt), never raised inside Dask's callbacks."""
+    """Every controller on every draw of every scenario, as rows in task order; with an
+    ``experiment``, each draw's controllers designed on the model :func:`commission` fits
+    (one task a draw, which its runs wait for). A Ctrl-C while they run is polled
+    (rigctl.interrupt), never raised inside Dask's callbacks."""
     from tqdm import tqdm
 
     plants = draws(uncertainty, samples, seed)
-    tasks = [(sc, name, d) for sc in scenarios for d in plants for name in controllers]
-    futures = client.map(runner, *zip(*tasks, strict=True), pure=False) if tasks else []
+    models = {(i, d.index): client.submit(commission, sc, d, experiment, pure=False)
+              for i, sc in enumerate(scenarios) for d in plants
+              if experiment is not None}  # fmt: skip
+    tasks = [(i, sc, name, d) for i, sc in enumerate(scenarios) for d in plants
+             for name in controllers]  # fmt: skip
+    futures = [client.submit(runner, sc, name, d, models.get((i, d.index)), pure=False)
+               for i, sc, name, d in tasks]  # fmt: skip
     with (
         interrupt.deferred(),
         tqdm(total=len(futures), unit="run", disable=None if progress else True) as bar,
@@ -227,11 +271,13 @@ def run_campaign(
             bar.update(finished - done)
             done = finished
     rows = []
-    for (sc, name, d), future in zip(tasks, futures, strict=True):
+    for (i, sc, name, d), future in zip(tasks, futures, strict=True):
         try:
             rows.append(future.result())
-        except Exception as exc:  # the runner raised, or its worker died: a failed row
-            rows.append(failed_row(sc, name, d, exc))
+        except Exception as exc:  # the runner or the fit raised, or a worker died: a failed row
+            model = models.get((i, d.index))
+            stage = IDENTIFICATION_FAILED if model is not None and model.status == "error" else ""
+            rows.append(failed_row(sc, name, d, exc, stage))
     return rows
 
 
@@ -384,6 +430,14 @@ def _campaign(args: argparse.Namespace) -> int:
         uncertainty = load_uncertainty(args.uncertainty)
     except ConfigError as exc:
         problems.extend(exc.problems)
+    experiment = None
+    if args.identify is not None:
+        from rigctl.identify.plan import load_experiment
+
+        try:
+            experiment = load_experiment(args.identify)
+        except ConfigError as exc:
+            problems.extend(exc.problems)
     try:
         import distributed  # noqa: F401  (the campaign extra)
     except ImportError:
@@ -396,8 +450,12 @@ def _campaign(args: argparse.Namespace) -> int:
     try:
         with dask_client(args.workers, args.scheduler) as client:
             where = args.scheduler or f"a LocalCluster of {args.workers} workers on 127.0.0.1"
-            print(f"rigctl: {len(scenarios) * args.samples * len(names)} runs on {where}")
-            rows = run_campaign(client, scenarios, names, args.samples, args.seed, uncertainty)
+            design = ("the nominal model" if experiment is None else
+                      f"the model identified on each plant by {args.identify}")  # fmt: skip
+            print(f"rigctl: {len(scenarios) * args.samples * len(names)} runs on {where}, "
+                  f"the controllers designed on {design}")  # fmt: skip
+            rows = run_campaign(client, scenarios, names, args.samples, args.seed, uncertainty,
+                                experiment=experiment)  # fmt: skip
     except CampaignError as exc:
         print(f"rigctl: {exc}", file=sys.stderr)
         return 2
@@ -416,6 +474,7 @@ def _campaign(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     from rigctl.control.registry import CONTROLLERS
+    from rigctl.identify.plan import DEFAULT_EXPERIMENT
 
     p = subparsers.add_parser(
         "campaign",
@@ -442,6 +501,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=Path,
         default=UNCERTAINTY_FILE,
         help="relative parameter ranges (default: configs/uncertainty.toml)",
+    )
+    p.add_argument(
+        "--identify",
+        type=Path,
+        nargs="?",
+        const=DEFAULT_EXPERIMENT,
+        metavar="EXPERIMENT",
+        help="commission each plant first: design its controllers on the model rigctl identify "
+        "fits to this experiment run on it (default: configs/identify.toml)",
     )
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory")
     p.set_defaults(func=_run)

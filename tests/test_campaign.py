@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 
 from rigctl.campaign import (
+    IDENTIFICATION_FAILED,
+    commission,
     dask_client,
     drawn_scenario,
     draws,
@@ -19,6 +21,8 @@ from rigctl.campaign import (
     write_outputs,
     write_table,
 )
+from rigctl.identify.fit import FITTED
+from rigctl.identify.plan import load_experiment
 from rigctl.params import ConfigError
 
 CONTROLLERS = ("full", "gs_pi")
@@ -31,11 +35,11 @@ def tiny(paper):
     )  # 10 ticks past the 2 s the RMS leaves out
 
 
-def raises_on_draw_1(sc, controller, draw):
+def raises_on_draw_1(sc, controller, draw, model):
     """A runner whose run of draw 1 raises (a module-level function: Dask pickles it)."""
     if draw.index == 1:
         raise RuntimeError(f"injected failure on draw 1 ({controller})")
-    return run_one(sc, controller, draw)
+    return run_one(sc, controller, draw, model)
 
 
 def test_table_is_the_same_for_one_and_two_workers_on_a_loopback_cluster(tiny, tmp_path):
@@ -78,6 +82,44 @@ def test_a_run_that_raises_is_a_failed_row_not_a_crashed_campaign(tiny, tmp_path
     assert (tmp_path / "hist_tiny.png").exists()
 
 
+@pytest.fixture(scope="module")
+def one_pass():
+    """The default identification experiment at one pump speed (half its length)."""
+    exp = load_experiment()
+    return dataclasses.replace(exp, omega_p_rad_per_s=exp.omega_p_rad_per_s[:1])
+
+
+def test_identify_designs_each_draws_controllers_on_the_model_fitted_to_its_plant(tiny, one_pass):
+    with dask_client(2) as client:
+        rows = run_campaign(client, [tiny], CONTROLLERS, 2, 7, load_uncertainty(),
+                            progress=False, experiment=one_pass)  # fmt: skip
+    assert all(r["status"] == "ok" for r in rows) and len(rows) == 2 * len(CONTROLLERS)
+    for r in rows:  # the model is the plant's, not the nominal one the draw moved it from
+        for name in ("k_m_per_v", "k_p_per_v", "c_h_m3_per_pa", "d_v_nm_s_per_rad"):
+            fitted = r[f"model_{name}"] / getattr(tiny.model, name)  # the nominal model's 1
+            assert fitted == pytest.approx(r[f"factor_{name}"], rel=0.02), name
+    # both controllers of a draw share its model, and each row is what run_one gives with it
+    # in this process (the fit and the run are pure functions of the draw)
+    [draw0, _] = draws(load_uncertainty(), 2, 7)
+    model = commission(tiny, draw0, one_pass)
+    assert {r["model_k_m_per_v"] for r in rows[:2]} == {model.k_m_per_v}
+    direct = run_one(tiny, CONTROLLERS[0], draw0, model)
+    assert repr(direct) == repr(rows[0])
+    assert set(FITTED) <= {k.removeprefix("model_") for k in rows[0]}
+
+
+def test_an_identification_that_raises_fails_its_draws_runs_not_the_campaign(tiny, one_pass):
+    no_pass = dataclasses.replace(one_pass, omega_p_rad_per_s=())  # no data: the fit raises
+    with dask_client(1) as client:
+        rows = run_campaign(client, [tiny], CONTROLLERS, 2, 7, load_uncertainty(),
+                            progress=False, experiment=no_pass)  # fmt: skip
+    assert [(r["draw"], r["controller"], r["status"]) for r in rows] == [
+        (d, c, "failed") for d in range(2) for c in CONTROLLERS
+    ]
+    assert all(r["error"].startswith(IDENTIFICATION_FAILED + "ValueError") for r in rows), rows
+    assert np.isnan(rows[0]["torque_rms_error_nm"])
+
+
 def test_a_run_whose_simulation_raises_is_recorded_by_run_one(tiny):
     [draw] = draws({"c_h_m3_per_pa": 0.25}, 1, 0)
     row = run_one(tiny, "no_such_controller", draw)
@@ -117,6 +159,14 @@ def test_campaign_cli_refuses_bad_options_before_starting(tmp_path):
     assert done.returncode == 2
     assert "--controllers: unknown controller 'nope'" in done.stderr
     assert "--out" in done.stderr and not (tmp_path / "a").exists()
+    missing = tmp_path / "none.toml"
+    done = subprocess.run(
+        [sys.executable, "-m", "rigctl.cli", "campaign", "configs/scenarios/paper.toml",
+         "--samples", "2", "--identify", str(missing), "--out", str(tmp_path / "c")],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 2 and str(missing) in done.stderr, done.stderr
+    assert not (tmp_path / "c").exists()
 
 
 def test_without_dask_the_campaign_names_the_extra(tmp_path):
