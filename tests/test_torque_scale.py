@@ -1,11 +1,11 @@
-"""The torque's scale is not in the rig's measurements (README, "Campaigns";
-docs/identification.md): two plants of the campaign's ±25 % box, one with the motor servo's
-gain k_M at 0.8, the other with k_M nominal and k_P, leakage, C_H, d_V, Coulomb friction
-and J_V all at 1/0.8, obey eq. (9) + (43) scaled by one factor but for the sin and tan
-curvature. Under the same controller and sensor noise their Δp and ω_M agree to a fraction
-of a per cent while their torques differ by 20 %, so no law fed by Δp and ω_M can hold the
-torque on both: what a campaign's k_M costs is a measurement, or commissioning (rigctl
-campaign --identify), not a gain."""
+"""The torque's scale is not in the rig's measurements (README, "Baselines and robustness
+campaigns"; docs/identification.md): two plants of the campaign's ±25 % box, one with the
+motor servo's gain k_M at 0.8, the other with k_M nominal and k_P, leakage, C_H, d_V,
+Coulomb friction and J_V all at 1/0.8, obey eq. (9) + (43) scaled by one factor but for
+the sin and tan curvature. Under the same controller and sensor noise their Δp and ω_M
+agree to a fraction of a per cent while their torques differ by 20 %, so no law fed by Δp
+and ω_M can hold the torque on both: what a campaign's k_M costs is a measurement, or
+commissioning (rigctl campaign --identify), not a gain."""
 
 import dataclasses
 
