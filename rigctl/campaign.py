@@ -465,8 +465,9 @@ def _campaign(args: argparse.Namespace) -> int:
     print(format_summary(doc))
     sim_s = simulated_s(scenarios, names, args.samples)
     workers = "" if args.scheduler else f", {sim_s / wall / args.workers:.0f} per worker"
+    included = "the cluster's start" + ("" if experiment is None else " and the identifications")
     print(f"rigctl: {len(rows)} runs in {wall:.1f} s ({sim_s:.0f} simulated s, "
-          f"{sim_s / wall:.0f} per wall s{workers}, the cluster's start included)")  # fmt: skip
+          f"{sim_s / wall:.0f} per wall s{workers}, {included} included)")  # fmt: skip
     print(f"rigctl: wrote {args.out}/runs.csv, summary.json"
           + (", hist_*.png" if plot else " (no histograms: needs matplotlib)"))  # fmt: skip
     return 0
