@@ -17,9 +17,10 @@ last 2 s; *out of saturation* when u_P was never clipped. A run that raises (a R
 equation without a solution, a worker lost, its plant's identification) is a row with
 status ``failed`` and its error, and counts as neither.
 
-Execution. Each run is one Dask task, a pure function of (scenario, controller, draw): the
-table is the same for a given seed whatever the number of workers (its rows are in task
-order, not completion order, and hold no timing). A LocalCluster of ``--workers``
+Execution. Each run is one Dask task, a pure function of (scenario, controller, draw; with
+``--identify`` the draw's fitted model, itself one task a draw), so the table is the same
+for a given seed whatever the number of workers (its rows are in task order, not
+completion order, and hold no timing). A LocalCluster of ``--workers``
 single-threaded worker processes, on 127.0.0.1 only and without a dashboard, unless
 ``--scheduler ADDRESS`` names a running one (its workers need rigctl installed).
 
@@ -131,7 +132,8 @@ def drawn_scenario(
     """The scenario on draw's plant with its noise seed, run by ``controller`` designed on
     ``model`` (the scenario's own by default)."""
     return dataclasses.replace(sc, plant=drawn_plant(sc, draw), seed=draw.noise_seed,
-                               controller_name=controller, model=model or sc.model)  # fmt: skip
+                               controller_name=controller,
+                               model=sc.model if model is None else model)  # fmt: skip
 
 
 def commission(sc: Scenario, draw: Draw, experiment: Experiment) -> RigParams:
