@@ -1,6 +1,7 @@
 """rigctl campaign on Dask: its table reproducible from the seed whatever the workers, a
 run that raises recorded, the cluster on loopback only, the uncertainty file checked."""
 
+import csv
 import dataclasses
 import json
 import subprocess
@@ -118,6 +119,27 @@ def test_an_identification_that_raises_fails_its_draws_runs_not_the_campaign(tin
     ]
     assert all(r["error"].startswith(IDENTIFICATION_FAILED + "ValueError") for r in rows), rows
     assert np.isnan(rows[0]["torque_rms_error_nm"])
+
+
+def test_campaign_cli_with_identify_writes_the_fitted_models(tmp_configs, tmp_path):
+    scenario, experiment = tmp_configs / "scenarios" / "tiny.toml", tmp_configs / "one.toml"
+    scenario.write_text('[scenario]\nbase = "paper.toml"\nname = "tiny"\nduration_s = 2.5\n')
+    text = (tmp_configs / "identify.toml").read_text()
+    experiment.write_text(text.replace("omega_p_rad_per_s = [120.0, 170.0]",
+                                       "omega_p_rad_per_s = [150.0]"))  # fmt: skip
+    done = subprocess.run(
+        [sys.executable, "-m", "rigctl.cli", "campaign", str(scenario), "--samples", "1",
+         "--workers", "1", "--controllers", "full", "--identify", str(experiment),
+         "--out", str(tmp_path / "out")],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert f"designed on the model identified on each plant by {experiment}" in done.stdout
+    assert "and the identifications included" in done.stdout
+    with (tmp_path / "out" / "runs.csv").open() as f:
+        [row] = list(csv.DictReader(f))
+    assert row["status"] == "ok"
+    assert float(row["model_k_m_per_v"]) == pytest.approx(float(row["k_m_per_v"]), rel=0.02)
 
 
 def test_a_run_whose_simulation_raises_is_recorded_by_run_one(tiny):
