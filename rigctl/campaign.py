@@ -254,9 +254,9 @@ def run_campaign(
     from tqdm import tqdm
 
     plants = draws(uncertainty, samples, seed)
-    models = {(i, d.index): client.submit(commission, sc, d, experiment, pure=False)
-              for i, sc in enumerate(scenarios) for d in plants
-              if experiment is not None}  # fmt: skip
+    models = ({(i, d.index): client.submit(commission, sc, d, experiment, pure=False)
+               for i, sc in enumerate(scenarios) for d in plants}
+              if experiment is not None else {})  # fmt: skip
     tasks = [(i, sc, name, d) for i, sc in enumerate(scenarios) for d in plants
              for name in controllers]  # fmt: skip
     futures = [client.submit(runner, sc, name, d, models.get((i, d.index)), pure=False)
