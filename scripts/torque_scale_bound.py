@@ -27,9 +27,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from rigctl.campaign import draws, load_uncertainty  # noqa: E402
-
-GROUP = ("k_m_per_v", "k_p_per_v", "leak_m3_per_s_pa", "c_h_m3_per_pa", "d_v_nm_s_per_rad",
-         "coulomb_nm", "j_v_kg_m2")  # fmt: skip
+from rigctl.identify.fit import COMMON_SCALE  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,13 +36,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="the campaign's seed (default 0)")
     args = parser.parse_args(argv)
     u = load_uncertainty()
-    r = np.array([u[n] for n in GROUP])
-    f = np.array([[dict(d.factors)[n] for n in GROUP] for d in draws(u, args.samples, args.seed)])
+    r = np.array([u[n] for n in COMMON_SCALE])
+    f = np.array([[dict(d.factors)[n] for n in COMMON_SCALE]
+                  for d in draws(u, args.samples, args.seed)])  # fmt: skip
+    k_m = f[:, COMMON_SCALE.index("k_m_per_v")]
     lo = ((1.0 - r) / f).max(axis=1)  # the true plant is μ = 1; the box allows [lo, hi]
     hi = ((1.0 + r) / f).min(axis=1)
-    n = len(GROUP)  # the density μ^(n-1) along the orbit: its median
+    n = len(COMMON_SCALE)  # the density μ^(n-1) along the orbit: its median
     best = ((lo**n + hi**n) / 2.0) ** (1.0 / n)
-    for name, err in (("nominal k_M (the controllers)", np.abs(f[:, 0] - 1.0)),
+    for name, err in (("nominal k_M (the controllers)", np.abs(k_m - 1.0)),
                       ("best guess of μ from the box", np.abs(1.0 / best - 1.0))):  # fmt: skip
         print(f"{name:<32} relative torque error: median {np.median(err):.1%}, "
               f"p95 {np.percentile(err, 95):.1%}, worst {err.max():.1%}")  # fmt: skip

@@ -12,11 +12,11 @@ import dataclasses
 import numpy as np
 import pytest
 
+from rigctl.identify.fit import COMMON_SCALE
 from rigctl.sim import simulate
 
-MU = 0.8  # k_M of the first plant; the second's group at 1/MU = 1.25, the box's edge
-GROUP = ("k_p_per_v", "leak_m3_per_s_pa", "c_h_m3_per_pa", "d_v_nm_s_per_rad", "coulomb_nm",
-         "j_v_kg_m2")  # fmt: skip
+MU = 0.8  # k_M of the first plant; the second's others at 1/MU = 1.25, the box's edge
+OTHERS = tuple(n for n in COMMON_SCALE if n != "k_m_per_v")
 
 
 def _relative(a: np.ndarray, b: np.ndarray) -> float:
@@ -27,7 +27,7 @@ def _relative(a: np.ndarray, b: np.ndarray) -> float:
 def test_plants_a_common_scale_apart_measure_alike_and_differ_in_torque(paper, controller):
     p = paper.plant
     low_gain = dataclasses.replace(p, k_m_per_v=p.k_m_per_v * MU)
-    scaled = dataclasses.replace(p, **{n: getattr(p, n) / MU for n in GROUP})
+    scaled = dataclasses.replace(p, **{n: getattr(p, n) / MU for n in OTHERS})
     a, b = (simulate(dataclasses.replace(paper, plant=plant, controller_name=controller))
             for plant in (low_gain, scaled))  # fmt: skip
     assert _relative(a.column("dp_meas_pa"), b.column("dp_meas_pa")) < 0.005

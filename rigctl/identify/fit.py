@@ -40,6 +40,18 @@ FITTED = (
     "d_v_nm_s_per_rad",
     "coulomb_nm",
 )
+# The parameters eq. (9) + (43) sees only up to one common factor (docs/identification.md):
+# scaled together they change Δp and ω_M only through the sin and tan curvature, and scale
+# the torque; the motor's minimum stop in the experiment fixes the factor.
+COMMON_SCALE = (
+    "k_m_per_v",
+    "k_p_per_v",
+    "leak_m3_per_s_pa",
+    "c_h_m3_per_pa",
+    "d_v_nm_s_per_rad",
+    "coulomb_nm",
+    "j_v_kg_m2",
+)
 # the initial state's four entries, fitted beside them: Δp₀ [MPa], ω_M₀, α_P₀, α_M₀
 NUISANCE = 4
 # A parameter is "identified" when its 95 % interval is within ±2 %: then an estimate
