@@ -8,8 +8,11 @@ window (outside 1 s after the start and each step), the oscillation in the last 
 the ticks at which u_P was clipped; added here are the time in saturation and the control
 effort, the RMS of u_P and of its increments u_P(k) - u_P(k-1). The table goes to stdout,
 ``--report`` writes it as JSON keyed by controller then scenario, with the ratios of the
-full structure's torque RMS errors to the gain-scheduled PI's, and ``--plot DIR`` writes
-one overlay figure per scenario.
+full structure's torque RMS errors to the gain-scheduled PI's and those of the step floor
+(rigctl.sim.step_floor: a loop exact but at each reference step's first tick, where its
+torque was set before the step was known) to the same, a ratio no controller fed r(k) at
+tick k gets far below; and
+``--plot DIR`` writes one overlay figure per scenario.
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ REPORT_KEYS = (
     "torque_max_error_nm",
     "torque_rms_error_whole_run_nm",
     "torque_max_error_whole_run_nm",
+    "torque_rms_step_floor_nm",
+    "torque_rms_step_floor_whole_run_nm",
     "torque_rms_error_settled_nm",
     "torque_max_error_settled_nm",
     "torque_error_highpass_rms_tail_nm",
@@ -46,6 +51,9 @@ METRIC_KEYS = (*REPORT_KEYS, "u_p_saturated_s", "u_p_rms_v", "u_p_increment_rms_
 BASELINE = "gs_pi"  # the state of practice the full structure is measured against
 RATIO_KEYS = ("torque_rms_error_nm", "torque_rms_error_whole_run_nm",
               "torque_rms_error_settled_nm")  # fmt: skip
+# per window, the RMS of the error no controller fed r(k) at tick k avoids (sim.step_floor)
+FLOOR_KEYS = {"torque_rms_error_nm": "torque_rms_step_floor_nm",
+              "torque_rms_error_whole_run_nm": "torque_rms_step_floor_whole_run_nm"}  # fmt: skip
 
 
 def run_metrics(result: SimResult) -> dict[str, float]:
@@ -64,7 +72,21 @@ def ratios(table: dict[str, dict[str, dict[str, float]]], scenario: str) -> dict
     if DEFAULT_CONTROLLER not in table or BASELINE not in table:
         return {}
     full, base = table[DEFAULT_CONTROLLER][scenario], table[BASELINE][scenario]
-    return {key: full[key] / base[key] if base[key] > 0 else float("inf") for key in RATIO_KEYS}
+    return {key: _ratio(full[key], base[key]) for key in RATIO_KEYS}
+
+
+def floor_ratios(table: dict[str, dict[str, dict[str, float]]], scenario: str) -> dict[str, float]:
+    """The step floor over the gain-scheduled PI's error, per window of FLOOR_KEYS: the
+    ratio to it of a loop exact but where no controller fed r(k) at tick k can be (the
+    floor is the scenario's, the same in every controller's row)."""
+    if BASELINE not in table:
+        return {}
+    base = table[BASELINE][scenario]
+    return {key: _ratio(base[floor], base[key]) for key, floor in FLOOR_KEYS.items()}
+
+
+def _ratio(x: float, of: float) -> float:
+    return x / of if of > 0 else float("inf")
 
 
 def format_table(table: dict[str, dict[str, dict[str, float]]], scenarios: list[str]) -> str:
@@ -92,6 +114,16 @@ def format_table(table: dict[str, dict[str, dict[str, float]]], scenarios: list[
                 f"{r['torque_rms_error_nm']:.3f}, whole run "
                 f"{r['torque_rms_error_whole_run_nm']:.3f}, "
                 f"settled {r['torque_rms_error_settled_nm']:.3f}"
+            )
+        f = floor_ratios(table, sc)
+        if f:
+            m = table[BASELINE][sc]
+            lines.append(
+                f"{'':<16} step floor (each step's size at its first tick, set before it was "
+                f"known): after 2 s {m['torque_rms_step_floor_nm']:.3f} = "
+                f"{f['torque_rms_error_nm']:.3f} × "
+                f"{BASELINE}, whole run {m['torque_rms_step_floor_whole_run_nm']:.3f} = "
+                f"{f['torque_rms_error_whole_run_nm']:.3f} × {BASELINE}"
             )
     lines.append("(torque errors in N·m; RMS 2s: after the first 2 s; set: settled window)")
     return "\n".join(lines)
@@ -141,7 +173,10 @@ def _run(args: argparse.Namespace) -> int:
     if args.report:
         doc: dict[str, Any] = {
             "controllers": table,
-            "ratios": {f"{DEFAULT_CONTROLLER}/{BASELINE}": {sc: ratios(table, sc) for sc in order}},
+            "ratios": {
+                f"{DEFAULT_CONTROLLER}/{BASELINE}": {sc: ratios(table, sc) for sc in order},
+                f"step_floor/{BASELINE}": {sc: floor_ratios(table, sc) for sc in order},
+            },
             "scenarios": {sc.name: str(sc.source) for sc in scenarios},
         }
         with writing("--report", args.report):

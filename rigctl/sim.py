@@ -245,6 +245,21 @@ def step_responses(result: SimResult) -> list[StepResponse]:
     return out
 
 
+def step_floor(result: SimResult) -> np.ndarray:
+    """Per tick, the torque error of a loop exact wherever it can be, given the reference
+    r(k) first at tick k (the step() interface of every controller here): at tick 0 the
+    error the plant's initial state sets; at the first tick of each step (step_responses)
+    the step's size, since the torque there was set by commands sent before the step was
+    known (a loop off before the step carries that error instead, and has it before);
+    0 elsewhere. Its RMS is the floor under the whole-run and after-2-s figures."""
+    t, ref = result.column("t_s"), result.column("tau_ref_nm")
+    floor = np.zeros(t.size)
+    floor[0] = result.column("tau_true_nm")[0] - ref[0]
+    for s in step_responses(result):
+        floor[np.searchsorted(t, s.t_s)] = s.from_nm - s.to_nm
+    return floor
+
+
 def settled_mask(result: SimResult) -> np.ndarray:
     """The ticks outside STEP_WINDOW_S after the start and after each reference step."""
     t = result.column("t_s")
@@ -286,7 +301,9 @@ def report(result: SimResult) -> dict[str, Any]:
     the paper's study figure) and ``settled`` (outside STEP_WINDOW_S after the start and
     after each step, see settled_mask). The oscillation indicator is the RMS of the
     torque error high-passed at HIGHPASS_HZ, over the settled window and over the last
-    TAIL_S of the run (a growing oscillation shows there).
+    TAIL_S of the run (a growing oscillation shows there). ``torque_rms_step_floor*`` is
+    the RMS of step_floor over the first two windows: the least any controller fed r(k) at
+    tick k could reach there.
     """
     r = result
     t_s = r.scenario.t_s_s
@@ -300,6 +317,7 @@ def report(result: SimResult) -> dict[str, Any]:
     tau_ref = r.column("tau_ref_nm")
     torque_range = float(tau_ref.max() - tau_ref.min())
     steps = step_responses(r)
+    floor = step_floor(r)
     duration = r.trace.shape[0] * t_s
     return {
         "scenario": r.scenario.name,
@@ -310,6 +328,8 @@ def report(result: SimResult) -> dict[str, Any]:
         "torque_rms_error_percent_of_range": _percent(_rms(torque_err), torque_range),
         "torque_rms_error_whole_run_nm": _rms(error_all),
         "torque_max_error_whole_run_nm": float(np.abs(error_all).max()),
+        "torque_rms_step_floor_nm": _rms(floor[settled]),
+        "torque_rms_step_floor_whole_run_nm": _rms(floor),
         "torque_rms_error_settled_nm": _rms(error_all[window]),
         "torque_max_error_settled_nm": float(np.abs(error_all[window]).max(initial=0.0)),
         "torque_rms_error_settled_percent_of_range": _percent(

@@ -176,6 +176,9 @@ def test_compare_writes_a_table_keyed_by_controller(tmp_configs, tmp_path):
     ratio = doc["ratios"]["full/gs_pi"]["short"]
     full, pi = doc["controllers"]["full"]["short"], doc["controllers"]["gs_pi"]["short"]
     assert ratio["torque_rms_error_nm"] == full["torque_rms_error_nm"] / pi["torque_rms_error_nm"]
+    floor = doc["ratios"]["step_floor/gs_pi"]["short"]["torque_rms_error_whole_run_nm"]
+    assert floor == pi["torque_rms_step_floor_whole_run_nm"] / pi["torque_rms_error_whole_run_nm"]
+    assert "step floor (each step's size at its first tick, set before it was known)" in done.stdout
     assert (tmp_path / "fig" / "compare_short.png").stat().st_size > 10_000
     assert "full/gs_pi RMS ratio" in done.stdout
     bad = subprocess.run([sys.executable, "-m", "rigctl.cli", "compare", str(scenario),
