@@ -15,7 +15,7 @@ from pathlib import Path
 
 import can
 import cantools
-from cantools.autosar.end_to_end import check_profile2_crc, compute_profile2_crc
+import fastcrc
 from cantools.database.can import Database, Message, Signal
 
 from rigctl.errors import RigctlError
@@ -73,6 +73,15 @@ def load_database(path: Path = DEFAULT_DBC) -> Database:
 
 def signal(message: str, name: str, path: Path = DEFAULT_DBC) -> Signal:
     return load_database(path).get_message_by_name(message).get_signal_by_name(name)
+
+
+def profile2_crc(data: bytes | bytearray, data_id: int) -> int:
+    """AUTOSAR E2E profile 2's CRC of a frame: CRC-8/AUTOSAR (polynomial 0x2F) over its
+    bytes after the CRC byte, then the message's data id. cantools.autosar's
+    compute_profile2_crc to the bit (tests/test_codec.py), but by a compiled CRC (fastcrc,
+    0.4 µs a frame here) instead of crccheck's bitwise loop (8 µs, 15 µs to check): every
+    frame sent and received is protected, several per tick."""
+    return fastcrc.crc8.autosar(bytes(data[1:]) + bytes((data_id,)))
 
 
 class SignalQuantiser:
@@ -217,9 +226,11 @@ class FrameCodec:
         for sig in lay.payload:
             value = values[sig.name]
             signals[sig.name] = min(max(value, sig.minimum), sig.maximum) if clip else value
-        data = bytearray(lay.message.encode(signals, strict=clip))
+        # strict=False: the values were clipped to their ranges just now (or, clip=False,
+        # are meant to leave them); cantools' own check would repeat that (8 µs a frame)
+        data = bytearray(lay.message.encode(signals, strict=False))
         if lay.data_id is not None:
-            data[0] = compute_profile2_crc(bytes(data), lay.data_id)
+            data[0] = profile2_crc(data, lay.data_id)
         return can.Message(arbitration_id=fid, data=data, is_extended_id=False)
 
     def decode(self, frame: can.Message) -> Frame:
@@ -231,7 +242,7 @@ class FrameCodec:
         if frame.dlc != lay.message.length or len(frame.data) != lay.message.length:
             raise FrameError(fid, f"DLC {frame.dlc}, expected {lay.message.length}")
         data = bytes(frame.data)
-        if lay.data_id is not None and not check_profile2_crc(data, lay.data_id):
+        if lay.data_id is not None and profile2_crc(data, lay.data_id) != data[0]:
             raise FrameError(fid, "CRC mismatch")
         decoded = lay.message.decode(data, decode_choices=False)
         counter = -1  # a frame without an alive counter

@@ -2,8 +2,11 @@
 
 import can
 import pytest
+from cantools.autosar.end_to_end import compute_profile2_crc
+from hypothesis import given
+from hypothesis import strategies as st
 
-from drivers.codec import FrameCodec, FrameError
+from drivers.codec import FrameCodec, FrameError, profile2_crc
 
 
 @pytest.fixture
@@ -97,3 +100,27 @@ def test_alive_counter_jumps_and_foreign_repeats_are_sequence_breaks():
     with pytest.raises(FrameError, match=r"alive counter 7 repeated$") as err:
         rx.decode(frozen)  # the same frame again: a frozen sender, not a second one
     assert not err.value.sequence
+
+
+@given(payload=st.binary(min_size=2, max_size=64), data_id=st.integers(0, 255))
+def test_the_e2e_crc_is_cantools_profile_2(payload, data_id):
+    assert profile2_crc(payload, data_id) == compute_profile2_crc(payload, data_id)
+
+
+@given(data=st.data())
+def test_every_frame_is_the_bytes_of_cantools_strict_encoding_and_its_crc(data):
+    """The codec encodes without cantools' range check (its values are clipped first) and
+    with its own CRC call: the bytes are those of the checked encoding with cantools' CRC."""
+    tx = FrameCodec()
+    msg = data.draw(st.sampled_from(tx.db.messages))
+    lay = tx._by_name[msg.name]
+    values = {
+        s.name: data.draw(st.floats(float(s.minimum), float(s.maximum)), label=s.name)
+        for s in lay.payload
+    }
+    frame = tx.encode(msg.name, values)
+    clipped = {s.name: values[s.name] for s in lay.payload} | {lay.crc: 0, lay.counter: 0}
+    expected = bytearray(msg.encode(clipped, strict=True))
+    expected[0] = compute_profile2_crc(bytes(expected), lay.data_id)
+    assert bytes(frame.data) == bytes(expected)
+    assert FrameCodec().decode(frame).values.keys() == values.keys()
