@@ -302,8 +302,8 @@ def report(result: SimResult) -> dict[str, Any]:
     after each step, see settled_mask). The oscillation indicator is the RMS of the
     torque error high-passed at HIGHPASS_HZ, over the settled window and over the last
     TAIL_S of the run (a growing oscillation shows there). ``torque_rms_step_floor*`` is
-    the RMS of step_floor over the first two windows: the least any controller fed r(k) at
-    tick k could reach there.
+    the RMS of step_floor over the first two windows: that of a loop exact wherever one
+    fed r(k) at tick k can be.
     """
     r = result
     t_s = r.scenario.t_s_s

@@ -119,8 +119,8 @@ def test_every_frame_is_the_bytes_of_cantools_strict_encoding_and_its_crc(data):
         for s in lay.payload
     }
     frame = tx.encode(msg.name, values)
-    clipped = {s.name: values[s.name] for s in lay.payload} | {lay.crc: 0, lay.counter: 0}
-    expected = bytearray(msg.encode(clipped, strict=True))
+    signals = values | {lay.crc: 0, lay.counter: 0}  # in range: the clip leaves them
+    expected = bytearray(msg.encode(signals, strict=True))
     expected[0] = compute_profile2_crc(bytes(expected), lay.data_id)
     assert bytes(frame.data) == bytes(expected)
     assert FrameCodec().decode(frame).values.keys() == values.keys()

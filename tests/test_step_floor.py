@@ -1,5 +1,5 @@
 """rigctl.sim.step_floor: the torque error at each reference step's first tick, which no
-controller fed r(k) at tick k avoids, and the least RMS error any of them can reach."""
+controller fed r(k) at tick k avoids, and its RMS, under every controller's."""
 
 import dataclasses
 import functools
