@@ -17,6 +17,8 @@ from rigctl.runtime.rig_io import RigInterface
 
 from .processes import run
 
+pytestmark = pytest.mark.realtime
+
 
 def rigctl(argv, timeout_s=120):
     return run([sys.executable, "-m", "rigctl.cli", *argv], timeout_s)

@@ -6,6 +6,7 @@ import math
 import threading
 
 import can
+import pytest
 
 from drivers.codec import FrameCodec
 from rigctl.bus_monitor import BusWatch, ReadOnlyBus, watch
@@ -15,6 +16,8 @@ from rigctl.telemetry.rerun_monitor import MonitorView, health_path, signal_path
 from virtual_rig.nodes import VirtualRig
 
 from .test_telemetry_rerun import rows_by_entity
+
+pytestmark = pytest.mark.realtime
 
 RIG_IDS = {0x100, 0x101, 0x102, 0x301}  # the sensors, the pump drive, RIG_STATUS
 

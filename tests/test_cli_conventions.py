@@ -23,6 +23,8 @@ from . import cli_probe
 from .conftest import SCENARIOS
 from .test_cli import refused, short
 
+pytestmark = pytest.mark.realtime
+
 # reStructuredText a help text must not show: roles and inline literals
 MARKUP = re.compile(r":[a-z]+:`|``")
 

@@ -16,6 +16,8 @@ from rigctl.params import CONFIG_DIR
 
 from .processes import ROOT
 
+pytestmark = pytest.mark.realtime
+
 
 def scenario_file(folder: Path, duration_s: float) -> Path:
     path = folder / "demo_signal.toml"

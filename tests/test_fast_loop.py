@@ -30,6 +30,8 @@ from virtual_rig.nodes import VirtualRig
 from .cli_probe import rigctl, virtual_rig
 from .conftest import CONFIG_DIR, SCENARIOS
 
+pytestmark = pytest.mark.realtime
+
 FAST = PROFILE_DIR / "hst_e2e_1ms.toml"
 PAPER_1KHZ = SCENARIOS / "paper_1khz.toml"
 

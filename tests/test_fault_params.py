@@ -25,6 +25,8 @@ from virtual_rig.faults import FaultInjector, parse_fault
 
 from .test_params import edit, only, refusal
 
+pytestmark = pytest.mark.realtime
+
 _channels = itertools.count()
 
 

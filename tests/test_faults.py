@@ -23,6 +23,8 @@ from virtual_rig.nodes import VirtualRig
 
 from .virtual_bus import run_over_virtual_bus
 
+pytestmark = pytest.mark.realtime
+
 _channels = itertools.count()
 FAULT_AT_S = 2.0
 STUCK_FRAMES = 25  # configs/controller.toml [safety]

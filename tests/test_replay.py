@@ -22,6 +22,8 @@ from rigctl.replay import replay
 from .test_telemetry_mcap import ROOT, assert_rerun_finds_no_issue, short_scenario
 from .virtual_bus import run_over_virtual_bus
 
+pytestmark = pytest.mark.realtime
+
 
 def record(tmp_path, *, lockstep, duration_s, extra_toml="", rearm=None):
     path = short_scenario(tmp_path, duration_s)

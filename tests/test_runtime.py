@@ -15,6 +15,8 @@ from rigctl.sim import CONTROL_COLUMNS, assemble, report, report_text, simulate
 
 from .virtual_bus import run_over_virtual_bus
 
+pytestmark = pytest.mark.realtime
+
 
 def merged(scenario, loop, rig):
     return assemble(scenario, np.array(loop.trace.control), np.array(rig.log.rows),

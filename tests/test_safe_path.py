@@ -20,6 +20,8 @@ from virtual_rig.nodes import VirtualRig
 from .test_startup import decoded, heartbeats, short
 from .virtual_bus import run_over_virtual_bus
 
+pytestmark = pytest.mark.realtime
+
 TICK = 30
 # These tests are about injected failures and second senders, not lost sensors: their
 # scenario tolerates the longest silence the configuration allows (stale_ticks · T_s of

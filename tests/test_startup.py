@@ -25,6 +25,8 @@ from virtual_rig.nodes import ServoAmplifier, VirtualRig
 
 from .virtual_bus import run_over_virtual_bus
 
+pytestmark = pytest.mark.realtime
+
 PLANT_STEP_S = shipped_profile().sensor_cycle_s  # the virtual rig's real-time step
 
 CODEC = FrameCodec()

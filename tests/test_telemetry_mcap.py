@@ -25,6 +25,8 @@ from rigctl.telemetry.queue import TelemetryQueue
 
 from .virtual_bus import run_over_virtual_bus
 
+pytestmark = pytest.mark.realtime
+
 ROOT = Path(__file__).resolve().parent.parent
 RERUN = ROOT / ".venv" / "bin" / "rerun"
 

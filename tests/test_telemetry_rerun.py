@@ -33,6 +33,8 @@ from .conftest import SCENARIOS
 from .test_telemetry_mcap import RERUN, ROOT, short_scenario
 from .virtual_bus import run_over_virtual_bus
 
+pytestmark = pytest.mark.realtime
+
 CONTROLLER_ENTITIES = {f"/{s.path}" for s in bp.CONTROLLER_SERIES}
 TRUTH_ENTITIES = {f"/{s.path}" for s in bp.TRUTH_SERIES.values()}
 

@@ -23,7 +23,7 @@ from .test_telemetry_mcap import RERUN
 PLANT_STEP_S = shipped_profile().sensor_cycle_s  # the virtual rig's real-time step
 FAST_PROFILE = PROFILE_DIR / "hst_e2e_1ms.toml"
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 
 def in_netns(script: str, timeout_s: float):

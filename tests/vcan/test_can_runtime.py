@@ -7,6 +7,7 @@ median on two), and the rig and the controller cannot both hold their cycles the
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import time
@@ -19,12 +20,25 @@ from drivers.codec import FrameCodec, FrameError
 from rigctl.params import load_scenario
 from rigctl.sim import report_text, simulate
 
-from ..conftest import SCENARIOS
+from ..conftest import CONFIG_DIR
 from ..processes import ROOT, merged_result, rig_and_controller_script, run
 
 pytestmark = pytest.mark.vcan
 BUS = "socketcan:vcan0"
-SCENARIO = SCENARIOS / "paper_30s.toml"
+# 200 ticks: every frame of every kind is compared all the same; the whole paper_30s took
+# 69 s in the guest (session 14), most of the vcan suite's longest test
+LOCKSTEP_RUN_S = 10.0
+
+
+def paper_cut_to(tmp_path: Path, duration_s: float) -> Path:
+    """configs/scenarios/paper_30s.toml ending after ``duration_s``, in a copy of configs/
+    (a scenario finds its rig and controller files next to it)."""
+    configs = tmp_path / "configs"
+    if not configs.exists():
+        shutil.copytree(CONFIG_DIR, configs)
+    path = configs / "scenarios" / f"paper_{duration_s:g}s.toml"
+    path.write_text(f'[scenario]\nbase = "paper_30s.toml"\nduration_s = {duration_s}\n')
+    return path
 
 
 class Candump:
@@ -60,15 +74,17 @@ class Candump:
 def test_lockstep_over_vcan_equals_simulation_and_candump_agrees(tmp_path):
     """Lockstep on vcan0: the report equals `rigctl sim`'s number for number, and candump's
     log holds exactly the frames, per tick, and the values the runtime reported."""
+    scenario = paper_cut_to(tmp_path, LOCKSTEP_RUN_S)
     with Candump(tmp_path / "bus.log") as dump:
         out = run(
-            ["sh", "-c", rig_and_controller_script(BUS, SCENARIO, tmp_path, lockstep=True)], 900
+            ["sh", "-c", rig_and_controller_script(BUS, scenario, tmp_path, lockstep=True)], 900
         )
     assert out.returncode == 0, (tmp_path / "ctl.log").read_text() + (
         tmp_path / "rig.log"
     ).read_text()
-    result, run_report = merged_result(SCENARIO, tmp_path)
-    assert report_text(result) == report_text(simulate(load_scenario(SCENARIO)))
+    result, run_report = merged_result(scenario, tmp_path)
+    assert result.trace.shape[0] == LOCKSTEP_RUN_S / 0.05
+    assert report_text(result) == report_text(simulate(load_scenario(scenario)))
     stats = run_report["scheduler"]
     results = Path(os.environ.get("VCAN_RESULTS", ROOT / ".vcan-out"))
     results.mkdir(parents=True, exist_ok=True)

@@ -23,13 +23,16 @@ from virtual_rig.nodes import LOCKSTEP_SILENCE_TIMEOUT_S
 
 from ..conftest import SCENARIOS
 from ..processes import ROOT
-from .test_can_runtime import Candump
+from .test_can_runtime import Candump, paper_cut_to
 
 pytestmark = pytest.mark.vcan
 BUS = "socketcan:vcan0"
 SCENARIO = SCENARIOS / "paper_30s.toml"
 T_S = 0.05
 FAULT_TICK, FAULT_TICKS = 80, 40  # at 4 s, for 2 s
+# the slowest stop comes 25 ticks after the fault; a run that does not stop ends at 160
+# ticks, exit 0, which fails the test
+FAULT_RUN_S = 8.0
 STUCK_FRAMES = 25  # configs/controller.toml [safety]; one sample a tick in lockstep
 
 
@@ -41,7 +44,7 @@ def results_file() -> Path:
 
 def run_fault(tmp_path, *specs):
     logs = {name: open(tmp_path / f"{name}.log", "w") for name in ("rig", "ctl")}  # noqa: SIM115
-    common = ["--bus", BUS, "--scenario", str(SCENARIO), "--lockstep"]
+    common = ["--bus", BUS, "--scenario", str(paper_cut_to(tmp_path, FAULT_RUN_S)), "--lockstep"]
     with Candump(tmp_path / "bus.log") as dump:
         faults = [arg for spec in specs for arg in ("--fault", spec)]
         rig = subprocess.Popen([sys.executable, "-m", "virtual_rig.cli", *common, *faults],
