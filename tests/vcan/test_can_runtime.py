@@ -7,7 +7,6 @@ median on two), and the rig and the controller cannot both hold their cycles the
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import time
@@ -20,22 +19,18 @@ from drivers.codec import FrameCodec, FrameError
 from rigctl.params import load_scenario
 from rigctl.sim import report_text, simulate
 
-from ..conftest import CONFIG_DIR
 from ..processes import ROOT, merged_result, rig_and_controller_script, run
 
 pytestmark = pytest.mark.vcan
 BUS = "socketcan:vcan0"
-# 200 ticks: every frame of every kind is compared all the same; the whole paper_30s took
-# 69 s in the guest (session 14), most of the vcan suite's longest test
+# 200 ticks, every frame of each compared all the same: the whole of paper_30s (600 ticks)
+# took 69 s in the guest (session 14), the vcan suite's longest test
 LOCKSTEP_RUN_S = 10.0
 
 
-def paper_cut_to(tmp_path: Path, duration_s: float) -> Path:
-    """configs/scenarios/paper_30s.toml ending after ``duration_s``, in a copy of configs/
-    (a scenario finds its rig and controller files next to it)."""
-    configs = tmp_path / "configs"
-    if not configs.exists():
-        shutil.copytree(CONFIG_DIR, configs)
+def paper_cut_to(configs: Path, duration_s: float) -> Path:
+    """configs/scenarios/paper_30s.toml ending after ``duration_s``, written into
+    ``configs``, a copy of configs/ (tmp_configs), where its rig and controller files are."""
     path = configs / "scenarios" / f"paper_{duration_s:g}s.toml"
     path.write_text(f'[scenario]\nbase = "paper_30s.toml"\nduration_s = {duration_s}\n')
     return path
@@ -71,10 +66,10 @@ class Candump:
         return valid
 
 
-def test_lockstep_over_vcan_equals_simulation_and_candump_agrees(tmp_path):
+def test_lockstep_over_vcan_equals_simulation_and_candump_agrees(tmp_path, tmp_configs):
     """Lockstep on vcan0: the report equals `rigctl sim`'s number for number, and candump's
     log holds exactly the frames, per tick, and the values the runtime reported."""
-    scenario = paper_cut_to(tmp_path, LOCKSTEP_RUN_S)
+    scenario = paper_cut_to(tmp_configs, LOCKSTEP_RUN_S)
     with Candump(tmp_path / "bus.log") as dump:
         out = run(
             ["sh", "-c", rig_and_controller_script(BUS, scenario, tmp_path, lockstep=True)], 900

@@ -42,9 +42,14 @@ def results_file() -> Path:
     return out / "faults.jsonl"
 
 
-def run_fault(tmp_path, *specs):
+@pytest.fixture
+def fault_scenario(tmp_configs):
+    return paper_cut_to(tmp_configs, FAULT_RUN_S)
+
+
+def run_fault(tmp_path, scenario, *specs):
     logs = {name: open(tmp_path / f"{name}.log", "w") for name in ("rig", "ctl")}  # noqa: SIM115
-    common = ["--bus", BUS, "--scenario", str(paper_cut_to(tmp_path, FAULT_RUN_S)), "--lockstep"]
+    common = ["--bus", BUS, "--scenario", str(scenario), "--lockstep"]
     with Candump(tmp_path / "bus.log") as dump:
         faults = [arg for spec in specs for arg in ("--fault", spec)]
         rig = subprocess.Popen([sys.executable, "-m", "virtual_rig.cli", *common, *faults],
@@ -86,9 +91,9 @@ def record(row):
         ("stuck:DP_SENSOR", Cause.SENSOR_STUCK, STUCK_FRAMES),
     ],
 )
-def test_fault_on_vcan(tmp_path, spec, cause, max_ticks):
+def test_fault_on_vcan(tmp_path, fault_scenario, spec, cause, max_ticks):
     rig_code, ctl_code, frames, rig_text, ctl_text = run_fault(
-        tmp_path, f"{spec}@{FAULT_TICK * T_S}+{FAULT_TICKS * T_S}"
+        tmp_path, fault_scenario, f"{spec}@{FAULT_TICK * T_S}+{FAULT_TICKS * T_S}"
     )
     assert "Traceback" not in rig_text + ctl_text, rig_text + ctl_text
     assert rig_code == 0, rig_text
@@ -108,10 +113,10 @@ def test_fault_on_vcan(tmp_path, spec, cause, max_ticks):
     assert 0.0 < u_m[-1] <= 10.0  # the motor holding its angle
 
 
-def test_babbling_node_on_vcan(tmp_path):
+def test_babbling_node_on_vcan(tmp_path, fault_scenario):
     """A flood of junk frames on the Δp id: rejected and counted, the loop runs to the end."""
     rig_code, ctl_code, _, rig_text, ctl_text = run_fault(
-        tmp_path, f"babble:DP_SENSOR@{FAULT_TICK * T_S}+1"
+        tmp_path, fault_scenario, f"babble:DP_SENSOR@{FAULT_TICK * T_S}+1"
     )
     assert "Traceback" not in rig_text + ctl_text
     bad = int(re.search(r"bad frames (\d+)", ctl_text).group(1))
@@ -121,13 +126,13 @@ def test_babbling_node_on_vcan(tmp_path):
     assert bad >= 300  # 20 junk frames a tick for 20 ticks
 
 
-def test_bus_loss_on_vcan(tmp_path):
+def test_bus_loss_on_vcan(tmp_path, fault_scenario):
     """`ip link set vcan0 down` for 2 s: the controller's next frame fails, one clear line,
     SAFE_STOP, exit code BUS_ERROR; nothing crashed, the rig brought the link back. The
     controller's SAFE_STOP heartbeat went out while the link was down, so the rig ends on
     its silence timeout (exit 3, one line saying so) after the link is up, not before."""
     rig_code, ctl_code, _, rig_text, ctl_text = run_fault(
-        tmp_path, f"bus_loss@{FAULT_TICK * T_S}+2"
+        tmp_path, fault_scenario, f"bus_loss@{FAULT_TICK * T_S}+2"
     )
     assert "Traceback" not in rig_text + ctl_text, rig_text + ctl_text
     assert ctl_code == Cause.BUS_ERROR, ctl_text
@@ -192,7 +197,7 @@ bus.shutdown()
     ("name", "signal", "value"),
     [("SERVO_P_CMD", "U_P_V", 9.876), ("DP_SENSOR", "DP_PA", 3.0e7)],
 )
-def test_spoofed_frames_with_valid_crcs_on_vcan(tmp_path, name, signal, value):
+def test_spoofed_frames_with_valid_crcs_on_vcan(tmp_path, fault_scenario, name, signal, value):
     """Another node sends frames with the id of a command (or of a sensor) and a valid CRC
     from tick 80: the controller stops with SECOND_SENDER at the tick that reads the
     evidence, or the one after, the safe values on the bus.
@@ -207,7 +212,7 @@ def test_spoofed_frames_with_valid_crcs_on_vcan(tmp_path, name, signal, value):
     spoof = subprocess.Popen([sys.executable, "-c", SPOOFER, name, signal, str(value),
                               str(FAULT_TICK)], cwd=ROOT, stdout=subprocess.PIPE, text=True)  # fmt: skip
     assert spoof.stdout.readline().strip() == "ready"
-    rig_code, ctl_code, _, rig_text, ctl_text = run_fault(tmp_path)
+    rig_code, ctl_code, _, rig_text, ctl_text = run_fault(tmp_path, fault_scenario)
     spoof.kill()
     spoof.wait(10)
     assert "Traceback" not in rig_text + ctl_text, rig_text + ctl_text
