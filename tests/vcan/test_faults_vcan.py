@@ -33,6 +33,7 @@ FAULT_TICK, FAULT_TICKS = 80, 40  # at 4 s, for 2 s
 # the slowest stop comes 25 ticks after the fault; a run that does not stop ends at 160
 # ticks, exit 0, which fails the test
 FAULT_RUN_S = 8.0
+SIGNAL_AT_TICK = 40  # the signal tests' stop request, in paper_30s's 600 ticks
 STUCK_FRAMES = 25  # configs/controller.toml [safety]; one sample a tick in lockstep
 
 
@@ -146,22 +147,37 @@ def test_bus_loss_on_vcan(tmp_path, fault_scenario):
     assert int(m.group(1)) - FAULT_TICK <= 1
 
 
+def wait_for_heartbeat(tick, ctl, timeout_s=300.0):
+    """Until the controller's heartbeat on vcan0 says ``tick``: a point in the run counted
+    in ticks, not seconds (lockstep is ~20x slower than real time in the guest and ~40x
+    faster on a host with vcan, where paper_30s ends within a second)."""
+    codec = FrameCodec()
+    heartbeat_id = codec.db.get_message_by_name("RIGCTL_HEARTBEAT").frame_id
+    deadline = time.monotonic() + timeout_s
+    with can.Bus(interface="socketcan", channel="vcan0",
+                 can_filters=[{"can_id": heartbeat_id, "can_mask": 0x7FF}]) as bus:  # fmt: skip
+        while time.monotonic() < deadline:
+            assert ctl.poll() is None, "controller ended early"
+            msg = bus.recv(timeout=0.5)
+            if msg is not None and codec.decode(msg).values["HB_TICK"] >= tick:
+                return
+    raise AssertionError(f"no heartbeat of tick {tick} within {timeout_s:g} s")
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signal_puts_safe_commands_on_the_bus_before_exit(tmp_path, sig):
     common = ["--bus", BUS, "--scenario", str(SCENARIO), "--lockstep"]
     with Candump(tmp_path / "bus.log") as dump:
         rig = subprocess.Popen([sys.executable, "-m", "virtual_rig.cli", *common], cwd=ROOT,
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
-        ctl = subprocess.Popen([sys.executable, "-m", "rigctl.cli", "run", *common, "--rig-timeout",
-                                "60"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                               text=True)  # fmt: skip
-        line = ""
-        while "on socketcan:vcan0" not in line:  # the loop has started
-            line = ctl.stdout.readline()
-            assert line, "controller ended early"
-        time.sleep(3.0)
-        ctl.send_signal(sig)
-        text = line + ctl.communicate(timeout=120)[0]
+        with open(tmp_path / "ctl.log", "w") as log:
+            ctl = subprocess.Popen([sys.executable, "-m", "rigctl.cli", "run", *common,
+                                    "--rig-timeout", "60"], cwd=ROOT, stdout=log,
+                                   stderr=subprocess.STDOUT)  # fmt: skip
+            wait_for_heartbeat(SIGNAL_AT_TICK, ctl)
+            ctl.send_signal(sig)
+            ctl.wait(timeout=120)
+        text = (tmp_path / "ctl.log").read_text()
         end_rig(rig)
     assert ctl.returncode == 128 + sig and "stopped on request" in text, text
     frames = dump.frames()
