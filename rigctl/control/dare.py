@@ -25,6 +25,7 @@ import on the runtime's path; products by ``ndarray.dot``, which costs about hal
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 from typing import NamedTuple
@@ -159,6 +160,7 @@ class _SteinTables(NamedTuple):
 
     products: np.ndarray  # (2, N, N) flat indices in outer(A_c, A_c), row (i, j), column (s, t):
     # of A_c[s,i] A_c[t,j], then of A_c[t,i] A_c[s,j]
+    factors: np.ndarray  # (2, 2, N, N) the same products' two factors, flat indices in A_c
     minus_weight: np.ndarray  # (N,) -1/2 on the diagonal unknowns (one product), else -1
     eye: np.ndarray  # (N, N)
     upper: np.ndarray  # (N,) flat index of C_ij, i <= j, in the n×n C
@@ -173,8 +175,10 @@ def _stein_tables(n: int) -> _SteinTables:
     nn = n * n
     full = np.empty((n, n), dtype=np.intp)
     full[rows, cols] = full[cols, rows] = np.arange(len(rows))
+    products = np.stack(((s * n + i) * nn + t * n + j, (t * n + i) * nn + s * n + j))
     tables = _SteinTables(
-        products=np.stack(((s * n + i) * nn + t * n + j, (t * n + i) * nn + s * n + j)),
+        products=products,
+        factors=np.stack(divmod(products, nn)),
         minus_weight=np.where(rows == cols, -0.5, -1.0),
         eye=np.eye(len(rows)),
         upper=rows * n + cols,
@@ -268,7 +272,9 @@ class DareTracker:
         self._a: np.ndarray | None = None  # A and K of the last solve
         self._k: np.ndarray | None = None
         self._near: tuple[np.ndarray, float] | None = None  # P and the ρ it shows definite
-        self._jac = np.zeros((r.shape[0], q.shape[0], q.size))  # the secant dK/dvec(A)
+        # the secant dK/dvec(A), as a matrix: vec(K) = J vec(A) is one matrix-vector
+        # product, which BatchDareTracker's stacked product repeats to the last bit
+        self._jac = np.zeros((r.shape[0] * q.shape[0], q.size))
 
     @property
     def definite_near(self) -> tuple[np.ndarray, float] | None:
@@ -282,7 +288,7 @@ class DareTracker:
     def _predict(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """ΔA as a vector, and K_0."""
         step = (a - self._a).ravel()
-        return step, self._k + self._jac.dot(step)
+        return step, self._k + self._jac.dot(step).reshape(self._k.shape)
 
     def solve(self, a: np.ndarray, b: np.ndarray) -> DareSolution:
         """The stabilising solution for (a, b), from the predicted start; see the class."""
@@ -297,8 +303,159 @@ class DareTracker:
                 self.cold_solves += 1
                 self._jac[:] = 0.0
             elif size > 0.0:
-                self._jac += (sol.k - k0)[:, :, None] * (step / size)
+                self._jac += (sol.k - k0).reshape(-1, 1) * (step / size)
         radius = self._q_min - sol.residual * math.sqrt(np.vdot(sol.p, sol.p))
         self._near = (sol.p, radius) if radius > 0.0 else None
         self._a, self._k = a.copy(), sol.k
         return sol
+
+
+# ---------------------------------------------------------------- a batch of trackers
+#
+# The same solves for B plants at once (a campaign's draws): every array gains a leading
+# batch axis, and each member's numbers are its own DareTracker's to the last bit. That
+# holds because every step is one of the operations numpy repeats per member unchanged:
+# element-wise arithmetic, stacked matmul (one BLAS call per member, as ``dot`` makes for
+# one), stacked LU solves, vecdot (ddot, as vdot). Newton's method runs each member until
+# its own stop; a member whose warm start is refused is solved cold alone (solve_dare).
+
+
+class BatchSolution(NamedTuple):
+    p: np.ndarray  # (B, n, n)
+    k: np.ndarray  # (B, m, n)
+    m: np.ndarray  # (B, m, n)
+    warm: np.ndarray  # (B,) bool
+    residual: np.ndarray  # (B,)
+
+
+def _gain_m_batch(b: np.ndarray, r: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`_gain_m` for stacks: B'P and M = S^-1 B'P per member."""
+    bt_p = b.mT @ p
+    s = r + bt_p @ b
+    if s.shape[-1] == 1:
+        return bt_p, bt_p / s
+    if s.shape[-1] == 2:
+        s00, s01, s10, s11 = s[:, 0, 0], s[:, 0, 1], s[:, 1, 0], s[:, 1, 1]
+        det = s00 * s11 - s01 * s10
+        inv = np.stack((s11 / det, -s01 / det, -s10 / det, s00 / det), axis=-1)
+        return bt_p, inv.reshape(-1, 2, 2) @ bt_p
+    return bt_p, np.linalg.solve(s, bt_p)
+
+
+def _frobenius_sq(x: np.ndarray) -> np.ndarray:
+    flat = x.reshape(len(x), -1)
+    return np.vecdot(flat, flat)
+
+
+def _iterate_batch(a, b, q, r, p) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`_iterate` for stacks: K, M and the relative residual per member."""
+    bt_p, m = _gain_m_batch(b, r, p)
+    res = a.mT @ (p - bt_p.mT @ m) @ a
+    res += q
+    res -= p
+    return m @ a, m, np.sqrt(_frobenius_sq(res) / _frobenius_sq(p))
+
+
+def _stein_batch(a_c: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`_stein` for stacks: X per member, and which members' equations were singular
+    (their X is NaN)."""
+    batch, n = a_c.shape[0], a_c.shape[-1]
+    t = _stein_tables(n)
+    flat = a_c.reshape(batch, -1)
+    (left0, left1), (right0, right1) = t.factors
+    # the two products of `_stein`'s outer product, multiplied and added as it does
+    lhs = flat[:, left0] * flat[:, right0]
+    lhs += flat[:, left1] * flat[:, right1]
+    lhs *= t.minus_weight
+    lhs += t.eye
+    rhs = c.reshape(batch, -1).take(t.upper, axis=1)
+    try:
+        x = np.linalg.solve(lhs, rhs[:, :, None])[:, :, 0]
+        singular = np.zeros(batch, dtype=bool)
+    except np.linalg.LinAlgError:  # one member singular: each alone
+        x = np.full_like(rhs, np.nan)
+        singular = np.ones(batch, dtype=bool)
+        for i in range(batch):
+            with contextlib.suppress(np.linalg.LinAlgError):
+                x[i] = np.linalg.solve(lhs[i], rhs[i])
+                singular[i] = False
+    # contiguous: an index on the last axis lays x[:, t.full] out column-major, and BLAS
+    # rounds products of strided operands otherwise than DareTracker's contiguous ones
+    return np.ascontiguousarray(x[:, t.full]), singular
+
+
+def _newton_batch(a, b, q, r, k, tol, max_iter, near_p, near_rho) -> BatchSolution:
+    """`_newton` for stacks, each member stopping by its own test; ``warm`` False where
+    `_newton` would return None. ``near_p``/``near_rho``: solve_dare's ``definite_near``
+    per member (ρ <= 0: none). The first step takes the whole batch; the members that go on
+    (a few: one step reaches the tolerance on most ticks) are taken out for the next."""
+    p, singular = _stein_batch(a - b @ k, q + k.mT @ r @ k)
+    k, m, rel = _iterate_batch(a, b, q, r, p)
+    ok = ~singular
+    active = np.flatnonzero(~((rel <= tol) | singular))  # rel < best = inf: unless NaN
+    active = active[rel[active] < math.inf]
+    steps = 1
+    while active.size and steps < max_iter:
+        steps += 1
+        ka, aa, ba = k[active], a[active], b[active]
+        p_a, singular = _stein_batch(aa - ba @ ka, q + ka.mT @ r @ ka)
+        ok[active[singular]] = False
+        k_a, m_a, rel_a = _iterate_batch(aa, ba, q, r, p_a)
+        stop = (rel_a <= tol) | ~(rel_a < rel[active]) | singular
+        p[active], k[active], m[active], rel[active] = p_a, k_a, m_a, rel_a
+        active = active[~stop]
+    ok &= rel <= RESIDUAL_BOUND
+    # P > 0 as `_definite` shows it: near the last solution, else by Cholesky, alone
+    close = (near_rho > 0.0) & (_frobenius_sq(p - near_p) < near_rho * near_rho)
+    for i in np.flatnonzero(ok & ~close):
+        ok[i] = _definite(p[i])
+    return BatchSolution(p, k, m, ok, rel)
+
+
+class BatchDareTracker:
+    """B DareTrackers of one design (the same Q, R, tol, max_iter) stepped together:
+    ``solve`` takes the B members' A (B, n, n) and B (B, n, m) and gives each member the
+    solution its own DareTracker would, to the last bit; ``cold_solves`` per member."""
+
+    def __init__(
+        self, q: np.ndarray, r: np.ndarray, batch: int, *, tol: float, max_iter: int
+    ) -> None:
+        self.q, self.r, self.tol, self.max_iter = q, r, tol, max_iter
+        n, m = q.shape[0], r.shape[0]
+        self.cold_solves = np.zeros(batch, dtype=int)
+        self._q_min = float(np.linalg.eigvalsh(q)[0])
+        self._a: np.ndarray | None = None
+        self._k = np.zeros((batch, m, n))
+        self._near_p = np.zeros((batch, n, n))
+        self._near_rho = np.zeros(batch)  # <= 0: no definite_near for that member
+        self._jac = np.zeros((batch, m * n, n * n))
+
+    def solve(self, a: np.ndarray, b: np.ndarray) -> BatchSolution:
+        batch = len(a)
+        if self._a is None:
+            sols = [solve_dare(a[i], b[i], self.q, self.r, tol=self.tol, max_iter=self.max_iter)
+                    for i in range(batch)]  # fmt: skip
+            out = BatchSolution(np.stack([s.p for s in sols]), np.stack([s.k for s in sols]),
+                                np.stack([s.m for s in sols]), np.zeros(batch, dtype=bool),
+                                np.array([s.residual for s in sols]))  # fmt: skip
+        else:
+            step = (a - self._a).reshape(batch, -1)
+            k0 = self._k + (self._jac @ step[:, :, None]).reshape(self._k.shape)
+            out = _newton_batch(a, b, self.q, self.r, k0, min(self.tol, RESIDUAL_BOUND),
+                                self.max_iter, self._near_p, self._near_rho)  # fmt: skip
+            for i in np.flatnonzero(~out.warm):
+                sol = _doubling(a[i], b[i], self.q, self.r, self.tol, self.max_iter)
+                out.p[i], out.k[i], out.m[i], out.residual[i] = sol.p, sol.k, sol.m, sol.residual
+            self.cold_solves += ~out.warm
+            self._jac[~out.warm] = 0.0
+            size = np.vecdot(step, step)
+            learn = out.warm & (size > 0.0)
+            update = (out.k - k0).reshape(batch, -1, 1) * (step / size[:, None])[:, None, :]
+            if learn.all():
+                self._jac += update
+            else:
+                self._jac[learn] += update[learn]
+        self._near_rho = self._q_min - out.residual * np.sqrt(_frobenius_sq(out.p))
+        self._near_p = out.p
+        self._a, self._k = a.copy(), out.k
+        return out

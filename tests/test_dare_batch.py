@@ -1,0 +1,81 @@
+"""The batch of Riccati trackers (rigctl.control.dare.BatchDareTracker) against one
+DareTracker per member: the equations a closed-loop run on each of several plants
+actually posed, every member's P, K and M equal to the last bit, tick by tick."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import rigctl.control.dare
+from rigctl.campaign import drawn_scenario, draws, load_uncertainty
+from rigctl.control.dare import BatchDareTracker, DareTracker
+from rigctl.sim import simulate
+
+MEMBERS = 6
+SECONDS = 80.0  # the whole paper scenario: 1600 equations of each kind
+
+
+@pytest.fixture(scope="module")
+def recorded(paper):
+    """Per member (a draw of the campaign's box) and per tracker kind, the (A, B) of every
+    tick and the scalar tracker's solution, from a real closed-loop run."""
+    sc = dataclasses.replace(paper, duration_s=SECONDS)
+    runs = []
+    solve = DareTracker.solve
+    for draw in draws(load_uncertainty(), MEMBERS, seed=11):
+        log: dict[int, list] = {}
+
+        def logged(self, a, b, log=log):
+            sol = solve(self, a, b)
+            log.setdefault(self.q.shape[0], []).append((a.copy(), b.copy(), sol, self.cold_solves))
+            return sol
+
+        rigctl.control.dare.DareTracker.solve = logged
+        try:
+            simulate(drawn_scenario(sc, draw, "full"))
+        finally:
+            rigctl.control.dare.DareTracker.solve = solve
+        runs.append(log)
+    return runs
+
+
+@pytest.mark.parametrize("n", [3, 6])
+def test_batch_equals_each_members_own_tracker_to_the_last_bit(recorded, paper, n):
+    ticks = len(recorded[0][n])
+    w = paper.controller
+    m = 1 if n == 3 else 2
+    batch = BatchDareTracker(np.eye(n), np.eye(m), MEMBERS, tol=w.dare_tol,
+                             max_iter=w.dare_max_iter)  # fmt: skip
+    for k in range(ticks):
+        a = np.stack([run[n][k][0] for run in recorded])
+        b = np.stack([run[n][k][1] for run in recorded])
+        out = batch.solve(a, b)
+        for i, run in enumerate(recorded):
+            sol, cold = run[n][k][2], run[n][k][3]
+            assert np.array_equal(out.p[i], sol.p), (k, i)
+            assert np.array_equal(out.k[i], sol.k), (k, i)
+            assert np.array_equal(out.m[i], sol.m), (k, i)
+            assert out.residual[i] == sol.residual, (k, i)
+            assert batch.cold_solves[i] == cold, (k, i)
+
+
+def test_a_refused_warm_start_is_solved_cold_for_that_member_alone(paper, recorded):
+    """Member 0's start made useless (a gain far off): it alone is solved cold and counted;
+    the others stay warm and equal their trackers."""
+    w = paper.controller
+    batch = BatchDareTracker(np.eye(3), np.eye(1), MEMBERS, tol=w.dare_tol,
+                             max_iter=w.dare_max_iter)  # fmt: skip
+
+    def tick(k):
+        return (np.stack([run[3][k][0] for run in recorded]),
+                np.stack([run[3][k][1] for run in recorded]))  # fmt: skip
+
+    batch.solve(*tick(0))
+    batch._k[0] *= -50.0  # an anti-stabilising start
+    out = batch.solve(*tick(1))
+    assert not out.warm[0] and out.warm[1:].all()
+    assert batch.cold_solves.tolist() == [1] + [0] * (MEMBERS - 1)
+    np.testing.assert_allclose(out.k[0], recorded[0][3][1][2].k, rtol=1e-9)
+    for i in range(1, MEMBERS):
+        assert np.array_equal(out.k[i], recorded[i][3][1][2].k)
