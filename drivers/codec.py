@@ -16,7 +16,9 @@ from pathlib import Path
 import can
 import cantools
 import fastcrc
+import numpy as np
 from cantools.database.can import Database, Message, Signal
+from cantools.database.conversion import LinearConversion, LinearIntegerConversion
 
 from rigctl.errors import RigctlError
 
@@ -104,6 +106,18 @@ class SignalQuantiser:
         clipped = min(max(value, self.minimum), self.maximum)
         conv = self._conversion
         return float(conv.raw_to_scaled(conv.numeric_scaled_to_raw(clipped)))
+
+    def on_array(self, values: np.ndarray) -> np.ndarray:
+        """The same for an array of values, element for element (rigctl's batch of runs).
+        cantools' linear conversions round (x - offset) / scale half to even, as np.rint
+        does, and scale back by raw · scale + offset; other conversions go one by one."""
+        clipped = np.minimum(np.maximum(values, self.minimum), self.maximum)
+        if np.isnan(clipped).any():  # as round() refuses it one by one
+            raise ValueError(f"{self.name}: cannot quantise NaN")
+        conv = self._conversion
+        if isinstance(conv, LinearConversion | LinearIntegerConversion) and not conv.is_float:
+            return np.rint((clipped - conv.offset) / conv.scale) * conv.scale + conv.offset
+        return np.array([self(float(v)) for v in clipped.ravel()]).reshape(clipped.shape)
 
 
 class FrameError(RigctlError, ValueError):

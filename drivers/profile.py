@@ -40,6 +40,7 @@ from rigctl.toml_base import read_over_base
 
 if TYPE_CHECKING:
     import can
+    import numpy as np
 
 PROFILE_DIR = Path(__file__).resolve().parent.parent / "configs" / "profiles"
 DEFAULT_PROFILE = PROFILE_DIR / "hst_e2e.toml"
@@ -338,12 +339,23 @@ class RoleCodec:
                  for m in self._roles_of.get(frame.name, ())}  # fmt: skip
         return frame, roles
 
+    def _signal_quantiser(self, role: str) -> tuple[SignalMap, SignalQuantiser]:
+        m = self.profile.signals[role]
+        return m, SignalQuantiser(self.profile.db.get_message_by_name(m.message)
+                                  .get_signal_by_name(m.signal))  # fmt: skip
+
     def quantiser(self, role: str) -> Callable[[float], float]:
         """The SI value as a CAN round trip of ``role`` gives it (range and resolution)."""
-        m = self.profile.signals[role]
-        q = SignalQuantiser(self.profile.db.get_message_by_name(m.message)
-                            .get_signal_by_name(m.signal))  # fmt: skip
+        m, q = self._signal_quantiser(role)
         return lambda value: m.to_si(q(m.to_dbc(value)))
 
     def quantisers(self) -> Quantisers:
         return Quantisers(*(self.quantiser(r) for r in (*SENSOR_ROLES, *COMMAND_ROLES)))
+
+    def array_quantisers(self) -> Quantisers:
+        """The quantisers for arrays of values, element for element the same."""
+        return Quantisers(*(self._array_quantiser(r) for r in (*SENSOR_ROLES, *COMMAND_ROLES)))
+
+    def _array_quantiser(self, role: str) -> Callable[[np.ndarray], np.ndarray]:
+        m, q = self._signal_quantiser(role)
+        return lambda values: m.to_si(q.on_array(m.to_dbc(values)))

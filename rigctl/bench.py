@@ -11,8 +11,9 @@ Measured, in this order, on this machine (described in the output):
   beside plain Python of the tick's p50 timed alike (what the machine adds to any
   computation that long);
 - sim: ``rigctl sim`` of the paper scenario, in multiples of real time;
-- campaign: ``rigctl campaign`` of every controller on 4 draws of it on one Dask worker,
-  in simulated seconds per wall second (per core);
+- campaign: ``rigctl campaign`` of every controller on 200 draws of it on one Dask worker,
+  in simulated seconds per wall second (per core), and 8 of them run by run, for the
+  ratio of the batched runs (rigctl.sim.simulate_batch) over the one-by-one;
 - lockstep: the virtual rig and the controller as two processes on the default bus;
 - floor: the same wake-up schedule in an empty loop, and the time the hypervisor took the
   controller's CPU away (steal): the best lateness this machine allows;
@@ -191,14 +192,18 @@ def bench_sim() -> dict[str, float]:
     return {"scenario_s": sc.duration_s, "wall_s": wall_s, "x_real_time": sc.duration_s / wall_s}
 
 
-CAMPAIGN_SAMPLES = 4  # draws: 16 runs of the paper scenario's 80 s, 1280 simulated s
+CAMPAIGN_SAMPLES = 200  # draws: 800 runs of the paper scenario's 80 s, 64 000 simulated s
+ONE_BY_ONE_SAMPLES = 8  # the same runs one by one, for the ratio: 32 runs, 2 560 s
 
 
-def bench_campaign(scenario: Path = PAPER, samples: int = CAMPAIGN_SAMPLES) -> dict:
+def bench_campaign(
+    scenario: Path = PAPER, samples: int = CAMPAIGN_SAMPLES, one_by_one: int = ONE_BY_ONE_SAMPLES
+) -> dict:
     """``rigctl campaign`` of every controller on ``samples`` draws of ``scenario`` on one
     Dask worker (one core), timed from the submission of the runs to the last result, the
-    cluster started and warmed up first (rigctl.campaign.warm_worker); without Dask, the
-    reason."""
+    cluster started and warmed up first (rigctl.campaign.warm_worker); then the first
+    ``one_by_one`` draws run by run (``batch=1``, every run its own simulate), for the
+    ratio. Without Dask, the reason."""
     from rigctl.campaign import (
         CampaignError,
         dask_client,
@@ -210,15 +215,23 @@ def bench_campaign(scenario: Path = PAPER, samples: int = CAMPAIGN_SAMPLES) -> d
     from rigctl.params import load_scenario
 
     names = list(CONTROLLERS)
+    sc = load_scenario(scenario)
+    out = {}
     try:
         with dask_client(1) as client:
-            rows, wall_s = timed_campaign(client, scenario, names, samples, 0, load_uncertainty())
+            for key, draws, batch in (("batched", samples, None), ("one_by_one", one_by_one, 1)):
+                rows, wall_s = timed_campaign(client, scenario, names, draws, 0,
+                                              load_uncertainty(), batch=batch)  # fmt: skip
+                sim_s = simulated_s([sc], names, draws)
+                out[key] = {"runs": len(rows), "failed": sum(r["status"] != "ok" for r in rows),
+                            "simulated_s": sim_s, "wall_s": wall_s,
+                            "simulated_s_per_wall_s_per_core": sim_s / wall_s}  # fmt: skip
     except CampaignError as exc:
         return {"error": str(exc)}
-    sim_s = simulated_s([load_scenario(scenario)], names, samples)
-    return {"workers": 1, "runs": len(rows), "failed": sum(r["status"] != "ok" for r in rows),
-            "simulated_s": sim_s, "wall_s": wall_s,
-            "simulated_s_per_wall_s_per_core": sim_s / wall_s}  # fmt: skip
+    ratio = (out["batched"]["simulated_s_per_wall_s_per_core"]
+             / out["one_by_one"]["simulated_s_per_wall_s_per_core"])  # fmt: skip
+    return {"workers": 1, **out["batched"], "one_by_one": out["one_by_one"],
+            "batched_over_one_by_one": ratio}  # fmt: skip
 
 
 def bench_lockstep(tmp: Path) -> dict[str, float]:
@@ -320,7 +333,10 @@ def table(results: dict) -> str:
         rows.append(("rigctl campaign on one worker: simulated s per wall s",
                      r["error"] if "error" in r else
                      f"{r['simulated_s_per_wall_s_per_core']:.0f} ({r['runs']} runs, "
-                     f"{r['failed']} failed, {r['wall_s']:.1f} s)", ">= 2000"))  # fmt: skip
+                     f"{r['failed']} failed, {r['wall_s']:.1f} s); run by run "
+                     f"{r['one_by_one']['simulated_s_per_wall_s_per_core']:.0f} "
+                     f"({r['one_by_one']['runs']} runs): {r['batched_over_one_by_one']:.1f}x",
+                     ">= 2000"))  # fmt: skip
     if "lockstep" in results:
         r = results["lockstep"]
         rows.append(("lockstep over the bus (the loop; the processes from their start)",

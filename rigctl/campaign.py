@@ -58,6 +58,7 @@ from rigctl.params import CONFIG_DIR, ConfigError, RigParams, read_toml
 if TYPE_CHECKING:
     from rigctl.identify.plan import Experiment
     from rigctl.params import Scenario
+    from rigctl.sim import SimResult
 
 UNCERTAINTY_FILE = CONFIG_DIR / "uncertainty.toml"
 MAX_RELATIVE = 0.9  # a factor 1 ± 0.9: no parameter reaches zero or changes sign
@@ -66,6 +67,7 @@ DASK_MISSING = (
     "rigctl campaign runs on Dask, which is not installed: pip install 'rigctl[campaign]' "
     "(scripts/bootstrap dev installs it)"
 )
+BATCH_MAX = 200  # draws a task simulates at once: ~190 MB of traces and eigenvalue maps
 POLL_S = 0.1  # how often the wait for the runs looks at them and for a Ctrl-C
 SUMMARY_METRIC = "torque_rms_error_nm"  # after the first 2 s, sim's headline figure
 
@@ -180,11 +182,45 @@ def run_one(
 ) -> dict[str, Any]:
     """One run of the campaign as a table row, the controller designed on ``model`` (the
     scenario's by default; a Dask task: pure, no I/O)."""
-    from rigctl.compare import run_metrics
     from rigctl.sim import simulate
 
+    return _judged(sc, controller, draw, model,
+                   lambda: simulate(drawn_scenario(sc, draw, controller, model)))  # fmt: skip
+
+
+def run_batch(
+    sc: Scenario, controller: str, chunk: Sequence[Draw], models: Sequence[RigParams | None]
+) -> list[dict[str, Any]]:
+    """The rows of :func:`run_one` for the draws of ``chunk`` (with their design models),
+    simulated as one batch (a Dask task): rigctl.sim.simulate_batch gives every run the
+    numbers of its own, so the rows are run_one's to the last bit. If the batch raises,
+    the draws run one by one, and only those that raise are failed rows."""
+    from rigctl.sim import simulate_batch
+
+    def one_by_one() -> list[dict[str, Any]]:
+        return [run_one(sc, controller, d, m) for d, m in zip(chunk, models, strict=True)]
+
+    if len(chunk) == 1:  # a batch of one is the slower way to the same numbers
+        return one_by_one()
+    scenarios = [drawn_scenario(sc, d, controller, m) for d, m in zip(chunk, models, strict=True)]
     try:
-        result = simulate(drawn_scenario(sc, draw, controller, model))
+        results = simulate_batch(scenarios)
+    except Exception:  # which run raised is for run_one to find
+        return one_by_one()
+    return [_judged(sc, controller, d, m, lambda r=r: r)
+            for d, m, r in zip(chunk, models, results, strict=True)]  # fmt: skip
+
+
+def _judged(
+    sc: Scenario, controller: str, draw: Draw, model: RigParams | None,
+    result_of: Callable[[], SimResult],
+) -> dict[str, Any]:  # fmt: skip
+    """The row of a run: its figures (rigctl.compare.run_metrics), or a failed row if the
+    run or its figures raise."""
+    from rigctl.compare import run_metrics
+
+    try:
+        result = result_of()
         metrics = run_metrics(result)
     except Exception as exc:  # recorded, not fatal (module docstring)
         return failed_row(sc, controller, draw, exc)
@@ -246,41 +282,67 @@ def run_campaign(
     runner: Runner = run_one,
     progress: bool = True,
     experiment: Experiment | None = None,
+    batch: int | None = None,
 ) -> list[dict[str, Any]]:
     """Every controller on every draw of every scenario, as rows in task order; with an
     ``experiment``, each draw's controllers designed on the model :func:`commission` fits
     (one task a draw, which its runs wait for). A Ctrl-C while they run is polled
-    (rigctl.interrupt), never raised inside Dask's callbacks."""
+    (rigctl.interrupt), never raised inside Dask's callbacks.
+
+    The runs of a scenario and controller go in tasks of ``batch`` draws (:func:`run_batch`;
+    by default as many as spread them evenly over the workers, at most BATCH_MAX), which
+    gives the rows of one run a task; with another ``runner`` or an ``experiment`` (whose
+    failed fit must fail its own draw's runs alone) every run is a task of its own."""
     from tqdm import tqdm
 
     plants = draws(uncertainty, samples, seed)
     models = ({(i, d.index): client.submit(commission, sc, d, experiment, pure=False)
                for i, sc in enumerate(scenarios) for d in plants}
               if experiment is not None else {})  # fmt: skip
-    tasks = [(i, sc, name, d) for i, sc in enumerate(scenarios) for d in plants
-             for name in controllers]  # fmt: skip
-    futures = [client.submit(runner, sc, name, d, models.get((i, d.index)), pure=False)
-               for i, sc, name, d in tasks]  # fmt: skip
+    batched = runner is run_one and experiment is None
+    if batched:
+        workers = max(1, len(client.scheduler_info()["workers"]))
+        size = batch or min(BATCH_MAX, math.ceil(samples / workers))
+        chunks = [plants[j : j + size] for j in range(0, samples, size)]
+    else:
+        chunks = [[d] for d in plants]
+    tasks = [(i, sc, name, chunk) for i, sc in enumerate(scenarios) for name in controllers
+             for chunk in chunks]  # fmt: skip
+
+    def submit(i: int, sc: Scenario, name: str, chunk: list[Draw]) -> Any:
+        if batched:
+            return client.submit(run_batch, sc, name, chunk, [None] * len(chunk), pure=False)
+        d = chunk[0]
+        return client.submit(runner, sc, name, d, models.get((i, d.index)), pure=False)
+
+    futures = [submit(*task) for task in tasks]
+    runs = samples * len(scenarios) * len(controllers)
     with (
         interrupt.deferred(),
-        tqdm(total=len(futures), unit="run", disable=None if progress else True) as bar,
+        tqdm(total=runs, unit="run", disable=None if progress else True) as bar,
     ):
         done = 0
-        while done < len(futures):
+        while done < runs:
             interrupt.check()
             time.sleep(POLL_S)
-            finished = sum(f.done() for f in futures)
+            finished = sum(len(t[3]) for t, f in zip(tasks, futures, strict=True) if f.done())
             bar.update(finished - done)
             done = finished
-    rows = []
-    for (i, sc, name, d), future in zip(tasks, futures, strict=True):
+    by_run = {}
+    for (i, sc, name, chunk), future in zip(tasks, futures, strict=True):
         try:
-            rows.append(future.result())
-        except Exception as exc:  # the runner or the fit raised, or a worker died: a failed row
-            model = models.get((i, d.index))
-            stage = IDENTIFICATION_FAILED if model is not None and model.status == "error" else ""
-            rows.append(failed_row(sc, name, d, exc, stage))
-    return rows
+            result = future.result()
+            rows = result if isinstance(result, list) else [result]
+        except Exception as exc:  # the runner or the fit raised, or a worker died: failed rows
+            rows = []
+            for d in chunk:
+                model = models.get((i, d.index))
+                failed = model is not None and model.status == "error"
+                rows.append(failed_row(sc, name, d, exc, IDENTIFICATION_FAILED if failed else ""))
+        for d, row in zip(chunk, rows, strict=True):
+            by_run[i, d.index, name] = row
+    return [by_run[i, d.index, name] for i in range(len(scenarios)) for d in plants
+            for name in controllers]  # fmt: skip
 
 
 def simulated_s(scenarios: Sequence[Scenario], controllers: Sequence[str], samples: int) -> float:
@@ -305,15 +367,18 @@ def timed_campaign(
     samples: int,
     seed: int,
     uncertainty: dict[str, float],
+    batch: int | None = None,
 ) -> tuple[list[dict[str, Any]], float]:
     """The campaign of one scenario on ``client``'s workers, warmed up first
-    (:func:`warm_worker`), and the seconds from submitting its runs to the last result."""
+    (:func:`warm_worker`), and the seconds from submitting its runs to the last result;
+    ``batch``: run_campaign's."""
     from rigctl.params import load_scenario
 
     sc = load_scenario(scenario_path)
     client.run(warm_worker, str(scenario_path))
     start = time.perf_counter()
-    rows = run_campaign(client, [sc], controllers, samples, seed, uncertainty, progress=False)
+    rows = run_campaign(client, [sc], controllers, samples, seed, uncertainty, progress=False,
+                        batch=batch)  # fmt: skip
     return rows, time.perf_counter() - start
 
 

@@ -58,7 +58,7 @@ FLOOR_KEYS = {"torque_rms_error_nm": "torque_rms_step_floor_nm",
 
 def run_metrics(result: SimResult) -> dict[str, float]:
     """METRIC_KEYS of one run (module docstring)."""
-    rep = report(result)
+    rep = report(result, spectral=False)
     u_p = result.column("u_p_v")
     out = {key: rep[key] for key in REPORT_KEYS}
     out["u_p_saturated_s"] = rep["ticks_u_p_saturated"] * result.scenario.t_s_s

@@ -12,20 +12,35 @@ import json
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from drivers.profile import Profile, Quantisers, RoleCodec, shipped_profile, shipped_quantisers
+from drivers.profile import (
+    Profile,
+    Quantisers,
+    RoleCodec,
+    default_role_codec,
+    shipped_profile,
+    shipped_quantisers,
+)
 from rigctl.control.sdc import f_c
 from rigctl.control.tick import control_tick, scenario_controller
 from rigctl.names import COL, CONTROL_COLUMNS, PLANT_COLUMNS, TRACE_COLUMNS, Measurements
 from rigctl.params import RigParams, Scenario
 from rigctl.runtime.safety import SafetyState
 from rigctl.telemetry.record import Sink, TickRecord
-from virtual_rig.plant import HstPlant, initial_plant_state, plant_row
+from virtual_rig.plant import (
+    EXACT_ARRAY,
+    HstPlant,
+    disturbances,
+    initial_plant_state,
+    integrate,
+    plant_row,
+    torque_nm,
+)
 
 __all__ = ["COL", "CONTROL_COLUMNS", "PLANT_COLUMNS", "TRACE_COLUMNS"]  # the trace's schema
 
@@ -89,6 +104,66 @@ def simulate(
         if progress is not None and (k + 1) % 200 == 0:
             progress(k + 1)
     return SimResult(sc, trace, a_cl, a_err, time.perf_counter() - start)
+
+
+def simulate_batch(
+    scenarios: Sequence[Scenario], codec: RoleCodec | None = None
+) -> list[SimResult]:
+    """``simulate`` of each scenario, all at once, each result equal to its own run's to
+    the last bit (tests/test_batch.py): the scenarios differ only in their plants, design
+    models and noise seeds (a campaign's draws), and the controller runs in its batch form
+    (rigctl.control.batch). ``codec``: the rig profile whose frames quantise (the shipped
+    one's by default). ValueError if the scenarios differ otherwise, or for a value
+    simulate would refuse (a NaN to quantise; the caller runs those one by one)."""
+    from rigctl.control.batch import batch_controller, stack
+
+    sc = scenarios[0]
+    shared = ("name", "duration_s", "t_s_s", "tau_m_ref_nm", "alpha_m_ref", "omega_p_rad_per_s",
+              "controller", "controller_name")  # fmt: skip
+    for other in scenarios[1:]:
+        differ = [f for f in shared if getattr(other, f) != getattr(sc, f)]
+        if differ:
+            raise ValueError(f"a batch shares its scenario; {other.name} differs in {differ}")
+    batch, t_s = len(scenarios), sc.t_s_s
+    codec = default_role_codec() if codec is None else codec
+    q, qa = codec.quantisers(), codec.array_quantisers()
+    plant_p = stack([s.plant for s in scenarios])
+    # each member's sensor noise, the draws its HstPlant would make tick by tick
+    noise = np.stack([np.random.default_rng(s.seed).standard_normal((sc.ticks, 2))
+                      for s in scenarios])  # fmt: skip
+    x = tuple(np.full(batch, v) for v in initial_plant_state(sc.alpha_m_ref(0.0)))
+    ctrl = batch_controller(sc.controller_name, stack([s.model for s in scenarios]),
+                            sc.controller, t_s, sc.alpha_m_ref(0.0), batch)  # fmt: skip
+    trace = np.empty((batch, sc.ticks, len(TRACE_COLUMNS)))
+    a_cl = np.empty((batch, sc.ticks, 3, 3))
+    a_err = np.empty((batch, sc.ticks, 6, 6))
+    start = time.perf_counter()
+    for k in range(sc.ticks):
+        t = k * t_s
+        omega_p = sc.omega_p_rad_per_s(t)
+        dp_meas = qa.dp_pa(x[2] + plant_p.dp_noise_pa * noise[:, k, 0])
+        om_meas = qa.omega_m_rad_per_s(x[3] + plant_p.omega_m_noise_rad_per_s * noise[:, k, 1])
+        op_meas = q.omega_p_rad_per_s(omega_p)
+        tau_ref, alpha_ref = sc.tau_m_ref_nm(t), sc.alpha_m_ref(t)
+        out = ctrl.step(dp_meas, om_meas, op_meas, tau_ref, alpha_ref)
+        u_p, u_m = qa.u_p_v(out.u_p_v), qa.u_m_v(out.u_m_v)
+        row = trace[:, k]
+        row[:, :4] = (t, tau_ref, alpha_ref, op_meas)
+        row[:, 4], row[:, 5], row[:, 6] = dp_meas, om_meas, out.torque_est_nm
+        row[:, 7:13] = out.x_hat
+        truth = (
+            omega_p,
+            torque_nm(x, plant_p, EXACT_ARRAY),
+            *x,
+            *disturbances(x, omega_p, plant_p, EXACT_ARRAY),
+        )  # PLANT_COLUMNS
+        for c, v in enumerate((u_p, u_m, out.u_fb_v, out.u_dc_v, out.tau_ref_shaped_nm,
+                               out.w_nm_s, out.u_m_wanted_v, *truth), start=13):  # fmt: skip
+            row[:, c] = v
+        a_cl[:, k], a_err[:, k] = out.a_closed_loop, out.a_observer_error
+        x = integrate(x, u_p, u_m, omega_p, t_s, plant_p, ops=EXACT_ARRAY)
+    wall_s = (time.perf_counter() - start) / batch
+    return [SimResult(s, trace[i], a_cl[i], a_err[i], wall_s) for i, s in enumerate(scenarios)]
 
 
 def simulate_over_bus(
@@ -292,9 +367,11 @@ def highpass(x: np.ndarray, t_s: float, corner_hz: float = HIGHPASS_HZ) -> np.nd
     return y
 
 
-def report(result: SimResult) -> dict[str, Any]:
+def report(result: SimResult, *, spectral: bool = True) -> dict[str, Any]:
     """The run's figures; every key but ``wall_time_s`` and ``realtime_factor`` is a pure
-    function of the scenario (same seed, same bytes).
+    function of the scenario (same seed, same bytes). ``spectral`` False leaves out the
+    largest spectral radii of the closed loop and the observer error, the eigenvalues of
+    every tick's matrices (~20 ms a paper run; a campaign's rows do without them).
 
     The torque error is the true torque minus the reference the scenario gives, over three
     windows: ``whole_run`` (every tick), ``torque_*_error_nm`` (after the first SETTLE_S,
@@ -319,7 +396,7 @@ def report(result: SimResult) -> dict[str, Any]:
     steps = step_responses(r)
     floor = step_floor(r)
     duration = r.trace.shape[0] * t_s
-    return {
+    rep = {
         "scenario": r.scenario.name,
         "ticks": int(r.trace.shape[0]),
         "torque_rms_error_nm": _rms(torque_err),
@@ -351,11 +428,13 @@ def report(result: SimResult) -> dict[str, Any]:
         "max_abs_alpha_p": float(np.abs(r.column("alpha_p_true")).max()),
         "min_alpha_m": float(r.column("alpha_m_true").min()),
         "max_abs_u_p_v": float(np.abs(r.column("u_p_v")).max()),
-        "max_closed_loop_spectral_radius": float(spectral_radii(r.a_closed_loop).max()),
-        "max_observer_spectral_radius": float(spectral_radii(r.a_observer_error).max()),
-        "wall_time_s": r.wall_time_s,
-        "realtime_factor": duration / r.wall_time_s if r.wall_time_s > 0 else math.inf,
     }
+    if spectral:
+        rep["max_closed_loop_spectral_radius"] = float(spectral_radii(r.a_closed_loop).max())
+        rep["max_observer_spectral_radius"] = float(spectral_radii(r.a_observer_error).max())
+    rep["wall_time_s"] = r.wall_time_s
+    rep["realtime_factor"] = duration / r.wall_time_s if r.wall_time_s > 0 else math.inf
+    return rep
 
 
 TIMING_KEYS = ("wall_time_s", "realtime_factor")

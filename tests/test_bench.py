@@ -168,11 +168,15 @@ def test_bench_campaign_times_every_controller_on_one_worker(tmp_path):
     from rigctl.control.registry import CONTROLLERS
 
     path = bench.scenario_file(tmp_path, "short", 2.5, 0.05)
-    out = bench.bench_campaign(path, samples=2)
-    assert out["workers"] == 1 and out["runs"] == 2 * len(CONTROLLERS) and out["failed"] == 0
-    assert out["simulated_s"] == pytest.approx(2 * len(CONTROLLERS) * 2.5)
-    assert out["simulated_s_per_wall_s_per_core"] == pytest.approx(
-        out["simulated_s"] / out["wall_s"]
+    out = bench.bench_campaign(path, samples=3, one_by_one=2)
+    assert out["workers"] == 1 and out["runs"] == 3 * len(CONTROLLERS) and out["failed"] == 0
+    assert out["simulated_s"] == pytest.approx(3 * len(CONTROLLERS) * 2.5)
+    alone = out["one_by_one"]
+    assert alone["runs"] == 2 * len(CONTROLLERS) and alone["failed"] == 0
+    for r in (out, alone):
+        assert r["simulated_s_per_wall_s_per_core"] == pytest.approx(r["simulated_s"] / r["wall_s"])
+    assert out["batched_over_one_by_one"] == pytest.approx(
+        out["simulated_s_per_wall_s_per_core"] / alone["simulated_s_per_wall_s_per_core"]
     )
     assert "rigctl campaign on one worker" in bench.table({"campaign": out})
 

@@ -40,6 +40,11 @@ class Ops(NamedTuple):
 
 SCALAR = Ops(math.sin, math.tan, math.tanh, lambda v, lo, hi: min(max(v, lo), hi))
 ARRAY = Ops(np.sin, np.tan, np.tanh, np.clip)
+# For a batch of runs that must equal their one-by-one runs to the last bit (rigctl sim's
+# batch): numpy's tanh, a SIMD approximation, rounds otherwise than the math module's
+# (a third of the arguments differ in the last bit); sin and tan round alike.
+_MATH_TANH = np.frompyfunc(math.tanh, 1, 1)
+EXACT_ARRAY = Ops(np.sin, np.tan, lambda x: _MATH_TANH(x).astype(float), np.clip)
 
 
 def hst_vector_field(
@@ -112,6 +117,19 @@ def integrate(
     return x
 
 
+def torque_nm(x: State, p: RigParams, ops: Ops = SCALAR) -> float:
+    """The motor's hydraulic torque V_M sin(α_Mmax α_M) Δp in state x."""
+    return p.v_m_m3_per_rad * ops.sin(p.alpha_m_max_rad * x[1]) * x[2]
+
+
+def disturbances(x: State, omega_p: float, p: RigParams, ops: Ops = SCALAR) -> tuple[float, float]:
+    """The true (q_U, τ_U) of eq. (43) in state x."""
+    # dω_M/dt does not depend on the servo inputs, so any held input will do
+    omega_dot = plant_derivative(x, 0.0, 0.0, omega_p, p, ops)[3]
+    tau_u = p.tau_u_inertia_ratio * p.j_v_kg_m2 * omega_dot + friction_nm(x[3], p, ops)
+    return leakage_m3_per_s(x[2], p), tau_u
+
+
 def initial_plant_state(alpha_m0: float) -> State:
     """The rig at rest: no pressure, motor still, swashplate neutral, motor at its angle."""
     return (0.0, alpha_m0, 0.0, 0.0)
@@ -134,15 +152,11 @@ class HstPlant:
 
     def torque_nm(self) -> float:
         """The motor's hydraulic torque V_M sin(α_Mmax α_M) Δp, the controlled output."""
-        return self.p.v_m_m3_per_rad * math.sin(self.p.alpha_m_max_rad * self.x[1]) * self.x[2]
+        return torque_nm(self.x, self.p)
 
     def disturbances(self, omega_p: float) -> tuple[float, float]:
         """The true (q_U, τ_U) of eq. (43) now, for comparison with the observer."""
-        x, p = self.x, self.p
-        # dω_M/dt does not depend on the servo inputs, so any held input will do
-        omega_dot = plant_derivative(x, 0.0, 0.0, omega_p, p)[3]
-        tau_u = p.tau_u_inertia_ratio * p.j_v_kg_m2 * omega_dot + friction_nm(x[3], p)
-        return leakage_m3_per_s(x[2], p), tau_u
+        return disturbances(self.x, omega_p, self.p)
 
     def measure(self) -> tuple[float, float]:
         """Δp and ω_M with additive white sensor noise from the seeded generator."""

@@ -361,13 +361,15 @@ def _stein_batch(a_c: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray
     (their X is NaN)."""
     batch, n = a_c.shape[0], a_c.shape[-1]
     t = _stein_tables(n)
-    flat = a_c.reshape(batch, -1)
+    flat = a_c.reshape(batch, -1).T.copy()  # (n², B): each entry's B values in a row
     (left0, left1), (right0, right1) = t.factors
-    # the two products of `_stein`'s outer product, multiplied and added as it does
-    lhs = flat[:, left0] * flat[:, right0]
-    lhs += flat[:, left1] * flat[:, right1]
-    lhs *= t.minus_weight
-    lhs += t.eye
+    # the two products of `_stein`'s outer product, multiplied and added as it does, laid
+    # out (N, N, B): gathering rows of B is the fast way round
+    lhs = flat[left0] * flat[right0]
+    lhs += flat[left1] * flat[right1]
+    lhs *= t.minus_weight[:, None]
+    lhs += t.eye[:, :, None]
+    lhs = lhs.transpose(2, 0, 1)
     rhs = c.reshape(batch, -1).take(t.upper, axis=1)
     try:
         x = np.linalg.solve(lhs, rhs[:, :, None])[:, :, 0]
@@ -412,6 +414,47 @@ def _newton_batch(a, b, q, r, k, tol, max_iter, near_p, near_rho) -> BatchSoluti
     return BatchSolution(p, k, m, ok, rel)
 
 
+def _doubling_batch(a, b, q, r, tol, max_iter) -> BatchSolution:
+    """`_doubling` for stacks, each member stopping at its own step; DareError if any
+    member's would raise."""
+    batch, n = a.shape[0], a.shape[-1]
+    eye = np.eye(n)
+    a_j = a.copy()
+    g = b @ np.linalg.solve(r, b.mT)
+    h = np.broadcast_to(q, a.shape).copy()
+    p_out = np.empty_like(a)
+    active = np.arange(batch)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for j in range(1, max_iter + 1):
+            try:
+                w_inv_ag = np.linalg.solve(eye + g @ h, np.concatenate((a_j, g), axis=2))
+            except np.linalg.LinAlgError as exc:
+                raise DareError(f"doubling step {j}: singular I + G H") from exc
+            w_inv_a, w_inv_g = w_inv_ag[:, :, :n], w_inv_ag[:, :, n:]
+            h_new = h + a_j.mT @ h @ w_inv_a
+            g = g + a_j @ w_inv_g @ a_j.mT
+            a_j = a_j @ w_inv_a
+            step = np.abs(h_new - h).max(axis=(1, 2))
+            scale = np.abs(h_new).max(axis=(1, 2))
+            h = 0.5 * (h_new + h_new.mT)
+            if not np.isfinite(step).all():
+                break
+            done = step <= tol * scale
+            p_out[active[done]] = h[done]
+            active, a_j, g, h = active[~done], a_j[~done], g[~done], h[~done]
+            if not active.size:
+                k, m, rel = _iterate_batch(a, b, q, r, p_out)
+                if not (rel <= RESIDUAL_BOUND).all():
+                    raise DareError(f"doubling converged to a relative residual "
+                                    f"{rel.max():.1e} > {RESIDUAL_BOUND:g}")  # fmt: skip
+                for i in range(batch):
+                    if not _definite(p_out[i]):
+                        raise DareError("doubling converged to a P that is not positive "
+                                        "definite")  # fmt: skip
+                return BatchSolution(p_out, k, m, np.zeros(batch, dtype=bool), rel)
+    raise DareError(f"no stabilising solution after {max_iter} doubling steps")
+
+
 class BatchDareTracker:
     """B DareTrackers of one design (the same Q, R, tol, max_iter) stepped together:
     ``solve`` takes the B members' A (B, n, n) and B (B, n, m) and gives each member the
@@ -432,12 +475,8 @@ class BatchDareTracker:
 
     def solve(self, a: np.ndarray, b: np.ndarray) -> BatchSolution:
         batch = len(a)
-        if self._a is None:
-            sols = [solve_dare(a[i], b[i], self.q, self.r, tol=self.tol, max_iter=self.max_iter)
-                    for i in range(batch)]  # fmt: skip
-            out = BatchSolution(np.stack([s.p for s in sols]), np.stack([s.k for s in sols]),
-                                np.stack([s.m for s in sols]), np.zeros(batch, dtype=bool),
-                                np.array([s.residual for s in sols]))  # fmt: skip
+        if self._a is None:  # the first solve, cold, as solve_dare without a start
+            out = _doubling_batch(a, b, self.q, self.r, self.tol, self.max_iter)
         else:
             step = (a - self._a).reshape(batch, -1)
             k0 = self._k + (self._jac @ step[:, :, None]).reshape(self._k.shape)

@@ -176,16 +176,9 @@ class TorqueReferenceGenerator:
     def _reference_rates(self, r_nm: float, limits: RateLimits) -> tuple[float, float, bool]:
         """ṙ, r̈ by three-tick backward differences, and whether r is followable (if not,
         the rates are zero)."""
-        hist = self._r_hist
-        r1, r2, r3 = (r_nm, r_nm, r_nm) if hist is None else hist
-        self._r_hist = (r_nm, r1, r2)
-        t_s = self._t_s
-        # the cubic through the last four references: its rate at k, its second
-        # derivative at k + 1/2 (the middle of the tick the held value acts over)
-        rate = (11.0 * r_nm - 18.0 * r1 + 9.0 * r2 - 2.0 * r3) / (6.0 * t_s)
-        accel = (2.0 * r_nm - 5.0 * r1 + 4.0 * r2 - r3) / (t_s * t_s)
+        rate, accel, jump, self._r_hist = stencil(r_nm, self._r_hist, self._t_s)
         passed = (
-            abs(r_nm - 3.0 * r1 + 3.0 * r2 - r3) <= self._jump_nm
+            abs(jump) <= self._jump_nm
             and limits.rate_lo_nm_per_s <= rate <= limits.rate_hi_nm_per_s
         )
         self._passed = self._passed + 1 if passed else 0
@@ -193,6 +186,19 @@ class TorqueReferenceGenerator:
             return 0.0, 0.0, False
         a_max = limits.accel_max_nm_per_s2
         return rate, min(max(accel, -a_max), a_max), True
+
+
+def stencil(
+    r_nm: float, hist: tuple[float, float, float] | None, t_s_s: float
+) -> tuple[float, float, float, tuple[float, float, float]]:
+    """ṙ(k), r̈ and the third difference of the references r(k), r(k-1), r(k-2), r(k-3)
+    (``hist`` holds the last three; None: r was held before), and the history for k+1."""
+    r1, r2, r3 = (r_nm, r_nm, r_nm) if hist is None else hist
+    # the cubic through the last four references: its rate at k, its second
+    # derivative at k + 1/2 (the middle of the tick the held value acts over)
+    rate = (11.0 * r_nm - 18.0 * r1 + 9.0 * r2 - 2.0 * r3) / (6.0 * t_s_s)
+    accel = (2.0 * r_nm - 5.0 * r1 + 4.0 * r2 - r3) / (t_s_s * t_s_s)
+    return rate, accel, r_nm - 3.0 * r1 + 3.0 * r2 - r3, (r_nm, r1, r2)
 
 
 def reference_state(

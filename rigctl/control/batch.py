@@ -1,0 +1,439 @@
+"""The controllers of rigctl.control.registry for B plants at once (a campaign's draws).
+
+Each member's numbers are those its own controller (HstController, GainScheduledPi) gives
+on its own measurements, to the last bit: every float operation of the scalar laws is
+made here on arrays of shape (B,), in the same order, with numpy's element-wise ufuncs
+(IEEE-exact like Python's float arithmetic; np.sin, cos, tan, exp and expm1 equal the math
+module's on this platform, which tests/test_batch.py checks with the rest). Python's
+``min(max(v, lo), hi)`` is np.minimum/np.maximum, ``a if c else b`` is np.where. The matrix
+algebra is stacked: one BLAS or LAPACK call per member, as ``dot`` and ``solve`` make for
+one (rigctl.control.dare's batch section). The members share the scenario (its
+references, T_s and controller weights); their design models may differ (``stack``).
+
+Why a second form of the laws: a tick of one controller is ~60 numpy calls on 2×2 to
+6×6 arrays plus plain-float algebra, ~200 µs of call overhead; over a batch the same
+calls carry B members. The scalar laws stay the runtime's (a batch of one would cost
+the real-time tick its speed); tests/test_batch.py holds the two to the same bits on
+the campaign's draws for every controller, so neither can drift from the other.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+
+from rigctl.control.dare import BatchDareTracker
+from rigctl.control.gain_scheduled_pi import PiTuning, gain_schedule
+from rigctl.control.lqr_pi import lqr_gain
+from rigctl.control.observer import C_M
+from rigctl.control.reference import STENCIL_TICKS, stencil
+from rigctl.names import ALPHA_M, ALPHA_P, DP, OMEGA_M, Q_U, TAU_U, X_HAT_SIZE
+
+if TYPE_CHECKING:
+    from rigctl.params import ControllerParams, RigParams
+
+BATCHED = ("full", "sdre_pi", "lqr_pi", "gs_pi")
+
+
+def stack(models: list[RigParams]) -> RigParams:
+    """One RigParams for the batch: a field the members share stays a float, one they
+    differ in becomes an array (B,) of their values (elements broadcast as floats do)."""
+    first = models[0]
+    fields = {}
+    for f in dataclasses.fields(first):
+        values = [getattr(m, f.name) for m in models]
+        if isinstance(values[0], float) and any(v != values[0] for v in values):
+            fields[f.name] = np.array(values)
+    return dataclasses.replace(first, **fields)
+
+
+def _min(a, b):
+    """Python's min(a, b): a unless b < a."""
+    return np.where(b < a, b, a)
+
+
+def _max(a, b):
+    """Python's max(a, b): a unless b > a."""
+    return np.where(b > a, b, a)
+
+
+def _clip(v, lo, hi):
+    """Python's min(max(v, lo), hi)."""
+    return _min(_max(v, lo), hi)
+
+
+def _sinc(x):
+    """rigctl.control.sdc.sinc over arrays."""
+    safe = np.where(x != 0.0, x, 1.0)
+    return np.where(x != 0.0, np.sin(safe) / safe, 1.0)
+
+
+def _f_pump(alpha_p, omega_p, p):
+    x = p.alpha_p_max_rad * alpha_p
+    return 2.0 * p.v_p_m3_per_rad * omega_p * _sinc(x) * p.alpha_p_max_rad / (
+        p.c_h_m3_per_pa * np.cos(x))  # fmt: skip
+
+
+def _f_c(alpha_m, p):
+    return p.v_m_m3_per_rad * np.sin(p.alpha_m_max_rad * alpha_m)
+
+
+def _f_2(alpha_m, omega_m, p):
+    return (-2.0 * p.v_m_m3_per_rad * omega_m * _sinc(p.alpha_m_max_rad * alpha_m)
+            * p.alpha_m_max_rad / p.c_h_m3_per_pa)  # fmt: skip
+
+
+def _full(value, batch):
+    """A member value (float or (B,) array) as a (B,) array."""
+    return np.broadcast_to(np.asarray(value, dtype=float), (batch,))
+
+
+class BatchOutput(NamedTuple):
+    """ControlOutput's fields of the trace and the eigenvalue maps, each (B, ...)."""
+
+    u_p_v: np.ndarray
+    u_m_v: np.ndarray
+    u_fb_v: np.ndarray
+    u_dc_v: np.ndarray
+    x_hat: np.ndarray  # (B, 6), the prediction x̂(k)
+    torque_est_nm: np.ndarray
+    w_nm_s: np.ndarray
+    a_closed_loop: np.ndarray  # (B, 3, 3)
+    a_observer_error: np.ndarray  # (B, 6, 6)
+    tau_ref_shaped_nm: np.ndarray
+    u_m_wanted_v: np.ndarray
+
+
+class _Observer:
+    """SdreObserver (rigctl.control.observer) over the batch."""
+
+    def __init__(self, p: RigParams, weights: ControllerParams, t_s_s: float,
+                 x_hat0: np.ndarray) -> None:  # fmt: skip
+        self._p, self._t_s = p, t_s_s
+        s = np.sqrt(weights.q_observer(t_s_s))
+        t = np.sqrt(weights.r_observer())
+        self._similarity = s[None, :] / s[:, None]
+        self._c_scaled = np.ascontiguousarray((C_M * s[None, :] / t[:, None]).T)
+        self._h_scale = s[:, None] / t[None, :]
+        self.riccati = BatchDareTracker(np.eye(6), np.eye(2), len(x_hat0), tol=weights.dare_tol,
+                                        max_iter=weights.dare_max_iter)  # fmt: skip
+        self.x_hat = np.array(x_hat0, dtype=float)
+
+    def _model(self, omega_p: float) -> tuple[np.ndarray, np.ndarray]:
+        """observer_model of every member's prediction."""
+        p, t_s, x = self._p, self._t_s, self.x_hat
+        batch = len(x)
+        alpha_p, alpha_m, omega_m = x[:, ALPHA_P], x[:, ALPHA_M], x[:, OMEGA_M]
+        a = np.zeros((batch, 6, 6))
+        a[:, range(6), range(6)] = 1.0
+        b = np.zeros((batch, 6, 2))
+        lags = ((p.t_up_s, p.k_p_per_v, _f_pump(alpha_p, omega_p, p)),
+                (p.t_um_s, p.k_m_per_v, _f_2(alpha_m, omega_m, p)))  # fmt: skip
+        for i, (t_u, k_u, flow_per_angle) in enumerate(lags):
+            step_gain = -np.expm1(-t_s / t_u)
+            mean_state = t_u * step_gain
+            a[:, i, i] = 1.0 - step_gain
+            b[:, i, i] = k_u * step_gain
+            a[:, 2, i] = flow_per_angle * mean_state
+            b[:, 2, i] = flow_per_angle * k_u * (t_s - mean_state)
+        a[:, 2, 4] = -t_s / p.c_h_m3_per_pa
+        a[:, 3, 2] = t_s * (_f_c(alpha_m, p) / p.j_v_kg_m2)
+        a[:, 3, 3] -= t_s * p.d_v_nm_s_per_rad / p.j_v_kg_m2
+        a[:, 3, 5] = -t_s / p.j_v_kg_m2
+        return a, b
+
+    def correct(self, y_m: np.ndarray, omega_p: float):
+        """(x̂(k|k), innovation, A_ed, B_ed, H), as SdreObserver.correct."""
+        a_ed, b_ed = self._model(omega_p)
+        a_s = np.ascontiguousarray((a_ed * self._similarity).mT)
+        sol = self.riccati.solve(a_s, np.broadcast_to(self._c_scaled, (len(a_s), 6, 2)))
+        h = sol.k.mT * self._h_scale
+        m = sol.m.mT * self._h_scale
+        innovation = y_m - self.x_hat[:, DP : OMEGA_M + 1]
+        return self.x_hat + (m @ innovation[:, :, None])[:, :, 0], innovation, a_ed, b_ed, h
+
+    def predict(self, corrected, u: np.ndarray) -> np.ndarray:
+        """x̂(k+1) by eq. (39), as SdreObserver.predict; returns A_ed - H C_m."""
+        _, innovation, a_ed, b_ed, h = corrected
+        x_next = ((a_ed @ self.x_hat[:, :, None])[:, :, 0] + (b_ed @ u[:, :, None])[:, :, 0]
+                  + (h @ innovation[:, :, None])[:, :, 0])  # fmt: skip
+        x_next[:, Q_U] += self._p.leak_m3_per_s_pa * (x_next[:, DP] - self.x_hat[:, DP])
+        self.x_hat = x_next
+        return a_ed - h @ C_M
+
+
+def _feedforward_gains(p: RigParams, t_s_s: float):
+    """BentAxisFeedforward's two gains."""
+    gain_now = p.t_um_s / (t_s_s * p.k_m_per_v)
+    return gain_now, gain_now - 1.0 / p.k_m_per_v
+
+
+def _design(alpha_p, alpha_m, omega_p, t_s, p, batch):
+    """design_model's A_wd (B, 3, 3), b_wd (B, 3), and f_c, f (the pump's SDC)."""
+    torque_per_pa = _f_c(alpha_m, p)
+    f = _f_pump(alpha_p, omega_p, p)
+    a_wd = np.zeros((batch, 3, 3))
+    a_wd[:, 0, 0] = 1.0 - t_s / p.t_up_s
+    a_wd[:, 1, 0] = t_s * f
+    a_wd[:, 1, 1] = 1.0
+    a_wd[:, 2, 1] = -t_s * torque_per_pa
+    a_wd[:, 2, 2] = 1.0
+    b_wd = np.zeros((batch, 3))
+    b_wd[:, 0] = t_s * p.k_p_per_v / p.t_up_s
+    return a_wd, b_wd, torque_per_pa, f
+
+
+class _Generator:
+    """TorqueReferenceGenerator (rigctl.control.reference) over the batch: the given
+    reference r is the scenario's, the same for all; the limits and the state per member."""
+
+    def __init__(self, weights: ControllerParams, t_s_s: float, tau0_nm: np.ndarray) -> None:
+        self._t_s = t_s_s
+        pole = math.exp(-t_s_s / weights.ref_time_constant_s)
+        self._k1 = (1.0 - pole) ** 2 / t_s_s**2
+        self._k2 = (1.0 - pole) * (3.0 + pole) / (2.0 * t_s_s)
+        batch = len(tau0_nm)
+        self._tau = np.array(tau0_nm, dtype=float)
+        self._rate = np.zeros(batch)
+        self._accel = np.zeros(batch)
+        self._jump_nm = weights.ref_jerk_max_nm_per_s3 * t_s_s**3
+        self._lock_nm = 0.1 * self._jump_nm
+        self._r_hist: tuple[float, float, float] | None = None
+        self._passed = np.full(batch, STENCIL_TICKS)
+        self.locked = np.zeros(batch, dtype=bool)
+
+    def step(self, r_nm: float, rate_lo, rate_hi, a_max):
+        """(τ_s, dτ_s/dt, d²τ_s/dt²) per member, as TorqueReferenceGenerator.step."""
+        t_s = self._t_s
+        r_rate, r_accel, followable = self._reference_rates(r_nm, rate_lo, rate_hi, a_max)
+        drop = self.locked & ~followable
+        self._rate = np.where(drop, 0.0, self._rate)
+        self._accel = np.where(drop, 0.0, self._accel)
+        tau = self._tau + t_s * self._rate + 0.5 * t_s * t_s * self._accel
+        rate = self._rate + t_s * self._accel
+        e = tau - r_nm
+        locked = followable & (self.locked | (np.abs(e) <= self._lock_nm))
+        self.locked = locked
+        with np.errstate(invalid="ignore"):
+            accel = r_accel - self._k1 * e - self._k2 * (rate - r_rate)
+            next_rate = rate + t_s * accel
+            toward = np.where(e > 0.0, -1.0, 1.0)
+            closing_now = toward * (rate - r_rate)
+            abs_e = np.abs(e)
+            cap = _max(0.0, _min(2.0 * abs_e / t_s - closing_now, np.sqrt(a_max * abs_e)))
+            closing = toward * (next_rate - r_rate)
+            next_rate = np.where(closing > cap, r_rate - np.copysign(cap, e), next_rate)
+            next_rate = _clip(next_rate, rate_lo, rate_hi)
+            accel = _clip((next_rate - rate) / t_s, -a_max, a_max)
+        out_tau = np.where(locked, r_nm, tau)
+        out_rate = np.where(locked, r_rate, rate)
+        out_accel = np.where(locked, r_accel, accel)
+        self._tau, self._rate, self._accel = out_tau, out_rate, out_accel
+        return out_tau, out_rate, out_accel
+
+    def _reference_rates(self, r_nm: float, rate_lo, rate_hi, a_max):
+        # the reference is the scenario's, one for all: its differences are plain floats
+        rate, accel, jump, self._r_hist = stencil(r_nm, self._r_hist, self._t_s)
+        passed = (abs(jump) <= self._jump_nm) & (rate_lo <= rate) & (rate <= rate_hi)
+        self._passed = np.where(passed, self._passed + 1, 0)
+        ok = self._passed >= STENCIL_TICKS
+        return (np.where(ok, rate, 0.0), np.where(ok, _clip(accel, -a_max, a_max), 0.0), ok)
+
+
+class BatchHstController:
+    """HstController (rigctl.control.controller) over the batch: ``full``, ``sdre_pi``
+    (compensation=False) or ``lqr_pi`` (fixed_gain, compensation=False)."""
+
+    def __init__(self, model: RigParams, weights: ControllerParams, t_s_s: float,
+                 alpha_m_ref0: float, batch: int, *, compensation: bool = True,
+                 fixed_gain: bool = False) -> None:  # fmt: skip
+        self._p, self._t_s, self._weights, self._batch = model, t_s_s, weights, batch
+        self._reference_state = weights.reference_state_feedforward
+        self._ff_now, self._ff_prev = _feedforward_gains(model, t_s_s)
+        self._alpha_ref_prev = alpha_m_ref0
+        self.compensation = compensation
+        s = np.array([weights.dev_alpha_p, weights.dev_dp_pa, weights.dev_w_nm_s])
+        self._similarity = s[None, :] / s[:, None]
+        self._b_scale = weights.dev_u_fb_v / s
+        self._fixed = None
+        if fixed_gain:  # lqr_gain takes one model: per member where the models differ
+            models = [_member(model, i) for i in range(batch)]
+            self._fixed = np.stack([lqr_gain(m, weights, t_s_s) for m in models])
+        self.riccati = BatchDareTracker(np.eye(3), np.eye(1), batch, tol=weights.dare_tol,
+                                        max_iter=weights.dare_max_iter)  # fmt: skip
+        self.w_nm_s = np.zeros(batch)
+        self._v_prev: np.ndarray | None = None
+        x0 = np.zeros((batch, X_HAT_SIZE))
+        x0[:, ALPHA_M] = alpha_m_ref0
+        self.observer = _Observer(model, weights, t_s_s, x0)
+        self.generator = (
+            _Generator(weights, t_s_s, _f_c(x0[:, ALPHA_M], model) * x0[:, DP])
+            if weights.reference_state_feedforward and weights.reference_generator else None
+        )  # fmt: skip
+
+    @property
+    def cold_solves(self) -> np.ndarray:
+        return self.riccati.cold_solves + self.observer.riccati.cold_solves
+
+    def step(self, dp_pa, omega_m_rad_per_s, omega_p_rad_per_s: float, torque_ref_nm: float,
+             alpha_m_ref: float) -> BatchOutput:  # fmt: skip
+        """HstController.step for every member: dp_pa and omega_m_rad_per_s (B,), the
+        pump speed and the references shared."""
+        p, t_s, batch = self._p, self._t_s, self._batch
+        omega_p = omega_p_rad_per_s
+        x_pred = self.observer.x_hat
+        corrected = self.observer.correct(np.stack((dp_pa, omega_m_rad_per_s), axis=1), omega_p)
+        x = corrected[0]
+        alpha_p, alpha_m, dp, omega_m, q_u = (x[:, i] for i in (ALPHA_P, ALPHA_M, DP, OMEGA_M, Q_U))
+
+        u_m = self._ff_now * alpha_m_ref - self._ff_prev * self._alpha_ref_prev
+        self._alpha_ref_prev = alpha_m_ref
+        a_wd, b_wd, torque_per_pa, f = _design(alpha_p, alpha_m, omega_p, t_s, p, batch)
+        if self._fixed is None:
+            a_s = a_wd * self._similarity
+            b_s = (b_wd * self._b_scale)[:, :, None]
+            k_w = self.riccati.solve(a_s, b_s).k[:, 0] * self._b_scale
+        else:
+            k_w = self._fixed
+        k0, k1, k2 = k_w[:, 0], k_w[:, 1], k_w[:, 2]
+        w = self.w_nm_s
+        v = -2.0 * p.v_m_m3_per_rad * omega_m * np.sin(p.alpha_m_max_rad * alpha_m) - q_u
+        tau_ref, (ap_ref, dp_ref, u_ref) = self._reference(torque_ref_nm, torque_per_pa, f, v,
+                                                           omega_p)  # fmt: skip
+        u_fb = u_ref - (k0 * (alpha_p - ap_ref) + k1 * (dp - dp_ref) + k2 * w)
+        if self.compensation:
+            k_v1, k_v0 = _compensation(a_wd, b_wd, t_s / p.c_h_m3_per_pa, torque_per_pa, k0, k1)
+        else:
+            k_v1 = k_v0 = np.zeros(batch)
+        v_prev = v if self._v_prev is None else self._v_prev
+        self._v_prev = v
+        u_dc = k_v1 * v + k_v0 * v_prev
+        if self.generator is not None:
+            omega_dot = (tau_ref - p.d_v_nm_s_per_rad * x[:, OMEGA_M] - x[:, TAU_U]) / p.j_v_kg_m2
+            u_fb = u_fb + (k_v1 + k_v0) * (-2.0 * torque_per_pa * 1.5 * t_s * omega_dot)
+        u_p_wanted = u_fb + u_dc
+        u_p = _clip(u_p_wanted, -p.u_p_limit_v, p.u_p_limit_v)
+        u_m_full = _full(u_m, batch)
+        u_m_sent = _clip(u_m_full, -p.u_m_limit_v, p.u_m_limit_v)
+
+        torque = torque_per_pa * dp
+        saturation = ((u_p_wanted > p.u_p_limit_v).astype(int)
+                      - (u_p_wanted < -p.u_p_limit_v).astype(int))  # fmt: skip
+        step = t_s * (tau_ref - torque)
+        held = (saturation != 0) & (-k2 * step * saturation > 0.0)
+        self.w_nm_s = np.where(held, w, w + step)
+        a_err = self.observer.predict(corrected, np.stack((u_p, u_m_sent), axis=1))
+        a_cl = a_wd - b_wd[:, :, None] * k_w[:, None, :]
+        return BatchOutput(u_p, u_m_sent, u_fb, u_dc, x_pred, torque, w, a_cl, a_err, tau_ref,
+                           u_m_full)  # fmt: skip
+
+    def _reference(self, torque_ref_nm: float, torque_per_pa, f, v, omega_p: float):
+        """HstController._reference: τ to track and (α_P,r, Δp_r, u_r) per member."""
+        p, w, batch = self._p, self._weights, self._batch
+        if self.generator is None:
+            dp_ref = torque_ref_nm / torque_per_pa if self._reference_state else np.zeros(batch)
+            return _full(torque_ref_nm, batch), (np.zeros(batch), dp_ref, np.zeros(batch))
+        reach = 1.0 - w.ref_alpha_p_margin
+        q_top = 2.0 * p.v_p_m3_per_rad * np.tan(p.alpha_p_max_rad * reach) * omega_p
+        per_flow = torque_per_pa / p.c_h_m3_per_pa
+        end0, end1 = per_flow * (-q_top + v), per_flow * (q_top + v)
+        rate_lo = _min(_min(0.0, end0), end1)  # min(0.0, *ends)
+        rate_hi = _max(_max(0.0, end0), end1)
+        a_max = np.abs(torque_per_pa * f) * w.ref_alpha_p_rate_per_s
+        tau, rate, accel = self.generator.step(torque_ref_nm, rate_lo, rate_hi, a_max)
+        per_alpha = torque_per_pa * f
+        alpha_p = rate / per_alpha
+        alpha_p_rate = accel / per_alpha
+        lag = np.exp(-self._t_s / p.t_up_s)
+        u = (alpha_p + self._t_s / (1.0 - lag) * alpha_p_rate) / p.k_p_per_v
+        return tau, (alpha_p, tau / torque_per_pa, u)
+
+
+def _compensation(a_wd, b_wd, e1, c1, k0, k1):
+    """compensation_coefficients (rigctl.control.disturbance) for the design model's
+    A_d = A_wd[:2, :2], b_d, e_d = (0, e1), c = (0, c1) and k = (k0, k1)."""
+    a00, a01, a10, a11 = a_wd[:, 0, 0], a_wd[:, 0, 1], a_wd[:, 1, 0], a_wd[:, 1, 1]
+    b0, b1 = b_wd[:, 0], b_wd[:, 1]
+    e0, c0 = 0.0, 0.0
+    ac00, ac01, ac10, ac11 = a00 - b0 * k0, a01 - b0 * k1, a10 - b1 * k0, a11 - b1 * k1
+    trace = ac00 + ac11
+    s0, s1 = c0 * ac00 + c1 * ac10 - trace * c0, c0 * ac01 + c1 * ac11 - trace * c1
+    n_b = s0 * b0 + s1 * b1
+    return -(c0 * e0 + c1 * e1) / n_b, -(s0 * e0 + s1 * e1) / n_b
+
+
+def _member(p: RigParams, i: int) -> RigParams:
+    """Member i's RigParams out of a stacked one."""
+    return dataclasses.replace(p, **{f.name: float(getattr(p, f.name)[i])
+                                     for f in dataclasses.fields(p)
+                                     if isinstance(getattr(p, f.name), np.ndarray)})  # fmt: skip
+
+
+class BatchGainScheduledPi:
+    """GainScheduledPi (rigctl.control.gain_scheduled_pi) over the batch."""
+
+    def __init__(self, model: RigParams, weights: ControllerParams, t_s_s: float,
+                 alpha_m_ref0: float, batch: int) -> None:  # fmt: skip
+        self._p, self._t_s, self._batch = model, t_s_s, batch
+        tuning = PiTuning.of(weights)
+        shared = all(not isinstance(getattr(model, f.name), np.ndarray)
+                     for f in dataclasses.fields(model))  # fmt: skip
+        members = [model] if shared else [_member(model, i) for i in range(batch)]
+        self._schedules = [gain_schedule(m, t_s_s, tuning) for m in members]
+        self._ff_now, self._ff_prev = _feedforward_gains(model, t_s_s)
+        self._alpha_ref_prev = alpha_m_ref0
+        x0 = np.zeros((batch, X_HAT_SIZE))
+        x0[:, ALPHA_M] = alpha_m_ref0
+        self.observer = _Observer(model, weights, t_s_s, x0)
+        self._alpha_m = float(alpha_m_ref0)
+        self._u_p_v = np.zeros(batch)
+        self._e_prev_nm: np.ndarray | None = None
+
+    @property
+    def cold_solves(self) -> np.ndarray:
+        return self.observer.riccati.cold_solves
+
+    def step(self, dp_pa, omega_m_rad_per_s, omega_p_rad_per_s: float, torque_ref_nm: float,
+             alpha_m_ref: float) -> BatchOutput:  # fmt: skip
+        """GainScheduledPi.step for every member."""
+        p, t_s, batch = self._p, self._t_s, self._batch
+        omega_p = omega_p_rad_per_s
+        x = self.observer.x_hat
+        u_m_wanted = _full(self._ff_now * alpha_m_ref - self._ff_prev * self._alpha_ref_prev,
+                           batch)  # fmt: skip
+        self._alpha_ref_prev = alpha_m_ref
+        alpha_m, self._alpha_m = self._alpha_m, alpha_m_ref
+        torque_per_pa = _f_c(alpha_m, p)
+        torque = torque_per_pa * dp_pa
+        e = torque_ref_nm - torque
+        gains = [s.gains(alpha_m, omega_p) for s in self._schedules]
+        k_p = np.array([g[0] for g in gains]) if len(gains) > 1 else gains[0][0]
+        k_i = np.array([g[1] for g in gains]) if len(gains) > 1 else gains[0][1]
+        de = np.zeros(batch) if self._e_prev_nm is None else e - self._e_prev_nm
+        u_p_wanted = self._u_p_v + k_p * de + k_i * t_s * e
+        u_p = _clip(u_p_wanted, -p.u_p_limit_v, p.u_p_limit_v)
+        u_m = _clip(u_m_wanted, -p.u_m_limit_v, p.u_m_limit_v)
+        self._u_p_v, self._e_prev_nm = u_p, e
+        corrected = self.observer.correct(np.stack((dp_pa, omega_m_rad_per_s), axis=1), omega_p)
+        a_err = self.observer.predict(corrected, np.stack((u_p, u_m), axis=1))
+        k_w = np.zeros((batch, 3))
+        k_w[:, 1] = k_p * torque_per_pa
+        k_w[:, 2] = -k_i
+        a_wd, b_wd, _, _ = _design(x[:, ALPHA_P], alpha_m, omega_p, t_s, p, batch)
+        return BatchOutput(u_p, u_m, u_p_wanted, np.zeros(batch), x, torque,
+                           (u_p - k_p * e) / k_i, a_wd - b_wd[:, :, None] * k_w[:, None, :],
+                           a_err, _full(torque_ref_nm, batch), u_m_wanted)  # fmt: skip
+
+
+def batch_controller(name: str, model: RigParams, weights: ControllerParams, t_s_s: float,
+                     alpha_m_ref0: float, batch: int):  # fmt: skip
+    """The batch form of registry controller ``name``."""
+    if name == "gs_pi":
+        return BatchGainScheduledPi(model, weights, t_s_s, alpha_m_ref0, batch)
+    if name not in BATCHED:
+        raise ValueError(f"no batch form of controller {name!r} (one of {', '.join(BATCHED)})")
+    return BatchHstController(model, weights, t_s_s, alpha_m_ref0, batch,
+                              compensation=name == "full", fixed_gain=name == "lqr_pi")  # fmt: skip
