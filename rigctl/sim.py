@@ -7,7 +7,9 @@ lockstep on that profile gives the same numbers.
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
+import functools
 import json
 import math
 import threading
@@ -106,6 +108,26 @@ def simulate(
     return SimResult(sc, trace, a_cl, a_err, time.perf_counter() - start)
 
 
+@functools.cache
+def keep_freed_memory() -> bool:
+    """Tell glibc's malloc to keep freed blocks of up to 32 MiB in the heap (mallopt).
+
+    By default it hands every freed block above its mmap threshold back to the kernel and
+    maps it again on the next allocation. A batch's temporaries (~1 MB each, hundreds a
+    tick) then cost a page fault per 4 KiB: a fifth of simulate_batch's time went to the
+    kernel (200 runs of 30 s: 0.73 s of 4.7 s, 198 000 faults; 0.05 s and 3 600 with
+    the thresholds raised). Process-wide, once; False where glibc is not the allocator.
+    The real-time controller never calls it (its memory is locked on fault instead)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    return bool(
+        libc.mallopt(m_mmap_threshold, 32 << 20) and libc.mallopt(m_trim_threshold, 64 << 20)
+    )
+
+
 def simulate_batch(
     scenarios: Sequence[Scenario], codec: RoleCodec | None = None
 ) -> list[SimResult]:
@@ -117,6 +139,7 @@ def simulate_batch(
     simulate would refuse (a NaN to quantise; the caller runs those one by one)."""
     from rigctl.control.batch import batch_controller, stack
 
+    keep_freed_memory()
     sc = scenarios[0]
     shared = ("name", "duration_s", "t_s_s", "tau_m_ref_nm", "alpha_m_ref", "omega_p_rad_per_s",
               "controller", "controller_name")  # fmt: skip
