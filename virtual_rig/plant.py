@@ -43,8 +43,11 @@ ARRAY = Ops(np.sin, np.tan, np.tanh, np.clip)
 # For a batch of runs that must equal their one-by-one runs to the last bit (rigctl sim's
 # batch): numpy's tanh, a SIMD approximation, rounds otherwise than the math module's
 # (a third of the arguments differ in the last bit); sin and tan round alike.
-_MATH_TANH = np.frompyfunc(math.tanh, 1, 1)
-EXACT_ARRAY = Ops(np.sin, np.tan, lambda x: _MATH_TANH(x).astype(float), np.clip)
+def _math_tanh(x: np.ndarray) -> np.ndarray:
+    return np.fromiter(map(math.tanh, x.ravel().tolist()), float, x.size).reshape(x.shape)
+
+
+EXACT_ARRAY = Ops(np.sin, np.tan, _math_tanh, np.clip)
 
 
 def hst_vector_field(
