@@ -290,9 +290,10 @@ def run_campaign(
     (rigctl.interrupt), never raised inside Dask's callbacks.
 
     The runs of a scenario and controller go in tasks of ``batch`` draws (:func:`run_batch`;
-    by default as many as spread them evenly over the workers, at most BATCH_MAX), which
-    gives the rows of one run a task; with another ``runner`` or an ``experiment`` (whose
-    failed fit must fail its own draw's runs alone) every run is a task of its own."""
+    by default all of them, at most BATCH_MAX, split further only where the scenarios and
+    controllers make fewer than two tasks a worker: a batch's speed grows with its size),
+    which gives the rows of one run a task; with another ``runner`` or an ``experiment``
+    (whose failed fit must fail its own draw's runs alone) every run is a task of its own."""
     from tqdm import tqdm
 
     plants = draws(uncertainty, samples, seed)
@@ -300,9 +301,10 @@ def run_campaign(
                for i, sc in enumerate(scenarios) for d in plants}
               if experiment is not None else {})  # fmt: skip
     batched = runner is run_one and experiment is None
-    if batched:
+    if batched:  # at least two tasks a worker: split the draws only where that needs it
         workers = max(1, len(client.scheduler_info()["workers"]))
-        size = batch or min(BATCH_MAX, math.ceil(samples / workers))
+        pieces = max(1, math.ceil(2 * workers / (len(scenarios) * len(controllers))))
+        size = batch or min(BATCH_MAX, math.ceil(samples / pieces))
         chunks = [plants[j : j + size] for j in range(0, samples, size)]
     else:
         chunks = [[d] for d in plants]

@@ -56,7 +56,12 @@ def test_table_is_the_same_for_one_and_two_workers_on_a_loopback_cluster(tiny, t
         assert all(a.startswith("tcp://127.0.0.1:") for a in addresses), addresses
         write_table(rows, tmp_path / f"runs{workers}.csv")
         tables.append((tmp_path / f"runs{workers}.csv").read_bytes())
-    assert tables[0] == tables[1]
+    with dask_client(2) as client:  # every run a task of its own: the same rows
+        rows = run_campaign(client, [tiny], CONTROLLERS, 3, 7, uncertainty, progress=False,
+                            batch=1)  # fmt: skip
+    write_table(rows, tmp_path / "runs_one_by_one.csv")
+    tables.append((tmp_path / "runs_one_by_one.csv").read_bytes())
+    assert tables[0] == tables[1] == tables[2]
     assert len(rows) == 3 * len(CONTROLLERS)
     assert [(r["draw"], r["controller"]) for r in rows] == [
         (d, c) for d in range(3) for c in CONTROLLERS
