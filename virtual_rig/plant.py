@@ -40,6 +40,8 @@ class Ops(NamedTuple):
 
 SCALAR = Ops(math.sin, math.tan, math.tanh, lambda v, lo, hi: min(max(v, lo), hi))
 ARRAY = Ops(np.sin, np.tan, np.tanh, np.clip)
+
+
 # For a batch of runs that must equal their one-by-one runs to the last bit (rigctl sim's
 # batch): numpy's tanh, a SIMD approximation, rounds otherwise than the math module's
 # (a third of the arguments differ in the last bit); sin and tan round alike.
