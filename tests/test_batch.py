@@ -57,6 +57,16 @@ def test_batch_with_a_design_model_per_member(paper, controller):
     assert_same_runs(members(dataclasses.replace(paper, duration_s=8.0), controller, 3, True))
 
 
+@pytest.mark.parametrize("name", ["sin", "cos", "tan", "exp", "expm1"])
+def test_the_ufuncs_the_batch_calls_round_as_the_math_module(name):
+    """The batch's premise on this platform: where the laws call math.f, np.f gives the
+    same bits (numpy's tanh does not, so the plant's batch calls math.tanh)."""
+    x = np.random.default_rng(1).uniform(-8.0, 8.0, 200_000)
+    x[:1000] *= 1e-6  # near zero, where sinc and expm1 live
+    scalar = np.array([getattr(math, name)(v) for v in x.tolist()])
+    assert np.array_equal(getattr(np, name)(x), scalar)
+
+
 def test_a_batch_refuses_scenarios_that_differ_in_more_than_the_plant(paper):
     other = dataclasses.replace(paper, duration_s=paper.duration_s - 1.0)
     with pytest.raises(ValueError, match="differs in \\['duration_s'\\]"):

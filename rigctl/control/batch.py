@@ -1,11 +1,13 @@
-"""The controllers of rigctl.control.registry for B plants at once (a campaign's draws).
+"""The controllers of rigctl.control.registry for B plants at once (a campaign's draws):
+the feedforward (13), the SDRE PI (17)-(25) with the reference generator, the compensation
+(27)-(31) and the SDRE observer (33)-(42), as rigctl/control/ has them.
 
 Each member's numbers are those its own controller (HstController, GainScheduledPi) gives
 on its own measurements, to the last bit: every float operation of the scalar laws is
 made here on arrays of shape (B,), in the same order, with numpy's element-wise ufuncs
-(IEEE-exact like Python's float arithmetic; np.sin, cos, tan, exp and expm1 equal the math
-module's on this platform, which tests/test_batch.py checks with the rest). Python's
-``min(max(v, lo), hi)`` is np.minimum/np.maximum, ``a if c else b`` is np.where. The matrix
+(IEEE-exact like Python's float arithmetic; np.sin, cos, tan, exp and expm1 round as the
+math module's do, which tests/test_batch.py checks). Python's ``min(a, b)`` is
+``np.where(b < a, b, a)`` (and max alike), ``a if c else b`` is np.where. The matrix
 algebra is stacked: one BLAS or LAPACK call per member, as ``dot`` and ``solve`` make for
 one (rigctl.control.dare's batch section). The members share the scenario (its
 references, T_s and controller weights); their design models may differ (``stack``).
