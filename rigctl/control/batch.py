@@ -318,8 +318,8 @@ class BatchHstController:
             u_fb = u_fb + (k_v1 + k_v0) * (-2.0 * torque_per_pa * 1.5 * t_s * omega_dot)
         u_p_wanted = u_fb + u_dc
         u_p = _clip(u_p_wanted, -p.u_p_limit_v, p.u_p_limit_v)
-        u_m_full = _full(u_m, batch)
-        u_m_sent = _clip(u_m_full, -p.u_m_limit_v, p.u_m_limit_v)
+        u_m_wanted = _full(u_m, batch)
+        u_m_clipped = _clip(u_m_wanted, -p.u_m_limit_v, p.u_m_limit_v)
 
         torque = torque_per_pa * dp
         saturation = ((u_p_wanted > p.u_p_limit_v).astype(int)
@@ -327,10 +327,10 @@ class BatchHstController:
         step = t_s * (tau_ref - torque)
         held = (saturation != 0) & (-k2 * step * saturation > 0.0)
         self.w_nm_s = np.where(held, w, w + step)
-        a_err = self.observer.predict(corrected, np.stack((u_p, u_m_sent), axis=1))
+        a_err = self.observer.predict(corrected, np.stack((u_p, u_m_clipped), axis=1))
         a_cl = a_wd - b_wd[:, :, None] * k_w[:, None, :]
-        return BatchOutput(u_p, u_m_sent, u_fb, u_dc, x_pred, torque, w, a_cl, a_err, tau_ref,
-                           u_m_full)  # fmt: skip
+        return BatchOutput(u_p, u_m_clipped, u_fb, u_dc, x_pred, torque, w, a_cl, a_err, tau_ref,
+                           u_m_wanted)  # fmt: skip
 
     def _reference(self, torque_ref_nm: float, torque_per_pa, f, v, omega_p: float):
         """HstController._reference: τ to track and (α_P,r, Δp_r, u_r) per member."""
