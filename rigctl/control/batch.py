@@ -28,11 +28,13 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 
 from rigctl.control.dare import BatchDareTracker
+from rigctl.control.disturbance import DisturbanceCompensator
+from rigctl.control.feedforward import BentAxisFeedforward
 from rigctl.control.gain_scheduled_pi import PiTuning, gain_schedule
 from rigctl.control.lqr_pi import lqr_gain
-from rigctl.control.observer import C_M
-from rigctl.control.reference import STENCIL_TICKS, stencil
-from rigctl.names import ALPHA_M, ALPHA_P, DP, OMEGA_M, Q_U, TAU_U, X_HAT_SIZE
+from rigctl.control.observer import C_M, leakage_change
+from rigctl.control.reference import STENCIL_TICKS, motor_flow_change, stencil
+from rigctl.names import ALPHA_M, ALPHA_P, DP, OMEGA_M, Q_U, X_HAT_SIZE
 
 if TYPE_CHECKING:
     from rigctl.params import ControllerParams, RigParams
@@ -162,15 +164,9 @@ class _Observer:
         _, innovation, a_ed, b_ed, h = corrected
         x_next = ((a_ed @ self.x_hat[:, :, None])[:, :, 0] + (b_ed @ u[:, :, None])[:, :, 0]
                   + (h @ innovation[:, :, None])[:, :, 0])  # fmt: skip
-        x_next[:, Q_U] += self._p.leak_m3_per_s_pa * (x_next[:, DP] - self.x_hat[:, DP])
+        x_next[:, Q_U] += leakage_change(x_next[:, DP] - self.x_hat[:, DP], self._p)
         self.x_hat = x_next
         return a_ed - h @ C_M
-
-
-def _feedforward_gains(p: RigParams, t_s_s: float):
-    """BentAxisFeedforward's two gains."""
-    gain_now = p.t_um_s / (t_s_s * p.k_m_per_v)
-    return gain_now, gain_now - 1.0 / p.k_m_per_v
 
 
 def _design(alpha_p, alpha_m, omega_p, t_s, p, batch):
@@ -254,8 +250,7 @@ class BatchHstController:
                  fixed_gain: bool = False) -> None:  # fmt: skip
         self._p, self._t_s, self._weights, self._batch = model, t_s_s, weights, batch
         self._reference_state = weights.reference_state_feedforward
-        self._ff_now, self._ff_prev = _feedforward_gains(model, t_s_s)
-        self._alpha_ref_prev = alpha_m_ref0
+        self.feedforward = BentAxisFeedforward(model, t_s_s, alpha_m_ref0)  # arithmetic only
         self.compensation = compensation
         s = np.array([weights.dev_alpha_p, weights.dev_dp_pa, weights.dev_w_nm_s])
         self._similarity = s[None, :] / s[:, None]
@@ -267,7 +262,7 @@ class BatchHstController:
         self.riccati = BatchDareTracker(np.eye(3), np.eye(1), batch, tol=weights.dare_tol,
                                         max_iter=weights.dare_max_iter)  # fmt: skip
         self.w_nm_s = np.zeros(batch)
-        self._v_prev: np.ndarray | None = None
+        self.compensator = DisturbanceCompensator()
         x0 = np.zeros((batch, X_HAT_SIZE))
         x0[:, ALPHA_M] = alpha_m_ref0
         self.observer = _Observer(model, weights, t_s_s, x0)
@@ -291,8 +286,7 @@ class BatchHstController:
         x = corrected[0]
         alpha_p, alpha_m, dp, omega_m, q_u = (x[:, i] for i in (ALPHA_P, ALPHA_M, DP, OMEGA_M, Q_U))
 
-        u_m = self._ff_now * alpha_m_ref - self._ff_prev * self._alpha_ref_prev
-        self._alpha_ref_prev = alpha_m_ref
+        u_m = self.feedforward.step(alpha_m_ref)
         a_wd, b_wd, torque_per_pa, f = _design(alpha_p, alpha_m, omega_p, t_s, p, batch)
         if self._fixed is None:
             a_s = a_wd * self._similarity
@@ -310,12 +304,9 @@ class BatchHstController:
             k_v1, k_v0 = _compensation(a_wd, b_wd, t_s / p.c_h_m3_per_pa, torque_per_pa, k0, k1)
         else:
             k_v1 = k_v0 = np.zeros(batch)
-        v_prev = v if self._v_prev is None else self._v_prev
-        self._v_prev = v
-        u_dc = k_v1 * v + k_v0 * v_prev
-        if self.generator is not None:
-            omega_dot = (tau_ref - p.d_v_nm_s_per_rad * x[:, OMEGA_M] - x[:, TAU_U]) / p.j_v_kg_m2
-            u_fb = u_fb + (k_v1 + k_v0) * (-2.0 * torque_per_pa * 1.5 * t_s * omega_dot)
+        u_dc = self.compensator.step(v, k_v1, k_v0)
+        if self.generator is not None:  # x.T: motor_flow_change indexes x̂ by entry
+            u_fb = u_fb + (k_v1 + k_v0) * motor_flow_change(tau_ref, torque_per_pa, x.T, t_s, p)
         u_p_wanted = u_fb + u_dc
         u_p = _clip(u_p_wanted, -p.u_p_limit_v, p.u_p_limit_v)
         u_m_wanted = _full(u_m, batch)
@@ -385,8 +376,7 @@ class BatchGainScheduledPi:
                      for f in dataclasses.fields(model))  # fmt: skip
         members = [model] if shared else [_member(model, i) for i in range(batch)]
         self._schedules = [gain_schedule(m, t_s_s, tuning) for m in members]
-        self._ff_now, self._ff_prev = _feedforward_gains(model, t_s_s)
-        self._alpha_ref_prev = alpha_m_ref0
+        self.feedforward = BentAxisFeedforward(model, t_s_s, alpha_m_ref0)
         x0 = np.zeros((batch, X_HAT_SIZE))
         x0[:, ALPHA_M] = alpha_m_ref0
         self.observer = _Observer(model, weights, t_s_s, x0)
@@ -404,9 +394,7 @@ class BatchGainScheduledPi:
         p, t_s, batch = self._p, self._t_s, self._batch
         omega_p = omega_p_rad_per_s
         x = self.observer.x_hat
-        u_m_wanted = _full(self._ff_now * alpha_m_ref - self._ff_prev * self._alpha_ref_prev,
-                           batch)  # fmt: skip
-        self._alpha_ref_prev = alpha_m_ref
+        u_m_wanted = _full(self.feedforward.step(alpha_m_ref), batch)
         alpha_m, self._alpha_m = self._alpha_m, alpha_m_ref
         torque_per_pa = _f_c(alpha_m, p)
         torque = torque_per_pa * dp_pa

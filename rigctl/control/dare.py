@@ -317,7 +317,7 @@ class DareTracker:
 # holds because every step is one of the operations numpy repeats per member unchanged:
 # element-wise arithmetic, stacked matmul (one BLAS call per member, as ``dot`` makes for
 # one), stacked LU solves, vecdot (ddot, as vdot). Newton's method runs each member until
-# its own stop; a member whose warm start is refused is solved cold alone (solve_dare).
+# its own stop; a member whose warm start is refused is solved cold alone (_doubling).
 
 
 class BatchSolution(NamedTuple):
