@@ -17,10 +17,12 @@ last 2 s; *out of saturation* when u_P was never clipped. A run that raises (a R
 equation without a solution, a worker lost, its plant's identification) is a row with
 status ``failed`` and its error, and counts as neither.
 
-Execution. Each run is one Dask task, a pure function of (scenario, controller, draw; with
-``--identify`` the draw's fitted model, itself one task a draw), so the table is the same
-for a given seed whatever the number of workers (its rows are in task order, not
-completion order, and hold no timing). A LocalCluster of ``--workers``
+Execution. A Dask task runs every controller on a chunk of a scenario's draws as one
+batch (rigctl.sim.simulate_batch: each run's numbers are those of its own ``rigctl sim``,
+to the last bit); with ``--identify`` each run is a task of its own, after its draw's fit,
+itself one task a draw. Tasks are pure functions of (scenario, controllers, draws, design
+models), so the table is the same for a given seed whatever the number of workers (its
+rows are in task order, not completion order, and hold no timing). A LocalCluster of ``--workers``
 single-threaded worker processes, on 127.0.0.1 only and without a dashboard, unless
 ``--scheduler ADDRESS`` names a running one (its workers need rigctl installed).
 
@@ -53,6 +55,7 @@ import numpy as np
 
 from rigctl import interrupt, preflight
 from rigctl.errors import RigctlError, writing
+from rigctl.names import TRACE_COLUMNS
 from rigctl.params import CONFIG_DIR, ConfigError, RigParams, read_toml
 
 if TYPE_CHECKING:
@@ -67,7 +70,12 @@ DASK_MISSING = (
     "rigctl campaign runs on Dask, which is not installed: pip install 'rigctl[campaign]' "
     "(scripts/bootstrap dev installs it)"
 )
-BATCH_MAX = 200  # draws a task simulates at once: ~190 MB of traces and eigenvalue maps
+# runs a task simulates at once (rigctl.sim.simulate_batch's speed grows with its size;
+# the number is the same for any number of workers, so 2 workers against 1 is a measure of
+# the parallel runs, not of the batch size), and the most memory their results may take
+BATCH_MAX = 400
+BATCH_BYTES = 512 << 20
+RUN_TICK_BYTES = 8 * (len(TRACE_COLUMNS) + 3 * 3 + 6 * 6)  # a trace row, both eigenvalue maps
 POLL_S = 0.1  # how often the wait for the runs looks at them and for a Ctrl-C
 SUMMARY_METRIC = "torque_rms_error_nm"  # after the first 2 s, sim's headline figure
 
@@ -189,26 +197,39 @@ def run_one(
 
 
 def run_batch(
-    sc: Scenario, controller: str, chunk: Sequence[Draw], models: Sequence[RigParams | None]
+    sc: Scenario,
+    controllers: Sequence[str],
+    chunk: Sequence[Draw],
+    models: Sequence[RigParams | None],
 ) -> list[dict[str, Any]]:
-    """The rows of :func:`run_one` for the draws of ``chunk`` (with their design models),
-    simulated as one batch (a Dask task): rigctl.sim.simulate_batch gives every run the
-    numbers of its own, so the rows are run_one's to the last bit. If the batch raises,
-    the draws run one by one, and only those that raise are failed rows."""
+    """The rows of :func:`run_one` for every controller on every draw of ``chunk`` (with
+    its design model), in that order, simulated as one batch (a Dask task):
+    rigctl.sim.simulate_batch gives every run the numbers of its own, so the rows are
+    run_one's to the last bit. If the batch raises, the runs go one by one, and only
+    those that raise are failed rows."""
     from rigctl.sim import simulate_batch
 
-    def one_by_one() -> list[dict[str, Any]]:
-        return [run_one(sc, controller, d, m) for d, m in zip(chunk, models, strict=True)]
+    runs = [(name, d, m) for name in controllers for d, m in zip(chunk, models, strict=True)]
 
-    if len(chunk) == 1:  # a batch of one is the slower way to the same numbers
+    def one_by_one() -> list[dict[str, Any]]:
+        return [run_one(sc, name, d, m) for name, d, m in runs]
+
+    if len(chunk) == 1:  # a batch of one draw's runs is the slower way to the same numbers
         return one_by_one()
-    scenarios = [drawn_scenario(sc, d, controller, m) for d, m in zip(chunk, models, strict=True)]
     try:
-        results = simulate_batch(scenarios)
+        results = simulate_batch([drawn_scenario(sc, d, name, m) for name, d, m in runs])
     except Exception:  # which run raised is for run_one to find
         return one_by_one()
-    return [_judged(sc, controller, d, m, lambda r=r: r)
-            for d, m, r in zip(chunk, models, results, strict=True)]  # fmt: skip
+    return [_judged(sc, name, d, m, lambda r=r: r)
+            for (name, d, m), r in zip(runs, results, strict=True)]  # fmt: skip
+
+
+def draws_per_task(sc: Scenario, controllers: int, samples: int, tasks_at_least: int) -> int:
+    """How many draws a task of :func:`run_batch` takes: as many as make BATCH_MAX runs
+    and BATCH_BYTES of results at most, fewer where that leaves a worker without a task."""
+    per_run = sc.ticks * RUN_TICK_BYTES
+    size = max(1, min(BATCH_MAX, BATCH_BYTES // per_run) // controllers)
+    return max(1, min(size, math.ceil(samples / tasks_at_least)))
 
 
 def _judged(
@@ -289,33 +310,33 @@ def run_campaign(
     (one task a draw, which its runs wait for). A Ctrl-C while they run is polled
     (rigctl.interrupt), never raised inside Dask's callbacks.
 
-    The runs of a scenario and controller go in tasks of ``batch`` draws (:func:`run_batch`;
-    by default all of them, at most BATCH_MAX, split further only where the scenarios and
-    controllers make fewer than two tasks a worker: a batch's speed grows with its size),
-    which gives the rows of one run a task; with another ``runner`` or an ``experiment``
-    (whose failed fit must fail its own draw's runs alone) every run is a task of its own."""
+    The runs of a scenario go in tasks of every controller on ``batch`` draws
+    (:func:`run_batch`; by default :func:`draws_per_task`'s), which gives the rows of one
+    run a task; with another ``runner`` or an ``experiment`` (whose failed fit must fail
+    its own draw's runs alone) every run is a task of its own."""
     from tqdm import tqdm
 
     plants = draws(uncertainty, samples, seed)
     models = ({(i, d.index): client.submit(commission, sc, d, experiment, pure=False)
                for i, sc in enumerate(scenarios) for d in plants}
               if experiment is not None else {})  # fmt: skip
-    batched = runner is run_one and experiment is None
-    if batched:  # at least two tasks a worker: split the draws only where that needs it
+    if runner is run_one and experiment is None:
         workers = max(1, len(client.scheduler_info()["workers"]))
-        pieces = max(1, math.ceil(2 * workers / (len(scenarios) * len(controllers))))
-        size = batch or min(BATCH_MAX, math.ceil(samples / pieces))
-        chunks = [plants[j : j + size] for j in range(0, samples, size)]
+        per_scenario = math.ceil(workers / len(scenarios))
+        tasks = []
+        for i, sc in enumerate(scenarios):
+            size = batch or draws_per_task(sc, len(controllers), samples, per_scenario)
+            tasks += [(i, sc, list(controllers), plants[j : j + size])
+                      for j in range(0, samples, size)]  # fmt: skip
     else:
-        chunks = [[d] for d in plants]
-    tasks = [(i, sc, name, chunk) for i, sc in enumerate(scenarios) for name in controllers
-             for chunk in chunks]  # fmt: skip
+        tasks = [(i, sc, [name], [d]) for i, sc in enumerate(scenarios) for name in controllers
+                 for d in plants]  # fmt: skip
 
-    def submit(i: int, sc: Scenario, name: str, chunk: list[Draw]) -> Any:
-        if batched:
-            return client.submit(run_batch, sc, name, chunk, [None] * len(chunk), pure=False)
+    def submit(i: int, sc: Scenario, names: list[str], chunk: list[Draw]) -> Any:
+        if runner is run_one and experiment is None:
+            return client.submit(run_batch, sc, names, chunk, [None] * len(chunk), pure=False)
         d = chunk[0]
-        return client.submit(runner, sc, name, d, models.get((i, d.index)), pure=False)
+        return client.submit(runner, sc, names[0], d, models.get((i, d.index)), pure=False)
 
     futures = [submit(*task) for task in tasks]
     runs = samples * len(scenarios) * len(controllers)
@@ -327,21 +348,23 @@ def run_campaign(
         while done < runs:
             interrupt.check()
             time.sleep(POLL_S)
-            finished = sum(len(t[3]) for t, f in zip(tasks, futures, strict=True) if f.done())
+            finished = sum(len(t[2]) * len(t[3])
+                           for t, f in zip(tasks, futures, strict=True) if f.done())  # fmt: skip
             bar.update(finished - done)
             done = finished
     by_run = {}
-    for (i, sc, name, chunk), future in zip(tasks, futures, strict=True):
+    for (i, sc, names, chunk), future in zip(tasks, futures, strict=True):
+        keys = [(name, d) for name in names for d in chunk]  # run_batch's order
         try:
             result = future.result()
             rows = result if isinstance(result, list) else [result]
         except Exception as exc:  # the runner or the fit raised, or a worker died: failed rows
             rows = []
-            for d in chunk:
+            for name, d in keys:
                 model = models.get((i, d.index))
                 failed = model is not None and model.status == "error"
                 rows.append(failed_row(sc, name, d, exc, IDENTIFICATION_FAILED if failed else ""))
-        for d, row in zip(chunk, rows, strict=True):
+        for (name, d), row in zip(keys, rows, strict=True):
             by_run[i, d.index, name] = row
     return [by_run[i, d.index, name] for i in range(len(scenarios)) for d in plants
             for name in controllers]  # fmt: skip

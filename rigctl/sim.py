@@ -133,16 +133,17 @@ def simulate_batch(
 ) -> list[SimResult]:
     """``simulate`` of each scenario, all at once, each result equal to its own run's to
     the last bit (tests/test_batch.py): the scenarios differ only in their plants, design
-    models and noise seeds (a campaign's draws), and the controller runs in its batch form
-    (rigctl.control.batch). ``codec``: the rig profile whose frames quantise (the shipped
-    one's by default). ValueError if the scenarios differ otherwise, or for a value
-    simulate would refuse (a NaN to quantise; the caller runs those one by one)."""
-    from rigctl.control.batch import batch_controller, stack
+    models, noise seeds and controllers (a campaign's draws under every controller), and
+    the controllers run in their batch form (rigctl.control.batch). ``codec``: the rig
+    profile whose frames quantise (the shipped one's by default). ValueError if the
+    scenarios differ otherwise, or for a value simulate would refuse (a NaN to quantise;
+    the caller runs those one by one)."""
+    from rigctl.control.batch import BatchControllers, stack
 
     keep_freed_memory()
     sc = scenarios[0]
     shared = ("name", "duration_s", "t_s_s", "tau_m_ref_nm", "alpha_m_ref", "omega_p_rad_per_s",
-              "controller", "controller_name")  # fmt: skip
+              "controller")  # fmt: skip
     for other in scenarios[1:]:
         differ = [f for f in shared if getattr(other, f) != getattr(sc, f)]
         if differ:
@@ -155,8 +156,8 @@ def simulate_batch(
     noise = np.stack([np.random.default_rng(s.seed).standard_normal((sc.ticks, 2))
                       for s in scenarios])  # fmt: skip
     x = tuple(np.full(batch, v) for v in initial_plant_state(sc.alpha_m_ref(0.0)))
-    ctrl = batch_controller(sc.controller_name, stack([s.model for s in scenarios]),
-                            sc.controller, t_s, sc.alpha_m_ref(0.0), batch)  # fmt: skip
+    ctrl = BatchControllers([s.controller_name for s in scenarios], [s.model for s in scenarios],
+                            sc.controller, t_s, sc.alpha_m_ref(0.0))  # fmt: skip
     trace = np.empty((batch, sc.ticks, len(TRACE_COLUMNS)))
     a_cl = np.empty((batch, sc.ticks, 3, 3))
     a_err = np.empty((batch, sc.ticks, 6, 6))

@@ -57,6 +57,19 @@ def test_batch_with_a_design_model_per_member(paper, controller):
     assert_same_runs(members(dataclasses.replace(paper, duration_s=8.0), controller, 3, True))
 
 
+@pytest.mark.parametrize("order", ["grouped", "interleaved"])
+def test_a_batch_of_every_controller_equals_each_run_alone(order):
+    """A campaign's task: every controller on the same draws, one observer over all of
+    them and each law on its own members, whether they come grouped by controller or
+    interleaved (the laws then take copies of their rows, not views)."""
+    sc = load_scenario(SCENARIOS / "steps.toml")
+    runs = [r for c in CONTROLLERS for r in members(sc, c, 4, own_model=True)[:2]]
+    if order == "interleaved":
+        runs = runs[::2] + runs[1::2]
+    assert len({r.controller_name for r in runs[:4]}) == (2 if order == "grouped" else 4)
+    assert_same_runs(runs)
+
+
 @pytest.mark.parametrize("name", ["sin", "cos", "tan", "exp", "expm1"])
 def test_the_ufuncs_the_batch_calls_round_as_the_math_module(name):
     """The batch's premise on this platform: where the laws call math.f, np.f gives the
@@ -78,11 +91,11 @@ def tiny(paper):
     return dataclasses.replace(paper, name="tiny", duration_s=2.5)
 
 
-@pytest.mark.parametrize("controller", list(CONTROLLERS))
-def test_batch_rows_are_run_ones(tiny, controller):
+def test_batch_rows_are_run_ones(tiny):
+    """A campaign's task: every controller on a chunk of draws, the rows in that order."""
     chunk = draws(load_uncertainty(), 3, seed=2)
-    assert run_batch(tiny, controller, chunk, [None] * 3) == [
-        run_one(tiny, controller, d) for d in chunk
+    assert run_batch(tiny, list(CONTROLLERS), chunk, [None] * 3) == [
+        run_one(tiny, c, d) for c in CONTROLLERS for d in chunk
     ]
 
 
@@ -100,7 +113,7 @@ def test_a_batch_that_raises_runs_one_by_one_and_fails_only_the_run_that_raises(
 
     monkeypatch.setattr(rigctl.sim, "simulate_batch", batch_raises)
     monkeypatch.setattr(rigctl.sim, "simulate", draw_1_raises)
-    rows = run_batch(tiny, "full", chunk, [None] * 3)
+    rows = run_batch(tiny, ["full"], chunk, [None] * 3)
     assert [r["status"] for r in rows] == ["ok", "failed", "ok"]
     assert "FloatingPointError: draw 1 went non-finite" in rows[1]["error"]
     assert math.isnan(rows[1]["torque_rms_error_nm"])

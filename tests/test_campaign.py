@@ -11,11 +11,15 @@ import numpy as np
 import pytest
 
 from rigctl.campaign import (
+    BATCH_BYTES,
+    BATCH_MAX,
     IDENTIFICATION_FAILED,
+    RUN_TICK_BYTES,
     commission,
     dask_client,
     drawn_scenario,
     draws,
+    draws_per_task,
     load_uncertainty,
     run_campaign,
     run_one,
@@ -70,6 +74,18 @@ def test_table_is_the_same_for_one_and_two_workers_on_a_loopback_cluster(tiny, t
     # the draws differ from one another, and each controller of a draw saw the same plant
     assert len({r["c_h_m3_per_pa"] for r in rows}) == 3
     assert rows[0]["c_h_m3_per_pa"] == rows[1]["c_h_m3_per_pa"]
+
+
+def test_a_task_holds_at_most_batch_max_runs_and_batch_bytes_and_leaves_no_worker_idle(paper):
+    runs = 4  # controllers
+    assert draws_per_task(paper, runs, 200, 1) == BATCH_MAX // runs
+    assert draws_per_task(paper, runs, 200, 4) == 50  # four tasks for four workers
+    assert draws_per_task(paper, runs, 3, 2) == 2
+    long = dataclasses.replace(paper, duration_s=3600.0)
+    size = draws_per_task(long, runs, 200, 1)
+    assert 1 <= size < BATCH_MAX // runs
+    assert size * runs * long.ticks * RUN_TICK_BYTES <= BATCH_BYTES
+    assert draws_per_task(dataclasses.replace(paper, duration_s=1e6), runs, 200, 1) == 1
 
 
 def test_a_run_that_raises_is_a_failed_row_not_a_crashed_campaign(tiny, tmp_path):

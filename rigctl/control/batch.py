@@ -23,10 +23,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
+from rigctl.control.controller import initial_estimate
 from rigctl.control.dare import BatchDareTracker
 from rigctl.control.disturbance import DisturbanceCompensator
 from rigctl.control.feedforward import BentAxisFeedforward
@@ -34,7 +36,7 @@ from rigctl.control.gain_scheduled_pi import PiTuning, gain_schedule
 from rigctl.control.lqr_pi import lqr_gain
 from rigctl.control.observer import C_M, leakage_change
 from rigctl.control.reference import STENCIL_TICKS, motor_flow_change, stencil
-from rigctl.names import ALPHA_M, ALPHA_P, DP, OMEGA_M, Q_U, X_HAT_SIZE
+from rigctl.names import ALPHA_M, ALPHA_P, DP, OMEGA_M, Q_U
 
 if TYPE_CHECKING:
     from rigctl.params import ControllerParams, RigParams
@@ -109,6 +111,25 @@ class BatchOutput(NamedTuple):
     a_observer_error: np.ndarray  # (B, 6, 6)
     tau_ref_shaped_nm: np.ndarray
     u_m_wanted_v: np.ndarray
+
+
+class LawOutput(NamedTuple):
+    """What a controller's law gives its members (B, ...): BatchOutput without the
+    observer's fields."""
+
+    u_p_v: np.ndarray
+    u_m_v: np.ndarray
+    u_fb_v: np.ndarray
+    u_dc_v: np.ndarray
+    torque_est_nm: np.ndarray
+    w_nm_s: np.ndarray
+    a_closed_loop: np.ndarray
+    tau_ref_shaped_nm: np.ndarray
+    u_m_wanted_v: np.ndarray
+
+
+def _initial_estimate(alpha_m_ref0: float, batch: int) -> np.ndarray:
+    return np.tile(initial_estimate(alpha_m_ref0), (batch, 1))
 
 
 class _Observer:
@@ -241,9 +262,10 @@ class _Generator:
         return (np.where(ok, rate, 0.0), np.where(ok, _clip(accel, -a_max, a_max), 0.0), ok)
 
 
-class BatchHstController:
-    """HstController (rigctl.control.controller) over the batch: ``full``, ``sdre_pi``
-    (compensation=False) or ``lqr_pi`` (fixed_gain, compensation=False)."""
+class _HstLaw:
+    """HstController's law (rigctl.control.controller) over the batch, the observer
+    apart: ``full``, ``sdre_pi`` (compensation=False) or ``lqr_pi`` (fixed_gain,
+    compensation=False)."""
 
     def __init__(self, model: RigParams, weights: ControllerParams, t_s_s: float,
                  alpha_m_ref0: float, batch: int, *, compensation: bool = True,
@@ -263,27 +285,17 @@ class BatchHstController:
                                         max_iter=weights.dare_max_iter)  # fmt: skip
         self.w_nm_s = np.zeros(batch)
         self.compensator = DisturbanceCompensator()
-        x0 = np.zeros((batch, X_HAT_SIZE))
-        x0[:, ALPHA_M] = alpha_m_ref0
-        self.observer = _Observer(model, weights, t_s_s, x0)
+        x0 = _initial_estimate(alpha_m_ref0, batch)
         self.generator = (
             _Generator(weights, t_s_s, _f_c(x0[:, ALPHA_M], model) * x0[:, DP])
             if weights.reference_state_feedforward and weights.reference_generator else None
         )  # fmt: skip
 
-    @property
-    def cold_solves(self) -> np.ndarray:
-        return self.riccati.cold_solves + self.observer.riccati.cold_solves
-
-    def step(self, dp_pa, omega_m_rad_per_s, omega_p_rad_per_s: float, torque_ref_nm: float,
-             alpha_m_ref: float) -> BatchOutput:  # fmt: skip
-        """HstController.step for every member: dp_pa and omega_m_rad_per_s (B,), the
-        pump speed and the references shared."""
+    def step(self, x_pred, x, dp_pa, omega_p: float, torque_ref_nm: float,
+             alpha_m_ref: float) -> LawOutput:  # fmt: skip
+        """HstController.step's law for every member, on the observer's prediction
+        ``x_pred`` and correction ``x`` (B, 6); the pump speed and the references shared."""
         p, t_s, batch = self._p, self._t_s, self._batch
-        omega_p = omega_p_rad_per_s
-        x_pred = self.observer.x_hat
-        corrected = self.observer.correct(np.stack((dp_pa, omega_m_rad_per_s), axis=1), omega_p)
-        x = corrected[0]
         alpha_p, alpha_m, dp, omega_m, q_u = (x[:, i] for i in (ALPHA_P, ALPHA_M, DP, OMEGA_M, Q_U))
 
         u_m = self.feedforward.step(alpha_m_ref)
@@ -318,10 +330,8 @@ class BatchHstController:
         step = t_s * (tau_ref - torque)
         held = (saturation != 0) & (-k2 * step * saturation > 0.0)
         self.w_nm_s = np.where(held, w, w + step)
-        a_err = self.observer.predict(corrected, np.stack((u_p, u_m_clipped), axis=1))
         a_cl = a_wd - b_wd[:, :, None] * k_w[:, None, :]
-        return BatchOutput(u_p, u_m_clipped, u_fb, u_dc, x_pred, torque, w, a_cl, a_err, tau_ref,
-                           u_m_wanted)  # fmt: skip
+        return LawOutput(u_p, u_m_clipped, u_fb, u_dc, torque, w, a_cl, tau_ref, u_m_wanted)
 
     def _reference(self, torque_ref_nm: float, torque_per_pa, f, v, omega_p: float):
         """HstController._reference: τ to track and (α_P,r, Δp_r, u_r) per member."""
@@ -365,8 +375,9 @@ def _member(p: RigParams, i: int) -> RigParams:
                                      if isinstance(getattr(p, f.name), np.ndarray)})  # fmt: skip
 
 
-class BatchGainScheduledPi:
-    """GainScheduledPi (rigctl.control.gain_scheduled_pi) over the batch."""
+class _GsPiLaw:
+    """GainScheduledPi's law (rigctl.control.gain_scheduled_pi) over the batch, the
+    observer apart."""
 
     def __init__(self, model: RigParams, weights: ControllerParams, t_s_s: float,
                  alpha_m_ref0: float, batch: int) -> None:  # fmt: skip
@@ -377,23 +388,15 @@ class BatchGainScheduledPi:
         members = [model] if shared else [_member(model, i) for i in range(batch)]
         self._schedules = [gain_schedule(m, t_s_s, tuning) for m in members]
         self.feedforward = BentAxisFeedforward(model, t_s_s, alpha_m_ref0)
-        x0 = np.zeros((batch, X_HAT_SIZE))
-        x0[:, ALPHA_M] = alpha_m_ref0
-        self.observer = _Observer(model, weights, t_s_s, x0)
         self._alpha_m = float(alpha_m_ref0)
         self._u_p_v = np.zeros(batch)
         self._e_prev_nm: np.ndarray | None = None
 
-    @property
-    def cold_solves(self) -> np.ndarray:
-        return self.observer.riccati.cold_solves
-
-    def step(self, dp_pa, omega_m_rad_per_s, omega_p_rad_per_s: float, torque_ref_nm: float,
-             alpha_m_ref: float) -> BatchOutput:  # fmt: skip
-        """GainScheduledPi.step for every member."""
+    def step(self, x_pred, x, dp_pa, omega_p: float, torque_ref_nm: float,
+             alpha_m_ref: float) -> LawOutput:  # fmt: skip
+        """GainScheduledPi.step's law for every member: on the measured Δp, with the
+        prediction ``x_pred`` for the design model (the correction ``x`` unused)."""
         p, t_s, batch = self._p, self._t_s, self._batch
-        omega_p = omega_p_rad_per_s
-        x = self.observer.x_hat
         u_m_wanted = _full(self.feedforward.step(alpha_m_ref), batch)
         alpha_m, self._alpha_m = self._alpha_m, alpha_m_ref
         torque_per_pa = _f_c(alpha_m, p)
@@ -407,23 +410,78 @@ class BatchGainScheduledPi:
         u_p = _clip(u_p_wanted, -p.u_p_limit_v, p.u_p_limit_v)
         u_m = _clip(u_m_wanted, -p.u_m_limit_v, p.u_m_limit_v)
         self._u_p_v, self._e_prev_nm = u_p, e
-        corrected = self.observer.correct(np.stack((dp_pa, omega_m_rad_per_s), axis=1), omega_p)
-        a_err = self.observer.predict(corrected, np.stack((u_p, u_m), axis=1))
         k_w = np.zeros((batch, 3))
         k_w[:, 1] = k_p * torque_per_pa
         k_w[:, 2] = -k_i
-        a_wd, b_wd, _, _ = _design(x[:, ALPHA_P], alpha_m, omega_p, t_s, p, batch)
-        return BatchOutput(u_p, u_m, u_p_wanted, np.zeros(batch), x, torque,
-                           (u_p - k_p * e) / k_i, a_wd - b_wd[:, :, None] * k_w[:, None, :],
-                           a_err, _full(torque_ref_nm, batch), u_m_wanted)  # fmt: skip
+        a_wd, b_wd, _, _ = _design(x_pred[:, ALPHA_P], alpha_m, omega_p, t_s, p, batch)
+        return LawOutput(u_p, u_m, u_p_wanted, np.zeros(batch), torque, (u_p - k_p * e) / k_i,
+                         a_wd - b_wd[:, :, None] * k_w[:, None, :], _full(torque_ref_nm, batch),
+                         u_m_wanted)  # fmt: skip
 
 
-def batch_controller(name: str, model: RigParams, weights: ControllerParams, t_s_s: float,
-                     alpha_m_ref0: float, batch: int):  # fmt: skip
-    """The batch form of registry controller ``name``."""
+class BatchControllers:
+    """Registry controllers over a batch whose members may run different ones (a
+    campaign's draws under every controller): member i runs ``names[i]``, designed on
+    ``models[i]``. The observer, the same for every controller, is one over all members;
+    each controller's law runs on its own members. Each member's numbers are its own
+    controller's, as alone (module docstring)."""
+
+    def __init__(self, names: Sequence[str], models: Sequence[RigParams],
+                 weights: ControllerParams, t_s_s: float, alpha_m_ref0: float) -> None:  # fmt: skip
+        unknown = sorted(set(names) - set(BATCHED))
+        if unknown:
+            raise ValueError(f"no batch form of controller {unknown[0]!r} "
+                             f"(one of {', '.join(BATCHED)})")  # fmt: skip
+        self._batch = len(names)
+        self.observer = _Observer(stack(models), weights, t_s_s,
+                                  _initial_estimate(alpha_m_ref0, len(names)))  # fmt: skip
+        self._laws = []
+        for name in dict.fromkeys(names):  # in order of first appearance
+            where = _members(names, name)
+            group = [models[i] for i in np.arange(len(names))[where]]
+            self._laws.append((where, _law(name, stack(group), weights, t_s_s, alpha_m_ref0,
+                                           len(group))))  # fmt: skip
+
+    def step(self, dp_pa, omega_m_rad_per_s, omega_p_rad_per_s: float, torque_ref_nm: float,
+             alpha_m_ref: float) -> BatchOutput:  # fmt: skip
+        """The controllers' step for every member: dp_pa and omega_m_rad_per_s (B,), the
+        pump speed and the references shared. The observer's correction depends on the
+        measurements alone, so it comes first for all (GainScheduledPi makes it after its
+        law: the same numbers)."""
+        omega_p = omega_p_rad_per_s
+        x_pred = self.observer.x_hat
+        corrected = self.observer.correct(np.stack((dp_pa, omega_m_rad_per_s), axis=1), omega_p)
+        outs = [(where, law.step(x_pred[where], corrected[0][where], dp_pa[where], omega_p,
+                                 torque_ref_nm, alpha_m_ref))
+                for where, law in self._laws]  # fmt: skip
+        out = outs[0][1] if len(outs) == 1 else self._gather(outs)
+        a_err = self.observer.predict(corrected, np.stack((out.u_p_v, out.u_m_v), axis=1))
+        return BatchOutput(out.u_p_v, out.u_m_v, out.u_fb_v, out.u_dc_v, x_pred, out.torque_est_nm,
+                           out.w_nm_s, out.a_closed_loop, a_err, out.tau_ref_shaped_nm,
+                           out.u_m_wanted_v)  # fmt: skip
+
+    def _gather(self, outs) -> LawOutput:
+        """One LawOutput of all members out of the laws' own."""
+        fields = []
+        for f, first in enumerate(outs[0][1]):
+            whole = np.empty((self._batch, *np.shape(first)[1:]))
+            for where, out in outs:
+                whole[where] = out[f]
+            fields.append(whole)
+        return LawOutput(*fields)
+
+
+def _members(names: Sequence[str], name: str) -> slice | np.ndarray:
+    """Where ``name``'s members are: a slice if they are consecutive (views, no copies)."""
+    index = np.flatnonzero(np.asarray(names) == name)
+    if index[-1] - index[0] + 1 == len(index):
+        return slice(int(index[0]), int(index[-1]) + 1)
+    return index
+
+
+def _law(name: str, model: RigParams, weights: ControllerParams, t_s_s: float,
+         alpha_m_ref0: float, batch: int) -> _HstLaw | _GsPiLaw:  # fmt: skip
     if name == "gs_pi":
-        return BatchGainScheduledPi(model, weights, t_s_s, alpha_m_ref0, batch)
-    if name not in BATCHED:
-        raise ValueError(f"no batch form of controller {name!r} (one of {', '.join(BATCHED)})")
-    return BatchHstController(model, weights, t_s_s, alpha_m_ref0, batch,
-                              compensation=name == "full", fixed_gain=name == "lqr_pi")  # fmt: skip
+        return _GsPiLaw(model, weights, t_s_s, alpha_m_ref0, batch)
+    return _HstLaw(model, weights, t_s_s, alpha_m_ref0, batch, compensation=name == "full",
+                   fixed_gain=name == "lqr_pi")  # fmt: skip
