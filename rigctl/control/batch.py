@@ -264,24 +264,27 @@ class _Generator:
 
 class _HstLaw:
     """HstController's law (rigctl.control.controller) over the batch, the observer
-    apart: ``full``, ``sdre_pi`` (compensation=False) or ``lqr_pi`` (fixed_gain,
-    compensation=False)."""
+    apart, each member ``full``, ``sdre_pi`` (no compensation) or ``lqr_pi`` (a fixed
+    gain, no compensation): ``names`` (B,). One law for the three, so that a campaign's
+    task pays the per-tick cost of the calls once."""
 
     def __init__(self, model: RigParams, weights: ControllerParams, t_s_s: float,
-                 alpha_m_ref0: float, batch: int, *, compensation: bool = True,
-                 fixed_gain: bool = False) -> None:  # fmt: skip
+                 alpha_m_ref0: float, names: np.ndarray) -> None:  # fmt: skip
+        batch = len(names)
         self._p, self._t_s, self._weights, self._batch = model, t_s_s, weights, batch
         self._reference_state = weights.reference_state_feedforward
         self.feedforward = BentAxisFeedforward(model, t_s_s, alpha_m_ref0)  # arithmetic only
-        self.compensation = compensation
+        self._compensated = names == "full"
         s = np.array([weights.dev_alpha_p, weights.dev_dp_pa, weights.dev_w_nm_s])
         self._similarity = s[None, :] / s[:, None]
         self._b_scale = weights.dev_u_fb_v / s
-        self._fixed = None
-        if fixed_gain:  # lqr_gain takes one model: per member where the models differ
-            models = [_member(model, i) for i in range(batch)]
-            self._fixed = np.stack([lqr_gain(m, weights, t_s_s) for m in models])
-        self.riccati = BatchDareTracker(np.eye(3), np.eye(1), batch, tol=weights.dare_tol,
+        fixed = names == "lqr_pi"
+        self._solved_at, self._fixed_at = _where(~fixed), _where(fixed)
+        if self._fixed_at is not None:  # lqr_gain takes one model: per member where they differ
+            members = [_member(model, int(i)) for i in np.arange(batch)[self._fixed_at]]
+            self._fixed = np.stack([lqr_gain(m, weights, t_s_s) for m in members])
+        self.riccati = BatchDareTracker(np.eye(3), np.eye(1), int(np.count_nonzero(~fixed)),
+                                        tol=weights.dare_tol,
                                         max_iter=weights.dare_max_iter)  # fmt: skip
         self.w_nm_s = np.zeros(batch)
         self.compensator = DisturbanceCompensator()
@@ -300,22 +303,14 @@ class _HstLaw:
 
         u_m = self.feedforward.step(alpha_m_ref)
         a_wd, b_wd, torque_per_pa, f = _design(alpha_p, alpha_m, omega_p, t_s, p, batch)
-        if self._fixed is None:
-            a_s = a_wd * self._similarity
-            b_s = (b_wd * self._b_scale)[:, :, None]
-            k_w = self.riccati.solve(a_s, b_s).k[:, 0] * self._b_scale
-        else:
-            k_w = self._fixed
+        k_w = self._gains(a_wd, b_wd)
         k0, k1, k2 = k_w[:, 0], k_w[:, 1], k_w[:, 2]
         w = self.w_nm_s
         v = -2.0 * p.v_m_m3_per_rad * omega_m * np.sin(p.alpha_m_max_rad * alpha_m) - q_u
         tau_ref, (ap_ref, dp_ref, u_ref) = self._reference(torque_ref_nm, torque_per_pa, f, v,
                                                            omega_p)  # fmt: skip
         u_fb = u_ref - (k0 * (alpha_p - ap_ref) + k1 * (dp - dp_ref) + k2 * w)
-        if self.compensation:
-            k_v1, k_v0 = _compensation(a_wd, b_wd, t_s / p.c_h_m3_per_pa, torque_per_pa, k0, k1)
-        else:
-            k_v1 = k_v0 = np.zeros(batch)
+        k_v1, k_v0 = self._coefficients(a_wd, b_wd, t_s / p.c_h_m3_per_pa, torque_per_pa, k0, k1)
         u_dc = self.compensator.step(v, k_v1, k_v0)
         if self.generator is not None:  # x.T: motor_flow_change indexes x̂ by entry
             u_fb = u_fb + (k_v1 + k_v0) * motor_flow_change(tau_ref, torque_per_pa, x.T, t_s, p)
@@ -332,6 +327,29 @@ class _HstLaw:
         self.w_nm_s = np.where(held, w, w + step)
         a_cl = a_wd - b_wd[:, :, None] * k_w[:, None, :]
         return LawOutput(u_p, u_m_clipped, u_fb, u_dc, torque, w, a_cl, tau_ref, u_m_wanted)
+
+    def _gains(self, a_wd, b_wd) -> np.ndarray:
+        """k_w (B, 3): of the SDRE design (23)-(24) where it is solved, else the fixed."""
+        if self._solved_at is None:
+            return self._fixed
+        a_s = (a_wd * self._similarity)[self._solved_at]
+        b_s = (b_wd * self._b_scale)[self._solved_at, :, None]
+        solved = self.riccati.solve(a_s, b_s).k[:, 0] * self._b_scale
+        if self._fixed_at is None:
+            return solved
+        k_w = np.empty((self._batch, 3))
+        k_w[self._solved_at], k_w[self._fixed_at] = solved, self._fixed
+        return k_w
+
+    def _coefficients(self, a_wd, b_wd, e1, c1, k0, k1):
+        """(k_v1, k_v0) of eq. (31) for the ``full`` members, zeros for the others."""
+        if not self._compensated.any():
+            return np.zeros(self._batch), np.zeros(self._batch)
+        if self._compensated.all():
+            return _compensation(a_wd, b_wd, e1, c1, k0, k1)
+        with np.errstate(all="ignore"):  # the others' coefficients are not used
+            k_v1, k_v0 = _compensation(a_wd, b_wd, e1, c1, k0, k1)
+        return np.where(self._compensated, k_v1, 0.0), np.where(self._compensated, k_v0, 0.0)
 
     def _reference(self, torque_ref_nm: float, torque_per_pa, f, v, omega_p: float):
         """HstController._reference: τ to track and (α_P,r, Δp_r, u_r) per member."""
@@ -435,12 +453,16 @@ class BatchControllers:
         self._batch = len(names)
         self.observer = _Observer(stack(models), weights, t_s_s,
                                   _initial_estimate(alpha_m_ref0, len(names)))  # fmt: skip
+        kinds = np.array(["gs_pi" if n == "gs_pi" else "hst" for n in names])
         self._laws = []
-        for name in dict.fromkeys(names):  # in order of first appearance
-            where = _members(names, name)
+        for kind in dict.fromkeys(kinds.tolist()):  # in order of first appearance
+            where = _where(kinds == kind)
             group = [models[i] for i in np.arange(len(names))[where]]
-            self._laws.append((where, _law(name, stack(group), weights, t_s_s, alpha_m_ref0,
-                                           len(group))))  # fmt: skip
+            law = (_GsPiLaw(stack(group), weights, t_s_s, alpha_m_ref0, len(group))
+                   if kind == "gs_pi"
+                   else _HstLaw(stack(group), weights, t_s_s, alpha_m_ref0,
+                                np.asarray(names)[where]))  # fmt: skip
+            self._laws.append((where, law))
 
     def step(self, dp_pa, omega_m_rad_per_s, omega_p_rad_per_s: float, torque_ref_nm: float,
              alpha_m_ref: float) -> BatchOutput:  # fmt: skip
@@ -471,17 +493,12 @@ class BatchControllers:
         return LawOutput(*fields)
 
 
-def _members(names: Sequence[str], name: str) -> slice | np.ndarray:
-    """Where ``name``'s members are: a slice if they are consecutive (views, no copies)."""
-    index = np.flatnonzero(np.asarray(names) == name)
+def _where(mask: np.ndarray) -> slice | np.ndarray | None:
+    """The members of ``mask``: a slice if they are consecutive (views, no copies), None
+    if there are none."""
+    index = np.flatnonzero(mask)
+    if not index.size:
+        return None
     if index[-1] - index[0] + 1 == len(index):
         return slice(int(index[0]), int(index[-1]) + 1)
     return index
-
-
-def _law(name: str, model: RigParams, weights: ControllerParams, t_s_s: float,
-         alpha_m_ref0: float, batch: int) -> _HstLaw | _GsPiLaw:  # fmt: skip
-    if name == "gs_pi":
-        return _GsPiLaw(model, weights, t_s_s, alpha_m_ref0, batch)
-    return _HstLaw(model, weights, t_s_s, alpha_m_ref0, batch, compensation=name == "full",
-                   fixed_gain=name == "lqr_pi")  # fmt: skip
