@@ -3,6 +3,7 @@ DareTracker per member: the equations a closed-loop run on each of several plant
 actually posed, every member's P, K and M equal to the last bit, tick by tick."""
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
@@ -79,3 +80,25 @@ def test_a_refused_warm_start_is_solved_cold_for_that_member_alone(paper, record
     np.testing.assert_allclose(out.k[0], recorded[0][3][1][2].k, rtol=1e-9)
     for i in range(1, MEMBERS):
         assert np.array_equal(out.k[i], recorded[i][3][1][2].k)
+
+
+def test_a_member_whose_a_did_not_move_learns_nothing_and_warns_of_nothing(paper, recorded):
+    """A member whose A is last tick's (ΔA = 0, as at rest before the first command) makes
+    no secant update, as DareTracker's `elif size > 0`, and no 0/0 warning either; the
+    members whose A moved learn as their own trackers do."""
+    w = paper.controller
+    batch = BatchDareTracker(np.eye(3), np.eye(1), MEMBERS, tol=w.dare_tol,
+                             max_iter=w.dare_max_iter)  # fmt: skip
+    alone = DareTracker(np.eye(3), np.eye(1), tol=w.dare_tol, max_iter=w.dare_max_iter)
+    a0 = np.stack([run[3][0][0] for run in recorded])
+    b = np.stack([run[3][0][1] for run in recorded])
+    a1 = np.stack([run[3][1][0] for run in recorded])
+    a1[0] = a0[0]
+    batch.solve(a0, b)
+    alone.solve(a0[0], b[0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        batch.solve(a1, b)
+    alone.solve(a1[0], b[0])
+    assert not batch._jac[0].any() and not alone._jac.any()
+    assert batch._jac[1:].any()

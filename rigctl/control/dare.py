@@ -489,7 +489,8 @@ class BatchDareTracker:
             self._jac[~out.warm] = 0.0
             size = np.vecdot(step, step)
             learn = out.warm & (size > 0.0)
-            update = (out.k - k0).reshape(batch, -1, 1) * (step / size[:, None])[:, None, :]
+            with np.errstate(invalid="ignore", divide="ignore"):  # ΔA = 0: not learned
+                update = (out.k - k0).reshape(batch, -1, 1) * (step / size[:, None])[:, None, :]
             if learn.all():
                 self._jac += update
             else:
