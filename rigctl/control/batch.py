@@ -12,11 +12,19 @@ algebra is stacked: one BLAS or LAPACK call per member, as ``dot`` and ``solve``
 one (rigctl.control.dare's batch section). The members share the scenario (its
 references, T_s and controller weights); their design models may differ (``stack``).
 
-Why a second form of the laws: a tick of one controller is ~60 numpy calls on 2×2 to
-6×6 arrays plus plain-float algebra, ~200 µs of call overhead; over a batch the same
-calls carry B members. The scalar laws stay the runtime's (a batch of one would cost
-the real-time tick its speed); tests/test_batch.py holds the two to the same bits on
-the campaign's draws for every controller, so neither can drift from the other.
+Where an equation is plain arithmetic or calls math functions, the batch calls the
+scalar modules' own function, with ``rigctl.control.sdc.ARRAYS`` for the math module
+(the SDC functions, v of eq. 14, the rate limits and the reference state, the
+compensation coefficients (30)-(31), the feedforward, Δv): one text of it. What is
+written here again is what cannot take arrays as it stands: the matrices' assembly
+(the observer's and the design model's, B at once), the reference generator's branches
+(np.where) and the Riccati solves stacked (rigctl.control.dare).
+
+Why a batch at all: a tick of one controller is ~60 numpy calls on 2×2 to 6×6 arrays
+plus plain-float algebra, ~200 µs of call overhead; over a batch the same calls carry B
+members. The scalar laws stay the runtime's (a batch of one would cost the real-time
+tick its speed); tests/test_batch.py holds the two to the same bits on the campaign's
+draws for every controller, so neither can drift from the other.
 """
 
 from __future__ import annotations
@@ -30,12 +38,20 @@ import numpy as np
 
 from rigctl.control.controller import initial_estimate
 from rigctl.control.dare import BatchDareTracker
-from rigctl.control.disturbance import DisturbanceCompensator
+from rigctl.control.disturbance import DisturbanceCompensator, coefficients, lumped_disturbance
 from rigctl.control.feedforward import BentAxisFeedforward
 from rigctl.control.gain_scheduled_pi import PiTuning, gain_schedule
 from rigctl.control.lqr_pi import lqr_gain
 from rigctl.control.observer import C_M, leakage_change
-from rigctl.control.reference import STENCIL_TICKS, motor_flow_change, stencil
+from rigctl.control.reference import (
+    STENCIL_TICKS,
+    ShapedReference,
+    motor_flow_change,
+    rate_limits,
+    reference_state,
+    stencil,
+)
+from rigctl.control.sdc import ARRAYS, f_2, f_3, f_c, f_pump
 from rigctl.names import ALPHA_M, ALPHA_P, DP, OMEGA_M, Q_U
 
 if TYPE_CHECKING:
@@ -56,40 +72,12 @@ def stack(models: list[RigParams]) -> RigParams:
     return dataclasses.replace(first, **fields)
 
 
-def _min(a, b):
-    """Python's min(a, b): a unless b < a."""
-    return np.where(b < a, b, a)
-
-
-def _max(a, b):
-    """Python's max(a, b): a unless b > a."""
-    return np.where(b > a, b, a)
+_min, _max = ARRAYS.min, ARRAYS.max
 
 
 def _clip(v, lo, hi):
     """Python's min(max(v, lo), hi)."""
     return _min(_max(v, lo), hi)
-
-
-def _sinc(x):
-    """rigctl.control.sdc.sinc over arrays."""
-    safe = np.where(x != 0.0, x, 1.0)
-    return np.where(x != 0.0, np.sin(safe) / safe, 1.0)
-
-
-def _f_pump(alpha_p, omega_p, p):
-    x = p.alpha_p_max_rad * alpha_p
-    return 2.0 * p.v_p_m3_per_rad * omega_p * _sinc(x) * p.alpha_p_max_rad / (
-        p.c_h_m3_per_pa * np.cos(x))  # fmt: skip
-
-
-def _f_c(alpha_m, p):
-    return p.v_m_m3_per_rad * np.sin(p.alpha_m_max_rad * alpha_m)
-
-
-def _f_2(alpha_m, omega_m, p):
-    return (-2.0 * p.v_m_m3_per_rad * omega_m * _sinc(p.alpha_m_max_rad * alpha_m)
-            * p.alpha_m_max_rad / p.c_h_m3_per_pa)  # fmt: skip
 
 
 def _full(value, batch):
@@ -155,8 +143,8 @@ class _Observer:
         a = np.zeros((batch, 6, 6))
         a[:, range(6), range(6)] = 1.0
         b = np.zeros((batch, 6, 2))
-        lags = ((p.t_up_s, p.k_p_per_v, _f_pump(alpha_p, omega_p, p)),
-                (p.t_um_s, p.k_m_per_v, _f_2(alpha_m, omega_m, p)))  # fmt: skip
+        lags = ((p.t_up_s, p.k_p_per_v, f_pump(alpha_p, omega_p, p, ARRAYS)),
+                (p.t_um_s, p.k_m_per_v, f_2(alpha_m, omega_m, p, ARRAYS)))  # fmt: skip
         for i, (t_u, k_u, flow_per_angle) in enumerate(lags):
             step_gain = -np.expm1(-t_s / t_u)
             mean_state = t_u * step_gain
@@ -165,7 +153,7 @@ class _Observer:
             a[:, 2, i] = flow_per_angle * mean_state
             b[:, 2, i] = flow_per_angle * k_u * (t_s - mean_state)
         a[:, 2, 4] = -t_s / p.c_h_m3_per_pa
-        a[:, 3, 2] = t_s * (_f_c(alpha_m, p) / p.j_v_kg_m2)
+        a[:, 3, 2] = t_s * f_3(alpha_m, p, ARRAYS)
         a[:, 3, 3] -= t_s * p.d_v_nm_s_per_rad / p.j_v_kg_m2
         a[:, 3, 5] = -t_s / p.j_v_kg_m2
         return a, b
@@ -192,8 +180,8 @@ class _Observer:
 
 def _design(alpha_p, alpha_m, omega_p, t_s, p, batch):
     """design_model's A_wd (B, 3, 3), b_wd (B, 3), and f_c, f (the pump's SDC)."""
-    torque_per_pa = _f_c(alpha_m, p)
-    f = _f_pump(alpha_p, omega_p, p)
+    torque_per_pa = f_c(alpha_m, p, ARRAYS)
+    f = f_pump(alpha_p, omega_p, p, ARRAYS)
     a_wd = np.zeros((batch, 3, 3))
     a_wd[:, 0, 0] = 1.0 - t_s / p.t_up_s
     a_wd[:, 1, 0] = t_s * f
@@ -290,7 +278,7 @@ class _HstLaw:
         self.compensator = DisturbanceCompensator()
         x0 = _initial_estimate(alpha_m_ref0, batch)
         self.generator = (
-            _Generator(weights, t_s_s, _f_c(x0[:, ALPHA_M], model) * x0[:, DP])
+            _Generator(weights, t_s_s, f_c(x0[:, ALPHA_M], model, ARRAYS) * x0[:, DP])
             if weights.reference_state_feedforward and weights.reference_generator else None
         )  # fmt: skip
 
@@ -306,7 +294,7 @@ class _HstLaw:
         k_w = self._gains(a_wd, b_wd)
         k0, k1, k2 = k_w[:, 0], k_w[:, 1], k_w[:, 2]
         w = self.w_nm_s
-        v = -2.0 * p.v_m_m3_per_rad * omega_m * np.sin(p.alpha_m_max_rad * alpha_m) - q_u
+        v = lumped_disturbance(alpha_m, omega_m, q_u, p, ARRAYS)
         tau_ref, (ap_ref, dp_ref, u_ref) = self._reference(torque_ref_nm, torque_per_pa, f, v,
                                                            omega_p)  # fmt: skip
         u_fb = u_ref - (k0 * (alpha_p - ap_ref) + k1 * (dp - dp_ref) + k2 * w)
@@ -357,33 +345,16 @@ class _HstLaw:
         if self.generator is None:
             dp_ref = torque_ref_nm / torque_per_pa if self._reference_state else np.zeros(batch)
             return _full(torque_ref_nm, batch), (np.zeros(batch), dp_ref, np.zeros(batch))
-        reach = 1.0 - w.ref_alpha_p_margin
-        q_top = 2.0 * p.v_p_m3_per_rad * np.tan(p.alpha_p_max_rad * reach) * omega_p
-        per_flow = torque_per_pa / p.c_h_m3_per_pa
-        end0, end1 = per_flow * (-q_top + v), per_flow * (q_top + v)
-        rate_lo = _min(_min(0.0, end0), end1)  # min(0.0, *ends)
-        rate_hi = _max(_max(0.0, end0), end1)
-        a_max = np.abs(torque_per_pa * f) * w.ref_alpha_p_rate_per_s
-        tau, rate, accel = self.generator.step(torque_ref_nm, rate_lo, rate_hi, a_max)
-        per_alpha = torque_per_pa * f
-        alpha_p = rate / per_alpha
-        alpha_p_rate = accel / per_alpha
-        lag = np.exp(-self._t_s / p.t_up_s)
-        u = (alpha_p + self._t_s / (1.0 - lag) * alpha_p_rate) / p.k_p_per_v
-        return tau, (alpha_p, tau / torque_per_pa, u)
+        limits = rate_limits(torque_per_pa, f, omega_p, v, p, w, ARRAYS)
+        shaped = ShapedReference(*self.generator.step(torque_ref_nm, *limits))
+        return shaped.tau_nm, reference_state(shaped, torque_per_pa, f, self._t_s, p, ARRAYS)
 
 
 def _compensation(a_wd, b_wd, e1, c1, k0, k1):
     """compensation_coefficients (rigctl.control.disturbance) for the design model's
     A_d = A_wd[:2, :2], b_d, e_d = (0, e1), c = (0, c1) and k = (k0, k1)."""
-    a00, a01, a10, a11 = a_wd[:, 0, 0], a_wd[:, 0, 1], a_wd[:, 1, 0], a_wd[:, 1, 1]
-    b0, b1 = b_wd[:, 0], b_wd[:, 1]
-    e0, c0 = 0.0, 0.0
-    ac00, ac01, ac10, ac11 = a00 - b0 * k0, a01 - b0 * k1, a10 - b1 * k0, a11 - b1 * k1
-    trace = ac00 + ac11
-    s0, s1 = c0 * ac00 + c1 * ac10 - trace * c0, c0 * ac01 + c1 * ac11 - trace * c1
-    n_b = s0 * b0 + s1 * b1
-    return -(c0 * e0 + c1 * e1) / n_b, -(s0 * e0 + s1 * e1) / n_b
+    return coefficients(a_wd[:, 0, 0], a_wd[:, 0, 1], a_wd[:, 1, 0], a_wd[:, 1, 1], b_wd[:, 0],
+                        b_wd[:, 1], 0.0, e1, 0.0, c1, k0, k1)  # fmt: skip
 
 
 def _member(p: RigParams, i: int) -> RigParams:
@@ -417,7 +388,7 @@ class _GsPiLaw:
         p, t_s, batch = self._p, self._t_s, self._batch
         u_m_wanted = _full(self.feedforward.step(alpha_m_ref), batch)
         alpha_m, self._alpha_m = self._alpha_m, alpha_m_ref
-        torque_per_pa = _f_c(alpha_m, p)
+        torque_per_pa = f_c(alpha_m, p, ARRAYS)
         torque = torque_per_pa * dp_pa
         e = torque_ref_nm - torque
         gains = [s.gains(alpha_m, omega_p) for s in self._schedules]

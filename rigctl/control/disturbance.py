@@ -13,18 +13,21 @@ Delayed one step to be causal this is eq. (31): u_DC(k) = k_V1 v(k) + k_V0 v(k-1
 
 from __future__ import annotations
 
-import math
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from rigctl.control.sdc import FLOATS, MathOps
 
 if TYPE_CHECKING:
     from rigctl.params import RigParams
 
 
-def lumped_disturbance(alpha_m: float, omega_m: float, q_u: float, p: RigParams) -> float:
+def lumped_disturbance(
+    alpha_m: float, omega_m: float, q_u: float, p: RigParams, ops: MathOps = FLOATS
+) -> float:
     """v of eq. (14)/(15): -2 V_M ω_M sin(α_Mmax α_M) - q_U, in m³/s."""
-    return -2.0 * p.v_m_m3_per_rad * omega_m * math.sin(p.alpha_m_max_rad * alpha_m) - q_u
+    return -2.0 * p.v_m_m3_per_rad * omega_m * ops.sin(p.alpha_m_max_rad * alpha_m) - q_u
 
 
 def compensation_coefficients(
@@ -33,7 +36,12 @@ def compensation_coefficients(
     """(k_V1, k_V0) of eq. (30)-(31) for A_c = A_d - b_d k' of eq. (27), in plain floats
     (2×2 algebra, cheaper than numpy calls)."""
     (a00, a01), (a10, a11) = a_d.tolist()
-    (b0, b1), (e0, e1), (c0, c1), (k0, k1) = b_d.tolist(), e_d.tolist(), c.tolist(), k.tolist()
+    return coefficients(a00, a01, a10, a11, *b_d.tolist(), *e_d.tolist(), *c.tolist(),
+                        *k.tolist())  # fmt: skip
+
+
+def coefficients(a00, a01, a10, a11, b0, b1, e0, e1, c0, c1, k0, k1):
+    """Eq. (30)-(31) entry by entry, for floats or arrays of them (a batch of runs)."""
     ac00, ac01, ac10, ac11 = a00 - b0 * k0, a01 - b0 * k1, a10 - b1 * k0, a11 - b1 * k1
     trace = ac00 + ac11
     # c'(A_c - tr(A_c) I)

@@ -64,6 +64,7 @@ import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, NamedTuple
 
+from rigctl.control.sdc import FLOATS, MathOps
 from rigctl.names import OMEGA_M, TAU_U
 
 if TYPE_CHECKING:
@@ -101,6 +102,7 @@ def rate_limits(
     v_m3_per_s: float,
     p: RigParams,
     weights: ControllerParams,
+    ops: MathOps = FLOATS,
 ) -> RateLimits:
     """The limits of the module docstring at the operating point (f_c, f, ω_P, v).
 
@@ -109,12 +111,12 @@ def rate_limits(
     the bounds are then the ends of that range, and the acceleration bound a magnitude.
     """
     reach = 1.0 - weights.ref_alpha_p_margin
-    q_top = 2.0 * p.v_p_m3_per_rad * math.tan(p.alpha_p_max_rad * reach) * omega_p_rad_per_s
+    q_top = 2.0 * p.v_p_m3_per_rad * ops.tan(p.alpha_p_max_rad * reach) * omega_p_rad_per_s
     per_flow = f_c_m3_per_rad / p.c_h_m3_per_pa
-    ends = (per_flow * (-q_top + v_m3_per_s), per_flow * (q_top + v_m3_per_s))
+    end0, end1 = per_flow * (-q_top + v_m3_per_s), per_flow * (q_top + v_m3_per_s)
     return RateLimits(
-        min(0.0, *ends),
-        max(0.0, *ends),
+        ops.min(ops.min(0.0, end0), end1),
+        ops.max(ops.max(0.0, end0), end1),
         abs(f_c_m3_per_rad * f_pump_pa_per_s) * weights.ref_alpha_p_rate_per_s,
     )
 
@@ -207,12 +209,13 @@ def reference_state(
     f_pump_pa_per_s: float,
     t_s_s: float,
     p: RigParams,
+    ops: MathOps = FLOATS,
 ) -> ReferenceState:
     """[α_P,r, Δp_r] and u_r of the module docstring."""
     per_alpha = f_c_m3_per_rad * f_pump_pa_per_s  # dτ/dt per unit α_P
     alpha_p = shaped.rate_nm_per_s / per_alpha
     alpha_p_rate = shaped.accel_nm_per_s2 / per_alpha
-    lag = math.exp(-t_s_s / p.t_up_s)
+    lag = ops.exp(-t_s_s / p.t_up_s)
     u = (alpha_p + t_s_s / (1.0 - lag) * alpha_p_rate) / p.k_p_per_v
     return ReferenceState(alpha_p, shaped.tau_nm / f_c_m3_per_rad, u)
 
