@@ -12,13 +12,14 @@ algebra is stacked: one BLAS or LAPACK call per member, as ``dot`` and ``solve``
 one (rigctl.control.dare's batch section). The members share the scenario (its
 references, T_s and controller weights); their design models may differ (``stack``).
 
-Where an equation is plain arithmetic or calls math functions, the batch calls the
-scalar modules' own function, with ``rigctl.control.sdc.ARRAYS`` for the math module
-(the SDC functions, v of eq. 14, the rate limits and the reference state, the
-compensation coefficients (30)-(31), the feedforward, Δv): one text of it. What is
-written here again is what cannot take arrays as it stands: the matrices' assembly
-(the observer's and the design model's, B at once), the reference generator's branches
-(np.where) and the Riccati solves stacked (rigctl.control.dare).
+Where the scalar laws have a function of plain arithmetic, math functions and matrix
+entries, the batch calls it, with ``rigctl.control.sdc.ARRAYS`` for the math module and
+a leading batch axis on the matrices: the SDC functions, the design model (15)-(21) and
+the observer's model (36)-(38), v of eq. 14, the rate limits and the reference state,
+the compensation coefficients (30)-(31), the feedforward, Δv. One text of each equation
+serves both. Written here again is what branches or keeps state per member: the
+reference generator (np.where), the laws' clips and anti-windup, and the stacked
+Riccati solves (rigctl.control.dare).
 
 Why a batch at all: a tick of one controller is ~60 numpy calls on 2×2 to 6×6 arrays
 plus plain-float algebra, ~200 µs of call overhead; over a batch the same calls carry B
@@ -42,7 +43,7 @@ from rigctl.control.disturbance import DisturbanceCompensator, coefficients, lum
 from rigctl.control.feedforward import BentAxisFeedforward
 from rigctl.control.gain_scheduled_pi import PiTuning, gain_schedule
 from rigctl.control.lqr_pi import lqr_gain
-from rigctl.control.observer import C_M, leakage_change
+from rigctl.control.observer import C_M, leakage_change, observer_model
 from rigctl.control.reference import (
     STENCIL_TICKS,
     ShapedReference,
@@ -51,7 +52,8 @@ from rigctl.control.reference import (
     reference_state,
     stencil,
 )
-from rigctl.control.sdc import ARRAYS, f_2, f_3, f_c, f_pump
+from rigctl.control.sdc import ARRAYS, f_c, f_pump
+from rigctl.control.sdre_pi import design_model
 from rigctl.names import ALPHA_M, ALPHA_P, DP, OMEGA_M, Q_U
 
 if TYPE_CHECKING:
@@ -135,32 +137,9 @@ class _Observer:
                                         max_iter=weights.dare_max_iter)  # fmt: skip
         self.x_hat = np.array(x_hat0, dtype=float)
 
-    def _model(self, omega_p: float) -> tuple[np.ndarray, np.ndarray]:
-        """observer_model of every member's prediction."""
-        p, t_s, x = self._p, self._t_s, self.x_hat
-        batch = len(x)
-        alpha_p, alpha_m, omega_m = x[:, ALPHA_P], x[:, ALPHA_M], x[:, OMEGA_M]
-        a = np.zeros((batch, 6, 6))
-        a[:, range(6), range(6)] = 1.0
-        b = np.zeros((batch, 6, 2))
-        lags = ((p.t_up_s, p.k_p_per_v, f_pump(alpha_p, omega_p, p, ARRAYS)),
-                (p.t_um_s, p.k_m_per_v, f_2(alpha_m, omega_m, p, ARRAYS)))  # fmt: skip
-        for i, (t_u, k_u, flow_per_angle) in enumerate(lags):
-            step_gain = -np.expm1(-t_s / t_u)
-            mean_state = t_u * step_gain
-            a[:, i, i] = 1.0 - step_gain
-            b[:, i, i] = k_u * step_gain
-            a[:, 2, i] = flow_per_angle * mean_state
-            b[:, 2, i] = flow_per_angle * k_u * (t_s - mean_state)
-        a[:, 2, 4] = -t_s / p.c_h_m3_per_pa
-        a[:, 3, 2] = t_s * f_3(alpha_m, p, ARRAYS)
-        a[:, 3, 3] -= t_s * p.d_v_nm_s_per_rad / p.j_v_kg_m2
-        a[:, 3, 5] = -t_s / p.j_v_kg_m2
-        return a, b
-
     def correct(self, y_m: np.ndarray, omega_p: float):
         """(x̂(k|k), innovation, A_ed, B_ed, H), as SdreObserver.correct."""
-        a_ed, b_ed = self._model(omega_p)
+        a_ed, b_ed = observer_model(self.x_hat, omega_p, self._t_s, self._p, ARRAYS)
         a_s = np.ascontiguousarray((a_ed * self._similarity).mT)
         sol = self.riccati.solve(a_s, np.broadcast_to(self._c_scaled, (len(a_s), 6, 2)))
         h = sol.k.mT * self._h_scale
@@ -176,21 +155,6 @@ class _Observer:
         x_next[:, Q_U] += leakage_change(x_next[:, DP] - self.x_hat[:, DP], self._p)
         self.x_hat = x_next
         return a_ed - h @ C_M
-
-
-def _design(alpha_p, alpha_m, omega_p, t_s, p, batch):
-    """design_model's A_wd (B, 3, 3), b_wd (B, 3), and f_c, f (the pump's SDC)."""
-    torque_per_pa = f_c(alpha_m, p, ARRAYS)
-    f = f_pump(alpha_p, omega_p, p, ARRAYS)
-    a_wd = np.zeros((batch, 3, 3))
-    a_wd[:, 0, 0] = 1.0 - t_s / p.t_up_s
-    a_wd[:, 1, 0] = t_s * f
-    a_wd[:, 1, 1] = 1.0
-    a_wd[:, 2, 1] = -t_s * torque_per_pa
-    a_wd[:, 2, 2] = 1.0
-    b_wd = np.zeros((batch, 3))
-    b_wd[:, 0] = t_s * p.k_p_per_v / p.t_up_s
-    return a_wd, b_wd, torque_per_pa, f
 
 
 class _Generator:
@@ -290,7 +254,9 @@ class _HstLaw:
         alpha_p, alpha_m, dp, omega_m, q_u = (x[:, i] for i in (ALPHA_P, ALPHA_M, DP, OMEGA_M, Q_U))
 
         u_m = self.feedforward.step(alpha_m_ref)
-        a_wd, b_wd, torque_per_pa, f = _design(alpha_p, alpha_m, omega_p, t_s, p, batch)
+        m = design_model(alpha_p, alpha_m, omega_p, t_s, p, ARRAYS)
+        a_wd, b_wd, torque_per_pa = m.a_wd, m.b_wd, m.c[:, 1]
+        f = f_pump(alpha_p, omega_p, p, ARRAYS)
         k_w = self._gains(a_wd, b_wd)
         k0, k1, k2 = k_w[:, 0], k_w[:, 1], k_w[:, 2]
         w = self.w_nm_s
@@ -402,7 +368,8 @@ class _GsPiLaw:
         k_w = np.zeros((batch, 3))
         k_w[:, 1] = k_p * torque_per_pa
         k_w[:, 2] = -k_i
-        a_wd, b_wd, _, _ = _design(x_pred[:, ALPHA_P], alpha_m, omega_p, t_s, p, batch)
+        m = design_model(x_pred[:, ALPHA_P], alpha_m, omega_p, t_s, p, ARRAYS)
+        a_wd, b_wd = m.a_wd, m.b_wd
         return LawOutput(u_p, u_m, u_p_wanted, np.zeros(batch), torque, (u_p - k_p * e) / k_i,
                          a_wd - b_wd[:, :, None] * k_w[:, None, :], _full(torque_ref_nm, batch),
                          u_m_wanted)  # fmt: skip

@@ -33,13 +33,12 @@ overshoot it returns took 1.3 s to settle at ω_P = 100 rad/s (α_M = 0.3, 5 -> 
 
 from __future__ import annotations
 
-import math
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
 from rigctl.control.dare import DareTracker
-from rigctl.control.sdc import f_2, f_3, f_pump
+from rigctl.control.sdc import FLOATS, MathOps, f_2, f_3, f_pump
 from rigctl.names import DP, OMEGA_M, Q_U
 
 if TYPE_CHECKING:
@@ -49,9 +48,10 @@ C_M = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0, 0.0, 0.0]])
 
 
 def observer_model(
-    x_e: np.ndarray, omega_p: float, t_s: float, p: RigParams
+    x_e: np.ndarray, omega_p: float, t_s: float, p: RigParams, ops: MathOps = FLOATS
 ) -> tuple[np.ndarray, np.ndarray]:
-    """A_ed and B_ed of eq. (36)-(38), the SDC coefficients (37) frozen over the step.
+    """A_ed and B_ed of eq. (36)-(38), the SDC coefficients (37) frozen over the step
+    (for x_e (6,), or (B, 6) with ``ops`` ARRAYS: (B, 6, 6) and (B, 6, 2)).
 
     The rows α_P, α_M and Δp are the exact zero-order-hold discretisation of (36): the lags
     of eq. (7) decay by e^(-T_s/T_u), and Δp integrates the pump and motor flows f_1 α_P(t),
@@ -65,24 +65,25 @@ def observer_model(
     compensation (31) and the feedback (25), turn it into a 5.6 Hz mode that is unstable at
     α_M = 1, ω_P >= 185 rad/s and high torque (rigctl.analysis.full_loop shows it).
     """
-    alpha_p, alpha_m, _, omega_m = x_e[:4].tolist()
-    a = np.eye(6)
-    b = np.zeros((6, 2))
+    alpha_p, alpha_m, _, omega_m = ops.entries(x_e[..., :4])
+    lead = x_e.shape[:-1]
+    a = np.eye(6) if not lead else np.broadcast_to(np.eye(6), (*lead, 6, 6)).copy()
+    b = np.zeros((*lead, 6, 2))
     lags = (
-        (p.t_up_s, p.k_p_per_v, f_pump(alpha_p, omega_p, p)),
-        (p.t_um_s, p.k_m_per_v, f_2(alpha_m, omega_m, p)),
+        (p.t_up_s, p.k_p_per_v, f_pump(alpha_p, omega_p, p, ops)),
+        (p.t_um_s, p.k_m_per_v, f_2(alpha_m, omega_m, p, ops)),
     )
     for i, (t_u, k_u, flow_per_angle) in enumerate(lags):
-        step_gain = -math.expm1(-t_s / t_u)  # 1 - e^(-T_s/T_u), exact for small T_s too
+        step_gain = -ops.expm1(-t_s / t_u)  # 1 - e^(-T_s/T_u), exact for small T_s too
         mean_state = t_u * step_gain  # ∫ e^(-t/T_u) dt over the step
-        a[i, i] = 1.0 - step_gain
-        b[i, i] = k_u * step_gain
-        a[2, i] = flow_per_angle * mean_state  # ∫ f α(t) dt: the angle's decay
-        b[2, i] = flow_per_angle * k_u * (t_s - mean_state)  # and its travel to k u
-    a[2, 4] = -t_s / p.c_h_m3_per_pa
-    a[3, 2] = t_s * f_3(alpha_m, p)
-    a[3, 3] -= t_s * p.d_v_nm_s_per_rad / p.j_v_kg_m2
-    a[3, 5] = -t_s / p.j_v_kg_m2
+        a[..., i, i] = 1.0 - step_gain
+        b[..., i, i] = k_u * step_gain
+        a[..., 2, i] = flow_per_angle * mean_state  # ∫ f α(t) dt: the angle's decay
+        b[..., 2, i] = flow_per_angle * k_u * (t_s - mean_state)  # and its travel to k u
+    a[..., 2, 4] = -t_s / p.c_h_m3_per_pa
+    a[..., 3, 2] = t_s * f_3(alpha_m, p, ops)
+    a[..., 3, 3] -= t_s * p.d_v_nm_s_per_rad / p.j_v_kg_m2
+    a[..., 3, 5] = -t_s / p.j_v_kg_m2
     return a, b
 
 

@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 class MathOps(NamedTuple):
     """The functions the laws call, for plain floats (the runtime: FLOATS) or for arrays
     of a batch of runs (rigctl.control.batch: ARRAYS), which give the same bits element
-    for element (numpy's sin, cos, tan, exp round as the math module's on the platforms
+    for element (numpy's sin, cos, tan, exp, expm1 round as the math module's on the platforms
     tests/test_batch.py passes on; ``min``/``max`` keep Python's ``min(a, b)``: a unless
     b < a). One text of each equation serves both."""
 
@@ -29,9 +29,11 @@ class MathOps(NamedTuple):
     cos: Callable[[Any], Any]
     tan: Callable[[Any], Any]
     exp: Callable[[Any], Any]
+    expm1: Callable[[Any], Any]
     sinc: Callable[[Any], Any]
     min: Callable[[Any, Any], Any]
     max: Callable[[Any, Any], Any]
+    entries: Callable[[np.ndarray], Any]  # a state vector's entries: floats, or (B,) columns
 
 
 def sinc(x: float) -> float:
@@ -52,8 +54,10 @@ def _max_array(a: Any, b: Any) -> np.ndarray:
     return np.where(b > a, b, a)
 
 
-FLOATS = MathOps(math.sin, math.cos, math.tan, math.exp, sinc, min, max)
-ARRAYS = MathOps(np.sin, np.cos, np.tan, np.exp, _sinc_array, _min_array, _max_array)
+FLOATS = MathOps(math.sin, math.cos, math.tan, math.exp, math.expm1, sinc, min, max,
+                 np.ndarray.tolist)  # fmt: skip
+ARRAYS = MathOps(np.sin, np.cos, np.tan, np.exp, np.expm1, _sinc_array, _min_array, _max_array,
+                 np.transpose)  # fmt: skip
 
 
 def f_pump(alpha_p: float, omega_p: float, p: RigParams, ops: MathOps = FLOATS) -> float:

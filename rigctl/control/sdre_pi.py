@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 
 from rigctl.control.dare import DareTracker
-from rigctl.control.sdc import f_c, f_pump
+from rigctl.control.sdc import FLOATS, MathOps, f_c, f_pump
 
 if TYPE_CHECKING:
     from rigctl.params import ControllerParams, RigParams
@@ -33,21 +33,26 @@ class DesignModel(NamedTuple):
 
 
 def design_model(
-    alpha_p: float, alpha_m: float, omega_p: float, t_s: float, p: RigParams
-) -> DesignModel:
-    """Eq. (15)/(16) for A, b, e, c; eq. (19) for the integral extension; eq. (21) Euler.
+    alpha_p: float, alpha_m: float, omega_p: float, t_s: float, p: RigParams,
+    ops: MathOps = FLOATS,
+) -> DesignModel:  # fmt: skip
+    """Eq. (15)/(16) for A, b, e, c; eq. (19) for the integral extension; eq. (21) Euler
+    (for floats, or with ``ops`` ARRAYS for (B,) arrays: each matrix gains a leading B).
     A_d and b_d are views into A_wd and b_wd."""
-    torque_per_pa = f_c(alpha_m, p)
-    a_wd = np.array(
-        (
-            (1.0 - t_s / p.t_up_s, 0.0, 0.0),
-            (t_s * f_pump(alpha_p, omega_p, p), 1.0, 0.0),
-            (0.0, -t_s * torque_per_pa, 1.0),  # -T_s c'
-        )
-    )
-    b_wd = np.array((t_s * p.k_p_per_v / p.t_up_s, 0.0, 0.0))
-    e_d = np.array((0.0, t_s / p.c_h_m3_per_pa))
-    return DesignModel(a_wd[:2, :2], b_wd[:2], e_d, np.array((0.0, torque_per_pa)), a_wd, b_wd)
+    torque_per_pa = f_c(alpha_m, p, ops)
+    lead = np.broadcast_shapes(np.shape(alpha_p), np.shape(torque_per_pa))
+    a_wd = np.zeros((*lead, 3, 3))
+    a_wd[..., 0, 0] = 1.0 - t_s / p.t_up_s
+    a_wd[..., 1, 0] = t_s * f_pump(alpha_p, omega_p, p, ops)
+    a_wd[..., 1, 1] = a_wd[..., 2, 2] = 1.0
+    a_wd[..., 2, 1] = -t_s * torque_per_pa  # -T_s c'
+    b_wd = np.zeros((*lead, 3))
+    b_wd[..., 0] = t_s * p.k_p_per_v / p.t_up_s
+    e_d = np.zeros((*lead, 2))
+    e_d[..., 1] = t_s / p.c_h_m3_per_pa
+    c = np.zeros((*lead, 2))
+    c[..., 1] = torque_per_pa
+    return DesignModel(a_wd[..., :2, :2], b_wd[..., :2], e_d, c, a_wd, b_wd)
 
 
 def controllability_matrix(a_w: np.ndarray, b_w: np.ndarray) -> np.ndarray:
