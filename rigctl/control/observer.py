@@ -66,24 +66,36 @@ def observer_model(
     α_M = 1, ω_P >= 185 rad/s and high torque (rigctl.analysis.full_loop shows it).
     """
     alpha_p, alpha_m, _, omega_m = ops.entries(x_e[..., :4])
+    # the lags of eq. (7) over the step: 1 - e^(-T_s/T_u) (expm1: exact for small T_s too),
+    # and ∫ e^(-t/T_u) dt, which weighs the pump and motor flows' SDC into Δp
+    gain_p, gain_m = -ops.expm1(-t_s / p.t_up_s), -ops.expm1(-t_s / p.t_um_s)
+    mean_p, mean_m = p.t_up_s * gain_p, p.t_um_s * gain_m
+    f_1, f_2_ = f_pump(alpha_p, omega_p, p, ops), f_2(alpha_m, omega_m, p, ops)
     lead = x_e.shape[:-1]
-    a = np.eye(6) if not lead else np.broadcast_to(np.eye(6), (*lead, 6, 6)).copy()
-    b = np.zeros((*lead, 6, 2))
-    lags = (
-        (p.t_up_s, p.k_p_per_v, f_pump(alpha_p, omega_p, p, ops)),
-        (p.t_um_s, p.k_m_per_v, f_2(alpha_m, omega_m, p, ops)),
+    a = ops.array(
+        (
+            (1.0 - gain_p, 0.0, 0.0, 0.0, 0.0, 0.0),
+            (0.0, 1.0 - gain_m, 0.0, 0.0, 0.0, 0.0),
+            (f_1 * mean_p, f_2_ * mean_m, 1.0, 0.0, -t_s / p.c_h_m3_per_pa, 0.0),
+            (0.0, 0.0, t_s * f_3(alpha_m, p, ops), 1.0 - t_s * p.d_v_nm_s_per_rad / p.j_v_kg_m2,
+             0.0, -t_s / p.j_v_kg_m2),
+            (0.0, 0.0, 0.0, 0.0, 1.0, 0.0),
+            (0.0, 0.0, 0.0, 0.0, 0.0, 1.0),
+        ),
+        lead,
+    )  # fmt: skip
+    b = ops.array(
+        (
+            (p.k_p_per_v * gain_p, 0.0),
+            (0.0, p.k_m_per_v * gain_m),
+            # the angles' travel to k u within the step, into Δp
+            (f_1 * p.k_p_per_v * (t_s - mean_p), f_2_ * p.k_m_per_v * (t_s - mean_m)),
+            (0.0, 0.0),
+            (0.0, 0.0),
+            (0.0, 0.0),
+        ),
+        lead,
     )
-    for i, (t_u, k_u, flow_per_angle) in enumerate(lags):
-        step_gain = -ops.expm1(-t_s / t_u)  # 1 - e^(-T_s/T_u), exact for small T_s too
-        mean_state = t_u * step_gain  # ∫ e^(-t/T_u) dt over the step
-        a[..., i, i] = 1.0 - step_gain
-        b[..., i, i] = k_u * step_gain
-        a[..., 2, i] = flow_per_angle * mean_state  # ∫ f α(t) dt: the angle's decay
-        b[..., 2, i] = flow_per_angle * k_u * (t_s - mean_state)  # and its travel to k u
-    a[..., 2, 4] = -t_s / p.c_h_m3_per_pa
-    a[..., 3, 2] = t_s * f_3(alpha_m, p, ops)
-    a[..., 3, 3] -= t_s * p.d_v_nm_s_per_rad / p.j_v_kg_m2
-    a[..., 3, 5] = -t_s / p.j_v_kg_m2
     return a, b
 
 

@@ -34,6 +34,7 @@ class MathOps(NamedTuple):
     min: Callable[[Any, Any], Any]
     max: Callable[[Any, Any], Any]
     entries: Callable[[np.ndarray], Any]  # a state vector's entries: floats, or (B,) columns
+    array: Callable[[Any, tuple[int, ...]], np.ndarray]  # a vector or matrix of entries
 
 
 def sinc(x: float) -> float:
@@ -54,10 +55,25 @@ def _max_array(a: Any, b: Any) -> np.ndarray:
     return np.where(b > a, b, a)
 
 
+def _array_floats(entries: Any, lead: tuple[int, ...]) -> np.ndarray:
+    return np.array(entries)
+
+
+def _array_stacked(entries: Any, lead: tuple[int, ...]) -> np.ndarray:
+    """The vector or matrix ``entries`` (nested tuples of floats and (B,) arrays) for each
+    member: shape (*lead, n) or (*lead, n, m)."""
+    rows = entries if isinstance(entries[0], tuple) else (entries,)
+    out = np.empty((*lead, len(rows), len(rows[0])))
+    for i, row in enumerate(rows):
+        for j, value in enumerate(row):
+            out[..., i, j] = value
+    return out if rows is entries else out[..., 0, :]
+
+
 FLOATS = MathOps(math.sin, math.cos, math.tan, math.exp, math.expm1, sinc, min, max,
-                 np.ndarray.tolist)  # fmt: skip
+                 np.ndarray.tolist, _array_floats)  # fmt: skip
 ARRAYS = MathOps(np.sin, np.cos, np.tan, np.exp, np.expm1, _sinc_array, _min_array, _max_array,
-                 np.transpose)  # fmt: skip
+                 np.transpose, _array_stacked)  # fmt: skip
 
 
 def f_pump(alpha_p: float, omega_p: float, p: RigParams, ops: MathOps = FLOATS) -> float:

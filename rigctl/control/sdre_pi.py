@@ -40,18 +40,18 @@ def design_model(
     (for floats, or with ``ops`` ARRAYS for (B,) arrays: each matrix gains a leading B).
     A_d and b_d are views into A_wd and b_wd."""
     torque_per_pa = f_c(alpha_m, p, ops)
-    lead = np.broadcast_shapes(np.shape(alpha_p), np.shape(torque_per_pa))
-    a_wd = np.zeros((*lead, 3, 3))
-    a_wd[..., 0, 0] = 1.0 - t_s / p.t_up_s
-    a_wd[..., 1, 0] = t_s * f_pump(alpha_p, omega_p, p, ops)
-    a_wd[..., 1, 1] = a_wd[..., 2, 2] = 1.0
-    a_wd[..., 2, 1] = -t_s * torque_per_pa  # -T_s c'
-    b_wd = np.zeros((*lead, 3))
-    b_wd[..., 0] = t_s * p.k_p_per_v / p.t_up_s
-    e_d = np.zeros((*lead, 2))
-    e_d[..., 1] = t_s / p.c_h_m3_per_pa
-    c = np.zeros((*lead, 2))
-    c[..., 1] = torque_per_pa
+    lead = getattr(alpha_p, "shape", ())  # () for a float, (B,) for a batch
+    a_wd = ops.array(
+        (
+            (1.0 - t_s / p.t_up_s, 0.0, 0.0),
+            (t_s * f_pump(alpha_p, omega_p, p, ops), 1.0, 0.0),
+            (0.0, -t_s * torque_per_pa, 1.0),  # -T_s c'
+        ),
+        lead,
+    )
+    b_wd = ops.array((t_s * p.k_p_per_v / p.t_up_s, 0.0, 0.0), lead)
+    e_d = ops.array((0.0, t_s / p.c_h_m3_per_pa), lead)
+    c = ops.array((0.0, torque_per_pa), lead)
     return DesignModel(a_wd[..., :2, :2], b_wd[..., :2], e_d, c, a_wd, b_wd)
 
 
