@@ -39,7 +39,11 @@ import numpy as np
 
 from rigctl.control.controller import initial_estimate
 from rigctl.control.dare import BatchDareTracker
-from rigctl.control.disturbance import DisturbanceCompensator, coefficients, lumped_disturbance
+from rigctl.control.disturbance import (
+    DisturbanceCompensator,
+    compensation_coefficients,
+    lumped_disturbance,
+)
 from rigctl.control.feedforward import BentAxisFeedforward
 from rigctl.control.gain_scheduled_pi import PiTuning, gain_schedule
 from rigctl.control.lqr_pi import lqr_gain
@@ -53,7 +57,7 @@ from rigctl.control.reference import (
     stencil,
 )
 from rigctl.control.sdc import ARRAYS, f_c, f_pump
-from rigctl.control.sdre_pi import design_model
+from rigctl.control.sdre_pi import DesignModel, design_model
 from rigctl.names import ALPHA_M, ALPHA_P, DP, OMEGA_M, Q_U
 
 if TYPE_CHECKING:
@@ -264,7 +268,7 @@ class _HstLaw:
         tau_ref, (ap_ref, dp_ref, u_ref) = self._reference(torque_ref_nm, torque_per_pa, f, v,
                                                            omega_p)  # fmt: skip
         u_fb = u_ref - (k0 * (alpha_p - ap_ref) + k1 * (dp - dp_ref) + k2 * w)
-        k_v1, k_v0 = self._coefficients(a_wd, b_wd, t_s / p.c_h_m3_per_pa, torque_per_pa, k0, k1)
+        k_v1, k_v0 = self._coefficients(m, k_w[:, :2])
         u_dc = self.compensator.step(v, k_v1, k_v0)
         if self.generator is not None:  # x.T: motor_flow_change indexes x̂ by entry
             u_fb = u_fb + (k_v1 + k_v0) * motor_flow_change(tau_ref, torque_per_pa, x.T, t_s, p)
@@ -295,14 +299,14 @@ class _HstLaw:
         k_w[self._solved_at], k_w[self._fixed_at] = solved, self._fixed
         return k_w
 
-    def _coefficients(self, a_wd, b_wd, e1, c1, k0, k1):
+    def _coefficients(self, m: DesignModel, k: np.ndarray):
         """(k_v1, k_v0) of eq. (31) for the ``full`` members, zeros for the others."""
         if not self._compensated.any():
             return np.zeros(self._batch), np.zeros(self._batch)
         if self._compensated.all():
-            return _compensation(a_wd, b_wd, e1, c1, k0, k1)
+            return compensation_coefficients(m.a_d, m.b_d, m.e_d, m.c, k, ARRAYS)
         with np.errstate(all="ignore"):  # the others' coefficients are not used
-            k_v1, k_v0 = _compensation(a_wd, b_wd, e1, c1, k0, k1)
+            k_v1, k_v0 = compensation_coefficients(m.a_d, m.b_d, m.e_d, m.c, k, ARRAYS)
         return np.where(self._compensated, k_v1, 0.0), np.where(self._compensated, k_v0, 0.0)
 
     def _reference(self, torque_ref_nm: float, torque_per_pa, f, v, omega_p: float):
@@ -314,13 +318,6 @@ class _HstLaw:
         limits = rate_limits(torque_per_pa, f, omega_p, v, p, w, ARRAYS)
         shaped = ShapedReference(*self.generator.step(torque_ref_nm, *limits))
         return shaped.tau_nm, reference_state(shaped, torque_per_pa, f, self._t_s, p, ARRAYS)
-
-
-def _compensation(a_wd, b_wd, e1, c1, k0, k1):
-    """compensation_coefficients (rigctl.control.disturbance) for the design model's
-    A_d = A_wd[:2, :2], b_d, e_d = (0, e1), c = (0, c1) and k = (k0, k1)."""
-    return coefficients(a_wd[:, 0, 0], a_wd[:, 0, 1], a_wd[:, 1, 0], a_wd[:, 1, 1], b_wd[:, 0],
-                        b_wd[:, 1], 0.0, e1, 0.0, c1, k0, k1)  # fmt: skip
 
 
 def _member(p: RigParams, i: int) -> RigParams:

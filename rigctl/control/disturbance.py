@@ -31,17 +31,14 @@ def lumped_disturbance(
 
 
 def compensation_coefficients(
-    a_d: np.ndarray, b_d: np.ndarray, e_d: np.ndarray, c: np.ndarray, k: np.ndarray
-) -> tuple[float, float]:
+    a_d: np.ndarray, b_d: np.ndarray, e_d: np.ndarray, c: np.ndarray, k: np.ndarray,
+    ops: MathOps = FLOATS,
+) -> tuple[float, float]:  # fmt: skip
     """(k_V1, k_V0) of eq. (30)-(31) for A_c = A_d - b_d k' of eq. (27), in plain floats
-    (2×2 algebra, cheaper than numpy calls)."""
-    (a00, a01), (a10, a11) = a_d.tolist()
-    return coefficients(a00, a01, a10, a11, *b_d.tolist(), *e_d.tolist(), *c.tolist(),
-                        *k.tolist())  # fmt: skip
-
-
-def coefficients(a00, a01, a10, a11, b0, b1, e0, e1, c0, c1, k0, k1):
-    """Eq. (30)-(31) entry by entry, for floats or arrays of them (a batch of runs)."""
+    (2×2 algebra, cheaper than numpy calls; with ``ops`` ARRAYS, arrays (B,) of them)."""
+    (a00, a01), (a10, a11) = ops.entries(a_d)
+    (b0, b1), (e0, e1) = ops.entries(b_d), ops.entries(e_d)
+    (c0, c1), (k0, k1) = ops.entries(c), ops.entries(k)
     ac00, ac01, ac10, ac11 = a00 - b0 * k0, a01 - b0 * k1, a10 - b1 * k0, a11 - b1 * k1
     trace = ac00 + ac11
     # c'(A_c - tr(A_c) I)

@@ -33,7 +33,7 @@ class MathOps(NamedTuple):
     sinc: Callable[[Any], Any]
     min: Callable[[Any, Any], Any]
     max: Callable[[Any, Any], Any]
-    entries: Callable[[np.ndarray], Any]  # a state vector's entries: floats, or (B,) columns
+    entries: Callable[[np.ndarray], Any]  # a vector's or matrix's entries: floats, or (B,)
     array: Callable[[Any, tuple[int, ...]], np.ndarray]  # a vector or matrix of entries
 
 
@@ -55,6 +55,11 @@ def _max_array(a: Any, b: Any) -> np.ndarray:
     return np.where(b > a, b, a)
 
 
+def _entries_stacked(x: np.ndarray) -> np.ndarray:
+    """x (B, n) or (B, n, m) as its entries' (B,) arrays, nested as x[0].tolist() is."""
+    return np.moveaxis(x, 0, -1)
+
+
 def _array_floats(entries: Any, lead: tuple[int, ...]) -> np.ndarray:
     return np.array(entries)
 
@@ -73,7 +78,7 @@ def _array_stacked(entries: Any, lead: tuple[int, ...]) -> np.ndarray:
 FLOATS = MathOps(math.sin, math.cos, math.tan, math.exp, math.expm1, sinc, min, max,
                  np.ndarray.tolist, _array_floats)  # fmt: skip
 ARRAYS = MathOps(np.sin, np.cos, np.tan, np.exp, np.expm1, _sinc_array, _min_array, _max_array,
-                 np.transpose, _array_stacked)  # fmt: skip
+                 _entries_stacked, _array_stacked)  # fmt: skip
 
 
 def f_pump(alpha_p: float, omega_p: float, p: RigParams, ops: MathOps = FLOATS) -> float:
