@@ -320,7 +320,8 @@ def run_campaign(
     models = ({(i, d.index): client.submit(commission, sc, d, experiment, pure=False)
                for i, sc in enumerate(scenarios) for d in plants}
               if experiment is not None else {})  # fmt: skip
-    if runner is run_one and experiment is None:
+    batched = runner is run_one and experiment is None
+    if batched:
         workers = max(1, len(client.scheduler_info()["workers"]))
         per_scenario = math.ceil(workers / len(scenarios))
         tasks = []
@@ -333,7 +334,7 @@ def run_campaign(
                  for d in plants]  # fmt: skip
 
     def submit(i: int, sc: Scenario, names: list[str], chunk: list[Draw]) -> Any:
-        if runner is run_one and experiment is None:
+        if batched:
             return client.submit(run_batch, sc, names, chunk, [None] * len(chunk), pure=False)
         d = chunk[0]
         return client.submit(runner, sc, names[0], d, models.get((i, d.index)), pure=False)
