@@ -6,6 +6,7 @@ commands. Nothing here reads a clock or the bus: the loop passes the tick in.
 from __future__ import annotations
 
 import enum
+import math
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -74,16 +75,17 @@ class SafetyFault(RigctlError, RuntimeError):
 
 def plausibility_error(x_hat: np.ndarray, p: RigParams) -> str | None:
     """Why an estimate is outside the physical envelope (25 % beyond the rig's limits)."""
+    x = x_hat.tolist()  # plain floats: a tick's checks in a few µs, not numpy calls
+    if not all(map(math.isfinite, x)):
+        return f"estimate not finite: {x_hat}"
     span = p.omega_m_max_rad_per_s - p.omega_m_min_rad_per_s
     limits = (
-        ("α_P", x_hat[ALPHA_P], -1.25, 1.25),
-        ("α_M", x_hat[ALPHA_M], p.eps_m - 0.25, 1.25),
-        ("Δp", x_hat[DP], -1.25 * p.dp_max_pa, 1.25 * p.dp_max_pa),
-        ("ω_M", x_hat[OMEGA_M], p.omega_m_min_rad_per_s - 0.25 * span,
+        ("α_P", x[ALPHA_P], -1.25, 1.25),
+        ("α_M", x[ALPHA_M], p.eps_m - 0.25, 1.25),
+        ("Δp", x[DP], -1.25 * p.dp_max_pa, 1.25 * p.dp_max_pa),
+        ("ω_M", x[OMEGA_M], p.omega_m_min_rad_per_s - 0.25 * span,
          p.omega_m_max_rad_per_s + 0.25 * span),
     )  # fmt: skip
-    if not np.isfinite(x_hat).all():
-        return f"estimate not finite: {x_hat}"
     for name, value, lo, hi in limits:
         if not lo <= value <= hi:
             return f"estimated {name} = {value:.4g} outside [{lo:.4g}, {hi:.4g}]"
@@ -94,8 +96,7 @@ def numerical_error(out: ControlOutput, p: RigParams) -> str | None:
     """Why a tick's output must not reach the rig: an implausible estimate, or a
     non-finite command or gain."""
     error = plausibility_error(out.x_hat, p)
-    if error is None and not (np.isfinite([out.u_p_v, out.u_m_v]).all()
-                              and np.isfinite(out.k_w).all()):  # fmt: skip
+    if error is None and not all(map(math.isfinite, (out.u_p_v, out.u_m_v, *out.k_w.tolist()))):
         error = f"non-finite command or gain: u_P {out.u_p_v}, u_M {out.u_m_v}, k_w {out.k_w}"
     return error
 
