@@ -227,9 +227,8 @@ class ControlLoop:
         References, T_s [s], the ticks to run, the controller's weights, the safety
         settings (``scenario.safety``) and the rig model.
     lockstep : bool
-        Tick k starts on RIG_STATUS(k), instead of on deadlines, and its commands are
-        followed by LOCKSTEP_SYNC(k), then its heartbeat; no re-arm (the rig waits for our
-        sync).
+        Tick k starts on RIG_STATUS(k) and ends with LOCKSTEP_SYNC(k), instead of on
+        deadlines; no re-arm (the rig waits for our sync).
     wait_rearm : bool
         After a fault keep ticking in SAFE_STOP until ``rearm()`` is granted, instead of
         ending once u_P is at 0 V.
@@ -451,9 +450,9 @@ class ControlLoop:
             raise SafetyFault(Cause.NUMERICAL, error)
         self.safe_stop.plausible(float(out.x_hat[ALPHA_M]))
         self.rig.write(out.u_p_v, out.u_m_v)
-        if self.lockstep:  # the rig steps on the sync; the heartbeat goes out meanwhile
-            self.rig.sync(k)
         self.rig.heartbeat(self.state, Cause.NONE, k)
+        if self.lockstep:
+            self.rig.sync(k)
         self.safe_stop.sent(tick.u_p_sent_v)  # what went on the bus, as the DBC quantised it
         if self.keep_trace:
             self.trace.add(tick.row(), out.a_closed_loop, out.a_observer_error)
