@@ -8,6 +8,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drivers.codec import FrameCodec
 from drivers.profile import shipped_quantisers
@@ -104,6 +106,67 @@ def test_a_non_finite_command_or_gain_is_numerical(paper, output, change, text):
 def test_a_non_finite_estimate_is_named_first(paper, output):
     out = dataclasses.replace(with_x_hat(output, OMEGA_M, math.nan), u_p_v=math.nan)
     assert numerical_error(out, paper.model).startswith("estimate not finite")
+
+
+# the physical envelope of the estimate (25 % beyond the rig's limits), stated again, for
+# the generated outputs below
+def envelope_of(p):
+    span = p.omega_m_max_rad_per_s - p.omega_m_min_rad_per_s
+    return {ALPHA_P: ("α_P", -1.25, 1.25), ALPHA_M: ("α_M", p.eps_m - 0.25, 1.25),
+            DP: ("Δp", -1.25 * p.dp_max_pa, 1.25 * p.dp_max_pa),
+            OMEGA_M: ("ω_M", p.omega_m_min_rad_per_s - 0.25 * span,
+                      p.omega_m_max_rad_per_s + 0.25 * span)}  # fmt: skip
+
+
+NOT_FINITE = (math.nan, math.inf, -math.inf)
+# the output's 11 numbers: x̂ (6), u_P, u_M, k_w (3)
+POSITIONS = 11
+
+
+@st.composite
+def tick_outputs(draw, envelope):
+    """x̂, u_P, u_M and k_w: every number valid but for a few (0-3) drawn at an edge of
+    the envelope (on it, the next float beyond, 1 % beyond), far beyond, or not finite."""
+    # the envelope's four entries drawn three times as often: each has edges to find
+    weighted = (*envelope, *envelope, *range(POSITIONS))
+    faulty = set(draw(st.lists(st.sampled_from(weighted), max_size=3)))
+    values = []
+    for i in range(POSITIONS):
+        lo, hi = envelope[i][1:] if i in envelope else (-1e3, 1e3)
+        if i not in faulty:
+            values.append(draw(st.floats(lo, hi)))
+            continue
+        edges = (lo, hi, math.nextafter(lo, -math.inf), math.nextafter(hi, math.inf),
+                 lo - 0.01 * (hi - lo), hi + 0.01 * (hi - lo), -1e12, 1e12)  # fmt: skip
+        values.append(draw(st.sampled_from((*edges, *NOT_FINITE) if i in envelope
+                                           else NOT_FINITE)))  # fmt: skip
+    return np.array(values[:6]), values[6], values[7], np.array(values[8:])
+
+
+@given(st.data())
+@settings(max_examples=1500, deadline=None)
+def test_the_check_refuses_exactly_what_is_not_finite_or_outside_the_envelope(paper, output, data):
+    """Over generated estimates, commands and gains: the message gives the rule's first
+    reason, in its order: an estimate not finite, an estimate outside the envelope (the
+    first of α_P, α_M, Δp, ω_M; its edges inside), a command or gain not finite; None only
+    when none holds."""
+    envelope = envelope_of(paper.model)
+    x, u_p, u_m, k_w = data.draw(tick_outputs(envelope))
+    out = dataclasses.replace(output, x_hat=x, u_p_v=u_p, u_m_v=u_m, k_w=k_w)
+    outside = [name for index, (name, lo, hi) in envelope.items() if not lo <= x[index] <= hi]
+    if not np.isfinite(x).all():
+        expected = "estimate not finite"
+    elif outside:
+        expected = f"estimated {outside[0]} = "
+    elif not np.isfinite([u_p, u_m, *k_w]).all():
+        expected = "non-finite command or gain"
+    else:
+        expected = None
+    error = numerical_error(out, paper.model)
+    if expected is None:
+        assert error is None
+    else:
+        assert error is not None and error.startswith(expected), (error, expected)
 
 
 # ------------------------------------------------------------------ the safe-stop commands
