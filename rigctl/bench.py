@@ -8,6 +8,7 @@ Measured, in this order, on this machine (described in the output):
 - compute: the warm-started Riccati solves of eq. (23) and (41) against scipy's
   ``solve_discrete_are`` and ``control.dlqr`` on the matrices of a paper-scenario run
   (ratios and residuals), and ``control_tick`` (the whole tick's laws) p50/p99/max,
+  one tick after the other and once per period as the real-time loop runs it,
   beside plain Python of the tick's p50 timed alike (what the machine adds to any
   computation that long);
 - sim: ``rigctl sim`` of the paper scenario, in multiples of real time;
@@ -325,6 +326,10 @@ def table(results: dict) -> str:
         rows.append(("plain Python of the tick's p50 (the floor): p50 / p99 / max µs",
                      f"{t['floor_p50_us']:.0f} / {t['floor_p99_us']:.0f} / "
                      f"{t['floor_max_us']:.0f}", "the machine's floor"))  # fmt: skip
+        rows.append((f"control_tick once per {t['per_period_s'] * 1e3:g} ms: p50 / p99 µs",
+                     f"{t['per_period_p50_us']:.0f} / {t['per_period_p99_us']:.0f} "
+                     f"({t['per_period_ticks']} ticks)",
+                     "as the real-time loop runs it"))  # fmt: skip
     if "sim" in results:
         speed = results["sim"]["x_real_time"]
         rows.append(("rigctl sim, paper scenario", f"{speed:.0f}x real time", ">= 500x"))

@@ -4,11 +4,19 @@
 import dataclasses
 import json
 import math
+import time
 
 import numpy as np
 import pytest
 
-from rigctl.analysis.compute_bench import KINDS, bench_dare, bench_tick, dare_cases, work_floor
+from rigctl.analysis.compute_bench import (
+    KINDS,
+    bench_dare,
+    bench_tick,
+    dare_cases,
+    replay_ticks_us,
+    work_floor,
+)
 from rigctl.control.dare import residual
 
 
@@ -56,12 +64,45 @@ def test_bench_dare_gives_finite_positive_timings_and_small_residuals(cases):
 
 
 def test_bench_tick_over_the_replayed_run(few_ticks):
-    out = bench_tick(few_ticks)
+    out = bench_tick(few_ticks, per_period_ticks=10)
     json.dumps(out)
     assert out["ticks"] == 40 and out["cold_solves"] == 0
     assert 0 < out["p50_us"] <= out["p99_us"] <= out["max_us"] < math.inf
     assert 0 < out["cpu_p50_us"] <= out["cpu_p99_us"] <= out["cpu_max_us"] < math.inf
     assert 0 < out["floor_p50_us"] <= out["floor_p99_us"] <= out["floor_max_us"] < math.inf
+    assert out["per_period_ticks"] == 10 and out["per_period_s"] == few_ticks.t_s_s
+    assert 0 < out["per_period_p50_us"] <= out["per_period_p99_us"] < math.inf
+
+
+@pytest.mark.parametrize(("period_s", "lead_s"), [(0.0, 0.0), (0.004, 0.0), (0.004, 0.002)])
+def test_a_timed_replay_is_the_run_and_takes_its_periods(few_ticks, period_s, lead_s):
+    """Back to back, once per period, and with the second controller's warm-up tick before
+    each deadline: the replay's trace is the run's (checked inside, else RuntimeError), so
+    the warm-up never touches the controller measured; once per period, the ticks start
+    one period apart."""
+    start = time.perf_counter()
+    us = replay_ticks_us(few_ticks, 30, period_s, lead_s)
+    elapsed_s = time.perf_counter() - start
+    assert len(us) == 30 and np.all(us > 0)
+    if period_s:
+        assert elapsed_s >= 30 * period_s
+
+
+def test_a_warm_up_that_reached_the_measured_controller_would_be_caught(few_ticks, monkeypatch):
+    """The check behind the test above can fail: a warm-up tick given the measured
+    controller (one extra tick a period) makes the replay differ from the run."""
+    import rigctl.analysis.compute_bench as cb
+
+    made = []
+    real = cb.scenario_controller
+
+    def one_controller(sc):
+        made.append(made[0] if made else real(sc))
+        return made[-1]
+
+    monkeypatch.setattr(cb, "scenario_controller", one_controller)
+    with pytest.raises(RuntimeError, match="differs from the simulated run"):
+        replay_ticks_us(few_ticks, 30, 0.004, 0.002)
 
 
 def test_work_floor_is_sized_by_the_time_asked_for():
@@ -88,3 +129,14 @@ def test_a_replay_that_differs_from_the_run_is_refused(few_ticks, monkeypatch):
     monkeypatch.setattr(cb, "scenario_controller", nudged)
     with pytest.raises(RuntimeError, match="differs from the simulated run"):
         bench_tick(few_ticks)
+
+
+def test_the_bench_table_shows_the_tick_back_to_back_and_once_per_period(few_ticks, cases):
+    from rigctl import bench
+
+    compute = {"dare": bench_dare(cases, repeats=1),
+               "tick": bench_tick(few_ticks, per_period_ticks=5)}  # fmt: skip
+    text = bench.table({"compute": compute})
+    assert "control_tick p50 / p99 / max µs" in text
+    assert f"control_tick once per {few_ticks.t_s_s * 1e3:g} ms: p50 / p99 µs" in text
+    assert "(5 ticks)" in text

@@ -22,6 +22,7 @@ This module runs the simulation, so it sits in the application layer
 
 from __future__ import annotations
 
+import functools
 import gc
 import os
 import time
@@ -92,27 +93,45 @@ def _trackers(ctrl: Controller) -> Iterator[tuple[str, object]]:
 
 
 def _replay(
-    sc: Scenario, setup: Callable[[Controller], None] = lambda ctrl: None
+    sc: Scenario,
+    setup: Callable[[Controller], None] = lambda ctrl: None,
+    *,
+    period_s: float = 0.0,
+    warm_lead_s: float = 0.0,
+    ticks: int | None = None,
 ) -> tuple[list[int], list[int]]:
-    """Feed the samples of a simulated run of ``sc`` to a fresh controller of ``sc``,
-    prepared by ``setup``, with the heap collected and frozen (as the runtime's loop does
-    after its warm-up); returns the wall and the thread CPU nanoseconds of each tick:
-    ``control_tick`` and the commands quantised as the bus carries them. Raises
-    RuntimeError if the replay's trace differs from the run's."""
+    """Feed the samples of a simulated run of ``sc`` (its first ``ticks``, all by default)
+    to a fresh controller of ``sc``, prepared by ``setup``, with the heap collected and
+    frozen (as the runtime's loop does after its warm-up); returns the wall and the thread
+    CPU nanoseconds of each tick: ``control_tick`` and the commands quantised as the bus
+    carries them. Raises RuntimeError if the replay's trace differs from the run's.
+
+    ``period_s`` > 0: tick k starts at its deadline k·``period_s`` from the start, sleeping
+    until then, as the real-time loop runs it (0: one tick after the other). With
+    ``warm_lead_s`` > 0 as well, a second controller ticks the previous tick's samples that
+    long before each deadline, then the replay spins to it: the same code on the same data
+    one tick behind, so the caches hold the tick's code when it starts."""
     run = simulate(sc)
     columns = ("dp_meas_pa", "omega_m_meas_rad_per_s", "omega_p_meas_rad_per_s")
     samples = [Measurements(*m) for m in zip(*(run.column(c).tolist() for c in columns),
-                                             strict=True)]  # fmt: skip
+                                             strict=True)][:ticks]  # fmt: skip
     ctrl = scenario_controller(sc)
     setup(ctrl)
+    shadow = scenario_controller(sc) if period_s > 0.0 and warm_lead_s > 0.0 else None
     rows = np.empty((len(samples), len(CONTROL_COLUMNS)))
     wall: list[int] = []
     cpu: list[int] = []
     clock, cpu_clock = time.perf_counter_ns, time.thread_time_ns
+    start = time.perf_counter() + period_s
     gc.collect()
     gc.freeze()
     try:
         for k, measured in enumerate(samples):
+            if period_s > 0.0:
+                warm = None
+                if shadow is not None and k > 0:
+                    warm = functools.partial(control_tick, shadow, sc, k - 1, samples[k - 1])
+                _await_deadline(start + k * period_s, warm_lead_s, warm)
             c0 = cpu_clock()
             t0 = clock()
             tick = control_tick(ctrl, sc, k, measured)
@@ -123,9 +142,31 @@ def _replay(
             rows[k] = tick.row()
     finally:
         gc.unfreeze()
-    if not np.array_equal(rows, run.trace[:, : len(CONTROL_COLUMNS)], equal_nan=True):
+    if not np.array_equal(rows, run.trace[: len(samples), : len(CONTROL_COLUMNS)],
+                          equal_nan=True):  # fmt: skip
         raise RuntimeError(f"{sc.name}: the replay's trace differs from the simulated run's")
     return wall, cpu
+
+
+def _await_deadline(deadline_s: float, warm_lead_s: float, warm: Callable[[], Any] | None) -> None:
+    """Sleep until ``deadline_s`` (time.perf_counter); with ``warm``, sleep until
+    ``warm_lead_s`` before it, call it, then spin to the deadline."""
+    if warm is None:
+        time.sleep(max(0.0, deadline_s - time.perf_counter()))
+        return
+    time.sleep(max(0.0, deadline_s - warm_lead_s - time.perf_counter()))
+    warm()
+    while time.perf_counter() < deadline_s:
+        pass
+
+
+def replay_ticks_us(
+    sc: Scenario, ticks: int, period_s: float = 0.0, warm_lead_s: float = 0.0
+) -> np.ndarray:
+    """µs of each of the first ``ticks`` ticks of ``sc``'s run replayed as :func:`_replay`
+    does with ``period_s`` and ``warm_lead_s`` (scripts/tick_warmth.py)."""
+    wall, _ = _replay(sc, period_s=period_s, warm_lead_s=warm_lead_s, ticks=ticks)
+    return np.array(wall, dtype=float) / 1e3
 
 
 def dare_cases(scenario: Scenario) -> list[DareCase]:
@@ -226,18 +267,30 @@ def bench_dare(cases: list[DareCase], repeats: int = 5) -> dict[str, dict[str, A
     return out
 
 
-def bench_tick(scenario: Scenario) -> dict[str, Any]:
+# ticks of the once-per-period replay: 10 s of the paper scenario's 50 ms ticks
+PER_PERIOD_TICKS = 200
+
+
+def bench_tick(scenario: Scenario, per_period_ticks: int = PER_PERIOD_TICKS) -> dict[str, Any]:
     """p50, p99 and max µs of ``control_tick`` (the references, the controller's step, the
     commands quantised for the bus) on every tick of a simulated run of ``scenario``,
-    replayed on a fresh controller: wall time (``perf_counter_ns``), and the thread's CPU
-    time (``thread_time_ns``), which leaves out the time the process was preempted and
-    so tells the tick's compute from the machine's other load. Also the ticks, and the
-    warm starts the controller had to solve cold. ``floor_*``: :func:`work_floor` of the
-    tick's p50, this machine's p99 and max for a computation that long."""
+    replayed on a fresh controller one tick after the other: wall time
+    (``perf_counter_ns``), and the thread's CPU time (``thread_time_ns``), which leaves out
+    the time the process was preempted and so tells the tick's compute from the machine's
+    other load. Also the ticks, and the warm starts the controller had to solve cold.
+    ``floor_*``: :func:`work_floor` of the tick's p50, this machine's p99 and max for a
+    computation that long. ``per_period_*``: p50 and p99 µs of the first
+    ``per_period_ticks`` ticks replayed once per T_s, sleeping in between, as the
+    real-time loop runs them (a tick after a sleep finds less of its code in the caches)."""
     held: list[Controller] = []
     wall, cpu = (np.array(ns, dtype=float) / 1e3 for ns in _replay(scenario, held.append))
     floor = work_floor(float(np.median(wall)), len(wall))
+    per_period = replay_ticks_us(scenario, per_period_ticks, period_s=scenario.t_s_s)
     return {
+        "per_period_s": scenario.t_s_s,
+        "per_period_ticks": len(per_period),
+        "per_period_p50_us": float(np.median(per_period)),
+        "per_period_p99_us": float(np.percentile(per_period, 99)),
         "ticks": len(wall),
         "p50_us": float(np.median(wall)),
         "p99_us": float(np.percentile(wall, 99)),
