@@ -35,7 +35,7 @@ import numpy as np
 from rigctl.control.dare import DareSolution, DareTracker, residual, solve_dare
 from rigctl.control.tick import control_tick, scenario_controller
 from rigctl.names import CONTROL_COLUMNS, Measurements
-from rigctl.sim import simulate
+from rigctl.sim import SimResult, simulate
 
 if TYPE_CHECKING:
     from rigctl.control.registry import Controller
@@ -92,6 +92,14 @@ def _trackers(ctrl: Controller) -> Iterator[tuple[str, object]]:
             yield kind, owner
 
 
+@functools.lru_cache(maxsize=1)
+def _simulated(sc: Scenario) -> SimResult:
+    """The scenario's simulated run, the last one kept: dare_cases and bench_tick's two
+    replays (and tick_warmth.py's, round after round) read the same run; nothing here
+    changes it."""
+    return simulate(sc)
+
+
 def _replay(
     sc: Scenario,
     setup: Callable[[Controller], None] = lambda ctrl: None,
@@ -111,7 +119,7 @@ def _replay(
     ``warm_lead_s`` > 0 as well, a second controller ticks the previous tick's samples that
     long before each deadline, then the replay spins to it: the same code on the same data
     one tick behind, so the caches hold the tick's code when it starts."""
-    run = simulate(sc)
+    run = _simulated(sc)
     columns = ("dp_meas_pa", "omega_m_meas_rad_per_s", "omega_p_meas_rad_per_s")
     samples = [Measurements(*m) for m in zip(*(run.column(c).tolist() for c in columns),
                                              strict=True)][:ticks]  # fmt: skip
