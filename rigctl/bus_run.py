@@ -18,6 +18,7 @@ from rigctl import preflight
 from rigctl.cli_common import write_output
 from rigctl.errors import EXIT_OUTPUT, RigctlError
 from rigctl.runtime.loop import DEFAULT_SPIN_S, MAX_SPIN_SHARE
+from rigctl.runtime.realtime import LOCKSTEP_SPIN_S
 from rigctl.telemetry.sinks import add_telemetry_arguments
 
 if TYPE_CHECKING:
@@ -37,10 +38,10 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
                    default=10.0, help="s to wait for the rig")  # fmt: skip
     p.add_argument("--cpu", type=preflight.cpu_index, help="pin the loop to this CPU")
     p.add_argument("--spin-us", type=preflight.microseconds(1e4),
-                   default=DEFAULT_SPIN_S * 1e6,
-                   help="real time: µs before each deadline spent polling instead of "
-                        f"sleeping (default {DEFAULT_SPIN_S * 1e6:g}; at most "
-                        f"{MAX_SPIN_SHARE * 100:g}%% of T_s)")  # fmt: skip
+                   help="µs spent polling the bus instead of sleeping: in real time before "
+                        f"each deadline (default {DEFAULT_SPIN_S * 1e6:g}; at most "
+                        f"{MAX_SPIN_SHARE * 100:g}%% of T_s), in lockstep after each sync "
+                        f"(default {LOCKSTEP_SPIN_S * 1e6:g})")  # fmt: skip
     p.add_argument("--profile", type=Path, metavar="TOML",
                    help="the rig's frame layout: which DBC message and signal carries each "
                         "signal, units, integrity checks (configs/profiles/*.toml; default: "
@@ -71,7 +72,7 @@ def run_on_bus(
     import os
 
     from drivers.bus import BusConfigError, open_bus
-    from rigctl.runtime.loop import ControlLoop, realtime_setup, spin_time_s
+    from rigctl.runtime.loop import ControlLoop, loop_spin_s, realtime_setup
     from rigctl.runtime.rig_io import RigInterface
     from rigctl.runtime.signals import RearmRequest, StopRequest
     from rigctl.telemetry.sinks import open_sink
@@ -101,7 +102,8 @@ def run_on_bus(
             from rigctl.telemetry.rerun_link import parse_rerun_mode
 
             print(f"rigctl: connect a viewer: .venv/bin/rerun {parse_rerun_mode(args.rerun).url}")
-    spin_s = 0.0 if args.lockstep else spin_time_s(scenario.t_s_s, args.spin_us * 1e-6)
+    spin_s = loop_spin_s(scenario.t_s_s, args.lockstep,
+                         None if args.spin_us is None else args.spin_us * 1e-6)  # fmt: skip
     loop = ControlLoop(RigInterface(bus, codec), scenario, sink=sink, lockstep=args.lockstep,
                        wait_rearm=wait_rearm, keep_trace=args.trace is not None,
                        rig_timeout_s=args.rig_timeout, spin_s=spin_s, controller=controller,

@@ -31,7 +31,6 @@ from rigctl.identify.cli import register as register_identify
 from rigctl.jog import register as register_jog
 from rigctl.params import CONFIG_DIR, ConfigError
 from rigctl.replay import register_replay
-from rigctl.runtime.loop import DEFAULT_SPIN_S
 from rigctl.runtime.signals import die_with_parent
 from rigctl.telemetry.sinks import add_telemetry_arguments
 
@@ -224,7 +223,7 @@ def _demo(args: argparse.Namespace) -> int:
     try:
         args.trace = args.report = args.dbc = None
         args.wait_rearm, args.rig_timeout, args.cpu = False, 30.0, None
-        args.spin_us = DEFAULT_SPIN_S * 1e6
+        args.spin_us = None  # the mode's default
         args.require_certificate = args.allow_uncertified = False
         return _run(args)
     finally:

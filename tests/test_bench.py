@@ -64,12 +64,45 @@ def test_poll_sleeps_until_the_spin_then_polls_without_waiting(spin_s):
     assert clock.now_s >= 0.05
 
 
+@pytest.mark.parametrize("spin_s", [0.0, 2e-3])
+def test_lockstep_polls_for_the_rigs_tick_without_waiting_for_the_spin(paper, spin_s):
+    """In lockstep the rig answers within about a millisecond: the first spin_s after
+    the sync are polled, then each wait is a sleep of up to WAIT_SLICE_S."""
+    from rigctl.runtime.loop import WAIT_SLICE_S, ControlLoop
+    from rigctl.runtime.safety import SafetyFault
+
+    clock = StepClock()
+    bus = SilentBus(clock)
+    loop = ControlLoop(RigInterface(bus, clock=clock), paper, lockstep=True, spin_s=spin_s,
+                       rig_timeout_s=0.2)  # fmt: skip
+    with pytest.raises(SafetyFault, match=r"no samples of tick 1 within 0\.2 s"):
+        loop._await_rig_tick(1, stop=lambda: False)
+    polls = next(i for i, t in enumerate(bus.timeouts) if t > 0.0)
+    assert polls == pytest.approx(spin_s / 1e-6, abs=2)
+    waits = [t for t in bus.timeouts[polls:] if t > 0.0]
+    assert waits[0] == pytest.approx(WAIT_SLICE_S) and sum(waits) >= 0.2 - spin_s
+
+
+def test_the_spin_is_the_modes_unless_given(paper):
+    from rigctl.runtime.loop import DEFAULT_SPIN_S, loop_spin_s
+    from rigctl.runtime.realtime import LOCKSTEP_SPIN_S
+
+    assert loop_spin_s(paper.t_s_s, lockstep=False) == DEFAULT_SPIN_S
+    assert loop_spin_s(paper.t_s_s, lockstep=True) == LOCKSTEP_SPIN_S
+    assert loop_spin_s(1e-3, lockstep=False, spin_s=5e-4) == pytest.approx(1e-4)
+    assert loop_spin_s(1e-3, lockstep=True, spin_s=5e-3) == 5e-3  # lockstep has no period
+    assert loop_spin_s(paper.t_s_s, lockstep=True, spin_s=0.0) == 0.0
+
+
 def test_the_loop_refuses_a_spin_of_a_period_or_more(paper):
     from rigctl.runtime.loop import ControlLoop
 
     clock = StepClock()
     with pytest.raises(ValueError, match="spin"):
         ControlLoop(RigInterface(SilentBus(clock), clock=clock), paper, spin_s=paper.t_s_s)
+    with pytest.raises(ValueError, match="spin"):  # lockstep: no period, a bound of its own
+        ControlLoop(RigInterface(SilentBus(clock), clock=clock), paper, lockstep=True,
+                    spin_s=0.011)  # fmt: skip
 
 
 LOCKED_THREAD = """

@@ -17,11 +17,20 @@ from virtual_rig.nodes import VirtualRig
 _channels = itertools.count()
 
 
-def lockstep_rig(scenario, **timeouts):
-    """A lockstep rig thread on a fresh virtual channel; its end: (error, seconds run)."""
+def lockstep_rig(scenario, timeouts_asked: list | None = None, **timeouts):
+    """A lockstep rig thread on a fresh virtual channel; its end: (error, seconds run).
+    With ``timeouts_asked``, the timeout of each of the rig's receives is appended to it."""
     channel = f"rigctl-rig-end-{next(_channels)}"
     rig_bus = can.Bus(interface="virtual", channel=channel)
     ended: dict = {}
+    if timeouts_asked is not None:
+        receive = rig_bus.recv
+
+        def recorded(timeout=None):
+            timeouts_asked.append(timeout)
+            return receive(timeout=timeout)
+
+        rig_bus.recv = recorded
 
     def run() -> None:
         start = time.monotonic()
@@ -73,3 +82,23 @@ def test_a_faults_first_action_is_logged_on_the_scenario_clock(caplog, now_s):
     finally:
         bus.shutdown()
     assert [r.getMessage() for r in caplog.records] == [f"fault drop active from {now_s:.3f} s"]
+
+
+@pytest.mark.parametrize("spin_s", [0.0, 0.05])
+def test_after_a_frame_the_rig_polls_without_waiting_for_its_spin(paper, spin_s):
+    """`virtual-rig --lockstep --spin-us`: the controller's next frame comes within about
+    a millisecond, and a rig that sleeps for it wakes later than one already running."""
+    timeouts: list[float] = []
+    thread, channel, ended = lockstep_rig(paper, timeouts, silence_timeout_s=0.3, spin_s=spin_s)
+    thread.start()
+    controller = can.Bus(interface="virtual", channel=channel)
+    try:
+        controller.send(FrameCodec().encode("LOCKSTEP_SYNC", {"SYNC_TICK": SYNC_HELLO}))
+        thread.join(10)
+    finally:
+        controller.shutdown()
+    assert ended["error"] == "lockstep: no frame from the controller for 0.3 s at tick 0"
+    waits = [t for t in timeouts if t > 0.0]
+    assert waits and all(t == 0.05 for t in waits)  # after the spin, 50 ms waits as before
+    polls = len(timeouts) - len(waits)
+    assert polls > 0 if spin_s > 0.0 else polls == 0

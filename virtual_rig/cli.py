@@ -15,7 +15,7 @@ from rigctl import preflight
 from rigctl.cli_common import add_version, plain_help, run_command, write_output
 from rigctl.errors import EXIT_OUTPUT, RigctlError
 from rigctl.params import MAX_DURATION_S, ConfigError, Fault, Scenario
-from rigctl.runtime.realtime import hold_wakeup_latency
+from rigctl.runtime.realtime import LOCKSTEP_SPIN_S, hold_wakeup_latency
 from rigctl.runtime.signals import StopRequest
 from rigctl.telemetry.queue import TelemetryError
 from rigctl.telemetry.rerun_options import add_rerun_arguments, open_rig_truth
@@ -49,6 +49,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="advance on LOCKSTEP_SYNC; end with the controller (its SAFE_STOP "
                              f"heartbeat), or {LOCKSTEP_SILENCE_TIMEOUT_S:g} s after its last "
                              f"frame ({LOCKSTEP_START_TIMEOUT_S:g} s for its first)")  # fmt: skip
+    parser.add_argument("--spin-us", type=preflight.microseconds(1e4),
+                        default=LOCKSTEP_SPIN_S * 1e6,
+                        help="lockstep: µs after each of the controller's frames spent "
+                             "polling the bus instead of sleeping (default "
+                             f"{LOCKSTEP_SPIN_S * 1e6:g})")  # fmt: skip
     parser.add_argument("--duration", type=preflight.seconds(0.0, MAX_DURATION_S),
                         help="real time: stop after this many s")  # fmt: skip
     parser.add_argument("--trace", type=Path, help="write the plant's truth here (.npz)")
@@ -101,7 +106,7 @@ def _run(args: argparse.Namespace) -> int:
     code = 0
     try:
         if args.lockstep:
-            rig.run_lockstep(stop=stop)
+            rig.run_lockstep(stop=stop, spin_s=args.spin_us * 1e-6)
         else:
             rig.run_realtime(args.duration, stop=stop)
     except (TimeoutError, LinkError) as exc:

@@ -344,6 +344,7 @@ class VirtualRig:
         stop=lambda: False,
         start_timeout_s: float = LOCKSTEP_START_TIMEOUT_S,
         silence_timeout_s: float = LOCKSTEP_SILENCE_TIMEOUT_S,
+        spin_s: float = 0.0,
     ) -> None:
         """One T_s per LOCKSTEP_SYNC, until the scenario's last tick, the controller's
         SAFE_STOP heartbeat (it has left the loop) or ``stop()``. TimeoutError when no frame
@@ -353,6 +354,10 @@ class VirtualRig:
         Each tick's samples are followed by RIG_STATUS(tick), which tells the controller
         that the samples of that tick are complete. Tick 0's samples go out on request
         (SYNC_HELLO), as often as asked, without a new noise draw.
+
+        For ``spin_s`` after each frame the bus is polled without sleeping: the
+        controller's next comes within about a millisecond (only for a process of its
+        own: a spinning thread holds the GIL that a controller in the same process needs).
         """
         sc = self.scenario
         self.faults.stop = stop
@@ -361,7 +366,7 @@ class VirtualRig:
         self.log.record(0, plant_row(self.plant, omega_p), self._applied())
         last_heard, timeout_s = time.monotonic(), start_timeout_s
         while k < sc.ticks and not stop():
-            msg = self.bus.recv(timeout=0.05)
+            msg = self._recv_lockstep(spin_until_s=last_heard + spin_s)
             self.faults.restore_link()
             if msg is None:
                 if time.monotonic() - last_heard > timeout_s:
@@ -391,6 +396,14 @@ class VirtualRig:
                     self.faults.tick(k * sc.t_s_s)
                     self._publish(omega_p, k * sc.t_s_s)
                     self._status(k)
+
+    def _recv_lockstep(self, spin_until_s: float) -> can.Message | None:
+        """The next frame: polled for until the monotonic ``spin_until_s``, then waited
+        for up to 50 ms."""
+        while time.monotonic() < spin_until_s:
+            if (msg := self.bus.recv(timeout=0.0)) is not None:
+                return msg
+        return self.bus.recv(timeout=0.05)
 
 
 def _stalled(

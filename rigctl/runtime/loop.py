@@ -44,7 +44,7 @@ from rigctl.control.tick import (
 from rigctl.names import ALPHA_M, CONTROL_COLUMNS, Measurements
 from rigctl.params import Scenario
 from rigctl.runtime.monitor import MonitorLimits, SensorMonitor
-from rigctl.runtime.realtime import hold_wakeup_latency
+from rigctl.runtime.realtime import LOCKSTEP_SPIN_S, hold_wakeup_latency
 from rigctl.runtime.rig_io import BusError, RigInterface, sensor_specs
 from rigctl.runtime.safety import (
     Cause,
@@ -196,10 +196,22 @@ DEFAULT_SPIN_S = 500e-6
 MAX_SPIN_SHARE = 0.1
 
 
+# a longer lockstep spin only burns CPU: the other side answers within a few ms or is stuck
+MAX_LOCKSTEP_SPIN_S = 0.01
+
+
 def spin_time_s(t_s_s: float, spin_s: float = DEFAULT_SPIN_S) -> float:
     """The real-time loop's spin at the end of each period T_s: ``spin_s``, at most
     MAX_SPIN_SHARE of T_s."""
     return min(spin_s, MAX_SPIN_SHARE * t_s_s)
+
+
+def loop_spin_s(t_s_s: float, lockstep: bool, spin_s: float | None = None) -> float:
+    """ControlLoop's ``spin_s`` for a loop in a process of its own: ``spin_s`` or the
+    mode's default (DEFAULT_SPIN_S, LOCKSTEP_SPIN_S); in real time by spin_time_s."""
+    if lockstep:
+        return LOCKSTEP_SPIN_S if spin_s is None else spin_s
+    return spin_time_s(t_s_s, DEFAULT_SPIN_S if spin_s is None else spin_s)
 
 
 # longest single wait: a stop request is honoured within it even when no frame arrives
@@ -242,6 +254,9 @@ class ControlLoop:
     spin_s : float
         Real time: the last ``spin_s`` [s] before each deadline are spent polling the bus
         without sleeping, so the tick starts within microseconds of it (0: sleep until it).
+        Lockstep: the first ``spin_s`` after each sync, while the rig computes its tick
+        (at most MAX_LOCKSTEP_SPIN_S). Only for a process of its own: a spinning thread
+        holds the GIL that a rig in the same process needs.
     controller : Controller, optional
         Instead of the scenario's (rigctl.control.registry): e.g. a jog's sequence player
         (rigctl.control.jog); not with ``wait_rearm``.
@@ -285,7 +300,9 @@ class ControlLoop:
             raise ValueError("a given controller cannot be re-armed (it is not the scenario's)")
         if not (math.isfinite(rig_timeout_s) and rig_timeout_s > 0.0):
             raise ValueError(f"rig timeout {rig_timeout_s!r} s: must be finite and > 0")
-        if not (0.0 <= spin_s < scenario.t_s_s):
+        if lockstep and not (0.0 <= spin_s <= MAX_LOCKSTEP_SPIN_S):
+            raise ValueError(f"spin {spin_s!r} s: must be in [0, {MAX_LOCKSTEP_SPIN_S:g}] s")
+        if not lockstep and not (0.0 <= spin_s < scenario.t_s_s):
             raise ValueError(f"spin {spin_s!r} s: must be >= 0 and below T_s {scenario.t_s_s} s")
         self.spin_s = spin_s
         self.rig = rig
@@ -558,6 +575,9 @@ class ControlLoop:
     def _await_rig_tick(self, k: int, stop: Callable[[], bool]) -> None:
         """Lockstep: until RIG_STATUS(k) or a stop request; a heartbeat each 0.5 s meanwhile
         shows we are alive and finds a bus that has gone away."""
+        if self.spin_s > 0.0:
+            self.rig.poll(until_s=self.clock() + self.spin_s, spin_s=self.spin_s,
+                          done=lambda: stop() or self.rig.rig_tick == k)  # fmt: skip
         give_up = self.clock() + self.rig_timeout_s
         next_heartbeat = self.clock() + LOCKSTEP_HEARTBEAT_S
         while self.rig.rig_tick != k and not stop():

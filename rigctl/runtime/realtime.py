@@ -5,6 +5,12 @@ from __future__ import annotations
 import os
 import sys
 
+# In lockstep each side waits for the other's frames, about a millisecond a tick here: for
+# this long after a frame each polls the bus without sleeping. A vCPU that halts in the wait
+# resumes slower (and the waker waits on the host); both spinning took the paper scenario's
+# median from 43 to 54x real time in one run of 8 alternations (session 18).
+LOCKSTEP_SPIN_S = 2e-3
+
 _LATENCY_REQUESTS: list[int] = []  # open PM QoS requests: closing one withdraws it
 
 
