@@ -83,6 +83,49 @@ def test_lockstep_polls_for_the_rigs_tick_without_waiting_for_the_spin(paper, sp
     assert waits[0] == pytest.approx(WAIT_SLICE_S) and sum(waits) >= 0.2 - spin_s
 
 
+class LateRig(SilentBus):
+    """Answers each receive with RIG_STATUS(tick) once ``answers_after_s[tick]`` have
+    passed on the clock since ``synced_s``."""
+
+    def __init__(self, clock: StepClock, answers_after_s: list[float]):
+        super().__init__(clock)
+        from drivers.codec import FrameCodec
+
+        self.frames, self.answers_after_s, self.synced_s, self.tick = (
+            FrameCodec(),
+            answers_after_s,
+            0.0,
+            0,
+        )
+
+    def recv(self, timeout=None):
+        due_s = self.synced_s + self.answers_after_s[self.tick]
+        if due_s > self.clock.now_s + timeout:
+            return super().recv(timeout)
+        self.timeouts.append(timeout)
+        self.clock.now_s = max(self.clock.now_s, due_s)
+        return self.frames.encode("RIG_STATUS", {"RIG_TICK": self.tick, "RIG_VALVES_NEUTRAL": 0,
+                                                  "RIG_FAULT_ACTIVE": 0})  # fmt: skip
+
+
+def test_lockstep_spins_only_while_the_rig_answers_within_the_spin(paper):
+    """A rig that took longer than the spin to answer (a slow guest, a crowded machine)
+    is waited for asleep at the next tick, and spun for again once it answers in time."""
+    from rigctl.runtime.loop import ControlLoop
+
+    clock = StepClock()
+    answers_after_s = [1e-3, 5e-3, 1e-3, 1e-3, 1e-3]  # the spin: 2 ms
+    bus = LateRig(clock, answers_after_s)
+    loop = ControlLoop(RigInterface(bus, clock=clock), paper, lockstep=True, spin_s=2e-3)
+    spun = []
+    for k in range(len(answers_after_s)):
+        bus.tick, bus.synced_s, asked = k, clock.now_s, len(bus.timeouts)
+        loop._await_rig_tick(k, stop=lambda: False)
+        assert loop.rig.rig_tick == k
+        spun.append(bus.timeouts[asked] == 0.0)
+    assert spun == [True, True, False, True, True]
+
+
 def test_the_spin_is_the_modes_unless_given(paper):
     from rigctl.runtime.loop import DEFAULT_SPIN_S, loop_spin_s
     from rigctl.runtime.realtime import LOCKSTEP_SPIN_S

@@ -102,3 +102,47 @@ def test_after_a_frame_the_rig_polls_without_waiting_for_its_spin(paper, spin_s)
     assert waits and all(t == 0.05 for t in waits)  # after the spin, 50 ms waits as before
     polls = len(timeouts) - len(waits)
     assert polls > 0 if spin_s > 0.0 else polls == 0
+
+
+class ScriptedController:
+    """The controller's frames at set times of a clock that each receive moves on; the
+    timeout of the rig's first receive after each frame is kept."""
+
+    channel_info = "scripted controller"
+
+    def __init__(self, frames_at_s: list[float]):
+        self.now_s = 0.0
+        self.frames_at_s = list(frames_at_s)
+        self.first_after_frame: list[float] = []
+        self._just_delivered = False
+        self.codec = FrameCodec()
+
+    def monotonic(self) -> float:
+        return self.now_s
+
+    def send(self, msg, timeout=None) -> None:
+        pass
+
+    def recv(self, timeout=None):
+        if self._just_delivered:
+            self.first_after_frame.append(timeout)
+            self._just_delivered = False
+        if self.frames_at_s and self.frames_at_s[0] <= self.now_s + timeout:
+            self.now_s = max(self.now_s, self.frames_at_s.pop(0))
+            self._just_delivered = True
+            return self.codec.encode("LOCKSTEP_SYNC", {"SYNC_TICK": SYNC_HELLO})
+        self.now_s += max(timeout, 1e-6)
+        return None
+
+    def shutdown(self) -> None:
+        pass
+
+
+def test_the_rig_spins_only_after_a_frame_that_came_within_the_spin(paper, monkeypatch):
+    """A frame long after the one before (a slow guest, a crowded machine) is followed by a
+    sleep, not a spin; frames in quick succession by a spin again."""
+    bus = ScriptedController([0.001, 0.5, 0.502])  # the spin: 10 ms
+    monkeypatch.setattr("virtual_rig.nodes.time", bus)
+    with pytest.raises(TimeoutError, match=r"no frame from the controller for 1 s"):
+        VirtualRig(bus, paper).run_lockstep(silence_timeout_s=1.0, spin_s=0.01)
+    assert bus.first_after_frame == [0.0, 0.05, 0.0]

@@ -355,9 +355,11 @@ class VirtualRig:
         that the samples of that tick are complete. Tick 0's samples go out on request
         (SYNC_HELLO), as often as asked, without a new noise draw.
 
-        For ``spin_s`` after each frame the bus is polled without sleeping: the
-        controller's next comes within about a millisecond (only for a process of its
-        own: a spinning thread holds the GIL that a controller in the same process needs).
+        For ``spin_s`` after each frame the bus is polled without sleeping, if the last
+        frame came within it: the controller's next comes within about a millisecond,
+        unless the machine is slow or crowded, where a spin only takes the CPU the
+        controller needs (only for a process of its own: a spinning thread holds the GIL
+        that a controller in the same process needs).
         """
         sc = self.scenario
         self.faults.stop = stop
@@ -365,14 +367,16 @@ class VirtualRig:
         omega_p = sc.omega_p_rad_per_s(0.0)
         self.log.record(0, plant_row(self.plant, omega_p), self._applied())
         last_heard, timeout_s = time.monotonic(), start_timeout_s
+        spin_pays = True  # the last frame came within spin_s of the one before
         while k < sc.ticks and not stop():
-            msg = self._recv_lockstep(spin_until_s=last_heard + spin_s)
+            msg = self._recv_lockstep(spin_until_s=last_heard + spin_s if spin_pays else 0.0)
             self.faults.restore_link()
             if msg is None:
                 if time.monotonic() - last_heard > timeout_s:
                     raise TimeoutError(f"lockstep: no frame from the controller for "
                                        f"{timeout_s:g} s at tick {k}")  # fmt: skip
                 continue
+            spin_pays = time.monotonic() - last_heard <= spin_s
             last_heard, timeout_s = time.monotonic(), silence_timeout_s
             # In lockstep, amplifier time is tick time: a command is valid for its tick.
             frame = self._handle(msg, k * sc.t_s_s)

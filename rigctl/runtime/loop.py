@@ -255,8 +255,9 @@ class ControlLoop:
         Real time: the last ``spin_s`` [s] before each deadline are spent polling the bus
         without sleeping, so the tick starts within microseconds of it (0: sleep until it).
         Lockstep: the first ``spin_s`` after each sync, while the rig computes its tick
-        (at most MAX_LOCKSTEP_SPIN_S). Only for a process of its own: a spinning thread
-        holds the GIL that a rig in the same process needs.
+        (at most MAX_LOCKSTEP_SPIN_S), if the rig's last answer came within it: in a slow
+        guest or on a crowded machine a spin only takes the CPU the rig needs. Only for a
+        process of its own: a spinning thread holds the GIL that a rig in it needs.
     controller : Controller, optional
         Instead of the scenario's (rigctl.control.registry): e.g. a jog's sequence player
         (rigctl.control.jog); not with ``wait_rearm``.
@@ -305,6 +306,7 @@ class ControlLoop:
         if not lockstep and not (0.0 <= spin_s < scenario.t_s_s):
             raise ValueError(f"spin {spin_s!r} s: must be >= 0 and below T_s {scenario.t_s_s} s")
         self.spin_s = spin_s
+        self._spin_pays = True  # lockstep: the rig's last answer came within spin_s
         self.rig = rig
         self.scenario = scenario
         self.lockstep = lockstep
@@ -575,8 +577,9 @@ class ControlLoop:
     def _await_rig_tick(self, k: int, stop: Callable[[], bool]) -> None:
         """Lockstep: until RIG_STATUS(k) or a stop request; a heartbeat each 0.5 s meanwhile
         shows we are alive and finds a bus that has gone away."""
-        if self.spin_s > 0.0:
-            self.rig.poll(until_s=self.clock() + self.spin_s, spin_s=self.spin_s,
+        synced = self.clock()
+        if self.spin_s > 0.0 and self._spin_pays:
+            self.rig.poll(until_s=synced + self.spin_s, spin_s=self.spin_s,
                           done=lambda: stop() or self.rig.rig_tick == k)  # fmt: skip
         give_up = self.clock() + self.rig_timeout_s
         next_heartbeat = self.clock() + LOCKSTEP_HEARTBEAT_S
@@ -590,6 +593,7 @@ class ControlLoop:
             if self.rig.rig_tick != k and self.clock() >= next_heartbeat:
                 self.rig.heartbeat(self.state, self.cause, k)
                 next_heartbeat += LOCKSTEP_HEARTBEAT_S
+        self._spin_pays = self.clock() - synced <= self.spin_s
 
     # ----------------------------------------------------------------- state
 

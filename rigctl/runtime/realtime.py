@@ -16,9 +16,11 @@ _LATENCY_REQUESTS: list[int] = []  # open PM QoS requests: closing one withdraws
 
 def hold_wakeup_latency() -> str | None:
     """Ask every CPU for a wake-up latency of 0 µs while this process lives (PM QoS,
-    /dev/cpu_dma_latency): an idle CPU then polls instead of halting. On a VM the host
-    wakes a halted vCPU, the likeliest reason why an idle SCHED_FIFO sleeper here woke
-    46 ms late once in 15 min with no steal time counted. None if done, else why not."""
+    /dev/cpu_dma_latency): where the kernel has a cpuidle driver, an idle CPU then polls
+    instead of halting. On a VM the host wakes a halted vCPU, the likeliest reason why an
+    idle SCHED_FIFO sleeper here woke 46 ms late once in 15 min with no steal time counted.
+    Without a driver (/sys/devices/system/cpu/cpuidle/current_driver "none", as on the VM
+    of session 18) idle CPUs halt whatever is asked. None if done, else why not."""
     try:
         fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
     except OSError as exc:
