@@ -6,13 +6,15 @@
 
 ``control_tick`` of the paper scenario replays the samples of its simulated run
 (rigctl.analysis.compute_bench.replay_ticks_us), scheduled as the runtime's loop is (CPU 0,
-SCHED_FIFO where permitted), in three ways, alternated ``--rounds`` times:
+SCHED_FIFO where permitted), in four ways, alternated ``--rounds`` times:
 
 - back_to_back: one tick after the other (as ``rigctl bench``'s ``control_tick`` row);
 - per_period: each tick at its deadline, ``--period-s`` apart, sleeping in between (as the
   real-time loop runs it, and ``rigctl bench``'s once-per-period row);
 - per_period_warmed: the same, but ``--lead-s`` before each deadline a second controller
-  ticks the previous tick's samples, then the replay spins to the deadline.
+  ticks the previous tick's samples, then the replay spins to the deadline;
+- per_period_spinning: each tick at its deadline, spinning through the period instead of
+  sleeping (the CPU never halts, the tick's code is not run in between).
 
 Prints each way's p50 and p99 in µs (the first 20 ticks left out: the cold solves) and the
 ratio of its p50 to back_to_back's in the same round.
@@ -50,12 +52,13 @@ def main() -> int:
     sc = load_scenario(ROOT / "configs/scenarios/paper.toml")
     print(f"control_tick of {sc.name}, {args.ticks} ticks, period {args.period_s * 1e3:g} ms, "
           f"lead {args.lead_s * 1e3:g} ms; load {os.getloadavg()[0]:.2f}")  # fmt: skip
-    ways = {"back_to_back": (0.0, 0.0), "per_period": (args.period_s, 0.0),
-            "per_period_warmed": (args.period_s, args.lead_s)}  # fmt: skip
+    ways = {"back_to_back": (0.0, 0.0, True), "per_period": (args.period_s, 0.0, True),
+            "per_period_warmed": (args.period_s, args.lead_s, True),
+            "per_period_spinning": (args.period_s, args.period_s, False)}  # fmt: skip
     for r in range(args.rounds):
         base = None
-        for way, (period_s, lead_s) in ways.items():
-            us = replay_ticks_us(sc, args.ticks, period_s, lead_s)[SETTLE_TICKS:]
+        for way, (period_s, lead_s, warm) in ways.items():
+            us = replay_ticks_us(sc, args.ticks, period_s, lead_s, warm)[SETTLE_TICKS:]
             p50 = float(np.median(us))
             base = p50 if base is None else base
             print(f"round {r + 1} {way:18s} p50 {p50:6.0f} µs  p99 {np.percentile(us, 99):6.0f} µs"

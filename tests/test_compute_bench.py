@@ -74,18 +74,32 @@ def test_bench_tick_over_the_replayed_run(few_ticks):
     assert 0 < out["per_period_p50_us"] <= out["per_period_p99_us"] < math.inf
 
 
-@pytest.mark.parametrize(("period_s", "lead_s"), [(0.0, 0.0), (0.004, 0.0), (0.004, 0.002)])
-def test_a_timed_replay_is_the_run_and_takes_its_periods(few_ticks, period_s, lead_s):
-    """Back to back, once per period, and with the second controller's warm-up tick before
-    each deadline: the replay's trace is the run's (checked inside, else RuntimeError), so
-    the warm-up never touches the controller measured; once per period, the ticks start
-    one period apart."""
+@pytest.mark.parametrize(("period_s", "lead_s", "warm"),
+                         [(0.0, 0.0, True), (0.004, 0.0, True), (0.004, 0.002, True),
+                          (0.004, 0.004, False)])  # fmt: skip
+def test_a_timed_replay_is_the_run_and_takes_its_periods(few_ticks, period_s, lead_s, warm):
+    """Back to back, once per period, with the second controller's warm-up tick before
+    each deadline, and spinning through the period: the replay's trace is the run's
+    (checked inside, else RuntimeError), so the warm-up never touches the controller
+    measured; once per period, the ticks start one period apart."""
     start = time.perf_counter()
-    us = replay_ticks_us(few_ticks, 30, period_s, lead_s)
+    us = replay_ticks_us(few_ticks, 30, period_s, lead_s, warm)
     elapsed_s = time.perf_counter() - start
     assert len(us) == 30 and np.all(us > 0)
     if period_s:
         assert elapsed_s >= 30 * period_s
+
+
+@pytest.mark.parametrize("warm", [True, False])
+def test_only_a_warmed_replay_makes_a_second_controller(few_ticks, monkeypatch, warm):
+    """Spinning before each deadline without the warm-up runs no tick but the measured."""
+    import rigctl.analysis.compute_bench as cb
+
+    made = []
+    real = cb.scenario_controller
+    monkeypatch.setattr(cb, "scenario_controller", lambda sc: made.append(sc) or real(sc))
+    replay_ticks_us(few_ticks, 10, 0.004, 0.002, warm)
+    assert len(made) == (2 if warm else 1)
 
 
 def test_a_warm_up_that_reached_the_measured_controller_would_be_caught(few_ticks, monkeypatch):

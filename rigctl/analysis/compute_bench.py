@@ -107,6 +107,7 @@ def _replay(
     period_s: float = 0.0,
     warm_lead_s: float = 0.0,
     ticks: int | None = None,
+    warm: bool = True,
 ) -> tuple[list[int], list[int]]:
     """Feed the samples of a simulated run of ``sc`` (its first ``ticks``, all by default)
     to a fresh controller of ``sc``, prepared by ``setup``, with the heap collected and
@@ -118,14 +119,16 @@ def _replay(
     until then, as the real-time loop runs it (0: one tick after the other). With
     ``warm_lead_s`` > 0 as well, a second controller ticks the previous tick's samples that
     long before each deadline, then the replay spins to it: the same code on the same data
-    one tick behind, so the caches hold the tick's code when it starts."""
+    one tick behind, so the caches hold the tick's code when it starts. With ``warm``
+    false, the replay only spins for ``warm_lead_s`` before each deadline (the CPU kept
+    from halting, the tick's code not run)."""
     run = _simulated(sc)
     columns = ("dp_meas_pa", "omega_m_meas_rad_per_s", "omega_p_meas_rad_per_s")
     samples = [Measurements(*m) for m in zip(*(run.column(c).tolist() for c in columns),
                                              strict=True)][:ticks]  # fmt: skip
     ctrl = scenario_controller(sc)
     setup(ctrl)
-    shadow = scenario_controller(sc) if period_s > 0.0 and warm_lead_s > 0.0 else None
+    shadow = scenario_controller(sc) if period_s > 0.0 and warm_lead_s > 0.0 and warm else None
     rows = np.empty((len(samples), len(CONTROL_COLUMNS)))
     wall: list[int] = []
     cpu: list[int] = []
@@ -136,10 +139,10 @@ def _replay(
     try:
         for k, measured in enumerate(samples):
             if period_s > 0.0:
-                warm = None
+                warm_up = None
                 if shadow is not None and k > 0:
-                    warm = functools.partial(control_tick, shadow, sc, k - 1, samples[k - 1])
-                _await_deadline(start + k * period_s, warm_lead_s, warm)
+                    warm_up = functools.partial(control_tick, shadow, sc, k - 1, samples[k - 1])
+                _await_deadline(start + k * period_s, warm_lead_s, warm_up)
             c0 = cpu_clock()
             t0 = clock()
             tick = control_tick(ctrl, sc, k, measured)
@@ -156,24 +159,22 @@ def _replay(
     return wall, cpu
 
 
-def _await_deadline(deadline_s: float, warm_lead_s: float, warm: Callable[[], Any] | None) -> None:
-    """Sleep until ``deadline_s`` (time.perf_counter); with ``warm``, sleep until
-    ``warm_lead_s`` before it, call it, then spin to the deadline."""
-    if warm is None:
-        time.sleep(max(0.0, deadline_s - time.perf_counter()))
-        return
-    time.sleep(max(0.0, deadline_s - warm_lead_s - time.perf_counter()))
-    warm()
+def _await_deadline(deadline_s: float, lead_s: float, warm: Callable[[], Any] | None) -> None:
+    """Sleep until ``lead_s`` before ``deadline_s`` (time.perf_counter), call ``warm`` if
+    given, then spin to the deadline."""
+    time.sleep(max(0.0, deadline_s - lead_s - time.perf_counter()))
+    if warm is not None:
+        warm()
     while time.perf_counter() < deadline_s:
         pass
 
 
 def replay_ticks_us(
-    sc: Scenario, ticks: int, period_s: float = 0.0, warm_lead_s: float = 0.0
+    sc: Scenario, ticks: int, period_s: float = 0.0, warm_lead_s: float = 0.0, warm: bool = True
 ) -> np.ndarray:
     """µs of each of the first ``ticks`` ticks of ``sc``'s run replayed as :func:`_replay`
-    does with ``period_s`` and ``warm_lead_s`` (scripts/tick_warmth.py)."""
-    wall, _ = _replay(sc, period_s=period_s, warm_lead_s=warm_lead_s, ticks=ticks)
+    does with ``period_s``, ``warm_lead_s`` and ``warm`` (scripts/tick_warmth.py)."""
+    wall, _ = _replay(sc, period_s=period_s, warm_lead_s=warm_lead_s, ticks=ticks, warm=warm)
     return np.array(wall, dtype=float) / 1e3
 
 

@@ -7,8 +7,8 @@ import sys
 
 # In lockstep each side waits for the other's frames, about a millisecond a tick here: for
 # this long after a frame each polls the bus without sleeping. A vCPU that halts in the wait
-# resumes slower (and the waker waits on the host); both spinning took the paper scenario's
-# median from 43 to 54x real time in one run of 8 alternations (session 18).
+# resumes slower; both spinning took the paper scenario's lockstep from a median of 41 to
+# 56x real time in ten alternated runs (session 18, README "Speed and footprint").
 LOCKSTEP_SPIN_S = 2e-3
 
 _LATENCY_REQUESTS: list[int] = []  # open PM QoS requests: closing one withdraws it
