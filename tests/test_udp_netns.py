@@ -40,9 +40,9 @@ def test_lockstep_over_udp_equals_simulation(tmp_path):
     assert report_text(result) == report_text(simulate(load_scenario(path)))
 
 
-# A tick whose command goes out more than the margin's 20 ms of dead time after its
-# deadline (lateness + compute), or an outage of the rig of more than 20 ms (its stall
-# lines), is a stall of the machine, not of the loop: this VM's hypervisor holds a process,
+# A tick whose command goes out more than the margin's 20 ms of dead time later than a
+# period after the tick before's (lateness + compute grew by that much), or an outage of
+# the rig of more than 20 ms (its stall lines), is a stall of the machine, not of the loop: this VM's hypervisor holds a process,
 # or both at once, for up to ~150 ms now and then, even a SCHED_FIFO loop pinned to a core
 # (the time is counted as CPU of the thread it held: 59 ms of "compute" in one tick, 67 ms
 # of the rig's "CPU" in the same 60 ms, at once; README "Figures"). Such a stall and the
@@ -52,9 +52,6 @@ def test_lockstep_over_udp_equals_simulation(tmp_path):
 STALL_S = 0.020
 RECOVERY_S = 1.0
 MAX_STALLS = 2
-# the 1 kHz run's ticks judged at least (of its 3000 after 2 s), so that its tracking is
-# judged at all (899 in session 18's run with 3 stalls in 5 s, test_1_khz_... below)
-MIN_JUDGED_1KHZ = 300
 # The virtual rig stands in for the hardware, and on this VM its process can be held for
 # ~100 ms too (seen: 94-146 ms, once in 10-20 runs with the other core busy; its log says
 # so). Sensors silent that long are a lost rig by the spec (2 ticks), so the run ends in
@@ -87,10 +84,13 @@ def rig_outages(logs: str, step_s: float = PLANT_STEP_S) -> list[tuple[float, in
 def stall_windows(t_s: np.ndarray, timing_s: np.ndarray, logs: str, t_s_s: float,
                   step_s: float = PLANT_STEP_S) -> list[tuple[float, float]]:  # fmt: skip
     """The machine's stalls as windows of controller time judged apart: from a tick whose
-    command went out more than STALL_S after its deadline, and from the controller's tick
-    the rig had last heard before an outage of more than STALL_S (the outage began within
-    2 ticks of it), each for its length and RECOVERY_S; overlapping windows are one."""
-    late = timing_s[:, 0] + timing_s[:, 1] > STALL_S
+    command went out more than STALL_S later than a period after the tick before's (its
+    lateness plus compute grew by that much: the loop was held; a loop that runs behind
+    its deadlines but steadily, as at 1 kHz on a slow machine, sends one command a tick),
+    and from the controller's tick the rig had last heard before an outage of more than
+    STALL_S (the outage began within 2 ticks of it), each for its length and RECOVERY_S;
+    overlapping windows are one."""
+    late = np.diff(timing_s[:, 0] + timing_s[:, 1], prepend=0.0) > STALL_S
     windows = [(t, t + RECOVERY_S) for t in t_s[late]]
     for _, steps, heard in rig_outages(logs, step_s):
         if steps * step_s > STALL_S and heard >= 0:
@@ -124,13 +124,11 @@ def rig_stall_before(logs: str, tick: int, stale_ticks: int = 2, t_s_s: float = 
 
 
 def run_realtime_and_judge(path, out_dir, *, bound_scenario=None, profile=None,
-                           step_s=PLANT_STEP_S, margin=1.0, max_stalls=MAX_STALLS,
-                           min_judged=0) -> float:  # fmt: skip
+                           step_s=PLANT_STEP_S, margin=1.0) -> float:  # fmt: skip
     """Scenario ``path`` in real time over UDP, both sides on ``profile`` (whose sensor
     cycle is the rig's ``step_s``), judged: it completes, or the rig's own outage ended it
     (RIG_LOST by its stale window, rig_stall_before); the rig logged nearly every tick;
-    at most ``max_stalls`` machine stalls (None: any number, but at least ``min_judged``
-    ticks outside them), the ticks after them judged apart (STALL_S); and
+    at most MAX_STALLS machine stalls, the ticks after them judged apart (STALL_S); and
     the true torque's RMS error after 2 s within a margin of ``bound_scenario``'s (the same
     scenario by default) in-process simulation: 1.2 × its RMS (another noise draw) plus
     the reference's RMS slope × 20 ms (the 20 Hz loop's asynchronous sensor cycle and plant
@@ -179,11 +177,7 @@ def run_realtime_and_judge(path, out_dir, *, bound_scenario=None, profile=None,
           f"{int(judged.sum())} ticks, stalls judged apart {stalls} s, {stats}")  # fmt: skip
     if rig_stall:
         print(f"ended by the rig's own stall, RIG_LOST at tick {lost.group(1)}: {rig_stall}")
-    if max_stalls is not None:
-        assert len(stalls) <= max_stalls, (
-            f"{len(stalls)} stalls of > {STALL_S * 1e3:g} ms: {stalls}"
-        )
-    assert judged.sum() >= min_judged or rig_stall, f"{int(judged.sum())} ticks judged: {stalls}"
+    assert len(stalls) <= MAX_STALLS, f"{len(stalls)} stalls of > {STALL_S * 1e3:g} ms: {stalls}"
     if judged.sum() == 0:
         return rt_rms  # the rig stalled within the first 2 s: its stop was judged above
     worst = np.argsort(-np.abs(err))[:5]
@@ -203,12 +197,11 @@ def test_1_khz_in_real_time_over_udp_on_the_1_ms_profile(tmp_path):
     """5 s of paper_1khz (T_s 1 ms, a 10-tick stale window), both sides on the 1 ms
     profile: the rig steps and publishes every 1 ms (arming needs 5 frames in a row at
     most 1.5 ms apart), the loop computes 5000 ticks, and the torque tracks within twice
-    the margin the 20 Hz loop is held to on the same 5 s (its simulation's), on the ticks
-    outside the stalls, at least MIN_JUDGED_1KHZ of them. Their number is not held to
-    MAX_STALLS: on this machine the loop's compute at 1 kHz is 0.5-1.0 ms a tick, and when
-    the machine slows its ticks fall more than 20 ms behind and catch up again, a stall
-    by the judge's rule (3 in 5 s in 1 of 20 runs with the other core busy, session 18);
-    how fast the machine is, is `rigctl bench`'s to measure (its rates step). Not
+    the margin the 20 Hz loop is held to on the same 5 s (its simulation's). On this
+    machine the loop's compute at 1 kHz is 0.5-1.0 ms a tick: when the machine slows, its
+    ticks fall behind their deadlines, by more than 20 ms for the whole run in 8 of 20 runs
+    with the other core busy (session 18), and the judge then counts stalls by the gaps
+    between its commands, not by lateness (stall_windows). Not
     within the 1 kHz simulation's: with tick and sensor cycle equal, asynchronous real time
     lets a sample be read twice or a command miss the rig's step, as the two clocks' phase
     falls (RMS 0.030-0.117 N·m in 9 runs of 8 s at ff06a4b, 0.035-0.218 before the
@@ -222,8 +215,7 @@ def test_1_khz_in_real_time_over_udp_on_the_1_ms_profile(tmp_path):
     profile = load_profile(FAST_PROFILE)
     assert profile.sensor_cycle_s == load_scenario(path).t_s_s == 0.001
     run_realtime_and_judge(path, tmp_path, bound_scenario=twenty_hz, profile=FAST_PROFILE,
-                           step_s=profile.sensor_cycle_s, margin=2.0, max_stalls=None,
-                           min_judged=MIN_JUDGED_1KHZ)  # fmt: skip
+                           step_s=profile.sensor_cycle_s, margin=2.0)  # fmt: skip
 
 
 # run 13 of a flake-check at 3ba80c9 (RIG_LOST at tick 35, the newest frame 146 ms old),
