@@ -43,6 +43,7 @@ from rigctl.params import (
     CONFIG_DIR,
     FAULT_TARGETS,
     FAULTS,
+    T_S_RANGE_S,
     ConfigError,
     ControllerParams,
     RigParams,
@@ -215,7 +216,10 @@ def mutation(draw) -> dict[str, Any]:
                "duration_s": st.one_of(st.floats(max_value=0.0499), st.floats(min_value=86400.01),
                                        non_finite,
                                        st.booleans(), texts, st.lists(st.integers(), max_size=2)),
-               "t_s_s": st.one_of(st.floats(max_value=0.0099), st.floats(min_value=0.51),
+               # below the loader's own bound (1 ms since c033599; 10 ms here before, so
+               # that a draw between them, 0.0078125 s, was taken for an error in session 18)
+               "t_s_s": st.one_of(st.floats(max_value=T_S_RANGE_S[0], exclude_max=True),
+                                  st.floats(min_value=0.51),
                                   st.booleans(), texts, non_finite)}  # fmt: skip
         value = draw(good[key] if kind == "valid" else bad[key])
         return {"which": which, "kind": kind, "path": ("scenario", key), "value": value}
