@@ -45,10 +45,9 @@ def lockstep_rig(scenario, timeouts_asked: list | None = None, **timeouts):
     return threading.Thread(target=run, daemon=True), channel, ended
 
 
-def test_a_controller_gone_silent_ends_the_rig_after_the_silence_timeout(paper):
-    """The controller asked for tick 0's samples, then died without its SAFE_STOP
-    heartbeat (killed, or the frame lost): the rig waited 60 s for it."""
-    thread, channel, ended = lockstep_rig(paper, start_timeout_s=30.0, silence_timeout_s=0.3)
+def hello_then_silence(scenario, timeouts_asked: list | None = None, **timeouts) -> dict:
+    """A lockstep rig (lockstep_rig) sent one SYNC_HELLO, then nothing; its end."""
+    thread, channel, ended = lockstep_rig(scenario, timeouts_asked, **timeouts)
     thread.start()
     controller = can.Bus(interface="virtual", channel=channel)
     try:
@@ -57,6 +56,13 @@ def test_a_controller_gone_silent_ends_the_rig_after_the_silence_timeout(paper):
     finally:
         controller.shutdown()
     assert not thread.is_alive()
+    return ended
+
+
+def test_a_controller_gone_silent_ends_the_rig_after_the_silence_timeout(paper):
+    """The controller asked for tick 0's samples, then died without its SAFE_STOP
+    heartbeat (killed, or the frame lost): the rig waited 60 s for it."""
+    ended = hello_then_silence(paper, start_timeout_s=30.0, silence_timeout_s=0.3)
     assert ended["error"] == "lockstep: no frame from the controller for 0.3 s at tick 0"
     assert 0.3 <= ended["after_s"] < 3.0
 
@@ -89,14 +95,7 @@ def test_after_a_frame_the_rig_polls_without_waiting_for_its_spin(paper, spin_s)
     """`virtual-rig --lockstep --spin-us`: the controller's next frame comes within about
     a millisecond, and a rig that sleeps for it wakes later than one already running."""
     timeouts: list[float] = []
-    thread, channel, ended = lockstep_rig(paper, timeouts, silence_timeout_s=0.3, spin_s=spin_s)
-    thread.start()
-    controller = can.Bus(interface="virtual", channel=channel)
-    try:
-        controller.send(FrameCodec().encode("LOCKSTEP_SYNC", {"SYNC_TICK": SYNC_HELLO}))
-        thread.join(10)
-    finally:
-        controller.shutdown()
+    ended = hello_then_silence(paper, timeouts, silence_timeout_s=0.3, spin_s=spin_s)
     assert ended["error"] == "lockstep: no frame from the controller for 0.3 s at tick 0"
     waits = [t for t in timeouts if t > 0.0]
     assert waits and all(t == 0.05 for t in waits)  # after the spin, 50 ms waits as before
