@@ -376,8 +376,9 @@ class VirtualRig:
                     raise TimeoutError(f"lockstep: no frame from the controller for "
                                        f"{timeout_s:g} s at tick {k}")  # fmt: skip
                 continue
-            spin_pays = time.monotonic() - last_heard <= spin_s
-            last_heard, timeout_s = time.monotonic(), silence_timeout_s
+            heard = time.monotonic()
+            spin_pays = heard - last_heard <= spin_s
+            last_heard, timeout_s = heard, silence_timeout_s
             # In lockstep, amplifier time is tick time: a command is valid for its tick.
             frame = self._handle(msg, k * sc.t_s_s)
             if frame is not None and frame[0] == self._heartbeat:
