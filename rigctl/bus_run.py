@@ -18,7 +18,7 @@ from rigctl import preflight
 from rigctl.cli_common import write_output
 from rigctl.errors import EXIT_OUTPUT, RigctlError
 from rigctl.runtime.loop import DEFAULT_SPIN_S, MAX_SPIN_SHARE
-from rigctl.runtime.realtime import LOCKSTEP_SPIN_S
+from rigctl.runtime.realtime import LOCKSTEP_SPIN_S, MAX_LOCKSTEP_SPIN_S
 from rigctl.telemetry.sinks import add_telemetry_arguments
 
 if TYPE_CHECKING:
@@ -37,7 +37,7 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rig-timeout", type=preflight.seconds(0.0, MAX_RIG_TIMEOUT_S),
                    default=10.0, help="s to wait for the rig")  # fmt: skip
     p.add_argument("--cpu", type=preflight.cpu_index, help="pin the loop to this CPU")
-    p.add_argument("--spin-us", type=preflight.microseconds(1e4),
+    p.add_argument("--spin-us", type=preflight.microseconds(MAX_LOCKSTEP_SPIN_S * 1e6),
                    help="µs spent polling the bus instead of sleeping: in real time before "
                         f"each deadline (default {DEFAULT_SPIN_S * 1e6:g}; at most "
                         f"{MAX_SPIN_SHARE * 100:g}%% of T_s), in lockstep after each sync "

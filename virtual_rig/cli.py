@@ -15,7 +15,7 @@ from rigctl import preflight
 from rigctl.cli_common import add_version, plain_help, run_command, write_output
 from rigctl.errors import EXIT_OUTPUT, RigctlError
 from rigctl.params import MAX_DURATION_S, ConfigError, Fault, Scenario
-from rigctl.runtime.realtime import LOCKSTEP_SPIN_S, hold_wakeup_latency
+from rigctl.runtime.realtime import LOCKSTEP_SPIN_S, MAX_LOCKSTEP_SPIN_S, hold_wakeup_latency
 from rigctl.runtime.signals import StopRequest
 from rigctl.telemetry.queue import TelemetryError
 from rigctl.telemetry.rerun_options import add_rerun_arguments, open_rig_truth
@@ -49,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="advance on LOCKSTEP_SYNC; end with the controller (its SAFE_STOP "
                              f"heartbeat), or {LOCKSTEP_SILENCE_TIMEOUT_S:g} s after its last "
                              f"frame ({LOCKSTEP_START_TIMEOUT_S:g} s for its first)")  # fmt: skip
-    parser.add_argument("--spin-us", type=preflight.microseconds(1e4),
+    parser.add_argument("--spin-us", type=preflight.microseconds(MAX_LOCKSTEP_SPIN_S * 1e6),
                         default=LOCKSTEP_SPIN_S * 1e6,
                         help="lockstep: µs after each of the controller's frames spent "
                              "polling the bus instead of sleeping (default "

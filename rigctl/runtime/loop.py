@@ -44,7 +44,7 @@ from rigctl.control.tick import (
 from rigctl.names import ALPHA_M, CONTROL_COLUMNS, Measurements
 from rigctl.params import Scenario
 from rigctl.runtime.monitor import MonitorLimits, SensorMonitor
-from rigctl.runtime.realtime import LOCKSTEP_SPIN_S, hold_wakeup_latency
+from rigctl.runtime.realtime import LOCKSTEP_SPIN_S, MAX_LOCKSTEP_SPIN_S, hold_wakeup_latency
 from rigctl.runtime.rig_io import BusError, RigInterface, sensor_specs
 from rigctl.runtime.safety import (
     Cause,
@@ -194,10 +194,6 @@ DEFAULT_SPIN_S = 500e-6
 # sched_rt_runtime_us (950 ms) of a second is throttled by the kernel for the rest of it
 # (at 1 kHz a 500 µs spin and 350 µs of compute did that: stalls of 25-45 ms every 1-2 s)
 MAX_SPIN_SHARE = 0.1
-
-
-# a longer lockstep spin only burns CPU: the other side answers within a few ms or is stuck
-MAX_LOCKSTEP_SPIN_S = 0.01
 
 
 def spin_time_s(t_s_s: float, spin_s: float = DEFAULT_SPIN_S) -> float:

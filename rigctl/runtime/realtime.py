@@ -10,6 +10,8 @@ import sys
 # resumes slower; both spinning took the paper scenario's lockstep from a median of 41 to
 # 56x real time in ten alternated runs (session 18, README "Speed and footprint").
 LOCKSTEP_SPIN_S = 2e-3
+# a longer lockstep spin only burns CPU: the other side answers within a few ms or is stuck
+MAX_LOCKSTEP_SPIN_S = 0.01
 
 _LATENCY_REQUESTS: list[int] = []  # open PM QoS requests: closing one withdraws it
 
