@@ -5,8 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-import rigctl.control.dare
-from rigctl.control.dare import residual, solve_dare
+from rigctl.control.dare import DareTracker, residual
 from rigctl.params import load_scenario
 from rigctl.sim import report, report_text, simulate
 
@@ -107,15 +106,17 @@ def test_every_tick_solves_its_riccati_equations(paper, monkeypatch):
     formula (not the solver's own, which reports the same residual), and every solve that
     was given a start (all but the first of each design) kept it: no cold fallback."""
     worst, refused = [], []
+    solve = DareTracker.solve
 
-    def checked(a, b, q, r, p0=None, **kw):
-        sol = solve_dare(a, b, q, r, p0, **kw)
-        worst.append(residual(a, b, q, r, sol.p))
+    def checked(self, a, b):
+        first = self.predict(a) is None
+        sol = solve(self, a, b)
+        worst.append(residual(a, b, self.q, self.r, sol.p))
         assert abs(sol.residual - worst[-1]) <= 1e-13
-        refused.append(kw.get("k0") is not None and not sol.warm)
+        refused.append(not first and not sol.warm)
         return sol
 
-    monkeypatch.setattr(rigctl.control.dare, "solve_dare", checked)
+    monkeypatch.setattr(DareTracker, "solve", checked)
     simulate(dataclasses.replace(paper, duration_s=20.0))
     assert len(worst) == 2 * 400
     assert max(worst) <= 1e-9

@@ -7,8 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.linalg import solve_discrete_are
 
-import rigctl.control.dare
-from rigctl.control.dare import RESIDUAL_BOUND, DareError, _stein, residual, solve_dare
+from rigctl.control import _riccati
+from rigctl.control.dare import RESIDUAL_BOUND, DareError, residual, solve_dare
 from rigctl.control.observer import C_M, SdreObserver, observer_model
 from rigctl.control.sdre_pi import SdrePiFeedback, design_model
 
@@ -149,14 +149,14 @@ def test_stein_in_symmetric_unknowns_equals_the_kronecker_solve(n):
         a_c *= rng.uniform(0.1, 0.99) / np.abs(np.linalg.eigvals(a_c)).max()  # stable
         c = rng.normal(size=(n, n))
         c = c + c.T
-        x = _stein(a_c, c)
+        x = _riccati.stein(a_c, c)
         kron = np.linalg.solve(np.eye(n * n) - np.kron(a_c.T, a_c.T), c.ravel()).reshape(n, n)
         np.testing.assert_allclose(x, kron, rtol=1e-10, atol=1e-12 * np.abs(kron).max())
         np.testing.assert_array_equal(x, x.T)
 
 
 def test_stein_with_reciprocal_eigenvalues_is_singular():
-    assert _stein(np.diag([2.0, 0.5]), np.eye(2)) is None  # 2 * 0.5 = 1
+    assert _riccati.stein(np.diag([2.0, 0.5]), np.eye(2)) is None  # 2 * 0.5 = 1
 
 
 @given(st.lists(st.tuples(*(st.floats(0.0, 1.0),) * 4), min_size=2, max_size=12))
@@ -209,7 +209,7 @@ def test_tracker_takes_one_newton_step_along_a_smooth_sweep(rig, paper):
                          T_S, rig)  # fmt: skip
         steps.append(fb.riccati.solve(*scaled_pi(m, w)).iterations)
         # the premise of the tracker's definiteness shortcut: λ_min(P) >= ρ
-        p_last, rho = fb.riccati._near
+        p_last, rho = fb.riccati.definite_near
         assert 0.0 < rho <= np.linalg.eigvalsh(p_last)[0]
     assert set(steps[5:]) == {1}
     assert fb.riccati.cold_solves == 0
@@ -238,7 +238,7 @@ def refused_tracker(paper, rig):
 
 def bad_start(tracker, monkeypatch, k0):
     """The tracker's next prediction made ``k0`` (as a corrupted secant would)."""
-    monkeypatch.setattr(tracker, "_predict", lambda a: ((a - a).ravel(), k0))
+    monkeypatch.setattr(tracker, "predict", lambda a: k0)
 
 
 def test_tracker_counts_a_warm_start_leading_to_a_non_stabilising_solution(rig, paper, monkeypatch):
@@ -251,18 +251,24 @@ def test_tracker_counts_a_warm_start_leading_to_a_non_stabilising_solution(rig, 
 
 
 def test_tracker_counts_a_warm_solve_whose_residual_is_above_the_bound(rig, paper, monkeypatch):
-    """A Stein solve that lost accuracy (its solution off by 1e-6): Newton stalls at a
-    residual ~1e-6, the check refuses it, the doubling (no Stein solve) solves it, counted;
-    the next tick's warm start is refused again while the fault lasts."""
+    """A warm solve that cannot meet its bound (the kernel's acceptance bound made 1e-300,
+    below any residual in floating point): every warm solution is refused, the doubling
+    (checked against RESIDUAL_BOUND) solves it, counted, tick after tick; with the real
+    bound the next warm start is accepted."""
     fb, (a, b) = refused_tracker(paper, rig)
-    real = rigctl.control.dare._stein
-    monkeypatch.setattr(rigctl.control.dare, "_stein", lambda a_c, c: real(a_c, c) * (1 + 1e-6))
+    w = paper.controller
+    strict = _riccati.Trackers(np.eye(3), np.eye(1), 1, 1e-300, w.dare_max_iter, 1e-300, 1.0)
+    strict.solve(a[None], b[None], None)  # its first solve: no start, nothing warm
+    cold = solve_dare(a, b, np.eye(3), np.eye(1))
+    strict.restart(0, cold.p, cold.k, cold.residual)
+    monkeypatch.setattr(fb.riccati._one, "_warm", strict)
     for _ in range(2):
         sol = fb.riccati.solve(a, b)
         assert not sol.warm and sol.residual <= RESIDUAL_BOUND
+        assert residual(a, b, np.eye(3), np.eye(1), sol.p) <= RESIDUAL_BOUND
     assert fb.riccati.cold_solves == 2
     monkeypatch.undo()
-    assert fb.riccati.solve(a, b).warm and fb.riccati.cold_solves == 2
+    assert fb.riccati.solve(a, b).warm and fb.riccati.cold_solves == 0
 
 
 def test_controller_exposes_its_cold_solves(paper, monkeypatch):

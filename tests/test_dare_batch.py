@@ -73,8 +73,10 @@ def test_a_refused_warm_start_is_solved_cold_for_that_member_alone(paper, record
                 np.stack([run[3][k][1] for run in recorded]))  # fmt: skip
 
     batch.solve(*tick(0))
-    batch._k[0] *= -50.0  # an anti-stabilising start
-    out = batch.solve(*tick(1))
+    a, b = tick(1)
+    k0 = batch.predict(a)
+    k0[0] *= -50.0  # an anti-stabilising start
+    out = batch.solve(a, b, k0)
     assert not out.warm[0] and out.warm[1:].all()
     assert batch.cold_solves.tolist() == [1] + [0] * (MEMBERS - 1)
     np.testing.assert_allclose(out.k[0], recorded[0][3][1][2].k, rtol=1e-9)
@@ -100,5 +102,5 @@ def test_a_member_whose_a_did_not_move_learns_nothing_and_warns_of_nothing(paper
         warnings.simplefilter("error")
         batch.solve(a1, b)
     alone.solve(a1[0], b[0])
-    assert not batch._jac[0].any() and not alone._jac.any()
-    assert batch._jac[1:].any()
+    assert not batch._warm.secant(0).any() and not alone._one._warm.secant(0).any()
+    assert all(batch._warm.secant(i).any() for i in range(1, MEMBERS))

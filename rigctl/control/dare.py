@@ -10,28 +10,28 @@ equation (ERRATA 4) is the same equation for (A', C'): its gain ``K`` is ``H'``.
 SDRE control re-solves this every tick for matrices that change little from one tick to
 the next, so the solve is warm-started: Newton's method (Hewer's iteration) from a start
 near the solution, each step an exact Stein (discrete Lyapunov) solve in the n(n+1)/2
-unknowns of the symmetric P, one LU solve (6 unknowns for the PI design, 21 for the
-observer, instead of the n²×n² Kronecker system). It converges quadratically: from
-:class:`DareTracker`'s secant prediction of the gain one step reaches the tolerance on
-almost every tick. Every iterate's relative residual is computed with its gain (they
-share the products), so every warm solve is checked: it is accepted only with a residual
-at most ``tol`` (and never above :data:`RESIDUAL_BOUND`) and P > 0, which for Q > 0 makes
-it the stabilising solution. Otherwise, and on a cold start, the structured doubling algorithm
-(Chu, Fan & Lin 2005) solves it, which needs no stabilising initial gain; its result is
-checked against the same bound. Both are plain numpy on small dense matrices: no scipy
-import on the runtime's path; products by ``ndarray.dot``, which costs about half of
-``@``'s call at these sizes.
+unknowns of the symmetric P (6 for the PI design, 21 for the observer, instead of the
+n²×n² Kronecker system). It converges quadratically: from :class:`DareTracker`'s secant
+prediction of the gain one step reaches the tolerance on almost every tick. Every
+iterate's relative residual is computed with its gain (they share the products), so every
+warm solve is checked: it is accepted only with a residual at most ``tol`` (and never
+above :data:`RESIDUAL_BOUND`) and P > 0, which for Q > 0 makes it the stabilising solution.
+Otherwise, and on a cold start, the structured doubling algorithm (Chu, Fan & Lin 2005)
+solves it, which needs no stabilising initial gain; its result is checked against the
+same bound.
+
+The warm path, Newton's method with the tracker's secant, is compiled
+(rigctl/control/_riccati.pyx: why, there); the doubling, which runs on a tick's first
+solve and on a refused warm start, is numpy. No scipy import on the runtime's path.
 """
 
 from __future__ import annotations
 
-import contextlib
-import functools
-import math
 from typing import NamedTuple
 
 import numpy as np
 
+from rigctl.control import _riccati
 from rigctl.errors import RigctlError
 
 RESIDUAL_BOUND = 1e-9  # the largest relative residual (see `residual`) a solve may return
@@ -48,35 +48,6 @@ class DareSolution(NamedTuple):
     iterations: int
     warm: bool  # True when Newton's method from the given start converged
     residual: float  # its relative residual, as `residual` defines it
-
-
-def gain(a: np.ndarray, b: np.ndarray, r: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Eq. (24) with the missing A restored (ERRATA 3): K = (R + B'PB)^-1 B'PA."""
-    return _gain_m(b, r, p)[1] @ a
-
-
-def _gain_m(b: np.ndarray, r: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """B'P and M = S^-1 B'P for the SPD S = R + B'PB: a division for one input, Cramer's
-    rule for two (the observer's two outputs), not a LAPACK call."""
-    bt_p = b.T.dot(p)
-    s = r + bt_p.dot(b)
-    if s.shape[0] == 1:
-        return bt_p, bt_p / s[0, 0]
-    if s.shape[0] == 2:
-        (s00, s01), (s10, s11) = s.tolist()
-        det = s00 * s11 - s01 * s10
-        return bt_p, np.array(((s11 / det, -s01 / det), (-s10 / det, s00 / det))).dot(bt_p)
-    return bt_p, np.linalg.solve(s, bt_p)
-
-
-def _iterate(a, b, q, r, p) -> tuple[np.ndarray, np.ndarray, float]:
-    """K and M of P, and its relative residual, from the DARE in its filter form
-    A'(P - PB S^-1 B'P)A + Q - P (the same as `residual`'s, with the products shared)."""
-    bt_p, m = _gain_m(b, r, p)
-    res = a.T.dot(p - bt_p.T.dot(m)).dot(a)
-    res += q
-    res -= p
-    return m.dot(a), m, math.sqrt(np.vdot(res, res) / np.vdot(p, p))
 
 
 def residual(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, p: np.ndarray) -> float:
@@ -110,102 +81,14 @@ def solve_dare(
     pair is not stabilisable, or the data are not finite).
     """
     if k0 is None and p0 is not None:
-        k0 = gain(a, b, r, p0)
+        k0 = _riccati.iterate(a, b, q, r, p0)[0]
     if k0 is not None:
-        warm = _newton(a, b, q, r, k0, min(tol, RESIDUAL_BOUND), max_iter, definite_near)
+        near_p, near_rho = (None, 0.0) if definite_near is None else definite_near
+        warm = _riccati.newton(a, b, q, r, k0, min(tol, RESIDUAL_BOUND), max_iter,
+                               RESIDUAL_BOUND, near_p, near_rho)  # fmt: skip
         if warm is not None:
-            return warm
+            return DareSolution(*warm[:3], warm[3], True, warm[4])
     return _doubling(a, b, q, r, tol, max_iter)
-
-
-def _newton(a, b, q, r, k, tol, max_iter, definite_near=None) -> DareSolution | None:
-    """Hewer's iteration from the gain K_0: P_{j+1} solves P = A_c' P A_c + Q + K_j' R K_j,
-    A_c = A - B K_j, and K_{j+1} is its gain.
-
-    Stops at a residual within ``tol``, or where the residual stops falling (the round-off
-    floor, or a start outside the quadratic convergence); returns None unless the last
-    iterate is within RESIDUAL_BOUND and P > 0 (near ``definite_near``, or Cholesky).
-    """
-    rel = best = math.inf
-    steps = 0
-    while steps < max_iter:
-        steps += 1
-        p = _stein(a - b.dot(k), q + k.T.dot(r).dot(k))
-        if p is None:
-            return None
-        k, m, rel = _iterate(a, b, q, r, p)
-        if rel <= tol or not rel < best:  # converged, stalled, or not finite
-            break
-        best = rel
-    if not rel <= RESIDUAL_BOUND or not _definite(p, definite_near):
-        return None
-    return DareSolution(p, k, m, steps, True, rel)
-
-
-def _definite(p: np.ndarray, near: tuple[np.ndarray, float] | None = None) -> bool:
-    """P > 0: within ρ of P_ref of ``near`` (see solve_dare), else by Cholesky."""
-    if near is not None:
-        d = p - near[0]
-        if np.vdot(d, d) < near[1] * near[1]:
-            return True
-    try:
-        np.linalg.cholesky(p)
-    except np.linalg.LinAlgError:
-        return False
-    return True
-
-
-class _SteinTables(NamedTuple):
-    """Index tables of the Stein equation X - A_c' X A_c = C in the unknowns X_st, s <= t."""
-
-    products: np.ndarray  # (2, N, N) flat indices in outer(A_c, A_c), row (i, j), column (s, t):
-    # of A_c[s,i] A_c[t,j], then of A_c[t,i] A_c[s,j]
-    factors: np.ndarray  # (2, 2, N, N) the same products' two factors, flat indices in A_c
-    minus_weight: np.ndarray  # (N,) -1/2 on the diagonal unknowns (one product), else -1
-    eye: np.ndarray  # (N, N)
-    upper: np.ndarray  # (N,) flat index of C_ij, i <= j, in the n×n C
-    full: np.ndarray  # (n, n) index of X_ij among the unknowns
-
-
-@functools.cache
-def _stein_tables(n: int) -> _SteinTables:
-    rows, cols = np.triu_indices(n)
-    i, j = rows[:, None], cols[:, None]  # the equation (i, j)
-    s, t = rows[None, :], cols[None, :]  # the unknown X_st = X_ts
-    nn = n * n
-    full = np.empty((n, n), dtype=np.intp)
-    full[rows, cols] = full[cols, rows] = np.arange(len(rows))
-    products = np.stack(((s * n + i) * nn + t * n + j, (t * n + i) * nn + s * n + j))
-    tables = _SteinTables(
-        products=products,
-        factors=np.stack(divmod(products, nn)),
-        minus_weight=np.where(rows == cols, -0.5, -1.0),
-        eye=np.eye(len(rows)),
-        upper=rows * n + cols,
-        full=full,
-    )
-    for table in tables:
-        table.setflags(write=False)
-    return tables
-
-
-def _stein(a_c: np.ndarray, c: np.ndarray) -> np.ndarray | None:
-    """The symmetric X of X = A_c' X A_c + C (C symmetric), or None if A_c has a pair of
-    reciprocal eigenvalues (the equation is singular).
-
-    (A_c' X A_c)_ij = sum_st A_c[s,i] X_st A_c[t,j]: for s < t the unknown X_st = X_ts
-    takes both products, for s = t one (the weight halves their sum there).
-    """
-    t = _stein_tables(a_c.shape[0])
-    flat = a_c.ravel()
-    lhs = (flat[:, None] * flat).take(t.products).sum(axis=0)  # take() indexes it flat
-    lhs *= t.minus_weight
-    lhs += t.eye
-    try:
-        x = np.linalg.solve(lhs, c.take(t.upper))
-    except np.linalg.LinAlgError:
-        return None
-    return x[t.full]
 
 
 def _doubling(a, b, q, r, tol, max_iter) -> DareSolution:
@@ -230,94 +113,15 @@ def _doubling(a, b, q, r, tol, max_iter) -> DareSolution:
             if not np.isfinite(step):
                 break
             if step <= tol * scale:
-                k, m, rel = _iterate(a, b, q, r, h)
+                k, m, rel = _riccati.iterate(a, b, q, r, h)
                 if not rel <= RESIDUAL_BOUND:
                     raise DareError(
                         f"doubling converged to a relative residual {rel:.1e} > {RESIDUAL_BOUND:g}"
                     )
-                if not _definite(h):
+                if not _riccati.definite(h):
                     raise DareError("doubling converged to a P that is not positive definite")
                 return DareSolution(h, k, m, j, False, rel)
     raise DareError(f"no stabilising solution after {max_iter} doubling steps")
-
-
-class DareTracker:
-    """The DARE of one SDRE design, re-solved every tick as its A moves with the estimate.
-
-    Each tick's solve starts Hewer's iteration from a secant prediction of the gain: the
-    last solution's K moved along a Jacobian dK/dvec(A) that Broyden's update learns
-    from the solutions so far (J += (K - K_0) ΔA' / (ΔA'ΔA), K_0 the prediction made for
-    ΔA). The operating point moves smoothly, and the noise of the estimate moves A only in
-    the few entries the SDC factorisation lets vary, which the secant learns. On the paper
-    scenario the predicted K_0 is off by 2e-8 to 3e-8 relative (median; at most 2e-5),
-    the last solution's K by 1e-5 to 2e-5 (at most 3e-3), and one step from the
-    prediction reaches the tolerance on 94 % (observer) and 98 % (PI) of the ticks, where
-    the last solution needed two on most.
-
-    The last solution P also shows the next one positive definite without a Cholesky
-    factorisation, when it is near (solve_dare's ``definite_near``): P = Q + A_c'PA_c +
-    K'RK - E with the residual E, and P > 0, give λ_min(P) >= λ_min(Q) - ||E||_F.
-
-    B, Q and R are the design's and constant (the servo's b, the observer's C_m), so only
-    A is followed. A warm start the solver refuses (its residual above the tolerance, or P
-    not positive definite) is solved cold by the doubling and counted in ``cold_solves``;
-    the secant then starts afresh. The first solve, which has no start, is cold and is not
-    counted.
-    """
-
-    def __init__(self, q: np.ndarray, r: np.ndarray, *, tol: float, max_iter: int) -> None:
-        self.q, self.r, self.tol, self.max_iter = q, r, tol, max_iter
-        self.cold_solves = 0  # warm starts refused, solved cold instead
-        self._q_min = float(np.linalg.eigvalsh(q)[0])
-        self._a: np.ndarray | None = None  # A and K of the last solve
-        self._k: np.ndarray | None = None
-        self._near: tuple[np.ndarray, float] | None = None  # P and the ρ it shows definite
-        # the secant dK/dvec(A), as a matrix: vec(K) = J vec(A) is one matrix-vector
-        # product, which BatchDareTracker's stacked product repeats to the last bit
-        self._jac = np.zeros((r.shape[0] * q.shape[0], q.size))
-
-    @property
-    def definite_near(self) -> tuple[np.ndarray, float] | None:
-        """(P, ρ) of the last solution for solve_dare's ``definite_near`` (None if none)."""
-        return self._near
-
-    def predict(self, a: np.ndarray) -> np.ndarray | None:
-        """The warm start K_0 for ``a`` (None before the first solve). Changes nothing."""
-        return None if self._k is None else self._predict(a)[1]
-
-    def _predict(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """ΔA as a vector, and K_0."""
-        step = (a - self._a).ravel()
-        return step, self._k + self._jac.dot(step).reshape(self._k.shape)
-
-    def solve(self, a: np.ndarray, b: np.ndarray) -> DareSolution:
-        """The stabilising solution for (a, b), from the predicted start; see the class."""
-        if self._k is None:
-            sol = solve_dare(a, b, self.q, self.r, tol=self.tol, max_iter=self.max_iter)
-        else:
-            step, k0 = self._predict(a)
-            sol = solve_dare(a, b, self.q, self.r, k0=k0, definite_near=self._near,
-                             tol=self.tol, max_iter=self.max_iter)  # fmt: skip
-            size = step.dot(step)
-            if not sol.warm:
-                self.cold_solves += 1
-                self._jac[:] = 0.0
-            elif size > 0.0:
-                self._jac += (sol.k - k0).reshape(-1, 1) * (step / size)
-        radius = self._q_min - sol.residual * math.sqrt(np.vdot(sol.p, sol.p))
-        self._near = (sol.p, radius) if radius > 0.0 else None
-        self._a, self._k = a.copy(), sol.k
-        return sol
-
-
-# ---------------------------------------------------------------- a batch of trackers
-#
-# The same solves for B plants at once (a campaign's draws): every array gains a leading
-# batch axis, and each member's numbers are its own DareTracker's to the last bit. That
-# holds because every step is one of the operations numpy repeats per member unchanged:
-# element-wise arithmetic, stacked matmul (one BLAS call per member, as ``dot`` makes for
-# one), stacked LU solves, vecdot (ddot, as vdot). Newton's method runs each member until
-# its own stop; a member whose warm start is refused is solved cold alone (_doubling).
 
 
 class BatchSolution(NamedTuple):
@@ -326,176 +130,95 @@ class BatchSolution(NamedTuple):
     m: np.ndarray  # (B, m, n)
     warm: np.ndarray  # (B,) bool
     residual: np.ndarray  # (B,)
-
-
-def _gain_m_batch(b: np.ndarray, r: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """`_gain_m` for stacks: B'P and M = S^-1 B'P per member."""
-    bt_p = b.mT @ p
-    s = r + bt_p @ b
-    if s.shape[-1] == 1:
-        return bt_p, bt_p / s
-    if s.shape[-1] == 2:
-        s00, s01, s10, s11 = s[:, 0, 0], s[:, 0, 1], s[:, 1, 0], s[:, 1, 1]
-        det = s00 * s11 - s01 * s10
-        inv = np.stack((s11 / det, -s01 / det, -s10 / det, s00 / det), axis=-1)
-        return bt_p, inv.reshape(-1, 2, 2) @ bt_p
-    return bt_p, np.linalg.solve(s, bt_p)
-
-
-def _frobenius_sq(x: np.ndarray) -> np.ndarray:
-    flat = x.reshape(len(x), -1)
-    return np.vecdot(flat, flat)
-
-
-def _iterate_batch(a, b, q, r, p) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`_iterate` for stacks: K, M and the relative residual per member."""
-    bt_p, m = _gain_m_batch(b, r, p)
-    res = a.mT @ (p - bt_p.mT @ m) @ a
-    res += q
-    res -= p
-    return m @ a, m, np.sqrt(_frobenius_sq(res) / _frobenius_sq(p))
-
-
-def _stein_batch(a_c: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """`_stein` for stacks: X per member, and which members' equations were singular
-    (their X is NaN)."""
-    batch, n = a_c.shape[0], a_c.shape[-1]
-    t = _stein_tables(n)
-    flat = a_c.reshape(batch, -1).T.copy()  # (n², B): each entry's B values in a row
-    (left0, left1), (right0, right1) = t.factors
-    # the two products of `_stein`'s outer product, multiplied and added as it does, laid
-    # out (N, N, B): gathering rows of B is the fast way round
-    lhs = flat[left0] * flat[right0]
-    lhs += flat[left1] * flat[right1]
-    lhs *= t.minus_weight[:, None]
-    lhs += t.eye[:, :, None]
-    lhs = lhs.transpose(2, 0, 1)
-    rhs = c.reshape(batch, -1).take(t.upper, axis=1)
-    try:
-        x = np.linalg.solve(lhs, rhs[:, :, None])[:, :, 0]
-        singular = np.zeros(batch, dtype=bool)
-    except np.linalg.LinAlgError:  # one member singular: each alone
-        x = np.full_like(rhs, np.nan)
-        singular = np.ones(batch, dtype=bool)
-        for i in range(batch):
-            with contextlib.suppress(np.linalg.LinAlgError):
-                x[i] = np.linalg.solve(lhs[i], rhs[i])
-                singular[i] = False
-    # contiguous: an index on the last axis lays x[:, t.full] out column-major, and BLAS
-    # rounds products of strided operands otherwise than DareTracker's contiguous ones
-    return np.ascontiguousarray(x[:, t.full]), singular
-
-
-def _newton_batch(a, b, q, r, k, tol, max_iter, near_p, near_rho) -> BatchSolution:
-    """`_newton` for stacks, each member stopping by its own test; ``warm`` False where
-    `_newton` would return None. ``near_p``/``near_rho``: solve_dare's ``definite_near``
-    per member (ρ <= 0: none). The first step takes the whole batch; the members that go on
-    (a few: one step reaches the tolerance on most ticks) are taken out for the next."""
-    p, singular = _stein_batch(a - b @ k, q + k.mT @ r @ k)
-    k, m, rel = _iterate_batch(a, b, q, r, p)
-    ok = ~singular
-    active = np.flatnonzero(~((rel <= tol) | singular))  # rel < best = inf: unless NaN
-    active = active[rel[active] < math.inf]
-    steps = 1
-    while active.size and steps < max_iter:
-        steps += 1
-        ka, aa, ba = k[active], a[active], b[active]
-        p_a, singular = _stein_batch(aa - ba @ ka, q + ka.mT @ r @ ka)
-        ok[active[singular]] = False
-        k_a, m_a, rel_a = _iterate_batch(aa, ba, q, r, p_a)
-        stop = (rel_a <= tol) | ~(rel_a < rel[active]) | singular
-        p[active], k[active], m[active], rel[active] = p_a, k_a, m_a, rel_a
-        active = active[~stop]
-    ok &= rel <= RESIDUAL_BOUND
-    # P > 0 as `_definite` shows it: near the last solution, else by Cholesky, alone
-    close = (near_rho > 0.0) & (_frobenius_sq(p - near_p) < near_rho * near_rho)
-    for i in np.flatnonzero(ok & ~close):
-        ok[i] = _definite(p[i])
-    return BatchSolution(p, k, m, ok, rel)
-
-
-def _doubling_batch(a, b, q, r, tol, max_iter) -> BatchSolution:
-    """`_doubling` for stacks, each member stopping at its own step; DareError if any
-    member's would raise."""
-    batch, n = a.shape[0], a.shape[-1]
-    eye = np.eye(n)
-    a_j = a.copy()
-    g = b @ np.linalg.solve(r, b.mT)
-    h = np.broadcast_to(q, a.shape).copy()
-    p_out = np.empty_like(a)
-    active = np.arange(batch)
-    with np.errstate(over="ignore", invalid="ignore"):
-        for j in range(1, max_iter + 1):
-            try:
-                w_inv_ag = np.linalg.solve(eye + g @ h, np.concatenate((a_j, g), axis=2))
-            except np.linalg.LinAlgError as exc:
-                raise DareError(f"doubling step {j}: singular I + G H") from exc
-            w_inv_a, w_inv_g = w_inv_ag[:, :, :n], w_inv_ag[:, :, n:]
-            h_new = h + a_j.mT @ h @ w_inv_a
-            g = g + a_j @ w_inv_g @ a_j.mT
-            a_j = a_j @ w_inv_a
-            step = np.abs(h_new - h).max(axis=(1, 2))
-            scale = np.abs(h_new).max(axis=(1, 2))
-            h = 0.5 * (h_new + h_new.mT)
-            if not np.isfinite(step).all():
-                break
-            done = step <= tol * scale
-            p_out[active[done]] = h[done]
-            active, a_j, g, h = active[~done], a_j[~done], g[~done], h[~done]
-            if not active.size:
-                k, m, rel = _iterate_batch(a, b, q, r, p_out)
-                if not (rel <= RESIDUAL_BOUND).all():
-                    raise DareError(f"doubling converged to a relative residual "
-                                    f"{rel.max():.1e} > {RESIDUAL_BOUND:g}")  # fmt: skip
-                for i in range(batch):
-                    if not _definite(p_out[i]):
-                        raise DareError("doubling converged to a P that is not positive "
-                                        "definite")  # fmt: skip
-                return BatchSolution(p_out, k, m, np.zeros(batch, dtype=bool), rel)
-    raise DareError(f"no stabilising solution after {max_iter} doubling steps")
+    iterations: np.ndarray  # (B,) the steps: Newton's, or the doubling's where cold
 
 
 class BatchDareTracker:
-    """B DareTrackers of one design (the same Q, R, tol, max_iter) stepped together:
-    ``solve`` takes the B members' A (B, n, n) and B (B, n, m) and gives each member the
-    solution its own DareTracker would, to the last bit; ``cold_solves`` per member."""
+    """The DARE of one SDRE design for B plants (a campaign's draws; B = 1 for one
+    controller, :class:`DareTracker`), re-solved every tick as their A move with the
+    estimates.
+
+    Each member's solve starts Hewer's iteration from a secant prediction of its gain: the
+    last solution's K moved along a Jacobian dK/dvec(A) that Broyden's update learns from
+    the solutions so far (J += (K - K_0) ΔA' / (ΔA'ΔA), K_0 the prediction made for ΔA).
+    The operating point moves smoothly, and the noise of the estimate moves A only in the
+    few entries the SDC factorisation lets vary, which the secant learns. On the paper
+    scenario the predicted K_0 is off by 2e-8 to 3e-8 relative (median; at most 2e-5), the
+    last solution's K by 1e-5 to 2e-5 (at most 3e-3), and one step from the prediction
+    reaches the tolerance on 94 % (observer) and 98 % (PI) of the ticks, where the last
+    solution needed two on most.
+
+    The last solution P also shows the next one positive definite without a Cholesky
+    factorisation, when it is near (solve_dare's ``definite_near``): P = Q + A_c'PA_c +
+    K'RK - E with the residual E, and P > 0, give λ_min(P) >= λ_min(Q) - ||E||_F.
+
+    B, Q and R are the design's and constant (the servo's b, the observer's C_m), so only
+    A is followed. A warm start the solver refuses (its residual above the tolerance, or P
+    not positive definite) is solved cold by the doubling and counted in ``cold_solves``
+    (per member); the member's secant then starts afresh. The first solve, which has no
+    start, is cold and is not counted. The warm solves and the secant run compiled
+    (rigctl/control/_riccati.pyx), the same C for every member, so a member of a batch has
+    the bits of its own tracker.
+    """
 
     def __init__(
         self, q: np.ndarray, r: np.ndarray, batch: int, *, tol: float, max_iter: int
     ) -> None:
         self.q, self.r, self.tol, self.max_iter = q, r, tol, max_iter
-        n, m = q.shape[0], r.shape[0]
-        self.cold_solves = np.zeros(batch, dtype=int)
-        self._q_min = float(np.linalg.eigvalsh(q)[0])
-        self._a: np.ndarray | None = None
-        self._k = np.zeros((batch, m, n))
-        self._near_p = np.zeros((batch, n, n))
-        self._near_rho = np.zeros(batch)  # <= 0: no definite_near for that member
-        self._jac = np.zeros((batch, m * n, n * n))
+        self._warm = _riccati.Trackers(q, r, batch, min(tol, RESIDUAL_BOUND), max_iter,
+                                       RESIDUAL_BOUND, float(np.linalg.eigvalsh(q)[0]))  # fmt: skip
 
-    def solve(self, a: np.ndarray, b: np.ndarray) -> BatchSolution:
-        batch = len(a)
-        if self._a is None:  # the first solve, cold, as solve_dare without a start
-            out = _doubling_batch(a, b, self.q, self.r, self.tol, self.max_iter)
-        else:
-            step = (a - self._a).reshape(batch, -1)
-            k0 = self._k + (self._jac @ step[:, :, None]).reshape(self._k.shape)
-            out = _newton_batch(a, b, self.q, self.r, k0, min(self.tol, RESIDUAL_BOUND),
-                                self.max_iter, self._near_p, self._near_rho)  # fmt: skip
-            for i in np.flatnonzero(~out.warm):
-                sol = _doubling(a[i], b[i], self.q, self.r, self.tol, self.max_iter)
-                out.p[i], out.k[i], out.m[i], out.residual[i] = sol.p, sol.k, sol.m, sol.residual
-            self.cold_solves += ~out.warm
-            self._jac[~out.warm] = 0.0
-            size = np.vecdot(step, step)
-            learn = out.warm & (size > 0.0)
-            with np.errstate(invalid="ignore", divide="ignore"):  # ΔA = 0: not learned
-                update = (out.k - k0).reshape(batch, -1, 1) * (step / size[:, None])[:, None, :]
-            if learn.all():
-                self._jac += update
-            else:
-                self._jac[learn] += update[learn]
-        self._near_rho = self._q_min - out.residual * np.sqrt(_frobenius_sq(out.p))
-        self._near_p = out.p
-        self._a, self._k = a.copy(), out.k
-        return out
+    @property
+    def cold_solves(self) -> np.ndarray:
+        """(B,) the warm starts refused and solved cold instead, so far."""
+        return self._warm.cold_solves
+
+    def predict(self, a: np.ndarray) -> np.ndarray | None:
+        """The warm starts K_0 (B, m, n) for ``a`` (None before the first solve)."""
+        return self._warm.predict(a) if self._warm.started else None
+
+    def solve(self, a: np.ndarray, b: np.ndarray, k0: np.ndarray | None = None) -> BatchSolution:
+        """The stabilising solutions for (a, b) (B, n, n), (B, n, m), from ``k0``, by
+        default the predicted starts; see the class."""
+        if k0 is None:
+            k0 = self.predict(a)
+        p, k, m, warm, rel, steps = self._warm.solve(a, b, k0)
+        if warm.all():  # nearly every tick: the loop's flatnonzero costs more than the test
+            return BatchSolution(p, k, m, warm, rel, steps)
+        for i in np.flatnonzero(~warm):
+            sol = _doubling(a[i], b[i], self.q, self.r, self.tol, self.max_iter)
+            p[i], k[i], m[i], rel[i], steps[i] = sol.p, sol.k, sol.m, sol.residual, sol.iterations
+            self._warm.restart(i, sol.p, sol.k, sol.residual)
+        return BatchSolution(p, k, m, warm, rel, steps)
+
+
+class DareTracker:
+    """:class:`BatchDareTracker` for one controller's design: its (n, n) and (n, m)
+    matrices, its :class:`DareSolution`."""
+
+    def __init__(self, q: np.ndarray, r: np.ndarray, *, tol: float, max_iter: int) -> None:
+        self.q, self.r, self.tol, self.max_iter = q, r, tol, max_iter
+        self._one = BatchDareTracker(q, r, 1, tol=tol, max_iter=max_iter)
+
+    @property
+    def cold_solves(self) -> int:
+        """The warm starts refused and solved cold instead, so far."""
+        return int(self._one.cold_solves[0])
+
+    @property
+    def definite_near(self) -> tuple[np.ndarray, float] | None:
+        """(P, ρ) of the last solution for solve_dare's ``definite_near`` (None if none)."""
+        return self._one._warm.definite_near(0)
+
+    def predict(self, a: np.ndarray) -> np.ndarray | None:
+        """The warm start K_0 for ``a`` (None before the first solve). Changes nothing."""
+        k0 = self._one.predict(a[None])
+        return None if k0 is None else k0[0]
+
+    def solve(self, a: np.ndarray, b: np.ndarray) -> DareSolution:
+        """The stabilising solution for (a, b), from the predicted start; see the class."""
+        k0 = self.predict(a)
+        out = self._one.solve(a[None], b[None], None if k0 is None else k0[None])
+        iterations = int(out.iterations[0])
+        return DareSolution(out.p[0], out.k[0], out.m[0], iterations, bool(out.warm[0]),
+                            float(out.residual[0]))  # fmt: skip

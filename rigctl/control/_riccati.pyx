@@ -1,0 +1,541 @@
+# cython: language_level=3, boundscheck=False, wraparound=False, cdivision=True
+# cython: initializedcheck=False
+"""The warm Riccati solve of rigctl.control.dare compiled: Hewer's iteration with its Stein
+solves, the gain, the relative residual, the test P > 0, and the secant prediction of the
+start that :class:`Trackers` keeps per member, for the sizes the laws have (n <= 6 states,
+m <= 2 inputs), on the stack, with no numpy call inside.
+
+Why compiled: in numpy these were ~25 calls on 1×1 to 21×21 arrays per Newton step, and
+the two solves of a tick took 100 and 135 µs of its ~370 (paper scenario, session 19),
+nearly all of it numpy's per-call overhead. Why written out here and not LAPACK through
+scipy.linalg.cython_lapack: that import maps scipy's BLAS into the real-time process
+(+26 MiB resident, measured) for a 21×21 LU and a 6×6 Cholesky, a few lines each.
+
+A batch's members and a single tracker run the same C per member, so a campaign's member
+gets its own DareTracker's bits by construction. Arrays in are float64 of any strides;
+arrays out are new and C-contiguous.
+"""
+
+cimport numpy as cnp
+from libc.math cimport INFINITY, sqrt
+
+import numpy as np
+
+cnp.import_array()
+
+cdef enum:
+    N_MAX = 6  # states
+    M_MAX = 2  # inputs (the observer's dual: outputs)
+    U_MAX = 21  # the unknowns of a symmetric N_MAX × N_MAX X
+
+
+cdef struct Problem:
+    int n
+    int m
+    double a[N_MAX * N_MAX]  # row-major, n × n
+    double b[N_MAX * M_MAX]  # n × m
+    double q[N_MAX * N_MAX]
+    double r[M_MAX * M_MAX]
+
+
+cdef struct Iterate:
+    double p[N_MAX * N_MAX]
+    double k[M_MAX * N_MAX]  # (R + B'PB)^-1 B'PA, m × n
+    double g[M_MAX * N_MAX]  # M = (R + B'PB)^-1 B'P, so K = M A
+    double rel  # the relative residual of P
+
+
+cdef int _stein(int n, const double* a_c, const double* c, double* x) noexcept:
+    """X = A_c' X A_c + C (C symmetric) in the n(n+1)/2 unknowns X_st, s <= t, by Gaussian
+    elimination with partial pivoting; 1 if singular (A_c has a pair of reciprocal
+    eigenvalues), else 0 with X in ``x`` (n × n).
+
+    (A_c' X A_c)_ij = sum_st A_c[s,i] X_st A_c[t,j]: for s < t the unknown X_st = X_ts
+    takes both products, for s = t one (the weight halves their sum there)."""
+    cdef int rows[U_MAX]
+    cdef int cols[U_MAX]
+    cdef double lhs[U_MAX * U_MAX]
+    cdef double rhs[U_MAX]
+    cdef int size = 0, e, u, i, j, s, t, piv, col
+    cdef double v, f, best
+    for i in range(n):
+        for j in range(i, n):
+            rows[size], cols[size] = i, j
+            size += 1
+    for e in range(size):
+        i, j = rows[e], cols[e]
+        rhs[e] = c[i * n + j]
+        for u in range(size):
+            s, t = rows[u], cols[u]
+            v = a_c[s * n + i] * a_c[t * n + j] + a_c[t * n + i] * a_c[s * n + j]
+            if s == t:
+                v *= 0.5
+            lhs[e * size + u] = (1.0 if e == u else 0.0) - v
+    for col in range(size):
+        piv, best = col, abs(lhs[col * size + col])
+        for e in range(col + 1, size):
+            if abs(lhs[e * size + col]) > best:
+                piv, best = e, abs(lhs[e * size + col])
+        if best == 0.0:
+            return 1
+        if piv != col:
+            for u in range(col, size):
+                lhs[col * size + u], lhs[piv * size + u] = lhs[piv * size + u], lhs[col * size + u]
+            rhs[col], rhs[piv] = rhs[piv], rhs[col]
+        for e in range(col + 1, size):
+            f = lhs[e * size + col] / lhs[col * size + col]
+            if f != 0.0:
+                for u in range(col + 1, size):
+                    lhs[e * size + u] -= f * lhs[col * size + u]
+                rhs[e] -= f * rhs[col]
+    for e in range(size - 1, -1, -1):
+        v = rhs[e]
+        for u in range(e + 1, size):
+            v -= lhs[e * size + u] * rhs[u]
+        rhs[e] = v / lhs[e * size + e]
+    for u in range(size):
+        s, t = rows[u], cols[u]
+        x[s * n + t] = rhs[u]
+        x[t * n + s] = rhs[u]
+    return 0
+
+
+cdef void _iterate(const Problem* pr, Iterate* it) noexcept:
+    """K, M and the relative residual of it.p, from the DARE in its filter form
+    A'(P - PB S^-1 B'P)A + Q - P, S = R + B'PB (a division for one input, Cramer's rule
+    for two)."""
+    cdef int n = pr.n, m = pr.m, i, j, l
+    cdef double bt_p[M_MAX * N_MAX]
+    cdef double s[M_MAX * M_MAX]
+    cdef double w[N_MAX * N_MAX]
+    cdef double wa[N_MAX * N_MAX]
+    cdef double v, det, res_sq = 0.0, p_sq = 0.0
+    for i in range(m):
+        for j in range(n):
+            v = 0.0
+            for l in range(n):
+                v += pr.b[l * m + i] * it.p[l * n + j]
+            bt_p[i * n + j] = v
+    for i in range(m):
+        for j in range(m):
+            v = pr.r[i * m + j]
+            for l in range(n):
+                v += bt_p[i * n + l] * pr.b[l * m + j]
+            s[i * m + j] = v
+    if m == 1:
+        for j in range(n):
+            it.g[j] = bt_p[j] / s[0]
+    else:
+        det = s[0] * s[3] - s[1] * s[2]
+        for j in range(n):
+            it.g[j] = (s[3] * bt_p[j] - s[1] * bt_p[n + j]) / det
+            it.g[n + j] = (s[0] * bt_p[n + j] - s[2] * bt_p[j]) / det
+    for i in range(n):
+        for j in range(n):
+            v = it.p[i * n + j]
+            for l in range(m):
+                v -= bt_p[l * n + i] * it.g[l * n + j]
+            w[i * n + j] = v
+    for i in range(n):
+        for j in range(n):
+            v = 0.0
+            for l in range(n):
+                v += w[i * n + l] * pr.a[l * n + j]
+            wa[i * n + j] = v
+    for i in range(n):
+        for j in range(n):
+            v = 0.0
+            for l in range(n):
+                v += pr.a[l * n + i] * wa[l * n + j]
+            v += pr.q[i * n + j] - it.p[i * n + j]
+            res_sq += v * v
+            p_sq += it.p[i * n + j] * it.p[i * n + j]
+    for i in range(m):
+        for j in range(n):
+            v = 0.0
+            for l in range(n):
+                v += it.g[i * n + l] * pr.a[l * n + j]
+            it.k[i * n + j] = v
+    it.rel = sqrt(res_sq / p_sq)
+
+
+cdef bint _cholesky(int n, const double* p) noexcept:
+    """P > 0 by a Cholesky factorisation of its lower triangle (as LAPACK's dpotrf: a
+    pivot that is not positive, or not finite, fails)."""
+    cdef double low[N_MAX * N_MAX]
+    cdef int i, j, l
+    cdef double d
+    for j in range(n):
+        d = p[j * n + j]
+        for l in range(j):
+            d -= low[j * n + l] * low[j * n + l]
+        if not d > 0.0:
+            return False
+        low[j * n + j] = sqrt(d)
+        for i in range(j + 1, n):
+            d = p[i * n + j]
+            for l in range(j):
+                d -= low[i * n + l] * low[j * n + l]
+            low[i * n + j] = d / low[j * n + j]
+    return True
+
+
+cdef bint _definite(int n, const double* p, const double* near_p, double near_rho) noexcept:
+    """P > 0: within ρ of a definite P_ref (Weyl; ρ <= 0: none given), else Cholesky."""
+    cdef int i
+    cdef double d, dist_sq = 0.0
+    if near_rho > 0.0:
+        for i in range(n * n):
+            d = p[i] - near_p[i]
+            dist_sq += d * d
+        if dist_sq < near_rho * near_rho:
+            return True
+    return _cholesky(n, p)
+
+
+cdef int _newton(const Problem* pr, const double* k0, double tol, int max_iter,
+                 double bound, const double* near_p, double near_rho, Iterate* it) noexcept:
+    """Hewer's iteration from the gain K_0: P_{j+1} solves P = A_c' P A_c + Q + K_j' R K_j,
+    A_c = A - B K_j, and K_{j+1} is its gain. Stops at a residual within ``tol``, or where
+    it stops falling (the round-off floor, a start outside the quadratic convergence, or
+    not finite). Returns the steps taken, 0 unless the last iterate is within ``bound``
+    and P > 0."""
+    cdef int n = pr.n, m = pr.m, i, j, l, steps = 0
+    cdef double a_c[N_MAX * N_MAX]
+    cdef double c[N_MAX * N_MAX]
+    cdef double k[M_MAX * N_MAX]
+    cdef double rk[M_MAX * N_MAX]
+    cdef double v, best = INFINITY
+    it.rel = INFINITY
+    for i in range(m * n):
+        k[i] = k0[i]
+    while steps < max_iter:
+        steps += 1
+        for i in range(n):
+            for j in range(n):
+                v = pr.a[i * n + j]
+                for l in range(m):
+                    v -= pr.b[i * m + l] * k[l * n + j]
+                a_c[i * n + j] = v
+        for i in range(m):
+            for j in range(n):
+                v = 0.0
+                for l in range(m):
+                    v += pr.r[i * m + l] * k[l * n + j]
+                rk[i * n + j] = v
+        for i in range(n):
+            for j in range(n):
+                v = pr.q[i * n + j]
+                for l in range(m):
+                    v += k[l * n + i] * rk[l * n + j]
+                c[i * n + j] = v
+        if _stein(n, a_c, c, it.p):
+            return 0
+        _iterate(pr, it)
+        for i in range(m * n):
+            k[i] = it.k[i]
+        if it.rel <= tol or not it.rel < best:
+            break
+        best = it.rel
+    if not it.rel <= bound or not _definite(n, it.p, near_p, near_rho):
+        return 0
+    return steps
+
+
+
+cdef int _load(cnp.ndarray x, int nd, Py_ssize_t member, double* dst, int rows, int cols,
+               str what) except -1:
+    """Entry (member, i, j) of a (B, rows, cols) array, or (i, j) of a (rows, cols) one
+    (nd 2), into the row-major ``dst``."""
+    cdef cnp.npy_intp* shape
+    cdef cnp.npy_intp* strides
+    cdef char* base
+    cdef int i, j
+    if cnp.PyArray_TYPE(x) != cnp.NPY_DOUBLE or cnp.PyArray_NDIM(x) != nd:
+        raise ValueError(f"Riccati kernel: {what} must be a {nd}-d float64 array, "
+                         f"not {(<object>x).ndim}-d {(<object>x).dtype}")
+    shape, strides = cnp.PyArray_DIMS(x), cnp.PyArray_STRIDES(x)
+    if shape[nd - 2] != rows or shape[nd - 1] != cols or (nd == 3 and member >= shape[0]):
+        raise ValueError(f"Riccati kernel: {what} has shape {(<object>x).shape}, needs "
+                         f"{'(B, ' if nd == 3 else '('}{rows}, {cols})")
+    base = <char*>cnp.PyArray_DATA(x) + (member * strides[0] if nd == 3 else 0)
+    for i in range(rows):
+        for j in range(cols):
+            dst[i * cols + j] = (<double*>(base + i * strides[nd - 2] + j * strides[nd - 1]))[0]
+    return 0
+
+
+cdef cnp.ndarray _empty(Py_ssize_t batch, int rows, int cols):
+    """A new C-contiguous float64 array (B, rows, cols), or (rows, cols) for B = 0."""
+    cdef cnp.npy_intp dims[3]
+    if batch == 0:
+        dims[0], dims[1] = rows, cols
+        return cnp.PyArray_EMPTY(2, dims, cnp.NPY_DOUBLE, 0)
+    dims[0], dims[1], dims[2] = batch, rows, cols
+    return cnp.PyArray_EMPTY(3, dims, cnp.NPY_DOUBLE, 0)
+
+
+cdef inline double* _data(cnp.ndarray x):
+    return <double*>cnp.PyArray_DATA(x)
+
+
+cdef int _problem(Problem* pr, int n, int m, cnp.ndarray q, cnp.ndarray r) except -1:
+    if not (0 < n <= N_MAX and 0 < m <= M_MAX):
+        raise ValueError(f"Riccati kernel: n = {n}, m = {m}: needs n <= {N_MAX}, m <= {M_MAX}")
+    pr.n, pr.m = n, m
+    _load(q, 2, 0, pr.q, n, n, "Q")
+    _load(r, 2, 0, pr.r, m, m, "R")
+    return 0
+
+
+cdef tuple _solution(Iterate* it, int n, int m):
+    p, k, g = _empty(0, n, n), _empty(0, m, n), _empty(0, m, n)
+    cdef int i
+    for i in range(n * n):
+        _data(p)[i] = it.p[i]
+    for i in range(m * n):
+        _data(k)[i] = it.k[i]
+        _data(g)[i] = it.g[i]
+    return p, k, g
+
+
+def newton(cnp.ndarray a, cnp.ndarray b, cnp.ndarray q, cnp.ndarray r, cnp.ndarray k0,
+           double tol, int max_iter, double bound, object near_p, double near_rho):
+    """Hewer's iteration for (A, B, Q, R) from K_0 (see ``_newton``): (P, K, M, steps,
+    residual), or None if it did not converge to a definite P within ``bound``.
+    ``near_p``/``near_rho``: a definite P_ref and the ρ within which P is definite
+    (ρ <= 0 or P_ref None: none, Cholesky)."""
+    cdef Problem pr
+    cdef Iterate it
+    cdef double k[M_MAX * N_MAX]
+    cdef double near[N_MAX * N_MAX]
+    cdef int steps
+    _problem(&pr, a.shape[0], b.shape[1], q, r)
+    _load(a, 2, 0, pr.a, pr.n, pr.n, "A")
+    _load(b, 2, 0, pr.b, pr.n, pr.m, "B")
+    _load(k0, 2, 0, k, pr.m, pr.n, "K_0")
+    if near_p is None:
+        near_rho = 0.0
+    elif near_rho > 0.0:
+        _load(near_p, 2, 0, near, pr.n, pr.n, "P_ref")
+    steps = _newton(&pr, k, tol, max_iter, bound, near, near_rho, &it)
+    if steps == 0:
+        return None
+    return (*_solution(&it, pr.n, pr.m), steps, it.rel)
+
+
+def iterate(cnp.ndarray a, cnp.ndarray b, cnp.ndarray q, cnp.ndarray r, cnp.ndarray p):
+    """(K, M, relative residual) of a given P (see ``_iterate``)."""
+    cdef Problem pr
+    cdef Iterate it
+    _problem(&pr, a.shape[0], b.shape[1], q, r)
+    _load(a, 2, 0, pr.a, pr.n, pr.n, "A")
+    _load(b, 2, 0, pr.b, pr.n, pr.m, "B")
+    _load(p, 2, 0, it.p, pr.n, pr.n, "P")
+    _iterate(&pr, &it)
+    _, k, g = _solution(&it, pr.n, pr.m)
+    return k, g, it.rel
+
+
+def stein(cnp.ndarray a_c, cnp.ndarray c):
+    """The symmetric X of X = A_c' X A_c + C (C symmetric, n <= 6), or None if singular."""
+    cdef int n = a_c.shape[0], i
+    cdef double ac[N_MAX * N_MAX]
+    cdef double cc[N_MAX * N_MAX]
+    cdef double x[N_MAX * N_MAX]
+    if not 0 < n <= N_MAX:
+        raise ValueError(f"Stein kernel: A_c is {n}×{n}, needs n <= {N_MAX}")
+    _load(a_c, 2, 0, ac, n, n, "A_c")
+    _load(c, 2, 0, cc, n, n, "C")
+    if _stein(n, ac, cc, x):
+        return None
+    out = _empty(0, n, n)
+    for i in range(n * n):
+        _data(out)[i] = x[i]
+    return out
+
+
+def definite(cnp.ndarray p):
+    """P > 0 by Cholesky (n <= 6)."""
+    cdef int n = p.shape[0]
+    cdef double pp[N_MAX * N_MAX]
+    if not 0 < n <= N_MAX:
+        raise ValueError(f"Cholesky kernel: P is {n}×{n}, needs n <= {N_MAX}")
+    _load(p, 2, 0, pp, n, n, "P")
+    return _cholesky(n, pp)
+
+
+cdef class Trackers:
+    """The warm solves of B DareTrackers of one design (rigctl.control.dare): per member
+    the last A and K, the secant dK/dvec(A) (Broyden), and the last P with the radius ρ
+    within which it shows the next P definite. Cold solves are the caller's (``restart``
+    takes their result)."""
+
+    cdef Problem pr
+    cdef readonly Py_ssize_t batch
+    cdef readonly bint started  # False until the first solve: no start to predict from
+    cdef double tol, bound, q_min
+    cdef int max_iter
+    cdef cnp.ndarray q, r, a_last, k_last, jac, near_p, near_rho
+    cdef readonly cnp.ndarray cold_solves  # (B,) int64: warm starts refused
+
+    def __init__(self, cnp.ndarray q, cnp.ndarray r, Py_ssize_t batch, double tol,
+                 int max_iter, double bound, double q_min):
+        """``tol`` Newton's stop, ``bound`` the residual a warm solution may have at most,
+        ``q_min`` λ_min(Q) (for ρ)."""
+        n, m = q.shape[0], r.shape[0]
+        _problem(&self.pr, n, m, q, r)
+        self.q, self.r = q.copy(), r.copy()
+        self.batch, self.started = batch, False
+        self.tol, self.bound, self.q_min, self.max_iter = tol, bound, q_min, max_iter
+        self.a_last, self.k_last = np.zeros((batch, n, n)), np.zeros((batch, m, n))
+        self.jac = np.zeros((batch, m * n, n * n))
+        self.near_p, self.near_rho = np.zeros((batch, n, n)), np.zeros(batch)
+        self.cold_solves = np.zeros(batch, dtype=np.int64)
+
+    def __reduce__(self):
+        """Pickled (a campaign's tasks, copy.deepcopy) with its state."""
+        return _rebuild, ((self.q, self.r, self.batch, self.tol, self.max_iter, self.bound,
+                           self.q_min), self._state())
+
+    def _state(self):
+        return (self.started, self.a_last, self.k_last, self.jac, self.near_p, self.near_rho,
+                self.cold_solves)
+
+    def __setstate__(self, state):
+        (self.started, a_last, k_last, jac, near_p, near_rho, cold) = state
+        self.a_last, self.k_last, self.jac = a_last.copy(), k_last.copy(), jac.copy()
+        self.near_p, self.near_rho, self.cold_solves = near_p.copy(), near_rho.copy(), cold.copy()
+
+    def predict(self, cnp.ndarray a):
+        """K_0 (B, m, n) for ``a`` (B, n, n): K + J vec(A - A_last). Changes nothing."""
+        cdef int n = self.pr.n, m = self.pr.m
+        cdef double a_i[N_MAX * N_MAX]
+        cdef Py_ssize_t i
+        if not self.started:
+            raise ValueError("Riccati kernel: no solve yet to predict from")
+        out = _empty(self.batch, m, n)
+        for i in range(self.batch):
+            _load(a, 3, i, a_i, n, n, "A")
+            self._predict(i, a_i, _data(out) + i * m * n)
+        return out
+
+    cdef void _predict(self, Py_ssize_t i, const double* a, double* k0) noexcept:
+        cdef int n = self.pr.n, mn = self.pr.m * self.pr.n, row, col
+        cdef double* jac = _data(self.jac) + i * mn * n * n
+        cdef double* a_last = _data(self.a_last) + i * n * n
+        cdef double* k_last = _data(self.k_last) + i * mn
+        cdef double v
+        for row in range(mn):
+            v = 0.0
+            for col in range(n * n):
+                v += jac[row * n * n + col] * (a[col] - a_last[col])
+            k0[row] = k_last[row] + v
+
+    def solve(self, cnp.ndarray a, cnp.ndarray b, cnp.ndarray k0):
+        """Each member's warm solve of (A, B) (B, n, n), (B, n, m) from K_0 (B, m, n)
+        (``predict``'s; None before the first solve, when no member is warm): (P, K, M, warm,
+        residual, steps), stacked. Where warm is False, P, K, M are the refused iterate's:
+        the caller solves that member cold and gives the result to ``restart``. Each
+        member's state moves on: A; where warm, K, P, ρ and the secant learns
+        (J += (K - K_0) ΔA' / (ΔA'ΔA), unless ΔA = 0); where not, the secant is cleared,
+        and the refusal counted (not on the first solve)."""
+        cdef int n = self.pr.n, m = self.pr.m, mn = self.pr.m * self.pr.n, row, col
+        cdef Py_ssize_t i, batch = self.batch
+        cdef Problem pr = self.pr
+        cdef Iterate it
+        cdef double start[M_MAX * N_MAX]
+        cdef double step[N_MAX * N_MAX]
+        cdef double size, p_sq, radius
+        cdef double* jac
+        cdef int steps
+        if k0 is None and self.started:
+            raise ValueError("Riccati kernel: a warm solve needs its start K_0")
+        p_out, k_out, g_out = _empty(batch, n, n), _empty(batch, m, n), _empty(batch, m, n)
+        warm = np.zeros(batch, dtype=bool)
+        rel = np.full(batch, np.inf)
+        iterations = np.zeros(batch, dtype=np.int64)
+        cdef double* p_v = _data(p_out)
+        cdef double* k_v = _data(k_out)
+        cdef double* g_v = _data(g_out)
+        cdef double* rel_v = _data(rel)
+        cdef unsigned char* warm_v = <unsigned char*>cnp.PyArray_DATA(warm)
+        cdef long long* steps_v = <long long*>cnp.PyArray_DATA(iterations)
+        cdef long long* cold_v = <long long*>cnp.PyArray_DATA(self.cold_solves)
+        cdef double* a_last
+        for i in range(batch):
+            _load(a, 3, i, pr.a, n, n, "A")
+            _load(b, 3, i, pr.b, n, m, "B")
+            a_last = _data(self.a_last) + i * n * n
+            jac = _data(self.jac) + i * mn * n * n
+            if not self.started:
+                for col in range(n * n):
+                    a_last[col] = pr.a[col]
+                continue
+            _load(k0, 3, i, start, m, n, "K_0")
+            steps = _newton(&pr, start, self.tol, self.max_iter, self.bound,
+                            _data(self.near_p) + i * n * n, _data(self.near_rho)[i], &it)
+            size = 0.0
+            for col in range(n * n):
+                step[col] = pr.a[col] - a_last[col]
+                size += step[col] * step[col]
+                a_last[col] = pr.a[col]
+            for col in range(n * n):
+                p_v[i * n * n + col] = it.p[col]
+            for col in range(mn):
+                k_v[i * mn + col] = it.k[col]
+                g_v[i * mn + col] = it.g[col]
+            rel_v[i] = it.rel
+            steps_v[i] = steps
+            if steps == 0:
+                cold_v[i] += 1
+                for col in range(mn * n * n):
+                    jac[col] = 0.0
+                continue
+            warm_v[i] = 1
+            if size > 0.0:
+                for row in range(mn):
+                    for col in range(n * n):
+                        jac[row * n * n + col] += (it.k[row] - start[row]) * (step[col] / size)
+            self._accept(i, it.p, it.k, it.rel)
+        self.started = True
+        return p_out, k_out, g_out, warm, rel, iterations
+
+    cdef void _accept(self, Py_ssize_t i, const double* p, const double* k, double rel) noexcept:
+        """Member i's last solution: K, and P with ρ = λ_min(Q) - residual ||P||_F (P, the
+        residual E and Weyl give λ_min(P) >= λ_min(Q) - ||E||_F; ρ <= 0: none)."""
+        cdef int n = self.pr.n, mn = self.pr.m * self.pr.n, col
+        cdef double p_sq = 0.0
+        for col in range(n * n):
+            _data(self.near_p)[i * n * n + col] = p[col]
+            p_sq += p[col] * p[col]
+        for col in range(mn):
+            _data(self.k_last)[i * mn + col] = k[col]
+        _data(self.near_rho)[i] = self.q_min - rel * sqrt(p_sq)
+
+    def restart(self, Py_ssize_t i, cnp.ndarray p, cnp.ndarray k, double residual):
+        """Member i's cold solution (P, K, its residual), from which it starts again."""
+        cdef double pp[N_MAX * N_MAX]
+        cdef double kk[M_MAX * N_MAX]
+        if not 0 <= i < self.batch:
+            raise IndexError(f"Riccati kernel: member {i} of {self.batch}")
+        _load(p, 2, 0, pp, self.pr.n, self.pr.n, "P")
+        _load(k, 2, 0, kk, self.pr.m, self.pr.n, "K")
+        self._accept(i, pp, kk, residual)
+
+    def definite_near(self, Py_ssize_t i):
+        """(P, ρ) of member i's last solution, the radius within which it shows a P
+        definite; None before the first solve or where ρ <= 0."""
+        if not self.started or not 0 <= i < self.batch or not self.near_rho[i] > 0.0:
+            return None
+        return self.near_p[i].copy(), float(self.near_rho[i])
+
+    def secant(self, Py_ssize_t i):
+        """Member i's secant dK/dvec(A), (m·n, n²): a copy."""
+        return self.jac[i].copy()
+
+
+def _rebuild(args, state):
+    trackers = Trackers(*args)
+    trackers.__setstate__(state)
+    return trackers

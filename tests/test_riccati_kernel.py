@@ -1,0 +1,144 @@
+"""The compiled warm Riccati solve (rigctl/control/_riccati.pyx) on problems the laws never
+posed: random stabilisable pairs of every size it takes, against SciPy; its inputs of any
+strides; inputs it must refuse; and its tracker state through pickling."""
+
+import copy
+import pickle
+
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+from scipy.linalg import solve_discrete_are
+
+from rigctl.control import _riccati
+from rigctl.control.dare import RESIDUAL_BOUND, DareTracker, residual, solve_dare
+
+
+def random_problem(seed: int, n: int, m: int):
+    """A random (A, B) with A's spectral radius in [0.3, 1.6] (unstable ones included)
+    and random SPD Q, R."""
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(n, n))
+    a *= rng.uniform(0.3, 1.6) / np.abs(np.linalg.eigvals(a)).max()
+    b = rng.normal(size=(n, m))
+    lq, lr = rng.normal(size=(n, n)), rng.normal(size=(m, m))
+    return a, b, lq @ lq.T + 0.1 * np.eye(n), lr @ lr.T + 0.1 * np.eye(m)
+
+
+def well_posed(a, b, q, r):
+    """SciPy's P, for problems well enough conditioned (cond P <= 1e6) that it is the
+    reference: beyond that SciPy's own residual passes 1e-9 (2e-7 at cond 7e8), and a
+    warm solve may rightly stop above the bound and be refused."""
+    p_ref = solve_discrete_are(a, b, q, r)
+    assume(np.linalg.cond(p_ref) <= 1e6)
+    return p_ref
+
+
+@given(st.integers(0, 2**32 - 1), st.integers(1, 6), st.integers(1, 2), st.floats(0.0, 1e-5))
+@settings(max_examples=200, deadline=None)
+def test_warm_newton_from_a_nearby_gain_gives_scipys_solution(seed, n, m, offset):
+    """A start within 1e-5 of the solution's gain (the tracker's predictions are within
+    2e-5 at most) is inside Newton's quadratic convergence: warm, SciPy's P."""
+    a, b, q, r = random_problem(seed, n, m)
+    p_ref = well_posed(a, b, q, r)
+    k_ref = np.linalg.solve(r + b.T @ p_ref @ b, b.T @ p_ref @ a)
+    k0 = k_ref * (1.0 + offset * np.random.default_rng(seed).normal(size=k_ref.shape))
+    if np.abs(np.linalg.eigvals(a - b @ k0)).max() >= 1.0:
+        return  # a start that does not stabilise is the doubling's (tested below)
+    got = _riccati.newton(a, b, q, r, k0, 1e-12, 60, RESIDUAL_BOUND, None, 0.0)
+    assert got is not None
+    p, k, g, steps, rel = got
+    assert 1 <= steps <= 60
+    np.testing.assert_allclose(p, p_ref, rtol=1e-7, atol=1e-9 * np.abs(p_ref).max())
+    np.testing.assert_allclose(k, k_ref, rtol=1e-6, atol=1e-9 * np.abs(k_ref).max())
+    np.testing.assert_allclose(g @ a, k, rtol=1e-12, atol=1e-14 * np.abs(k).max())
+    assert rel <= RESIDUAL_BOUND
+    assert abs(rel - residual(a, b, q, r, p)) <= 1e-12
+
+
+@given(st.integers(0, 2**32 - 1), st.integers(1, 6), st.integers(1, 2))
+@settings(max_examples=100, deadline=None)
+def test_any_start_gives_the_stabilising_solution_or_the_doubling_does(seed, n, m):
+    """From a start anywhere (zero, or far off), solve_dare returns the stabilising P:
+    warm if Newton got there, else cold; never an anti-stabilising one."""
+    a, b, q, r = random_problem(seed, n, m)
+    p_ref = well_posed(a, b, q, r)
+    rng = np.random.default_rng(seed + 1)
+    for k0 in (np.zeros((m, n)), 10.0 * rng.normal(size=(m, n))):
+        sol = solve_dare(a, b, q, r, k0=k0)
+        np.testing.assert_allclose(sol.p, p_ref, rtol=1e-6, atol=1e-8 * np.abs(p_ref).max())
+        assert np.abs(np.linalg.eigvals(a - b @ sol.k)).max() < 1.0
+
+
+@given(st.integers(0, 2**32 - 1), st.integers(1, 6))
+@settings(max_examples=200, deadline=None)
+def test_definite_is_choleskys_verdict(seed, n):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(n, n))
+    p = x @ x.T + rng.uniform(-1.0, 1.0) * np.eye(n)  # definite or not, near the edge
+    try:
+        np.linalg.cholesky(p)
+        expected = True
+    except np.linalg.LinAlgError:
+        expected = False
+    assert _riccati.definite(p) is expected
+
+
+def test_strided_inputs_give_the_bits_of_contiguous_ones():
+    a, b, q, r = random_problem(7, 6, 2)
+    p_ref = solve_discrete_are(a, b, q, r)
+    k0 = np.linalg.solve(r + b.T @ p_ref @ b, b.T @ p_ref @ a) * 1.001
+    contiguous = _riccati.newton(a, b, q, r, k0, 1e-12, 60, RESIDUAL_BOUND, None, 0.0)
+    strided = _riccati.newton(np.asfortranarray(a), np.asfortranarray(b), q.T.copy().T,
+                              r, np.asfortranarray(k0), 1e-12, 60, RESIDUAL_BOUND, None, 0.0)  # fmt: skip
+    for x, y in zip(contiguous, strided, strict=True):
+        assert np.array_equal(x, y)
+    # a batch whose B is one (n, m) broadcast over the members, as the observer's C_m
+    trackers = _riccati.Trackers(q, r, 3, 1e-12, 60, RESIDUAL_BOUND, 0.1)
+    trackers.solve(np.stack([a] * 3), np.broadcast_to(b, (3, 6, 2)), None)
+    for i in range(3):
+        trackers.restart(i, p_ref, k0, 1e-12)
+    out = trackers.solve(np.stack([a] * 3), np.broadcast_to(b, (3, 6, 2)),
+                         np.stack([k0] * 3))  # fmt: skip
+    assert out[3].all()
+    for i in range(3):
+        assert np.array_equal(out[0][i], contiguous[0]) and np.array_equal(out[1][i], contiguous[1])
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ((np.eye(7), np.ones((7, 1)), np.eye(7), np.eye(1)), "n = 7, m = 1: needs n <= 6"),
+        ((np.eye(3), np.ones((3, 3)), np.eye(3), np.eye(3)), "n = 3, m = 3: needs n <= 6, m <= 2"),
+        ((np.eye(3), np.ones((3, 1)), np.eye(2), np.eye(1)), "Q has shape (2, 2), needs (3, 3)"),
+        ((np.eye(3, dtype=np.float32), np.ones((3, 1)), np.eye(3), np.eye(1)),
+         "A must be a 2-d float64 array, not 2-d float32"),
+        ((np.eye(3), np.ones((3, 1)), np.eye(3), np.eye(1).ravel()),
+         "R must be a 2-d float64 array, not 1-d float64"),
+    ],
+)  # fmt: skip
+def test_the_kernel_refuses_what_it_cannot_take_naming_it(args, message):
+    a, b, q, r = args
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        _riccati.newton(a, b, q, r, np.zeros((b.shape[1], a.shape[0])), 1e-12, 60,
+                        RESIDUAL_BOUND, None, 0.0)  # fmt: skip
+
+
+def test_a_tracker_pickled_mid_run_goes_on_with_the_same_bits():
+    """A campaign's tasks and copy.deepcopy carry a tracker with its secant, its last
+    solution and its count: the copy's next solves equal the original's."""
+    a, b, q, r = random_problem(3, 3, 1)
+    tracker = DareTracker(q, r, tol=1e-12, max_iter=60)
+    walk = [a * (1.0 + 1e-3 * np.sin(t)) for t in range(12)]
+    for a_t in walk[:6]:
+        tracker.solve(a_t, b)
+    copies = [pickle.loads(pickle.dumps(tracker)), copy.deepcopy(tracker)]
+    for a_t in walk[6:]:
+        want = tracker.solve(a_t, b)
+        assert want.warm
+        for c in copies:
+            got = c.solve(a_t, b)
+            assert np.array_equal(got.p, want.p) and np.array_equal(got.k, want.k)
+            assert got.iterations == want.iterations and got.residual == want.residual
+    assert [c.cold_solves for c in copies] == [tracker.cold_solves] * 2
