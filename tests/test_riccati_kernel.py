@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from scipy.linalg import solve_discrete_are
 
 from rigctl.control import _riccati
-from rigctl.control.dare import RESIDUAL_BOUND, DareTracker, residual, solve_dare
+from rigctl.control.dare import RESIDUAL_BOUND, DareError, DareTracker, residual, solve_dare
 
 
 def random_problem(seed: int, n: int, m: int):
@@ -142,3 +142,25 @@ def test_a_tracker_pickled_mid_run_goes_on_with_the_same_bits():
             assert np.array_equal(got.p, want.p) and np.array_equal(got.k, want.k)
             assert got.iterations == want.iterations and got.residual == want.residual
     assert [c.cold_solves for c in copies] == [tracker.cold_solves] * 2
+
+
+@given(st.integers(0, 2**32 - 1), st.integers(1, 6), st.integers(1, 2))
+@settings(max_examples=200, deadline=None)
+def test_the_cold_doubling_gives_scipys_solution(seed, n, m):
+    a, b, q, r = random_problem(seed, n, m)
+    p_ref = well_posed(a, b, q, r)
+    sol = solve_dare(a, b, q, r)  # no start: the doubling
+    assert not sol.warm and sol.iterations >= 1
+    np.testing.assert_allclose(sol.p, p_ref, rtol=1e-7, atol=1e-9 * np.abs(p_ref).max())
+    assert sol.residual <= RESIDUAL_BOUND
+    assert abs(sol.residual - residual(a, b, q, r, sol.p)) <= 1e-12
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_data_raise_dare_error_not_a_crash(bad):
+    a, b, q, r = random_problem(5, 3, 1)
+    a[1, 2] = bad
+    with pytest.raises(DareError, match="doubling"):
+        solve_dare(a, b, q, r)
+    with pytest.raises(DareError):
+        solve_dare(a, b, q, r, k0=np.zeros((1, 3)))  # warm refused, then cold

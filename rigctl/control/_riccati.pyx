@@ -45,6 +45,40 @@ cdef struct Iterate:
     double rel  # the relative residual of P
 
 
+cdef int _gauss(int size, double* lhs, double* rhs, int nrhs) noexcept:
+    """LHS X = RHS for the size × size ``lhs`` and size × nrhs ``rhs`` (row-major, both
+    overwritten; X in ``rhs``), by Gaussian elimination with partial pivoting (LAPACK's
+    dgesv without blocking); 1 if a pivot is exactly zero (singular), else 0."""
+    cdef int col, e, u, c, piv
+    cdef double f, best, v
+    for col in range(size):
+        piv, best = col, abs(lhs[col * size + col])
+        for e in range(col + 1, size):
+            if abs(lhs[e * size + col]) > best:
+                piv, best = e, abs(lhs[e * size + col])
+        if best == 0.0:
+            return 1
+        if piv != col:
+            for u in range(col, size):
+                lhs[col * size + u], lhs[piv * size + u] = lhs[piv * size + u], lhs[col * size + u]
+            for c in range(nrhs):
+                rhs[col * nrhs + c], rhs[piv * nrhs + c] = rhs[piv * nrhs + c], rhs[col * nrhs + c]
+        for e in range(col + 1, size):
+            f = lhs[e * size + col] / lhs[col * size + col]
+            if f != 0.0:
+                for u in range(col + 1, size):
+                    lhs[e * size + u] -= f * lhs[col * size + u]
+                for c in range(nrhs):
+                    rhs[e * nrhs + c] -= f * rhs[col * nrhs + c]
+    for e in range(size - 1, -1, -1):
+        for c in range(nrhs):
+            v = rhs[e * nrhs + c]
+            for u in range(e + 1, size):
+                v -= lhs[e * size + u] * rhs[u * nrhs + c]
+            rhs[e * nrhs + c] = v / lhs[e * size + e]
+    return 0
+
+
 cdef int _stein(int n, const double* a_c, const double* c, double* x) noexcept:
     """X = A_c' X A_c + C (C symmetric) in the n(n+1)/2 unknowns X_st, s <= t, by Gaussian
     elimination with partial pivoting; 1 if singular (A_c has a pair of reciprocal
@@ -56,8 +90,8 @@ cdef int _stein(int n, const double* a_c, const double* c, double* x) noexcept:
     cdef int cols[U_MAX]
     cdef double lhs[U_MAX * U_MAX]
     cdef double rhs[U_MAX]
-    cdef int size = 0, e, u, i, j, s, t, piv, col
-    cdef double v, f, best
+    cdef int size = 0, e, u, i, j, s, t
+    cdef double v
     for i in range(n):
         for j in range(i, n):
             rows[size], cols[size] = i, j
@@ -71,28 +105,8 @@ cdef int _stein(int n, const double* a_c, const double* c, double* x) noexcept:
             if s == t:
                 v *= 0.5
             lhs[e * size + u] = (1.0 if e == u else 0.0) - v
-    for col in range(size):
-        piv, best = col, abs(lhs[col * size + col])
-        for e in range(col + 1, size):
-            if abs(lhs[e * size + col]) > best:
-                piv, best = e, abs(lhs[e * size + col])
-        if best == 0.0:
-            return 1
-        if piv != col:
-            for u in range(col, size):
-                lhs[col * size + u], lhs[piv * size + u] = lhs[piv * size + u], lhs[col * size + u]
-            rhs[col], rhs[piv] = rhs[piv], rhs[col]
-        for e in range(col + 1, size):
-            f = lhs[e * size + col] / lhs[col * size + col]
-            if f != 0.0:
-                for u in range(col + 1, size):
-                    lhs[e * size + u] -= f * lhs[col * size + u]
-                rhs[e] -= f * rhs[col]
-    for e in range(size - 1, -1, -1):
-        v = rhs[e]
-        for u in range(e + 1, size):
-            v -= lhs[e * size + u] * rhs[u]
-        rhs[e] = v / lhs[e * size + e]
+    if _gauss(size, lhs, rhs, 1):
+        return 1
     for u in range(size):
         s, t = rows[u], cols[u]
         x[s * n + t] = rhs[u]
@@ -243,6 +257,111 @@ cdef int _newton(const Problem* pr, const double* k0, double tol, int max_iter,
 
 
 
+
+cdef enum:
+    DOUBLED = 0  # converged to a definite P within the bound
+    SINGULAR = 1  # I + G H singular at the step
+    ABOVE_BOUND = 2  # converged, its residual above the bound
+    INDEFINITE = 3  # converged, P not positive definite
+    DIVERGED = 4  # not finite, or no convergence within max_iter steps
+
+
+cdef int _doubling(const Problem* pr, double tol, int max_iter, double bound, Iterate* it,
+                   int* steps) noexcept:
+    """Structured doubling (Chu, Fan & Lin 2005): H_j -> P quadratically, from A_0 = A,
+    G_0 = B R^-1 B', H_0 = Q; stops where max|H_j+1 - H_j| <= tol max|H_j+1|. Needs no
+    stabilising start. Returns one of DOUBLED ... DIVERGED, the steps in ``steps``."""
+    cdef int n = pr.n, m = pr.m, i, j, l, step_j
+    cdef double a_j[N_MAX * N_MAX]
+    cdef double g[N_MAX * N_MAX]
+    cdef double h[N_MAX * N_MAX]
+    cdef double w[N_MAX * N_MAX]
+    cdef double rhs[N_MAX * 2 * N_MAX]
+    cdef double t[N_MAX * N_MAX]
+    cdef double h_new[N_MAX * N_MAX]
+    cdef double g_new[N_MAX * N_MAX]
+    cdef double r_inv_bt[M_MAX * N_MAX]
+    cdef double v, det, change, scale
+    for i in range(n * n):
+        a_j[i], h[i] = pr.a[i], pr.q[i]
+    if m == 1:
+        for j in range(n):
+            r_inv_bt[j] = pr.b[j] / pr.r[0]
+    else:
+        det = pr.r[0] * pr.r[3] - pr.r[1] * pr.r[2]
+        for j in range(n):
+            r_inv_bt[j] = (pr.r[3] * pr.b[j * 2] - pr.r[1] * pr.b[j * 2 + 1]) / det
+            r_inv_bt[n + j] = (pr.r[0] * pr.b[j * 2 + 1] - pr.r[2] * pr.b[j * 2]) / det
+    for i in range(n):
+        for j in range(n):
+            v = 0.0
+            for l in range(m):
+                v += pr.b[i * m + l] * r_inv_bt[l * n + j]
+            g[i * n + j] = v
+    for step_j in range(1, max_iter + 1):
+        steps[0] = step_j
+        for i in range(n):  # W = I + G H, and [A_j, G] to solve for
+            for j in range(n):
+                v = 1.0 if i == j else 0.0
+                for l in range(n):
+                    v += g[i * n + l] * h[l * n + j]
+                w[i * n + j] = v
+                rhs[i * 2 * n + j] = a_j[i * n + j]
+                rhs[i * 2 * n + n + j] = g[i * n + j]
+        if _gauss(n, w, rhs, 2 * n):
+            return SINGULAR
+        for i in range(n):  # H_j+1 = H + A_j' H (W^-1 A_j)
+            for j in range(n):
+                v = 0.0
+                for l in range(n):
+                    v += a_j[l * n + i] * h[l * n + j]
+                t[i * n + j] = v
+        for i in range(n):
+            for j in range(n):
+                v = h[i * n + j]
+                for l in range(n):
+                    v += t[i * n + l] * rhs[l * 2 * n + j]
+                h_new[i * n + j] = v
+        for i in range(n):  # G_j+1 = G + A_j (W^-1 G) A_j'
+            for j in range(n):
+                v = 0.0
+                for l in range(n):
+                    v += a_j[i * n + l] * rhs[l * 2 * n + n + j]
+                t[i * n + j] = v
+        for i in range(n):
+            for j in range(n):
+                v = g[i * n + j]
+                for l in range(n):
+                    v += t[i * n + l] * a_j[j * n + l]
+                g_new[i * n + j] = v
+        for i in range(n):  # A_j+1 = A_j (W^-1 A_j)
+            for j in range(n):
+                v = 0.0
+                for l in range(n):
+                    v += a_j[i * n + l] * rhs[l * 2 * n + j]
+                t[i * n + j] = v
+        change = scale = 0.0
+        for i in range(n * n):
+            a_j[i], g[i] = t[i], g_new[i]
+            change = max(change, abs(h_new[i] - h[i]))
+            scale = max(scale, abs(h_new[i]))
+        for i in range(n):
+            for j in range(n):
+                h[i * n + j] = 0.5 * (h_new[i * n + j] + h_new[j * n + i])
+        if not change < INFINITY:  # not finite: diverged
+            return DIVERGED
+        if change <= tol * scale:
+            for i in range(n * n):
+                it.p[i] = h[i]
+            _iterate(pr, it)
+            if not it.rel <= bound:
+                return ABOVE_BOUND
+            if not _cholesky(n, h):
+                return INDEFINITE
+            return DOUBLED
+    return DIVERGED
+
+
 cdef int _load(cnp.ndarray x, int nd, Py_ssize_t member, double* dst, int rows, int cols,
                str what) except -1:
     """Entry (member, i, j) of a (B, rows, cols) array, or (i, j) of a (rows, cols) one
@@ -322,6 +441,29 @@ def newton(cnp.ndarray a, cnp.ndarray b, cnp.ndarray q, cnp.ndarray r, cnp.ndarr
     if steps == 0:
         return None
     return (*_solution(&it, pr.n, pr.m), steps, it.rel)
+
+
+
+def doubling(cnp.ndarray a, cnp.ndarray b, cnp.ndarray q, cnp.ndarray r, double tol,
+             int max_iter, double bound):
+    """The structured doubling for (A, B, Q, R) (see ``_doubling``): (status, steps, P, K,
+    M, residual), status one of DOUBLED, SINGULAR, ABOVE_BOUND, INDEFINITE, DIVERGED (P,
+    K, M and the residual meaningful for DOUBLED, ABOVE_BOUND and INDEFINITE)."""
+    cdef Problem pr
+    cdef Iterate it
+    cdef int steps = 0, status
+    _problem(&pr, a.shape[0], b.shape[1], q, r)
+    _load(a, 2, 0, pr.a, pr.n, pr.n, "A")
+    _load(b, 2, 0, pr.b, pr.n, pr.m, "B")
+    it.rel = INFINITY
+    status = _doubling(&pr, tol, max_iter, bound, &it, &steps)
+    if status == SINGULAR or status == DIVERGED:
+        return status, steps, None, None, None, it.rel
+    return (status, steps, *_solution(&it, pr.n, pr.m), it.rel)
+
+
+STATUS = {"doubled": DOUBLED, "singular": SINGULAR, "above_bound": ABOVE_BOUND,
+          "indefinite": INDEFINITE, "diverged": DIVERGED}
 
 
 def iterate(cnp.ndarray a, cnp.ndarray b, cnp.ndarray q, cnp.ndarray r, cnp.ndarray p):

@@ -8,8 +8,9 @@ made here on arrays of shape (B,), in the same order, with numpy's element-wise 
 (IEEE-exact like Python's float arithmetic; np.sin, cos, tan, exp and expm1 round as the
 math module's do, which tests/test_batch.py checks). Python's ``min(a, b)`` is
 ``np.where(b < a, b, a)`` (and max alike), ``a if c else b`` is np.where. The matrix
-algebra is stacked: one BLAS or LAPACK call per member, as ``dot`` and ``solve`` make for
-one (rigctl.control.dare's batch section). The members share the scenario (its
+algebra is stacked: one BLAS call per member, as ``dot`` makes for one; the Riccati
+solves run the same compiled code per member as for one (rigctl.control.dare's
+BatchDareTracker). The members share the scenario (its
 references, T_s and controller weights); their design models may differ (``stack``).
 
 Where the scalar laws have a function of plain arithmetic, math functions and matrix
@@ -18,14 +19,14 @@ a leading batch axis on the matrices: the SDC functions, the design model (15)-(
 the observer's model (36)-(38), v of eq. 14, the rate limits and the reference state,
 the compensation coefficients (30)-(31), the feedforward, Δv. One text of each equation
 serves both. Written here again is what branches or keeps state per member: the
-reference generator (np.where), the laws' clips and anti-windup, and the stacked
-Riccati solves (rigctl.control.dare).
+reference generator (np.where), the laws' clips and anti-windup.
 
-Why a batch at all: a tick of one controller is ~60 numpy calls on 2×2 to 6×6 arrays
-plus plain-float algebra, ~200 µs of call overhead; over a batch the same calls carry B
-members. The scalar laws stay the runtime's (a batch of one would cost the real-time
-tick its speed); tests/test_batch.py holds the two to the same bits on the campaign's
-draws for every controller, so neither can drift from the other.
+Why a batch at all: a tick of one controller is numpy calls on 2×2 to 6×6 arrays, plain-
+float algebra and two compiled Riccati solves, ~115 µs back to back (``rigctl bench``),
+most of it call overhead; over a batch the same calls carry B members. The scalar laws
+stay the runtime's (a batch of one would cost the real-time tick its speed);
+tests/test_batch.py holds the two to the same bits on the campaign's draws for every
+controller, so neither can drift from the other.
 """
 
 from __future__ import annotations

@@ -20,9 +20,9 @@ Otherwise, and on a cold start, the structured doubling algorithm (Chu, Fan & Li
 solves it, which needs no stabilising initial gain; its result is checked against the
 same bound.
 
-The warm path, Newton's method with the tracker's secant, is compiled
-(rigctl/control/_riccati.pyx: why, there); the doubling, which runs on a tick's first
-solve and on a refused warm start, is numpy. No scipy import on the runtime's path.
+Both, with the trackers' secant, are compiled (rigctl/control/_riccati.pyx: why, there),
+so a refused warm start costs ~20 µs, not the ~1 ms the doubling took in numpy. No scipy
+import on the runtime's path.
 """
 
 from __future__ import annotations
@@ -92,36 +92,19 @@ def solve_dare(
 
 
 def _doubling(a, b, q, r, tol, max_iter) -> DareSolution:
-    """Structured doubling: H_j -> P quadratically, from A_0 = A, G_0 = B R^-1 B', H_0 = Q."""
-    eye = np.eye(a.shape[0])
-    a_j = a.copy()
-    g = b @ np.linalg.solve(r, b.T)
-    h = q.copy()
-    with np.errstate(over="ignore", invalid="ignore"):  # divergence is caught by the step test
-        for j in range(1, max_iter + 1):
-            try:
-                w_inv_ag = np.linalg.solve(eye + g @ h, np.hstack((a_j, g)))
-            except np.linalg.LinAlgError as exc:
-                raise DareError(f"doubling step {j}: singular I + G H") from exc
-            w_inv_a, w_inv_g = np.hsplit(w_inv_ag, 2)
-            h_new = h + a_j.T @ h @ w_inv_a
-            g = g + a_j @ w_inv_g @ a_j.T
-            a_j = a_j @ w_inv_a
-            step = np.abs(h_new - h).max()
-            scale = np.abs(h_new).max()
-            h = 0.5 * (h_new + h_new.T)
-            if not np.isfinite(step):
-                break
-            if step <= tol * scale:
-                k, m, rel = _riccati.iterate(a, b, q, r, h)
-                if not rel <= RESIDUAL_BOUND:
-                    raise DareError(
-                        f"doubling converged to a relative residual {rel:.1e} > {RESIDUAL_BOUND:g}"
-                    )
-                if not _riccati.definite(h):
-                    raise DareError("doubling converged to a P that is not positive definite")
-                return DareSolution(h, k, m, j, False, rel)
-    raise DareError(f"no stabilising solution after {max_iter} doubling steps")
+    """Structured doubling (compiled: rigctl/control/_riccati.pyx), checked against the
+    bound and P > 0; DareError naming what failed."""
+    status, steps, p, k, m, rel = _riccati.doubling(a, b, q, r, tol, max_iter, RESIDUAL_BOUND)
+    code = _riccati.STATUS
+    if status == code["doubled"]:
+        return DareSolution(p, k, m, steps, False, rel)
+    if status == code["singular"]:
+        raise DareError(f"doubling step {steps}: singular I + G H")
+    if status == code["above_bound"]:
+        raise DareError(f"doubling converged to a relative residual {rel:.1e} > {RESIDUAL_BOUND:g}")
+    if status == code["indefinite"]:
+        raise DareError("doubling converged to a P that is not positive definite")
+    raise DareError(f"no stabilising solution after {steps} doubling steps")
 
 
 class BatchSolution(NamedTuple):
