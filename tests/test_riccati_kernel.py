@@ -164,3 +164,33 @@ def test_non_finite_data_raise_dare_error_not_a_crash(bad):
         solve_dare(a, b, q, r)
     with pytest.raises(DareError):
         solve_dare(a, b, q, r, k0=np.zeros((1, 3)))  # warm refused, then cold
+
+
+def test_a_batch_of_the_wrong_size_is_refused_before_any_member_moves():
+    """A (B - 1) stack, a float32 one, a None start: ValueError or TypeError naming it,
+    and the trackers' state as before (their next solve equals an untouched copy's)."""
+    a, b, q, r = random_problem(9, 3, 1)
+    trackers = _riccati.Trackers(q, r, 4, 1e-12, 60, RESIDUAL_BOUND, 0.1)
+    stack_a, stack_b = np.stack([a] * 4), np.stack([b] * 4)
+    trackers.solve(stack_a, stack_b, None)
+    cold = solve_dare(a, b, q, r)
+    for i in range(4):
+        trackers.restart(i, cold.p, cold.k, cold.residual)
+    untouched = copy.deepcopy(trackers)
+    moved = stack_a * 1.001
+    k0 = trackers.predict(moved)
+    with pytest.raises(ValueError, match=r"A has shape \(3, 3, 3\), needs \(4, 3, 3\) for 4"):
+        trackers.solve(moved[:3], stack_b, k0)
+    with pytest.raises(ValueError, match="B must be a 3-d float64 array, not 3-d float32"):
+        trackers.solve(moved, stack_b.astype(np.float32), k0)
+    with pytest.raises(ValueError, match="a warm solve needs its start K_0"):
+        trackers.solve(moved, stack_b, None)
+    with pytest.raises(TypeError):
+        trackers.solve(None, stack_b, k0)
+    with pytest.raises(TypeError):
+        _riccati.newton(a, b, q, r, None, 1e-12, 60, RESIDUAL_BOUND, None, 0.0)
+    want = untouched.solve(moved, stack_b, k0)
+    got = trackers.solve(moved, stack_b, k0)
+    for x, y in zip(got, want, strict=True):
+        assert np.array_equal(x, y)
+    assert np.array_equal(trackers.cold_solves, untouched.cold_solves)

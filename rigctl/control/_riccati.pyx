@@ -1,15 +1,17 @@
 # cython: language_level=3, boundscheck=False, wraparound=False, cdivision=True
 # cython: initializedcheck=False
-"""The warm Riccati solve of rigctl.control.dare compiled: Hewer's iteration with its Stein
-solves, the gain, the relative residual, the test P > 0, and the secant prediction of the
-start that :class:`Trackers` keeps per member, for the sizes the laws have (n <= 6 states,
-m <= 2 inputs), on the stack, with no numpy call inside.
+"""The Riccati solves of rigctl.control.dare compiled: Hewer's iteration with its Stein
+solves, the structured doubling, the gain, the relative residual, the test P > 0, and the
+secant prediction of the start that :class:`Trackers` keeps per member, for the sizes the
+laws have (n <= 6 states, m <= 2 inputs), on the stack, with no numpy call inside.
 
 Why compiled: in numpy these were ~25 calls on 1×1 to 21×21 arrays per Newton step, and
-the two solves of a tick took 100 and 135 µs of its ~370 (paper scenario, session 19),
-nearly all of it numpy's per-call overhead. Why written out here and not LAPACK through
+the two warm solves of a tick took 100 and 135 µs of its ~370 (paper scenario, session
+19), nearly all of it numpy's per-call overhead; the two cold ones (a tracker's first
+solve, a refused warm start) 430 and 560 µs. Why written out here and not LAPACK through
 scipy.linalg.cython_lapack: that import maps scipy's BLAS into the real-time process
-(+26 MiB resident, measured) for a 21×21 LU and a 6×6 Cholesky, a few lines each.
+(+26 MiB resident, measured) for LU solves of at most 21 unknowns and a 6×6 Cholesky, a
+few lines each.
 
 A batch's members and a single tracker run the same C per member, so a campaign's member
 gets its own DareTracker's bits by construction. Arrays in are float64 of any strides;
@@ -384,6 +386,16 @@ cdef int _load(cnp.ndarray x, int nd, Py_ssize_t member, double* dst, int rows, 
     return 0
 
 
+cdef int _stack(cnp.ndarray x, Py_ssize_t batch, int rows, int cols, str what) except -1:
+    """A float64 (batch, rows, cols) array, or ValueError naming what it is instead."""
+    cdef double first[N_MAX * N_MAX]
+    _load(x, 3, 0, first, rows, cols, what)
+    if cnp.PyArray_DIMS(x)[0] != batch:
+        raise ValueError(f"Riccati kernel: {what} has shape {(<object>x).shape}, needs "
+                         f"({batch}, {rows}, {cols}) for {batch} members")
+    return 0
+
+
 cdef cnp.ndarray _empty(Py_ssize_t batch, int rows, int cols):
     """A new C-contiguous float64 array (B, rows, cols), or (rows, cols) for B = 0."""
     cdef cnp.npy_intp dims[3]
@@ -418,7 +430,8 @@ cdef tuple _solution(Iterate* it, int n, int m):
     return p, k, g
 
 
-def newton(cnp.ndarray a, cnp.ndarray b, cnp.ndarray q, cnp.ndarray r, cnp.ndarray k0,
+def newton(cnp.ndarray a not None, cnp.ndarray b not None, cnp.ndarray q not None,
+           cnp.ndarray r not None, cnp.ndarray k0 not None,
            double tol, int max_iter, double bound, object near_p, double near_rho):
     """Hewer's iteration for (A, B, Q, R) from K_0 (see ``_newton``): (P, K, M, steps,
     residual), or None if it did not converge to a definite P within ``bound``.
@@ -444,8 +457,8 @@ def newton(cnp.ndarray a, cnp.ndarray b, cnp.ndarray q, cnp.ndarray r, cnp.ndarr
 
 
 
-def doubling(cnp.ndarray a, cnp.ndarray b, cnp.ndarray q, cnp.ndarray r, double tol,
-             int max_iter, double bound):
+def doubling(cnp.ndarray a not None, cnp.ndarray b not None, cnp.ndarray q not None,
+             cnp.ndarray r not None, double tol, int max_iter, double bound):
     """The structured doubling for (A, B, Q, R) (see ``_doubling``): (status, steps, P, K,
     M, residual), status one of DOUBLED, SINGULAR, ABOVE_BOUND, INDEFINITE, DIVERGED (P,
     K, M and the residual meaningful for DOUBLED, ABOVE_BOUND and INDEFINITE)."""
@@ -466,7 +479,8 @@ STATUS = {"doubled": DOUBLED, "singular": SINGULAR, "above_bound": ABOVE_BOUND,
           "indefinite": INDEFINITE, "diverged": DIVERGED}
 
 
-def iterate(cnp.ndarray a, cnp.ndarray b, cnp.ndarray q, cnp.ndarray r, cnp.ndarray p):
+def iterate(cnp.ndarray a not None, cnp.ndarray b not None, cnp.ndarray q not None,
+            cnp.ndarray r not None, cnp.ndarray p not None):
     """(K, M, relative residual) of a given P (see ``_iterate``)."""
     cdef Problem pr
     cdef Iterate it
@@ -479,7 +493,7 @@ def iterate(cnp.ndarray a, cnp.ndarray b, cnp.ndarray q, cnp.ndarray r, cnp.ndar
     return k, g, it.rel
 
 
-def stein(cnp.ndarray a_c, cnp.ndarray c):
+def stein(cnp.ndarray a_c not None, cnp.ndarray c not None):
     """The symmetric X of X = A_c' X A_c + C (C symmetric, n <= 6), or None if singular."""
     cdef int n = a_c.shape[0], i
     cdef double ac[N_MAX * N_MAX]
@@ -497,7 +511,7 @@ def stein(cnp.ndarray a_c, cnp.ndarray c):
     return out
 
 
-def definite(cnp.ndarray p):
+def definite(cnp.ndarray p not None):
     """P > 0 by Cholesky (n <= 6)."""
     cdef int n = p.shape[0]
     cdef double pp[N_MAX * N_MAX]
@@ -521,8 +535,8 @@ cdef class Trackers:
     cdef cnp.ndarray q, r, a_last, k_last, jac, near_p, near_rho
     cdef readonly cnp.ndarray cold_solves  # (B,) int64: warm starts refused
 
-    def __init__(self, cnp.ndarray q, cnp.ndarray r, Py_ssize_t batch, double tol,
-                 int max_iter, double bound, double q_min):
+    def __init__(self, cnp.ndarray q not None, cnp.ndarray r not None, Py_ssize_t batch,
+                 double tol, int max_iter, double bound, double q_min):
         """``tol`` Newton's stop, ``bound`` the residual a warm solution may have at most,
         ``q_min`` λ_min(Q) (for ρ)."""
         n, m = q.shape[0], r.shape[0]
@@ -549,13 +563,14 @@ cdef class Trackers:
         self.a_last, self.k_last, self.jac = a_last.copy(), k_last.copy(), jac.copy()
         self.near_p, self.near_rho, self.cold_solves = near_p.copy(), near_rho.copy(), cold.copy()
 
-    def predict(self, cnp.ndarray a):
+    def predict(self, cnp.ndarray a not None):
         """K_0 (B, m, n) for ``a`` (B, n, n): K + J vec(A - A_last). Changes nothing."""
         cdef int n = self.pr.n, m = self.pr.m
         cdef double a_i[N_MAX * N_MAX]
         cdef Py_ssize_t i
         if not self.started:
             raise ValueError("Riccati kernel: no solve yet to predict from")
+        _stack(a, self.batch, n, n, "A")
         out = _empty(self.batch, m, n)
         for i in range(self.batch):
             _load(a, 3, i, a_i, n, n, "A")
@@ -574,7 +589,7 @@ cdef class Trackers:
                 v += jac[row * n * n + col] * (a[col] - a_last[col])
             k0[row] = k_last[row] + v
 
-    def solve(self, cnp.ndarray a, cnp.ndarray b, cnp.ndarray k0):
+    def solve(self, cnp.ndarray a not None, cnp.ndarray b not None, cnp.ndarray k0):
         """Each member's warm solve of (A, B) (B, n, n), (B, n, m) from K_0 (B, m, n)
         (``predict``'s; None before the first solve, when no member is warm): (P, K, M, warm,
         residual, steps), stacked. Where warm is False, P, K, M are the refused iterate's:
@@ -588,11 +603,16 @@ cdef class Trackers:
         cdef Iterate it
         cdef double start[M_MAX * N_MAX]
         cdef double step[N_MAX * N_MAX]
-        cdef double size, p_sq, radius
+        cdef double size
         cdef double* jac
         cdef int steps
         if k0 is None and self.started:
             raise ValueError("Riccati kernel: a warm solve needs its start K_0")
+        # every member's data checked before any member's state moves
+        _stack(a, batch, n, n, "A")
+        _stack(b, batch, n, m, "B")
+        if self.started:
+            _stack(k0, batch, m, n, "K_0")
         p_out, k_out, g_out = _empty(batch, n, n), _empty(batch, m, n), _empty(batch, m, n)
         warm = np.zeros(batch, dtype=bool)
         rel = np.full(batch, np.inf)
@@ -655,7 +675,8 @@ cdef class Trackers:
             _data(self.k_last)[i * mn + col] = k[col]
         _data(self.near_rho)[i] = self.q_min - rel * sqrt(p_sq)
 
-    def restart(self, Py_ssize_t i, cnp.ndarray p, cnp.ndarray k, double residual):
+    def restart(self, Py_ssize_t i, cnp.ndarray p not None, cnp.ndarray k not None,
+                double residual):
         """Member i's cold solution (P, K, its residual), from which it starts again."""
         cdef double pp[N_MAX * N_MAX]
         cdef double kk[M_MAX * N_MAX]
