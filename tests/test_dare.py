@@ -261,7 +261,7 @@ def test_tracker_counts_a_warm_solve_whose_residual_is_above_the_bound(rig, pape
     strict.solve(a[None], b[None], None)  # its first solve: no start, nothing warm
     cold = solve_dare(a, b, np.eye(3), np.eye(1))
     strict.restart(0, cold.p, cold.k, cold.residual)
-    monkeypatch.setattr(fb.riccati._one, "_warm", strict)
+    monkeypatch.setattr(fb.riccati, "_warm", strict)
     for _ in range(2):
         sol = fb.riccati.solve(a, b)
         assert not sol.warm and sol.residual <= RESIDUAL_BOUND

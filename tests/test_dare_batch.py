@@ -102,5 +102,5 @@ def test_a_member_whose_a_did_not_move_learns_nothing_and_warns_of_nothing(paper
         warnings.simplefilter("error")
         batch.solve(a1, b)
     alone.solve(a1[0], b[0])
-    assert not batch._warm.secant(0).any() and not alone._one._warm.secant(0).any()
+    assert not batch._warm.secant(0).any() and not alone._warm.secant(0).any()
     assert all(batch._warm.secant(i).any() for i in range(1, MEMBERS))

@@ -597,14 +597,10 @@ cdef class Trackers:
         member's state moves on: A; where warm, K, P, ρ and the secant learns
         (J += (K - K_0) ΔA' / (ΔA'ΔA), unless ΔA = 0); where not, the secant is cleared,
         and the refusal counted (not on the first solve)."""
-        cdef int n = self.pr.n, m = self.pr.m, mn = self.pr.m * self.pr.n, row, col
+        cdef int n = self.pr.n, m = self.pr.m, mn = self.pr.m * self.pr.n
         cdef Py_ssize_t i, batch = self.batch
         cdef Problem pr = self.pr
-        cdef Iterate it
         cdef double start[M_MAX * N_MAX]
-        cdef double step[N_MAX * N_MAX]
-        cdef double size
-        cdef double* jac
         cdef int steps
         if k0 is None and self.started:
             raise ValueError("Riccati kernel: a warm solve needs its start K_0")
@@ -614,54 +610,98 @@ cdef class Trackers:
         if self.started:
             _stack(k0, batch, m, n, "K_0")
         p_out, k_out, g_out = _empty(batch, n, n), _empty(batch, m, n), _empty(batch, m, n)
-        warm = np.zeros(batch, dtype=bool)
-        rel = np.full(batch, np.inf)
-        iterations = np.zeros(batch, dtype=np.int64)
-        cdef double* p_v = _data(p_out)
-        cdef double* k_v = _data(k_out)
-        cdef double* g_v = _data(g_out)
-        cdef double* rel_v = _data(rel)
+        cdef cnp.npy_intp dims[1]
+        dims[0] = batch
+        warm = cnp.PyArray_ZEROS(1, dims, cnp.NPY_BOOL, 0)
+        rel = cnp.PyArray_EMPTY(1, dims, cnp.NPY_DOUBLE, 0)
+        iterations = cnp.PyArray_ZEROS(1, dims, cnp.NPY_INT64, 0)
         cdef unsigned char* warm_v = <unsigned char*>cnp.PyArray_DATA(warm)
         cdef long long* steps_v = <long long*>cnp.PyArray_DATA(iterations)
-        cdef long long* cold_v = <long long*>cnp.PyArray_DATA(self.cold_solves)
-        cdef double* a_last
         for i in range(batch):
             _load(a, 3, i, pr.a, n, n, "A")
             _load(b, 3, i, pr.b, n, m, "B")
-            a_last = _data(self.a_last) + i * n * n
-            jac = _data(self.jac) + i * mn * n * n
             if not self.started:
-                for col in range(n * n):
-                    a_last[col] = pr.a[col]
+                self._first(i, pr.a)
+                _data(rel)[i] = INFINITY
                 continue
             _load(k0, 3, i, start, m, n, "K_0")
-            steps = _newton(&pr, start, self.tol, self.max_iter, self.bound,
-                            _data(self.near_p) + i * n * n, _data(self.near_rho)[i], &it)
-            size = 0.0
-            for col in range(n * n):
-                step[col] = pr.a[col] - a_last[col]
-                size += step[col] * step[col]
-                a_last[col] = pr.a[col]
-            for col in range(n * n):
-                p_v[i * n * n + col] = it.p[col]
-            for col in range(mn):
-                k_v[i * mn + col] = it.k[col]
-                g_v[i * mn + col] = it.g[col]
-            rel_v[i] = it.rel
-            steps_v[i] = steps
-            if steps == 0:
-                cold_v[i] += 1
-                for col in range(mn * n * n):
-                    jac[col] = 0.0
-                continue
-            warm_v[i] = 1
-            if size > 0.0:
-                for row in range(mn):
-                    for col in range(n * n):
-                        jac[row * n * n + col] += (it.k[row] - start[row]) * (step[col] / size)
-            self._accept(i, it.p, it.k, it.rel)
+            steps = self._member(i, &pr, start, _data(p_out) + i * n * n,
+                                 _data(k_out) + i * mn, _data(g_out) + i * mn, _data(rel) + i)
+            steps_v[i], warm_v[i] = steps, steps > 0
         self.started = True
         return p_out, k_out, g_out, warm, rel, iterations
+
+    def solve_one(self, cnp.ndarray a not None, cnp.ndarray b not None, cnp.ndarray k0):
+        """``solve`` for a tracker of one member, on its (n, n), (n, m) and (m, n)
+        arrays: (P, K, M, warm, residual, steps) with P, K, M (n, n), (m, n), (m, n)."""
+        cdef int n = self.pr.n, m = self.pr.m, steps = 0
+        cdef Problem pr = self.pr
+        cdef double start[M_MAX * N_MAX]
+        cdef double rel = INFINITY
+        if self.batch != 1:
+            raise ValueError(f"Riccati kernel: solve_one on {self.batch} members")
+        if k0 is None and self.started:
+            raise ValueError("Riccati kernel: a warm solve needs its start K_0")
+        _load(a, 2, 0, pr.a, n, n, "A")
+        _load(b, 2, 0, pr.b, n, m, "B")
+        p, k, g = _empty(0, n, n), _empty(0, m, n), _empty(0, m, n)
+        if not self.started:
+            self._first(0, pr.a)
+            self.started = True
+        else:
+            _load(k0, 2, 0, start, m, n, "K_0")
+            steps = self._member(0, &pr, start, _data(p), _data(k), _data(g), &rel)
+        return p, k, g, steps > 0, rel, steps
+
+    def predict_one(self, cnp.ndarray a not None):
+        """``predict`` for a tracker of one member: K_0 (m, n) for ``a`` (n, n)."""
+        cdef int n = self.pr.n, m = self.pr.m
+        cdef double a_i[N_MAX * N_MAX]
+        if self.batch != 1 or not self.started:
+            raise ValueError("Riccati kernel: predict_one needs one member, solved before")
+        _load(a, 2, 0, a_i, n, n, "A")
+        out = _empty(0, m, n)
+        self._predict(0, a_i, _data(out))
+        return out
+
+    cdef void _first(self, Py_ssize_t i, const double* a) noexcept:
+        """Member i's first A, which has no start: solved cold by the caller."""
+        cdef int col, nn = self.pr.n * self.pr.n
+        for col in range(nn):
+            _data(self.a_last)[i * nn + col] = a[col]
+
+    cdef int _member(self, Py_ssize_t i, const Problem* pr, const double* start, double* p_out,
+                     double* k_out, double* g_out, double* rel) noexcept:
+        """Member i's warm solve of ``pr`` from ``start`` into the outputs (the refused
+        iterate's where refused), its state moved on as ``solve`` says; returns Newton's
+        steps, 0 if refused."""
+        cdef int n = pr.n, mn = pr.m * pr.n, nn = pr.n * pr.n, row, col, steps
+        cdef Iterate it
+        cdef double step[N_MAX * N_MAX]
+        cdef double size = 0.0
+        cdef double* a_last = _data(self.a_last) + i * nn
+        cdef double* jac = _data(self.jac) + i * mn * nn
+        steps = _newton(pr, start, self.tol, self.max_iter, self.bound,
+                        _data(self.near_p) + i * nn, _data(self.near_rho)[i], &it)
+        for col in range(nn):
+            step[col] = pr.a[col] - a_last[col]
+            size += step[col] * step[col]
+            a_last[col] = pr.a[col]
+            p_out[col] = it.p[col]
+        for col in range(mn):
+            k_out[col], g_out[col] = it.k[col], it.g[col]
+        rel[0] = it.rel
+        if steps == 0:
+            (<long long*>cnp.PyArray_DATA(self.cold_solves))[i] += 1
+            for col in range(mn * nn):
+                jac[col] = 0.0
+            return 0
+        if size > 0.0:
+            for row in range(mn):
+                for col in range(nn):
+                    jac[row * nn + col] += (it.k[row] - start[row]) * (step[col] / size)
+        self._accept(i, it.p, it.k, it.rel)
+        return steps
 
     cdef void _accept(self, Py_ssize_t i, const double* p, const double* k, double rel) noexcept:
         """Member i's last solution: K, and P with ρ = λ_min(Q) - residual ||P||_F (P, the

@@ -176,32 +176,34 @@ class BatchDareTracker:
 
 
 class DareTracker:
-    """:class:`BatchDareTracker` for one controller's design: its (n, n) and (n, m)
-    matrices, its :class:`DareSolution`."""
+    """:class:`BatchDareTracker` for one controller's design, on its (n, n) and (n, m)
+    matrices, with its :class:`DareSolution` (the kernel's one-member calls: the same C,
+    without the batch axis's arrays)."""
 
     def __init__(self, q: np.ndarray, r: np.ndarray, *, tol: float, max_iter: int) -> None:
         self.q, self.r, self.tol, self.max_iter = q, r, tol, max_iter
-        self._one = BatchDareTracker(q, r, 1, tol=tol, max_iter=max_iter)
+        self._warm = _riccati.Trackers(q, r, 1, min(tol, RESIDUAL_BOUND), max_iter,
+                                       RESIDUAL_BOUND, float(np.linalg.eigvalsh(q)[0]))  # fmt: skip
 
     @property
     def cold_solves(self) -> int:
         """The warm starts refused and solved cold instead, so far."""
-        return int(self._one.cold_solves[0])
+        return int(self._warm.cold_solves[0])
 
     @property
     def definite_near(self) -> tuple[np.ndarray, float] | None:
         """(P, ρ) of the last solution for solve_dare's ``definite_near`` (None if none)."""
-        return self._one._warm.definite_near(0)
+        return self._warm.definite_near(0)
 
     def predict(self, a: np.ndarray) -> np.ndarray | None:
         """The warm start K_0 for ``a`` (None before the first solve). Changes nothing."""
-        k0 = self._one.predict(a[None])
-        return None if k0 is None else k0[0]
+        return self._warm.predict_one(a) if self._warm.started else None
 
     def solve(self, a: np.ndarray, b: np.ndarray) -> DareSolution:
         """The stabilising solution for (a, b), from the predicted start; see the class."""
-        k0 = self.predict(a)
-        out = self._one.solve(a[None], b[None], None if k0 is None else k0[None])
-        iterations = int(out.iterations[0])
-        return DareSolution(out.p[0], out.k[0], out.m[0], iterations, bool(out.warm[0]),
-                            float(out.residual[0]))  # fmt: skip
+        p, k, m, warm, rel, steps = self._warm.solve_one(a, b, self.predict(a))
+        if warm:
+            return DareSolution(p, k, m, steps, True, rel)
+        sol = _doubling(a, b, self.q, self.r, self.tol, self.max_iter)
+        self._warm.restart(0, sol.p, sol.k, sol.residual)
+        return sol
