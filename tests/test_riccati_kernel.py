@@ -194,3 +194,9 @@ def test_a_batch_of_the_wrong_size_is_refused_before_any_member_moves():
     for x, y in zip(got, want, strict=True):
         assert np.array_equal(x, y)
     assert np.array_equal(trackers.cold_solves, untouched.cold_solves)
+
+
+def test_solve_dare_beyond_the_kernels_sizes_is_a_value_error_naming_them():
+    a, b = np.eye(7) * 0.5, np.ones((7, 1))
+    with pytest.raises(ValueError, match="n = 7, m = 1: needs n <= 6, m <= 2"):
+        solve_dare(a, b, np.eye(7), np.eye(1))

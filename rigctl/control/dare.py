@@ -78,7 +78,8 @@ def solve_dare(
     within ρ of P_ref (Frobenius norm) is positive definite by Weyl's inequality, and is
     not factorised to show it. Raises :class:`DareError` when neither method converges
     within ``max_iter`` steps to a residual within :data:`RESIDUAL_BOUND` and P > 0 (the
-    pair is not stabilisable, or the data are not finite).
+    pair is not stabilisable, or the data are not finite), and ValueError for more than 6
+    states or 2 inputs (the compiled kernel's sizes: the laws have 3 and 1, 6 and 2).
     """
     if k0 is None and p0 is not None:
         k0 = _riccati.iterate(a, b, q, r, p0)[0]
