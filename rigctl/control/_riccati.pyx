@@ -5,7 +5,7 @@ solves, the structured doubling, the gain, the relative residual, the test P > 0
 secant prediction of the start that :class:`Trackers` keeps per member, for the sizes the
 laws have (n <= 6 states, m <= 2 inputs), on the stack, with no numpy call inside.
 
-Why compiled: in numpy these were ~25 calls on 1×1 to 21×21 arrays per Newton step, and
+Why compiled: in numpy these were about 30 calls on 1×1 to 21×21 arrays per Newton step, and
 the two warm solves of a tick took 100 and 135 µs of its ~370 (paper scenario, session
 19), nearly all of it numpy's per-call overhead; the two cold ones (a tracker's first
 solve, a refused warm start) 430 and 560 µs. Why written out here and not LAPACK through
