@@ -116,28 +116,35 @@ cdef int _stein(int n, const double* a_c, const double* c, double* x) noexcept:
     return 0
 
 
+cdef void _product(int rows, int cols, int inner, const double* x, int x_row, int x_inner,
+                   const double* y, int y_inner, int y_col, const double* start, double sign,
+                   double* out) noexcept:
+    """out = start + sign X Y (rows × cols, row-major; ``start`` NULL: 0), each entry's sum
+    in the order of l: X[i, l] is x[i x_row + l x_inner], Y[l, j] is y[l y_inner + j y_col],
+    so a transpose is a choice of strides. ``out`` may not overlap x or y."""
+    cdef int i, j, l
+    cdef double v
+    for i in range(rows):
+        for j in range(cols):
+            v = 0.0 if start == NULL else start[i * cols + j]
+            for l in range(inner):
+                v += sign * (x[i * x_row + l * x_inner] * y[l * y_inner + j * y_col])
+            out[i * cols + j] = v
+
+
 cdef void _iterate(const Problem* pr, Iterate* it) noexcept:
     """K, M and the relative residual of it.p, from the DARE in its filter form
     A'(P - PB S^-1 B'P)A + Q - P, S = R + B'PB (a division for one input, Cramer's rule
     for two)."""
-    cdef int n = pr.n, m = pr.m, i, j, l
+    cdef int n = pr.n, m = pr.m, i, j
     cdef double bt_p[M_MAX * N_MAX]
     cdef double s[M_MAX * M_MAX]
     cdef double w[N_MAX * N_MAX]
     cdef double wa[N_MAX * N_MAX]
+    cdef double res[N_MAX * N_MAX]
     cdef double v, det, res_sq = 0.0, p_sq = 0.0
-    for i in range(m):
-        for j in range(n):
-            v = 0.0
-            for l in range(n):
-                v += pr.b[l * m + i] * it.p[l * n + j]
-            bt_p[i * n + j] = v
-    for i in range(m):
-        for j in range(m):
-            v = pr.r[i * m + j]
-            for l in range(n):
-                v += bt_p[i * n + l] * pr.b[l * m + j]
-            s[i * m + j] = v
+    _product(m, n, n, pr.b, 1, m, it.p, n, 1, NULL, 1.0, bt_p)  # B'P
+    _product(m, m, n, bt_p, n, 1, pr.b, m, 1, pr.r, 1.0, s)  # R + B'PB
     if m == 1:
         for j in range(n):
             it.g[j] = bt_p[j] / s[0]
@@ -146,32 +153,14 @@ cdef void _iterate(const Problem* pr, Iterate* it) noexcept:
         for j in range(n):
             it.g[j] = (s[3] * bt_p[j] - s[1] * bt_p[n + j]) / det
             it.g[n + j] = (s[0] * bt_p[n + j] - s[2] * bt_p[j]) / det
-    for i in range(n):
-        for j in range(n):
-            v = it.p[i * n + j]
-            for l in range(m):
-                v -= bt_p[l * n + i] * it.g[l * n + j]
-            w[i * n + j] = v
-    for i in range(n):
-        for j in range(n):
-            v = 0.0
-            for l in range(n):
-                v += w[i * n + l] * pr.a[l * n + j]
-            wa[i * n + j] = v
-    for i in range(n):
-        for j in range(n):
-            v = 0.0
-            for l in range(n):
-                v += pr.a[l * n + i] * wa[l * n + j]
-            v += pr.q[i * n + j] - it.p[i * n + j]
-            res_sq += v * v
-            p_sq += it.p[i * n + j] * it.p[i * n + j]
-    for i in range(m):
-        for j in range(n):
-            v = 0.0
-            for l in range(n):
-                v += it.g[i * n + l] * pr.a[l * n + j]
-            it.k[i * n + j] = v
+    _product(n, n, m, bt_p, 1, n, it.g, n, 1, it.p, -1.0, w)  # P - PB S^-1 B'P
+    _product(n, n, n, w, n, 1, pr.a, n, 1, NULL, 1.0, wa)
+    _product(n, n, n, pr.a, 1, n, wa, n, 1, NULL, 1.0, res)  # A'(...)A
+    for i in range(n * n):
+        v = res[i] + (pr.q[i] - it.p[i])
+        res_sq += v * v
+        p_sq += it.p[i] * it.p[i]
+    _product(m, n, n, it.g, n, 1, pr.a, n, 1, NULL, 1.0, it.k)  # K = M A
     it.rel = sqrt(res_sq / p_sq)
 
 
@@ -216,35 +205,20 @@ cdef int _newton(const Problem* pr, const double* k0, double tol, int max_iter,
     it stops falling (the round-off floor, a start outside the quadratic convergence, or
     not finite). Returns the steps taken, 0 unless the last iterate is within ``bound``
     and P > 0."""
-    cdef int n = pr.n, m = pr.m, i, j, l, steps = 0
+    cdef int n = pr.n, m = pr.m, i, steps = 0
     cdef double a_c[N_MAX * N_MAX]
     cdef double c[N_MAX * N_MAX]
     cdef double k[M_MAX * N_MAX]
     cdef double rk[M_MAX * N_MAX]
-    cdef double v, best = INFINITY
+    cdef double best = INFINITY
     it.rel = INFINITY
     for i in range(m * n):
         k[i] = k0[i]
     while steps < max_iter:
         steps += 1
-        for i in range(n):
-            for j in range(n):
-                v = pr.a[i * n + j]
-                for l in range(m):
-                    v -= pr.b[i * m + l] * k[l * n + j]
-                a_c[i * n + j] = v
-        for i in range(m):
-            for j in range(n):
-                v = 0.0
-                for l in range(m):
-                    v += pr.r[i * m + l] * k[l * n + j]
-                rk[i * n + j] = v
-        for i in range(n):
-            for j in range(n):
-                v = pr.q[i * n + j]
-                for l in range(m):
-                    v += k[l * n + i] * rk[l * n + j]
-                c[i * n + j] = v
+        _product(n, n, m, pr.b, m, 1, k, n, 1, pr.a, -1.0, a_c)  # A - B K
+        _product(m, n, m, pr.r, m, 1, k, n, 1, NULL, 1.0, rk)
+        _product(n, n, m, k, 1, n, rk, n, 1, pr.q, 1.0, c)  # Q + K'RK
         if _stein(n, a_c, c, it.p):
             return 0
         _iterate(pr, it)
@@ -273,7 +247,7 @@ cdef int _doubling(const Problem* pr, double tol, int max_iter, double bound, It
     """Structured doubling (Chu, Fan & Lin 2005): H_j -> P quadratically, from A_0 = A,
     G_0 = B R^-1 B', H_0 = Q; stops where max|H_j+1 - H_j| <= tol max|H_j+1|. Needs no
     stabilising start. Returns one of DOUBLED ... DIVERGED, the steps in ``steps``."""
-    cdef int n = pr.n, m = pr.m, i, j, l, step_j
+    cdef int n = pr.n, m = pr.m, i, j, step_j
     cdef double a_j[N_MAX * N_MAX]
     cdef double g[N_MAX * N_MAX]
     cdef double h[N_MAX * N_MAX]
@@ -283,7 +257,8 @@ cdef int _doubling(const Problem* pr, double tol, int max_iter, double bound, It
     cdef double h_new[N_MAX * N_MAX]
     cdef double g_new[N_MAX * N_MAX]
     cdef double r_inv_bt[M_MAX * N_MAX]
-    cdef double v, det, change, scale
+    cdef double eye[N_MAX * N_MAX]
+    cdef double det, change, scale
     for i in range(n * n):
         a_j[i], h[i] = pr.a[i], pr.q[i]
     if m == 1:
@@ -294,54 +269,24 @@ cdef int _doubling(const Problem* pr, double tol, int max_iter, double bound, It
         for j in range(n):
             r_inv_bt[j] = (pr.r[3] * pr.b[j * 2] - pr.r[1] * pr.b[j * 2 + 1]) / det
             r_inv_bt[n + j] = (pr.r[0] * pr.b[j * 2 + 1] - pr.r[2] * pr.b[j * 2]) / det
-    for i in range(n):
-        for j in range(n):
-            v = 0.0
-            for l in range(m):
-                v += pr.b[i * m + l] * r_inv_bt[l * n + j]
-            g[i * n + j] = v
+    _product(n, n, m, pr.b, m, 1, r_inv_bt, n, 1, NULL, 1.0, g)  # B R^-1 B'
+    for i in range(n * n):
+        eye[i] = 1.0 if i % (n + 1) == 0 else 0.0
     for step_j in range(1, max_iter + 1):
         steps[0] = step_j
-        for i in range(n):  # W = I + G H, and [A_j, G] to solve for
+        _product(n, n, n, g, n, 1, h, n, 1, eye, 1.0, w)  # W = I + G H
+        for i in range(n):  # [A_j, G] to solve W X = [A_j, G] for
             for j in range(n):
-                v = 1.0 if i == j else 0.0
-                for l in range(n):
-                    v += g[i * n + l] * h[l * n + j]
-                w[i * n + j] = v
                 rhs[i * 2 * n + j] = a_j[i * n + j]
                 rhs[i * 2 * n + n + j] = g[i * n + j]
         if _gauss(n, w, rhs, 2 * n):
             return SINGULAR
-        for i in range(n):  # H_j+1 = H + A_j' H (W^-1 A_j)
-            for j in range(n):
-                v = 0.0
-                for l in range(n):
-                    v += a_j[l * n + i] * h[l * n + j]
-                t[i * n + j] = v
-        for i in range(n):
-            for j in range(n):
-                v = h[i * n + j]
-                for l in range(n):
-                    v += t[i * n + l] * rhs[l * 2 * n + j]
-                h_new[i * n + j] = v
-        for i in range(n):  # G_j+1 = G + A_j (W^-1 G) A_j'
-            for j in range(n):
-                v = 0.0
-                for l in range(n):
-                    v += a_j[i * n + l] * rhs[l * 2 * n + n + j]
-                t[i * n + j] = v
-        for i in range(n):
-            for j in range(n):
-                v = g[i * n + j]
-                for l in range(n):
-                    v += t[i * n + l] * a_j[j * n + l]
-                g_new[i * n + j] = v
-        for i in range(n):  # A_j+1 = A_j (W^-1 A_j)
-            for j in range(n):
-                v = 0.0
-                for l in range(n):
-                    v += a_j[i * n + l] * rhs[l * 2 * n + j]
-                t[i * n + j] = v
+        # H_j+1 = H + A_j' H (W^-1 A_j), G_j+1 = G + A_j (W^-1 G) A_j', A_j+1 = A_j (W^-1 A_j)
+        _product(n, n, n, a_j, 1, n, h, n, 1, NULL, 1.0, t)
+        _product(n, n, n, t, n, 1, rhs, 2 * n, 1, h, 1.0, h_new)
+        _product(n, n, n, a_j, n, 1, rhs + n, 2 * n, 1, NULL, 1.0, t)
+        _product(n, n, n, t, n, 1, a_j, 1, n, g, 1.0, g_new)
+        _product(n, n, n, a_j, n, 1, rhs, 2 * n, 1, NULL, 1.0, t)
         change = scale = 0.0
         for i in range(n * n):
             a_j[i], g[i] = t[i], g_new[i]
