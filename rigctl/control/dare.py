@@ -108,6 +108,15 @@ def _doubling(a, b, q, r, tol, max_iter) -> DareSolution:
     raise DareError(f"no stabilising solution after {steps} doubling steps")
 
 
+def _warm_trackers(
+    q: np.ndarray, r: np.ndarray, batch: int, tol: float, max_iter: int
+) -> _riccati.Trackers:
+    """The kernel's warm solves for ``batch`` members: Newton stops at ``tol`` (at most
+    RESIDUAL_BOUND), accepts within RESIDUAL_BOUND, and ρ starts from λ_min(Q)."""
+    return _riccati.Trackers(q, r, batch, min(tol, RESIDUAL_BOUND), max_iter, RESIDUAL_BOUND,
+                             float(np.linalg.eigvalsh(q)[0]))  # fmt: skip
+
+
 class BatchSolution(NamedTuple):
     p: np.ndarray  # (B, n, n)
     k: np.ndarray  # (B, m, n)
@@ -118,9 +127,8 @@ class BatchSolution(NamedTuple):
 
 
 class BatchDareTracker:
-    """The DARE of one SDRE design for B plants (a campaign's draws; B = 1 for one
-    controller, :class:`DareTracker`), re-solved every tick as their A move with the
-    estimates.
+    """The DARE of one SDRE design for B plants (a campaign's draws; one controller's is
+    :class:`DareTracker`), re-solved every tick as their A move with the estimates.
 
     Each member's solve starts Hewer's iteration from a secant prediction of its gain: the
     last solution's K moved along a Jacobian dK/dvec(A) that Broyden's update learns from
@@ -149,8 +157,7 @@ class BatchDareTracker:
         self, q: np.ndarray, r: np.ndarray, batch: int, *, tol: float, max_iter: int
     ) -> None:
         self.q, self.r, self.tol, self.max_iter = q, r, tol, max_iter
-        self._warm = _riccati.Trackers(q, r, batch, min(tol, RESIDUAL_BOUND), max_iter,
-                                       RESIDUAL_BOUND, float(np.linalg.eigvalsh(q)[0]))  # fmt: skip
+        self._warm = _warm_trackers(q, r, batch, tol, max_iter)
 
     @property
     def cold_solves(self) -> np.ndarray:
@@ -177,14 +184,13 @@ class BatchDareTracker:
 
 
 class DareTracker:
-    """:class:`BatchDareTracker` for one controller's design, on its (n, n) and (n, m)
-    matrices, with its :class:`DareSolution` (the kernel's one-member calls: the same C,
-    without the batch axis's arrays)."""
+    """The tracker of :class:`BatchDareTracker` for one controller's design, on its (n, n)
+    and (n, m) matrices, with its :class:`DareSolution`: the kernel's one-member calls, the
+    same C without the batch axis's arrays."""
 
     def __init__(self, q: np.ndarray, r: np.ndarray, *, tol: float, max_iter: int) -> None:
         self.q, self.r, self.tol, self.max_iter = q, r, tol, max_iter
-        self._warm = _riccati.Trackers(q, r, 1, min(tol, RESIDUAL_BOUND), max_iter,
-                                       RESIDUAL_BOUND, float(np.linalg.eigvalsh(q)[0]))  # fmt: skip
+        self._warm = _warm_trackers(q, r, 1, tol, max_iter)
 
     @property
     def cold_solves(self) -> int:
