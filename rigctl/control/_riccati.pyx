@@ -364,6 +364,15 @@ cdef int _problem(Problem* pr, int n, int m, cnp.ndarray q, cnp.ndarray r) excep
     return 0
 
 
+cdef int _one_problem(Problem* pr, cnp.ndarray a, cnp.ndarray b, cnp.ndarray q,
+                      cnp.ndarray r) except -1:
+    """``pr`` for one (A, B, Q, R): the sizes from A and B, every matrix checked."""
+    _problem(pr, a.shape[0], b.shape[1], q, r)
+    _load(a, 2, 0, pr.a, pr.n, pr.n, "A")
+    _load(b, 2, 0, pr.b, pr.n, pr.m, "B")
+    return 0
+
+
 cdef tuple _solution(Iterate* it, int n, int m):
     p, k, g = _empty(0, n, n), _empty(0, m, n), _empty(0, m, n)
     cdef int i
@@ -387,9 +396,7 @@ def newton(cnp.ndarray a not None, cnp.ndarray b not None, cnp.ndarray q not Non
     cdef double k[M_MAX * N_MAX]
     cdef double near[N_MAX * N_MAX]
     cdef int steps
-    _problem(&pr, a.shape[0], b.shape[1], q, r)
-    _load(a, 2, 0, pr.a, pr.n, pr.n, "A")
-    _load(b, 2, 0, pr.b, pr.n, pr.m, "B")
+    _one_problem(&pr, a, b, q, r)
     _load(k0, 2, 0, k, pr.m, pr.n, "K_0")
     if near_p is None:
         near_rho = 0.0
@@ -410,9 +417,7 @@ def doubling(cnp.ndarray a not None, cnp.ndarray b not None, cnp.ndarray q not N
     cdef Problem pr
     cdef Iterate it
     cdef int steps = 0, status
-    _problem(&pr, a.shape[0], b.shape[1], q, r)
-    _load(a, 2, 0, pr.a, pr.n, pr.n, "A")
-    _load(b, 2, 0, pr.b, pr.n, pr.m, "B")
+    _one_problem(&pr, a, b, q, r)
     it.rel = INFINITY
     status = _doubling(&pr, tol, max_iter, bound, &it, &steps)
     if status == SINGULAR or status == DIVERGED:
@@ -429,9 +434,7 @@ def iterate(cnp.ndarray a not None, cnp.ndarray b not None, cnp.ndarray q not No
     """(K, M, relative residual) of a given P (see ``_iterate``)."""
     cdef Problem pr
     cdef Iterate it
-    _problem(&pr, a.shape[0], b.shape[1], q, r)
-    _load(a, 2, 0, pr.a, pr.n, pr.n, "A")
-    _load(b, 2, 0, pr.b, pr.n, pr.m, "B")
+    _one_problem(&pr, a, b, q, r)
     _load(p, 2, 0, it.p, pr.n, pr.n, "P")
     _iterate(&pr, &it)
     _, k, g = _solution(&it, pr.n, pr.m)
