@@ -35,8 +35,8 @@ from rigctl.params import RigParams, Scenario
 from rigctl.runtime.safety import SafetyState
 from rigctl.telemetry.record import Sink, TickRecord
 from virtual_rig.plant import (
-    EXACT_ARRAY,
     HstPlant,
+    PlantParams,
     disturbances,
     initial_plant_state,
     integrate,
@@ -152,6 +152,7 @@ def simulate_batch(
     codec = default_role_codec() if codec is None else codec
     q, qa = codec.quantisers(), codec.array_quantisers()
     plant_p = stack([s.plant for s in scenarios])
+    plants = PlantParams(plant_p)
     # each member's sensor noise, the draws its HstPlant would make tick by tick
     noise = np.stack([np.random.default_rng(s.seed).standard_normal((sc.ticks, 2))
                       for s in scenarios])  # fmt: skip
@@ -177,15 +178,15 @@ def simulate_batch(
         row[:, 7:13] = out.x_hat
         truth = (
             omega_p,
-            torque_nm(x, plant_p, EXACT_ARRAY),
+            torque_nm(x, plants),
             *x,
-            *disturbances(x, omega_p, plant_p, EXACT_ARRAY),
+            *disturbances(x, omega_p, plants),
         )  # PLANT_COLUMNS
         for c, v in enumerate((u_p, u_m, out.u_fb_v, out.u_dc_v, out.tau_ref_shaped_nm,
                                out.w_nm_s, out.u_m_wanted_v, *truth), start=13):  # fmt: skip
             row[:, c] = v
         a_cl[:, k], a_err[:, k] = out.a_closed_loop, out.a_observer_error
-        x = integrate(x, u_p, u_m, omega_p, t_s, plant_p, ops=EXACT_ARRAY)
+        x = integrate(x, u_p, u_m, omega_p, t_s, plants)
     wall_s = (time.perf_counter() - start) / batch
     return [SimResult(s, trace[i], a_cl[i], a_err[i], wall_s) for i, s in enumerate(scenarios)]
 

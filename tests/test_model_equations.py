@@ -23,7 +23,7 @@ from rigctl.control.reference import (
 from rigctl.control.sdc import f_c, f_pump, sinc
 from rigctl.control.sdre_pi import SdrePiFeedback, controllability_matrix, design_model
 from rigctl.params import Reference
-from virtual_rig.plant import hst_vector_field
+from virtual_rig.plant import vector_field
 
 T_S = 0.05
 
@@ -57,7 +57,7 @@ def test_controller_design_model_equals_vector_field(rig):
         x = np.array([ap, dp])
         v = -2 * rig.v_m_m3_per_rad * om * np.sin(rig.alpha_m_max_rad * am) - qu
         dx = ((m.a_d - np.eye(2)) @ x + m.b_d * up + m.e_d * v) / T_S
-        truth = hst_vector_field((ap, am, dp, om), up, um, wp, qu, tu, rig)
+        truth = vector_field((ap, am, dp, om), up, um, wp, qu, tu, rig)
         np.testing.assert_allclose(dx, [truth[0], truth[2]], rtol=1e-12, atol=1e-9)
         assert m.c @ x == pytest.approx(rig.v_m_m3_per_rad * np.sin(rig.alpha_m_max_rad * am) * dp)
 
@@ -69,7 +69,7 @@ def test_observer_model_equals_vector_field(rig):
     for ap, am, dp, om, wp, qu, tu, up, um in random_states(rig):
         x_e = np.array([ap, am, dp, om, qu, tu])
         u = np.array([up, um])
-        truth = hst_vector_field((ap, am, dp, om), up, um, wp, qu, tu, rig)
+        truth = vector_field((ap, am, dp, om), up, um, wp, qu, tu, rig)
         a_ed, b_ed = observer_model(x_e, wp, 1e-9, rig)
         dx = ((a_ed - np.eye(6)) @ x_e + b_ed @ u) / 1e-9  # the rows discretised exactly
         terms = (np.abs(a_ed - np.eye(6)) @ np.abs(x_e) + np.abs(b_ed) @ np.abs(u)) / 1e-9

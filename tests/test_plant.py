@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from virtual_rig.plant import HstPlant, friction_nm, plant_derivative
+from virtual_rig.plant import HstPlant, derivative, disturbances
 
 T_S = 0.05
 
@@ -37,10 +37,14 @@ def test_step_matches_ten_times_finer_step(rig):
 def test_inertial_disturbance_is_solved_algebraically(rig):
     """dω/dt satisfies eq. (8) with τ_U = 0.1 J_V dω/dt + 7 tanh(ω/0.1) exactly."""
     x = (0.4, 0.7, 1.2e7, 35.0)
-    d = plant_derivative(x, 4.0, 7.0, 150.0, rig)
+    d = derivative(x, 4.0, 7.0, 150.0, rig)
     torque = rig.v_m_m3_per_rad * np.sin(rig.alpha_m_max_rad * x[1]) * x[2]
-    tau_u = rig.tau_u_inertia_ratio * rig.j_v_kg_m2 * d[3] + friction_nm(x[3], rig)
+    friction = rig.coulomb_nm * np.tanh(x[3] / rig.coulomb_omega_rad_per_s)
+    tau_u = rig.tau_u_inertia_ratio * rig.j_v_kg_m2 * d[3] + friction
     assert rig.j_v_kg_m2 * d[3] + rig.d_v_nm_s_per_rad * x[3] == pytest.approx(torque - tau_u)
+    q_u, tau_u_plant = disturbances(x, 150.0, rig)
+    assert tau_u_plant == pytest.approx(tau_u, rel=1e-14)
+    assert q_u == rig.leak_m3_per_s_pa * x[2]
 
 
 def test_end_stops(rig):

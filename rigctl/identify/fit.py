@@ -26,7 +26,7 @@ from scipy.optimize import least_squares
 from drivers.codec import DP_SIGNAL, OMEGA_M_SIGNAL, signal
 from rigctl.identify.experiment import IdentData
 from rigctl.params import RigParams
-from virtual_rig.plant import ARRAY, integrate
+from virtual_rig.plant import PlantParams, integrate
 
 # the fitted parameters, in the order of the fit's vector
 FITTED = (
@@ -103,12 +103,12 @@ def _batch(prior: RigParams, theta: np.ndarray) -> RigParams:
 
 def simulate(data: IdentData, p: RigParams, x0: tuple[np.ndarray, ...]) -> np.ndarray:
     """(batch, samples, 2): Δp and ω_M of the model at every tick, before its step."""
-    x = x0
+    x, plants = x0, PlantParams(p)
     out = np.empty((len(x0[0]), data.samples, 2))
     for k in range(data.samples):
         out[:, k, 0], out[:, k, 1] = x[2], x[3]
         x = integrate(x, data.u_p_v[k], data.u_m_v[k], data.omega_p_rad_per_s[k],
-                      data.t_s_s, p, ops=ARRAY)  # fmt: skip
+                      data.t_s_s, plants)  # fmt: skip
     return out
 
 
