@@ -101,11 +101,14 @@ class SignalQuantiser:
         self.maximum = float(sig.maximum)
         self.resolution = float(sig.scale)
         self._conversion = sig.conversion
+        # bound once: rigctl sim quantises five values a tick
+        self._to_raw, self._to_scaled = (
+            sig.conversion.numeric_scaled_to_raw,
+            sig.conversion.raw_to_scaled,
+        )
 
     def __call__(self, value: float) -> float:
-        clipped = min(max(value, self.minimum), self.maximum)
-        conv = self._conversion
-        return float(conv.raw_to_scaled(conv.numeric_scaled_to_raw(clipped)))
+        return float(self._to_scaled(self._to_raw(min(max(value, self.minimum), self.maximum))))
 
     def on_array(self, values: np.ndarray) -> np.ndarray:
         """The same for an array of values, element for element (rigctl's batch of runs).

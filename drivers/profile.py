@@ -347,6 +347,8 @@ class RoleCodec:
     def quantiser(self, role: str) -> Callable[[float], float]:
         """The SI value as a CAN round trip of ``role`` gives it (range and resolution)."""
         m, q = self._signal_quantiser(role)
+        if (m.sign, m.scale, m.offset) == (1.0, 1.0, 0.0):
+            return q  # the map is the identity (q's values are finite and never -0.0)
         return lambda value: m.to_si(q(m.to_dbc(value)))
 
     def quantisers(self) -> Quantisers:

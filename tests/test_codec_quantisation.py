@@ -1,5 +1,7 @@
 """The simulation's quantisation is the bus's encoding, bit for bit, on every profile."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -20,8 +22,10 @@ def test_quantiser_equals_the_profiles_frame_round_trip(path, role):
     lo, hi = sorted((m.to_si(sig.minimum), m.to_si(sig.maximum)))
     span = hi - lo
     others = {r.role: 0.0 for r in codec.profile.signals.values() if r.message == m.message}
-    for x in np.random.default_rng(0).uniform(lo - 0.1 * span, hi + 0.1 * span, 300):
+    edges = [-0.0, 0.0, 1e-300, -1e-300, lo, hi]  # signed zeros: a map that is the identity
+    for x in [*np.random.default_rng(0).uniform(lo - 0.1 * span, hi + 0.1 * span, 300), *edges]:
         _, roles = codec.decode(codec.encode(m.message, others | {role: float(x)}))
         assert q(float(x)) == roles[role]
+        assert math.copysign(1.0, q(float(x))) == math.copysign(1.0, roles[role])
         expected = min(max(float(x), lo), hi)
         assert abs(q(float(x)) - expected) <= abs(m.scale) * sig.scale / 2 + 1e-9 * abs(expected)

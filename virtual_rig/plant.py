@@ -29,6 +29,7 @@ if TYPE_CHECKING:
 __all__ = ["PlantParams", "derivative", "disturbances", "torque_nm", "vector_field"]
 
 MAX_SUBSTEP_S = 0.01
+NOISE_BLOCK = 512  # the sensors' noise pairs drawn at once: one call, not one a tick
 
 State = tuple[float, float, float, float]
 
@@ -59,6 +60,8 @@ class HstPlant:
         self._packed = PlantParams(p)
         self._max_substep_s = max_substep_s
         self._rng = np.random.default_rng(seed)
+        self._noise: list[list[float]] = []
+        self._drawn = 0
 
     def step(self, u_p: float, u_m: float, omega_p: float, dt: float) -> None:
         """Advance by dt with the inputs held (zero-order hold): :func:`integrate`."""
@@ -73,11 +76,15 @@ class HstPlant:
         return disturbances(self.x, omega_p, self._packed)
 
     def measure(self) -> tuple[float, float]:
-        """Δp and ω_M with additive white sensor noise from the seeded generator."""
-        n_dp, n_om = self._rng.standard_normal(2)
+        """Δp and ω_M with additive white sensor noise from the seeded generator: the
+        generator's pairs in order, drawn NOISE_BLOCK at a time (the same stream)."""
+        if self._drawn == len(self._noise):
+            self._noise, self._drawn = self._rng.standard_normal((NOISE_BLOCK, 2)).tolist(), 0
+        n_dp, n_om = self._noise[self._drawn]
+        self._drawn += 1
         return (
-            self.x[2] + self.p.dp_noise_pa * float(n_dp),
-            self.x[3] + self.p.omega_m_noise_rad_per_s * float(n_om),
+            self.x[2] + self.p.dp_noise_pa * n_dp,
+            self.x[3] + self.p.omega_m_noise_rad_per_s * n_om,
         )
 
 

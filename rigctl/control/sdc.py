@@ -14,6 +14,8 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
+from rigctl.control._entries import array as _array_floats
+
 if TYPE_CHECKING:
     from rigctl.params import RigParams
 
@@ -58,10 +60,6 @@ def _max_array(a: Any, b: Any) -> np.ndarray:
 def _entries_stacked(x: np.ndarray) -> np.ndarray:
     """x (B, n) or (B, n, m) as its entries' (B,) arrays, nested as x[0].tolist() is."""
     return np.moveaxis(x, 0, -1)
-
-
-def _array_floats(entries: Any, lead: tuple[int, ...]) -> np.ndarray:
-    return np.array(entries)
 
 
 def _array_stacked(entries: Any, lead: tuple[int, ...]) -> np.ndarray:
