@@ -1,7 +1,8 @@
 """The compiled parts of rigctl: the Riccati solves (rigctl/control/_riccati.pyx), the laws'
 matrices from their entries (rigctl/control/_entries.pyx) and the virtual plant's equations
-(virtual_rig/_plant.pyx); everything else is declared in pyproject.toml. ``-ffp-contract=off``: no fused multiply-adds, so the kernels round every
-product and sum as written, on any x86-64."""
+(virtual_rig/_plant.pyx); everything else is declared in pyproject.toml.
+``-ffp-contract=off``: no fused multiply-adds, so the kernels round every product and sum as
+written, on any x86-64."""
 
 import numpy
 from Cython.Build import cythonize

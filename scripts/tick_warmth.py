@@ -55,13 +55,15 @@ def main() -> int:
     ways = {"back_to_back": (0.0, 0.0, True), "per_period": (args.period_s, 0.0, True),
             "per_period_warmed": (args.period_s, args.lead_s, True),
             "per_period_spinning": (args.period_s, args.period_s, False)}  # fmt: skip
+    width = max(map(len, ways))
     for r in range(args.rounds):
         base = None
         for way, (period_s, lead_s, warm) in ways.items():
             us = replay_ticks_us(sc, args.ticks, period_s, lead_s, warm)[SETTLE_TICKS:]
             p50 = float(np.median(us))
             base = p50 if base is None else base
-            print(f"round {r + 1} {way:18s} p50 {p50:6.0f} µs  p99 {np.percentile(us, 99):6.0f} µs"
+            p99 = np.percentile(us, 99)
+            print(f"round {r + 1} {way:{width}s} p50 {p50:6.0f} µs  p99 {p99:6.0f} µs"
                   f"  {p50 / base:.2f}x back_to_back", flush=True)  # fmt: skip
     return 0
 
