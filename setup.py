@@ -28,5 +28,6 @@ setup(
             for name, source in KERNELS
         ],
         compiler_directives={"language_level": "3"},
+        build_dir="build",  # the generated C beside the objects, not in the tree
     )
 )

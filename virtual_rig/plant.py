@@ -26,7 +26,10 @@ from virtual_rig._plant import integrate as _integrate
 if TYPE_CHECKING:
     from rigctl.params import RigParams
 
-__all__ = ["PlantParams", "derivative", "disturbances", "torque_nm", "vector_field"]
+__all__ = ["MAX_SUBSTEP_S", "NOISE_BLOCK", "HstPlant", "PlantParams", "State", "derivative",
+           "disturbances", "initial_plant_state", "integrate", "plant_row", "torque_nm",
+           "vector_field"]  # fmt: skip
+
 
 MAX_SUBSTEP_S = 0.01
 NOISE_BLOCK = 512  # the sensors' noise pairs drawn at once: one call, not one a tick
