@@ -125,8 +125,7 @@ cdef class PlantParams:
     """A plant's parameters packed for the kernel: one set (``size`` 1) or a batch, from
     a RigParams whose fields are floats or 1-D arrays of one length."""
 
-    cdef double[:, ::1] slots
-    cdef readonly Py_ssize_t size
+    cdef double[:, ::1] slots  # (sets, N_FIELDS)
 
     def __init__(self, rig):
         values = [np.asarray(getattr(rig, f), dtype=np.float64) for f in FIELDS]
@@ -139,7 +138,11 @@ cdef class PlantParams:
             raise ValueError(f"plant parameters must be floats or 1-D arrays, not of shape "
                              f"{columns[0].shape}")
         self.slots = np.ascontiguousarray(np.stack(columns, axis=-1).reshape(-1, N_FIELDS))
-        self.size = self.slots.shape[0]
+
+    @property
+    def size(self):
+        """The parameter sets: 1 for one plant."""
+        return self.slots.shape[0]
 
     def __reduce__(self):
         return _rebuild, (np.asarray(self.slots).copy(),)
@@ -148,7 +151,6 @@ cdef class PlantParams:
 def _rebuild(slots):
     cdef PlantParams p = PlantParams.__new__(PlantParams)
     p.slots = np.ascontiguousarray(slots, dtype=np.float64)
-    p.size = p.slots.shape[0]
     return p
 
 
@@ -173,11 +175,12 @@ cdef double[:, ::1] _columns(tuple values, PlantParams p):
     """The inputs as columns of one (batch, len(values)) array, broadcast against each
     other and the parameter sets."""
     arrays = [np.asarray(v, dtype=np.float64) for v in values]
-    sets = (p.size,) if p.size != 1 else ()
+    cdef Py_ssize_t size = p.slots.shape[0]
+    sets = (size,) if size != 1 else ()
     try:
         shape = np.broadcast_shapes(*(a.shape for a in arrays), sets)
     except ValueError as e:
-        raise ValueError(f"plant inputs of shapes {[a.shape for a in arrays]} for {p.size} "
+        raise ValueError(f"plant inputs of shapes {[a.shape for a in arrays]} for {size} "
                          f"parameter sets") from e
     if len(shape) > 1:
         raise ValueError(f"plant inputs must be floats or 1-D arrays, not of shape {shape}")
@@ -216,8 +219,8 @@ cdef object _apply(int op, int n_out, tuple values, p, double dt=0.0,
     cdef double o[4]
     cdef double[:, ::1] c
     cdef double[:, ::1] out
-    cdef Py_ssize_t i
-    if pp.size == 1 and _floats(values):
+    cdef Py_ssize_t i, sets = pp.slots.shape[0]
+    if sets == 1 and _floats(values):
         for i in range(len(values)):
             v[i] = values[i]
         _run(op, v, &pp.slots[0, 0], dt, max_substep_s, o)
@@ -229,7 +232,7 @@ cdef object _apply(int op, int n_out, tuple values, p, double dt=0.0,
     c = _columns(values, pp)
     out = np.empty((c.shape[0], n_out))
     for i in range(c.shape[0]):
-        _run(op, &c[i, 0], &pp.slots[i if pp.size != 1 else 0, 0], dt, max_substep_s,
+        _run(op, &c[i, 0], &pp.slots[i if sets != 1 else 0, 0], dt, max_substep_s,
              &out[i, 0])
     result = np.asarray(out).T.copy()
     return tuple(result) if n_out > 1 else result[0]
