@@ -1,6 +1,7 @@
-"""The compiled parts of rigctl: the Riccati solves (rigctl/control/_riccati.pyx), the laws'
-matrices from their entries (rigctl/control/_entries.pyx) and the virtual plant's equations
-(virtual_rig/_plant.pyx); everything else is declared in pyproject.toml.
+"""The compiled parts of rigctl: the Riccati solves (rigctl/control/_riccati.pyx), the
+observer's tick (rigctl/control/_observer.pyx), the laws' matrices from their entries
+(rigctl/control/_entries.pyx) and the virtual plant's equations (virtual_rig/_plant.pyx);
+everything else is declared in pyproject.toml.
 ``-ffp-contract=off``: no fused multiply-adds, so the kernels round every product and sum as
 written, on any x86-64."""
 
@@ -11,6 +12,7 @@ from setuptools import Extension, setup
 KERNELS = [
     ("rigctl.control._riccati", "rigctl/control/_riccati.pyx"),
     ("rigctl.control._entries", "rigctl/control/_entries.pyx"),
+    ("rigctl.control._observer", "rigctl/control/_observer.pyx"),
     ("virtual_rig._plant", "virtual_rig/_plant.pyx"),
 ]
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from rigctl.control.dare import DareTracker, residual
+from rigctl.control.observer import SdreObserver
 from rigctl.params import load_scenario
 from rigctl.sim import report, report_text, simulate
 
@@ -104,9 +105,11 @@ def test_same_seed_gives_byte_identical_report(paper, paper_run):
 def test_every_tick_solves_its_riccati_equations(paper, monkeypatch):
     """The warm-started solves of a real run satisfy eq. (23)/(41) to 1e-9 by the reference
     formula (not the solver's own, which reports the same residual), and every solve that
-    was given a start (all but the first of each design) kept it: no cold fallback."""
+    was given a start (all but the first of each design) kept it: no cold fallback. The
+    observer's, solved in its compiled tick, are checked on the equation its
+    ``riccati_problem`` poses before each tick and the solution its tracker keeps after."""
     worst, refused = [], []
-    solve = DareTracker.solve
+    solve, correct = DareTracker.solve, SdreObserver.correct
 
     def checked(self, a, b):
         first = self.predict(a) is None
@@ -116,7 +119,18 @@ def test_every_tick_solves_its_riccati_equations(paper, monkeypatch):
         refused.append(not first and not sol.warm)
         return sol
 
+    def checked_correct(self, y_m, omega_p):
+        a, b = self.riccati_problem(omega_p)
+        cold, first = self.riccati.cold_solves, self.riccati.last is None
+        out = correct(self, y_m, omega_p)
+        a_solved, p, _ = self.riccati.last
+        assert np.array_equal(a_solved, a)
+        worst.append(residual(a, b, self.riccati.q, self.riccati.r, p))
+        refused.append(not first and self.riccati.cold_solves > cold)
+        return out
+
     monkeypatch.setattr(DareTracker, "solve", checked)
+    monkeypatch.setattr(SdreObserver, "correct", checked_correct)
     simulate(dataclasses.replace(paper, duration_s=20.0))
     assert len(worst) == 2 * 400
     assert max(worst) <= 1e-9

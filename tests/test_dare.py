@@ -236,14 +236,18 @@ def refused_tracker(paper, rig):
     return fb, scaled_pi(design_model(0.11, 0.8, 150.0, T_S, rig), paper.controller)
 
 
-def bad_start(tracker, monkeypatch, k0):
-    """The tracker's next prediction made ``k0`` (as a corrupted secant would)."""
-    monkeypatch.setattr(tracker, "predict", lambda a: k0)
+def bad_start(tracker, k0):
+    """The tracker's next start made ``k0`` (as a corrupted secant would): its last gain
+    replaced, its secant being empty (after a cold solve, as here) the prediction is it."""
+    _, p, _ = tracker.last
+    assert not tracker.trackers.secant(0).any()
+    tracker.trackers.restart(0, p, k0, 0.0)
+    np.testing.assert_array_equal(tracker.predict(tracker.last[0]), k0)
 
 
-def test_tracker_counts_a_warm_start_leading_to_a_non_stabilising_solution(rig, paper, monkeypatch):
+def test_tracker_counts_a_warm_start_leading_to_a_non_stabilising_solution(rig, paper):
     fb, (a, b) = refused_tracker(paper, rig)
-    bad_start(fb.riccati, monkeypatch, np.zeros((1, 3)))  # A_c = A: |λ| = 1, singular Stein
+    bad_start(fb.riccati, np.zeros((1, 3)))  # A_c = A: |λ| = 1, singular Stein
     sol = fb.riccati.solve(a, b)
     assert not sol.warm and fb.riccati.cold_solves == 1
     np.testing.assert_allclose(sol.p, solve_discrete_are(a, b, np.eye(3), np.eye(1)), rtol=1e-8)
@@ -271,12 +275,16 @@ def test_tracker_counts_a_warm_solve_whose_residual_is_above_the_bound(rig, pape
     assert fb.riccati.solve(a, b).warm and fb.riccati.cold_solves == 0
 
 
-def test_controller_exposes_its_cold_solves(paper, monkeypatch):
+def test_controller_exposes_its_cold_solves(paper):
     from rigctl.control.tick import scenario_controller
 
     ctrl = scenario_controller(paper)
     ctrl.step(0.0, 0.0, 150.0, 0.0, 0.9)
     assert ctrl.cold_solves == 0
-    bad_start(ctrl.observer.riccati, monkeypatch, np.zeros((2, 6)))
+    # both starts made useless: the observer's, which its compiled tick predicts in C, and
+    # the design's (gains zero: A_c = A, whose |λ| = 1 leave the Stein equation singular)
+    bad_start(ctrl.observer.riccati, np.zeros((2, 6)))
+    bad_start(ctrl.feedback.riccati, np.zeros((1, 3)))
     ctrl.step(0.0, 0.0, 150.0, 0.0, 0.9)
-    assert ctrl.cold_solves == 1
+    assert ctrl.observer.riccati.cold_solves == 1 and ctrl.feedback.riccati.cold_solves == 1
+    assert ctrl.cold_solves == 2

@@ -11,6 +11,7 @@ import pytest
 import rigctl.control.dare
 from rigctl.campaign import drawn_scenario, draws, load_uncertainty
 from rigctl.control.dare import BatchDareTracker, DareTracker
+from rigctl.control.observer import SdreObserver
 from rigctl.sim import simulate
 
 MEMBERS = 6
@@ -20,10 +21,14 @@ SECONDS = 80.0  # the whole paper scenario: 1600 equations of each kind
 @pytest.fixture(scope="module")
 def recorded(paper):
     """Per member (a draw of the campaign's box) and per tracker kind, the (A, B) of every
-    tick and the scalar tracker's solution, from a real closed-loop run."""
+    tick and the scalar tracker's solution, from a real closed-loop run. The observer's,
+    solved in its compiled tick, are taken from its ``riccati_problem`` and solved again
+    by a DareTracker of their own, whose solutions and cold solves must be the run's to
+    the bit: the kernel's solve is DareTracker.solve's."""
     sc = dataclasses.replace(paper, duration_s=SECONDS)
+    w = paper.controller
     runs = []
-    solve = DareTracker.solve
+    solve, correct = DareTracker.solve, SdreObserver.correct
     for draw in draws(load_uncertainty(), MEMBERS, seed=11):
         log: dict[int, list] = {}
 
@@ -32,11 +37,27 @@ def recorded(paper):
             log.setdefault(self.q.shape[0], []).append((a.copy(), b.copy(), sol, self.cold_solves))
             return sol
 
+        def logged_correct(self, y_m, omega_p, log=log):
+            a, b = self.riccati_problem(omega_p)
+            out = correct(self, y_m, omega_p)
+            log.setdefault(6, []).append((a, b, self.riccati.last, self.riccati.cold_solves))
+            return out
+
         rigctl.control.dare.DareTracker.solve = logged
+        SdreObserver.correct = logged_correct
         try:
             simulate(drawn_scenario(sc, draw, "full"))
         finally:
             rigctl.control.dare.DareTracker.solve = solve
+            SdreObserver.correct = correct
+        again = DareTracker(np.eye(6), np.eye(2), tol=w.dare_tol, max_iter=w.dare_max_iter)
+        solved = []
+        for k, (a, b, (a_run, p_run, k_run), cold) in enumerate(log[6]):
+            sol = again.solve(a, b)
+            assert np.array_equal(a_run, a) and again.cold_solves == cold, k
+            assert np.array_equal(sol.p, p_run) and np.array_equal(sol.k, k_run), k
+            solved.append((a, b, sol, cold))
+        log[6] = solved
         runs.append(log)
     return runs
 

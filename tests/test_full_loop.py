@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import rigctl.analysis.full_loop
-import rigctl.control.observer
+import rigctl.control.controller
 from rigctl.analysis.full_loop import (
     BOX_CORNERS,
     MISMATCHES,
@@ -24,7 +24,7 @@ from rigctl.analysis.full_loop import (
     top_torque,
 )
 from rigctl.control.controller import HstController
-from rigctl.control.observer import SdreObserver
+from rigctl.control.observer import C_M, Correction, SdreObserver
 from rigctl.control.sdc import f_2, f_3, f_pump
 from rigctl.params import load_scenario
 from rigctl.sim import simulate
@@ -65,14 +65,35 @@ def prediction_to_the_laws(monkeypatch):
     monkeypatch.setattr(SdreObserver, "correct", predicted)
 
 
+class PrintedObserver(SdreObserver):
+    """The observer before issue 11, as eq. (38), (33) and Fig. 6 print it, in numpy:
+    Euler on every row, q_U a pure random walk (no known leakage input), the laws given
+    the prediction x̂(k). Its gains are the dual DARE's of its own A_ed."""
+
+    def correct(self, y_m, omega_p):
+        a_ed, b_ed = euler_observer_model(self.x_hat, omega_p, self._t_s, self._p)
+        h, _ = self.gains(a_ed)
+        self._step = (a_ed, b_ed, h, np.asarray(y_m) - self.x_hat[2:4])
+        return Correction(self.x_hat, h)
+
+    def predict(self, u_p_v, u_m_v):
+        a_ed, b_ed, h, innovation = self._step
+        self.x_hat = a_ed @ self.x_hat + b_ed @ np.array([u_p_v, u_m_v]) + h @ innovation
+        return a_ed - h @ C_M
+
+
+def printed_observer(monkeypatch, *modules):
+    """Controllers built from here on observe with PrintedObserver, and ``modules``'
+    analyses (their trims, the LMIs) use its eq. (38)."""
+    monkeypatch.setattr(rigctl.control.controller, "SdreObserver", PrintedObserver)
+    for module in modules:
+        monkeypatch.setattr(module, "observer_model", euler_observer_model)
+
+
 @pytest.fixture
 def euler_observer(monkeypatch):
-    """The observer before issue 11, as eq. (38), (33) and Fig. 6 print it: Euler
-    throughout, q_U a pure random walk (no known leakage input), the laws on x̂(k)."""
-    for module in (rigctl.control.observer, rigctl.analysis.full_loop):
-        monkeypatch.setattr(module, "observer_model", euler_observer_model)
-    monkeypatch.setattr(rigctl.control.observer, "leakage_change", lambda *_: 0.0)
-    prediction_to_the_laws(monkeypatch)
+    """The observer before issue 11 (PrintedObserver) in every controller and trim."""
+    printed_observer(monkeypatch, rigctl.analysis.full_loop)
 
 
 def kicked_run(plant, model, weights, lin, kick, ticks):

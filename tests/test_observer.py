@@ -21,10 +21,10 @@ def test_converges_from_wrong_initial_state(paper):
         dp, om = plant.measure()
         q_u, tau_u = plant.disturbances(150.0)
         truth = np.array([*plant.x, q_u, tau_u])
-        correction = obs.correct(np.array([dp, om]), 150.0)
+        correction = obs.correct((dp, om), 150.0)
         errors.append(obs.x_hat - truth)
         corrected.append(correction.x_hat - truth)
-        obs.predict(correction, u)
+        obs.predict(*u)
         plant.step(*u, 150.0, T_S)
     e0, late = np.abs(errors[0]), np.abs(np.array(errors[200:])).max(axis=0)
     assert e0[0] > 0.25 and e0[1] > 0.1

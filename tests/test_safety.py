@@ -3,7 +3,6 @@ numerical and envelope checks of a tick's output, the safe-stop commands, and th
 stale / stuck / re-arm decisions on a bus that records frames (no process, no sleeping;
 the time is passed in). The monitor's own decisions: tests/test_monitor.py."""
 
-import dataclasses
 import math
 
 import numpy as np
@@ -70,7 +69,7 @@ def output(paper):
 def with_x_hat(out, index, value):
     x = np.array(out.x_hat)
     x[index] = value
-    return dataclasses.replace(out, x_hat=x)
+    return out._replace(x_hat=x)
 
 
 def test_a_tick_inside_the_envelope_passes(paper, output):
@@ -100,11 +99,11 @@ def test_the_envelope_is_25_percent_beyond_the_rigs_limits(paper, output):
      ({"k_w": np.array([0.0, math.nan, 0.0])}, "non-finite command or gain")],
 )  # fmt: skip
 def test_a_non_finite_command_or_gain_is_numerical(paper, output, change, text):
-    assert numerical_error(dataclasses.replace(output, **change), paper.model).startswith(text)
+    assert numerical_error(output._replace(**change), paper.model).startswith(text)
 
 
 def test_a_non_finite_estimate_is_named_first(paper, output):
-    out = dataclasses.replace(with_x_hat(output, OMEGA_M, math.nan), u_p_v=math.nan)
+    out = with_x_hat(output, OMEGA_M, math.nan)._replace(u_p_v=math.nan)
     assert numerical_error(out, paper.model).startswith("estimate not finite")
 
 
@@ -152,7 +151,7 @@ def test_the_check_refuses_exactly_what_is_not_finite_or_outside_the_envelope(pa
     when none holds."""
     envelope = envelope_of(paper.model)
     x, u_p, u_m, k_w = data.draw(tick_outputs(envelope))
-    out = dataclasses.replace(output, x_hat=x, u_p_v=u_p, u_m_v=u_m, k_w=k_w)
+    out = output._replace(x_hat=x, u_p_v=u_p, u_m_v=u_m, k_w=k_w)
     outside = [name for index, (name, lo, hi) in envelope.items() if not lo <= x[index] <= hi]
     if not np.isfinite(x).all():
         expected = "estimate not finite"

@@ -36,11 +36,10 @@ from rigctl.analysis.verify import (
     register,
     summary,
 )
-from rigctl.control import observer as observer_module
 from rigctl.params import CONFIG_DIR
 
 from .conftest import SCENARIOS
-from .test_full_loop import euler_observer_model, prediction_to_the_laws
+from .test_full_loop import printed_observer
 
 
 def rotation(angle, radius):
@@ -191,9 +190,7 @@ def test_the_euler_observer_passes_the_lmis_but_not_the_full_loop(paper, monkeyp
     """Issue 11: with eq. (38) by Euler on every row and the laws on its prediction, the
     design-model LMIs certify (each half alone, true states), while the loop they form
     oscillates at α_M = 1, top ω_P."""
-    for module in (observer_module, verify_module, full_loop_module):
-        monkeypatch.setattr(module, "observer_model", euler_observer_model)
-    prediction_to_the_laws(monkeypatch)
+    printed_observer(monkeypatch, verify_module, full_loop_module)
     cert = certify(paper.model, paper.controller, paper.t_s_s, observer_nodes=(3, 2, 3, 2),
                    samples=50, full_loop_nodes=(2, 2, 2), mismatches=MISMATCHES[:1])  # fmt: skip
     assert cert.design_model_certified and not cert.certified

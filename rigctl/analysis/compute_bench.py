@@ -5,8 +5,9 @@ Both replay a simulated run of the scenario: ``rigctl.sim.simulate`` gives the s
 controller got on every tick, and a fresh controller of the scenario is fed them again
 through :func:`~rigctl.control.tick.control_tick`. The laws are deterministic, so the
 replay is that run tick for tick (checked: its trace rows must equal the run's); the
-matrices of the solves are the controller's own, caught at its two
-:class:`~rigctl.control.dare.DareTracker`, so nothing of their construction is repeated.
+matrices of the solves are the controller's own: the design's caught at its
+:class:`~rigctl.control.dare.DareTracker`, the observer's (solved in its compiled tick)
+from its ``riccati_problem``, the same C.
 
 Timings are ``time.perf_counter_ns`` around each call, so they include the machine's
 noise; the solvers take the cases in turns of a few dozen, so that each runs hot as in a
@@ -66,22 +67,33 @@ class DareCase:
                           max_iter=self.max_iter)  # fmt: skip
 
 
-class _Recorder:
-    """Stands in for a controller's DareTracker: notes each equation and its start, then
-    lets the tracker solve it."""
+def _note(t: DareTracker, kind: str, cases: list[DareCase], a: np.ndarray, b: np.ndarray) -> None:
+    """The equation (a, b) that the tracker ``t`` is about to solve, with its start."""
+    cases.append(DareCase(kind, a.copy(), b.copy(), t.q, t.r, t.predict(a), t.definite_near,
+                          t.tol, t.max_iter))  # fmt: skip
 
-    def __init__(self, tracker: DareTracker, kind: str, cases: list[DareCase]) -> None:
-        self.tracker, self.kind, self.cases = tracker, kind, cases
 
-    def solve(self, a: np.ndarray, b: np.ndarray) -> DareSolution:
-        t = self.tracker
-        self.cases.append(DareCase(self.kind, a.copy(), b.copy(), t.q, t.r, t.predict(a),
-                                   t.definite_near, t.tol, t.max_iter))  # fmt: skip
-        return t.solve(a, b)
+def _record(owner: Any, kind: str, cases: list[DareCase]) -> None:
+    """Make ``owner`` (the controller's feedback or observer) note each equation its
+    tracker solves: the feedback's at its DareTracker.solve, the observer's, which its
+    compiled tick solves, from its ``riccati_problem`` before each ``correct``."""
+    tracker = owner.riccati
+    if kind == "observer_6":
+        correct = owner.correct
 
-    @property
-    def cold_solves(self) -> int:
-        return self.tracker.cold_solves
+        def noted_correct(y_m, omega_p):
+            _note(tracker, kind, cases, *owner.riccati_problem(omega_p))
+            return correct(y_m, omega_p)
+
+        owner.correct = noted_correct
+        return
+    solve = tracker.solve
+
+    def noted_solve(a: np.ndarray, b: np.ndarray) -> DareSolution:
+        _note(tracker, kind, cases, a, b)
+        return solve(a, b)
+
+    tracker.solve = noted_solve
 
 
 def _trackers(ctrl: Controller) -> Iterator[tuple[str, object]]:
@@ -185,7 +197,7 @@ def dare_cases(scenario: Scenario) -> list[DareCase]:
 
     def record(ctrl: Controller) -> None:
         for kind, owner in _trackers(ctrl):
-            owner.riccati = _Recorder(owner.riccati, kind, cases)
+            _record(owner, kind, cases)
 
     _replay(scenario, record)
     return cases

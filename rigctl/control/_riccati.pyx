@@ -25,26 +25,7 @@ import numpy as np
 
 cnp.import_array()
 
-cdef enum:
-    N_MAX = 6  # states
-    M_MAX = 2  # inputs (the observer's dual: outputs)
-    U_MAX = 21  # the unknowns of a symmetric N_MAX × N_MAX X
-
-
-cdef struct Problem:
-    int n
-    int m
-    double a[N_MAX * N_MAX]  # row-major, n × n
-    double b[N_MAX * M_MAX]  # n × m
-    double q[N_MAX * N_MAX]
-    double r[M_MAX * M_MAX]
-
-
-cdef struct Iterate:
-    double p[N_MAX * N_MAX]
-    double k[M_MAX * N_MAX]  # (R + B'PB)^-1 B'PA, m × n
-    double g[M_MAX * N_MAX]  # M = (R + B'PB)^-1 B'P, so K = M A
-    double rel  # the relative residual of P
+# N_MAX, M_MAX, U_MAX, Problem, Iterate and the statuses: _riccati.pxd
 
 
 cdef int _gauss(int size, double* lhs, double* rhs, int nrhs) noexcept:
@@ -234,14 +215,6 @@ cdef int _newton(const Problem* pr, const double* k0, double tol, int max_iter,
 
 
 
-cdef enum:
-    DOUBLED = 0  # converged to a definite P within the bound
-    SINGULAR = 1  # I + G H singular at the step
-    ABOVE_BOUND = 2  # converged, its residual above the bound
-    INDEFINITE = 3  # converged, P not positive definite
-    DIVERGED = 4  # not finite, or no convergence within max_iter steps
-
-
 cdef int _doubling(const Problem* pr, double tol, int max_iter, double bound, Iterate* it,
                    int* steps) noexcept:
     """Structured doubling (Chu, Fan & Lin 2005): H_j -> P quadratically, from A_0 = A,
@@ -426,7 +399,7 @@ def doubling(cnp.ndarray a not None, cnp.ndarray b not None, cnp.ndarray q not N
 
 
 STATUS = {"doubled": DOUBLED, "singular": SINGULAR, "above_bound": ABOVE_BOUND,
-          "indefinite": INDEFINITE, "diverged": DIVERGED}
+          "indefinite": INDEFINITE, "diverged": DIVERGED, "warm": WARM}
 
 
 def iterate(cnp.ndarray a not None, cnp.ndarray b not None, cnp.ndarray q not None,
@@ -475,13 +448,7 @@ cdef class Trackers:
     within which it shows the next P definite. Cold solves are the caller's (``restart``
     takes their result)."""
 
-    cdef Problem pr
-    cdef readonly Py_ssize_t batch
-    cdef readonly bint started  # False until the first solve: no start to predict from
-    cdef double tol, bound, q_min
-    cdef int max_iter
-    cdef cnp.ndarray q, r, a_last, k_last, jac, near_p, near_rho
-    cdef readonly cnp.ndarray cold_solves  # (B,) int64: warm starts refused
+    # its attributes are declared in _riccati.pxd
 
     def __init__(self, cnp.ndarray q not None, cnp.ndarray r not None, Py_ssize_t batch,
                  double tol, int max_iter, double bound, double q_min):
@@ -579,27 +546,23 @@ cdef class Trackers:
         self.started = True
         return p_out, k_out, g_out, warm, rel, iterations
 
-    def solve_one(self, cnp.ndarray a not None, cnp.ndarray b not None, cnp.ndarray k0):
-        """``solve`` for a tracker of one member, on its (n, n), (n, m) and (m, n)
-        arrays: (P, K, M, warm, residual, steps) with P, K, M (n, n), (m, n), (m, n)."""
-        cdef int n = self.pr.n, m = self.pr.m, steps = 0
+    def track_one(self, cnp.ndarray a not None, cnp.ndarray b not None, double cold_tol,
+                  double cold_bound):
+        """The whole solve of a tracker of one member (``_track``: warm from its predicted
+        start, else cold at ``cold_tol`` within ``cold_bound``, restarting from the cold
+        solution): (status,
+        P, K, M, residual, steps), status WARM or the doubling's (P, K, M meaningful for
+        WARM and DOUBLED)."""
         cdef Problem pr = self.pr
-        cdef double start[M_MAX * N_MAX]
-        cdef double rel = INFINITY
+        cdef Iterate it
+        cdef int n = self.pr.n, m = self.pr.m, steps = 0, status
         if self.batch != 1:
-            raise ValueError(f"Riccati kernel: solve_one on {self.batch} members")
-        if k0 is None and self.started:
-            raise ValueError("Riccati kernel: a warm solve needs its start K_0")
+            raise ValueError(f"Riccati kernel: track_one on {self.batch} members")
         _load(a, 2, 0, pr.a, n, n, "A")
         _load(b, 2, 0, pr.b, n, m, "B")
-        p, k, g = _empty(0, n, n), _empty(0, m, n), _empty(0, m, n)
-        if not self.started:
-            self._first(0, pr.a)
-            self.started = True
-        else:
-            _load(k0, 2, 0, start, m, n, "K_0")
-            steps = self._member(0, &pr, start, _data(p), _data(k), _data(g), &rel)
-        return p, k, g, steps > 0, rel, steps
+        status = self._track(0, &pr, cold_tol, cold_bound, &it, &steps)
+        self.started = True
+        return (status, *_solution(&it, n, m), it.rel, steps)
 
     def predict_one(self, cnp.ndarray a not None):
         """``predict`` for a tracker of one member: K_0 (m, n) for ``a`` (n, n)."""
@@ -663,6 +626,29 @@ cdef class Trackers:
             _data(self.k_last)[i * mn + col] = k[col]
         _data(self.near_rho)[i] = self.q_min - rel * sqrt(p_sq)
 
+    cdef int _track(self, Py_ssize_t i, const Problem* pr, double cold_tol, double cold_bound,
+                    Iterate* it, int* steps) noexcept:
+        """Member i's solve of ``pr`` (this tracker's Q and R), for DareTracker.solve and
+        for kernels that solve in their own loop: once started, the warm solve from the
+        predicted start; else, or where refused, the doubling at ``cold_tol``, accepted
+        within ``cold_bound``, from whose solution the member starts again. Returns WARM or
+        the doubling's status, the solution in ``it``, the steps in ``steps``. ``started``
+        is the caller's to set after the first solve of all members."""
+        cdef double start[M_MAX * N_MAX]
+        if self.started:
+            self._predict(i, pr.a, start)
+            steps[0] = self._member(i, pr, start, it.p, it.k, it.g, &it.rel)
+            if steps[0] > 0:
+                return WARM
+        else:
+            self._first(i, pr.a)
+        steps[0] = 0
+        it.rel = INFINITY
+        status = _doubling(pr, cold_tol, self.max_iter, cold_bound, it, steps)
+        if status == DOUBLED:
+            self._accept(i, it.p, it.k, it.rel)
+        return status
+
     def restart(self, Py_ssize_t i, cnp.ndarray p not None, cnp.ndarray k not None,
                 double residual):
         """Member i's cold solution (P, K, its residual), from which it starts again."""
@@ -680,6 +666,13 @@ cdef class Trackers:
         if not self.started or not 0 <= i < self.batch or not self.near_rho[i] > 0.0:
             return None
         return self.near_p[i].copy(), float(self.near_rho[i])
+
+    def last(self, Py_ssize_t i):
+        """(A, P, K) of member i: the A last solved for (refused or not) and the last
+        accepted solution's P and K, copies; None before the first solve."""
+        if not self.started or not 0 <= i < self.batch:
+            return None
+        return self.a_last[i].copy(), self.near_p[i].copy(), self.k_last[i].copy()
 
     def secant(self, Py_ssize_t i):
         """Member i's secant dK/dvec(A), (m·n, n²): a copy."""

@@ -8,18 +8,19 @@ made here on arrays of shape (B,), in the same order, with numpy's element-wise 
 (IEEE-exact like Python's float arithmetic; np.sin, cos, tan, exp and expm1 round as the
 math module's do, which tests/test_batch.py checks). Python's ``min(a, b)`` is
 ``np.where(b < a, b, a)`` (and max alike), ``a if c else b`` is np.where. The matrix
-algebra is stacked: one BLAS call per member, as ``dot`` makes for one; the Riccati
-solves run the same compiled code per member as for one (rigctl.control.dare's
-BatchDareTracker). The members share the scenario (its
-references, T_s and controller weights); their design models may differ (``stack``).
+algebra is stacked: one BLAS call per member, as ``dot`` makes for one; the design's
+Riccati solves run the same compiled code per member as for one (rigctl.control.dare's
+BatchDareTracker), and the observer's whole tick too (rigctl/control/_observer.pyx, a
+kernel of B observers). The members share the scenario (its references, T_s and
+controller weights); their design models may differ (``stack``).
 
 Where the scalar laws have a function of plain arithmetic, math functions and matrix
 entries, the batch calls it, with ``rigctl.control.sdc.ARRAYS`` for the math module and
-a leading batch axis on the matrices: the SDC functions, the design model (15)-(21) and
-the observer's model (36)-(38), v of eq. 14, the rate limits and the reference state,
-the compensation coefficients (30)-(31), the feedforward, Δv. One text of each equation
-serves both. Written here again is what branches or keeps state per member: the
-reference generator (np.where), the laws' clips and anti-windup.
+a leading batch axis on the matrices: the SDC functions (the observer's too), the design
+model (15)-(21), v of eq. 14, the rate limits and the reference state, the compensation
+coefficients (30)-(31), the feedforward, Δv. One text of each equation serves both.
+Written here again is what branches or keeps state per member: the reference generator
+(np.where), the laws' clips and anti-windup.
 
 Why a batch at all: a tick of one controller is numpy calls on 2×2 to 6×6 arrays, plain-
 float algebra and two compiled Riccati solves, ~115 µs back to back (``rigctl bench``),
@@ -48,7 +49,7 @@ from rigctl.control.disturbance import (
 from rigctl.control.feedforward import BentAxisFeedforward
 from rigctl.control.gain_scheduled_pi import PiTuning, gain_schedule
 from rigctl.control.lqr_pi import lqr_gain
-from rigctl.control.observer import C_M, leakage_change, observer_model
+from rigctl.control.observer import observer_kernel, sdc_coefficients
 from rigctl.control.reference import (
     STENCIL_TICKS,
     ShapedReference,
@@ -128,38 +129,29 @@ def _initial_estimate(alpha_m_ref0: float, batch: int) -> np.ndarray:
 
 
 class _Observer:
-    """SdreObserver (rigctl.control.observer) over the batch."""
+    """SdreObserver (rigctl.control.observer) over the batch: the same compiled tick per
+    member."""
 
     def __init__(self, p: RigParams, weights: ControllerParams, t_s_s: float,
                  x_hat0: np.ndarray) -> None:  # fmt: skip
-        self._p, self._t_s = p, t_s_s
-        s = np.sqrt(weights.q_observer(t_s_s))
-        t = np.sqrt(weights.r_observer())
-        self._similarity = s[None, :] / s[:, None]
-        self._c_scaled = np.ascontiguousarray((C_M * s[None, :] / t[:, None]).T)
-        self._h_scale = s[:, None] / t[None, :]
+        self._p = p
         self.riccati = BatchDareTracker(np.eye(6), np.eye(2), len(x_hat0), tol=weights.dare_tol,
                                         max_iter=weights.dare_max_iter)  # fmt: skip
-        self.x_hat = np.array(x_hat0, dtype=float)
+        self._kernel = observer_kernel(p, weights, t_s_s, self.riccati, x_hat0)
 
-    def correct(self, y_m: np.ndarray, omega_p: float):
-        """(x̂(k|k), innovation, A_ed, B_ed, H), as SdreObserver.correct."""
-        a_ed, b_ed = observer_model(self.x_hat, omega_p, self._t_s, self._p, ARRAYS)
-        a_s = np.ascontiguousarray((a_ed * self._similarity).mT)
-        sol = self.riccati.solve(a_s, np.broadcast_to(self._c_scaled, (len(a_s), 6, 2)))
-        h = sol.k.mT * self._h_scale
-        m = sol.m.mT * self._h_scale
-        innovation = y_m - self.x_hat[:, DP : OMEGA_M + 1]
-        return self.x_hat + (m @ innovation[:, :, None])[:, :, 0], innovation, a_ed, b_ed, h
+    @property
+    def x_hat(self) -> np.ndarray:
+        return self._kernel.x_hat
 
-    def predict(self, corrected, u: np.ndarray) -> np.ndarray:
+    def correct(self, dp_pa: np.ndarray, omega_m_rad_per_s: np.ndarray,
+                omega_p: float) -> np.ndarray:  # fmt: skip
+        """x̂(k|k) (B, 6), as SdreObserver.correct."""
+        f = sdc_coefficients(self._kernel.x_hat, omega_p, self._p, ARRAYS)
+        return self._kernel.correct(dp_pa, omega_m_rad_per_s, *f)
+
+    def predict(self, u_p_v: np.ndarray, u_m_v: np.ndarray) -> np.ndarray:
         """x̂(k+1) by eq. (39), as SdreObserver.predict; returns A_ed - H C_m."""
-        _, innovation, a_ed, b_ed, h = corrected
-        x_next = ((a_ed @ self.x_hat[:, :, None])[:, :, 0] + (b_ed @ u[:, :, None])[:, :, 0]
-                  + (h @ innovation[:, :, None])[:, :, 0])  # fmt: skip
-        x_next[:, Q_U] += leakage_change(x_next[:, DP] - self.x_hat[:, DP], self._p)
-        self.x_hat = x_next
-        return a_ed - h @ C_M
+        return self._kernel.predict(u_p_v, u_m_v)
 
 
 class _Generator:
@@ -408,12 +400,12 @@ class BatchControllers:
         law: the same numbers)."""
         omega_p = omega_p_rad_per_s
         x_pred = self.observer.x_hat
-        corrected = self.observer.correct(np.stack((dp_pa, omega_m_rad_per_s), axis=1), omega_p)
-        outs = [(where, law.step(x_pred[where], corrected[0][where], dp_pa[where], omega_p,
+        corrected = self.observer.correct(dp_pa, omega_m_rad_per_s, omega_p)
+        outs = [(where, law.step(x_pred[where], corrected[where], dp_pa[where], omega_p,
                                  torque_ref_nm, alpha_m_ref))
                 for where, law in self._laws]  # fmt: skip
         out = outs[0][1] if len(outs) == 1 else self._gather(outs)
-        a_err = self.observer.predict(corrected, np.stack((out.u_p_v, out.u_m_v), axis=1))
+        a_err = self.observer.predict(out.u_p_v, out.u_m_v)
         return BatchOutput(out.u_p_v, out.u_m_v, out.u_fb_v, out.u_dc_v, x_pred, out.torque_est_nm,
                            out.w_nm_s, out.a_closed_loop, a_err, out.tau_ref_shaped_nm,
                            out.u_m_wanted_v)  # fmt: skip

@@ -35,6 +35,7 @@ from rigctl.control import _riccati
 from rigctl.errors import RigctlError
 
 RESIDUAL_BOUND = 1e-9  # the largest relative residual (see `residual`) a solve may return
+_WARM, _DOUBLED = _riccati.STATUS["warm"], _riccati.STATUS["doubled"]
 
 
 class DareError(RigctlError, ArithmeticError):
@@ -96,16 +97,24 @@ def _doubling(a, b, q, r, tol, max_iter) -> DareSolution:
     """Structured doubling (compiled: rigctl/control/_riccati.pyx), checked against the
     bound and P > 0; DareError naming what failed."""
     status, steps, p, k, m, rel = _riccati.doubling(a, b, q, r, tol, max_iter, RESIDUAL_BOUND)
-    code = _riccati.STATUS
-    if status == code["doubled"]:
+    if status == _riccati.STATUS["doubled"]:
         return DareSolution(p, k, m, steps, False, rel)
+    raise doubling_failure(status, steps, rel)
+
+
+def doubling_failure(status: int, steps: int, rel: float) -> DareError:
+    """The DareError of a doubling that ended in ``status`` (the kernel's STATUS) after
+    ``steps`` steps, at relative residual ``rel``."""
+    code = _riccati.STATUS
     if status == code["singular"]:
-        raise DareError(f"doubling step {steps}: singular I + G H")
+        return DareError(f"doubling step {steps}: singular I + G H")
     if status == code["above_bound"]:
-        raise DareError(f"doubling converged to a relative residual {rel:.1e} > {RESIDUAL_BOUND:g}")
+        return DareError(
+            f"doubling converged to a relative residual {rel:.1e} > {RESIDUAL_BOUND:g}"
+        )
     if status == code["indefinite"]:
-        raise DareError("doubling converged to a P that is not positive definite")
-    raise DareError(f"no stabilising solution after {steps} doubling steps")
+        return DareError("doubling converged to a P that is not positive definite")
+    return DareError(f"no stabilising solution after {steps} doubling steps")
 
 
 def _warm_trackers(
@@ -164,6 +173,12 @@ class BatchDareTracker:
         """(B,) the warm starts refused and solved cold instead, so far."""
         return self._warm.cold_solves
 
+    @property
+    def trackers(self) -> _riccati.Trackers:
+        """The compiled warm solves, for a kernel that solves in its own loop
+        (rigctl/control/_observer.pyx), cold at ``tol`` as ``solve`` does."""
+        return self._warm
+
     def predict(self, a: np.ndarray) -> np.ndarray | None:
         """The warm starts K_0 (B, m, n) for ``a`` (None before the first solve)."""
         return self._warm.predict(a) if self._warm.started else None
@@ -198,19 +213,30 @@ class DareTracker:
         return int(self._warm.cold_solves[0])
 
     @property
+    def trackers(self) -> _riccati.Trackers:
+        """The compiled warm solve, for a kernel that solves in its own loop
+        (rigctl/control/_observer.pyx), cold at ``tol`` as ``solve`` does."""
+        return self._warm
+
+    @property
     def definite_near(self) -> tuple[np.ndarray, float] | None:
         """(P, ρ) of the last solution for solve_dare's ``definite_near`` (None if none)."""
         return self._warm.definite_near(0)
+
+    @property
+    def last(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(A, P, K): the A last solved for, and the last accepted solution's P and K
+        (None before the first solve)."""
+        return self._warm.last(0)
 
     def predict(self, a: np.ndarray) -> np.ndarray | None:
         """The warm start K_0 for ``a`` (None before the first solve). Changes nothing."""
         return self._warm.predict_one(a) if self._warm.started else None
 
     def solve(self, a: np.ndarray, b: np.ndarray) -> DareSolution:
-        """The stabilising solution for (a, b), from the predicted start; see the class."""
-        p, k, m, warm, rel, steps = self._warm.solve_one(a, b, self.predict(a))
-        if warm:
-            return DareSolution(p, k, m, steps, True, rel)
-        sol = _doubling(a, b, self.q, self.r, self.tol, self.max_iter)
-        self._warm.restart(0, sol.p, sol.k, sol.residual)
-        return sol
+        """The stabilising solution for (a, b), from the predicted start; see the class.
+        One kernel call (the observer's compiled tick makes the same, per member)."""
+        status, p, k, m, rel, steps = self._warm.track_one(a, b, self.tol, RESIDUAL_BOUND)
+        if status in (_WARM, _DOUBLED):
+            return DareSolution(p, k, m, steps, status == _WARM, rel)
+        raise doubling_failure(status, steps, rel)

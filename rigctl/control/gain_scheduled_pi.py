@@ -252,8 +252,8 @@ class GainScheduledPi:
         u_p = min(max(u_p_wanted, -p.u_p_limit_v), p.u_p_limit_v)
         u_m = min(max(u_m_wanted, -p.u_m_limit_v), p.u_m_limit_v)
         self._u_p_v, self._e_prev_nm = u_p, e
-        corrected = self.observer.correct(np.array([dp_pa, omega_m_rad_per_s]), omega_p_rad_per_s)
-        a_err = self.observer.predict(corrected, np.array([u_p, u_m]))
+        corrected = self.observer.correct((dp_pa, omega_m_rad_per_s), omega_p_rad_per_s)
+        a_err = self.observer.predict(u_p, u_m)
         # the PI as the state feedback u = -k_w' [α_P, Δp, w] of eq. (25) with
         # w = (u_P - K_P e)/K_I, for the design-model closed loop of eq. (26)
         k_w = np.array([0.0, k_p * torque_per_pa, -k_i])

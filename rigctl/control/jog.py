@@ -67,11 +67,11 @@ class SequencePlayer:
         u_p = min(max(float(u_p), -p.u_p_limit_v), p.u_p_limit_v)
         u_m = min(max(float(u_m), -p.u_m_limit_v), p.u_m_limit_v)
         x = self.observer.x_hat
-        corrected = self.observer.correct(np.array([dp_pa, omega_m_rad_per_s]), omega_p_rad_per_s)
+        corrected = self.observer.correct((dp_pa, omega_m_rad_per_s), omega_p_rad_per_s)
         # the model's bent-axis servo (7) has no stops; the motor's holds it in [ε_M, 1]: a
         # u_M beyond them (a jog to the minimum stop at 0 V) moves the angle only to the stop
         u_m_held = min(max(u_m, p.eps_m / p.k_m_per_v), 1.0 / p.k_m_per_v)
-        a_err = self.observer.predict(corrected, np.array([u_p, u_m_held]))
+        a_err = self.observer.predict(u_p, u_m_held)
         return ControlOutput(
             u_p_v=u_p,
             u_m_v=u_m,

@@ -29,6 +29,10 @@ each step adds λ (Δp̂(k+1) - Δp̂(k)) to q̂_U and the random walk carries o
 misses. Without it q̂_U lags every move of Δp by the random walk's time constant
 (~0.5 s): the torque lags a shaped step or an S-ramp, the integral (17) fills, and the
 overshoot it returns took 1.3 s to settle at ω_P = 100 rad/s (α_M = 0.3, 5 -> 10 N·m).
+
+The tick runs compiled (rigctl/control/_observer.pyx), for one observer and for a batch:
+the matrices of (36)-(38), the solve of (41), the gains, x̂(k|k) and (39). The SDC
+coefficients (37) it takes are rigctl.control.sdc's, which the design model uses too.
 """
 
 from __future__ import annotations
@@ -37,9 +41,9 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from rigctl.control.dare import DareTracker
+from rigctl.control import _observer
+from rigctl.control.dare import BatchDareTracker, DareTracker
 from rigctl.control.sdc import FLOATS, MathOps, f_2, f_3, f_pump
-from rigctl.names import DP, OMEGA_M, Q_U
 
 if TYPE_CHECKING:
     from rigctl.params import ControllerParams, RigParams
@@ -47,11 +51,20 @@ if TYPE_CHECKING:
 C_M = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0, 0.0, 0.0]])  # eq. (34)
 
 
+def sdc_coefficients(
+    x_e: np.ndarray, omega_p: float, p: RigParams, ops: MathOps = FLOATS
+) -> tuple[float, float, float]:
+    """f_1, f_2, f_3 of eq. (37) at x_e (6,), or (B, 6) with ``ops`` ARRAYS ((B,) each)."""
+    alpha_p, alpha_m, _, omega_m = ops.entries(x_e[..., :4])
+    return f_pump(alpha_p, omega_p, p, ops), f_2(alpha_m, omega_m, p, ops), f_3(alpha_m, p, ops)
+
+
 def observer_model(
     x_e: np.ndarray, omega_p: float, t_s: float, p: RigParams, ops: MathOps = FLOATS
 ) -> tuple[np.ndarray, np.ndarray]:
     """A_ed and B_ed of eq. (36)-(38), the SDC coefficients (37) frozen over the step
-    (for x_e (6,), or (B, 6) with ``ops`` ARRAYS: (B, 6, 6) and (B, 6, 2)).
+    (for x_e (6,), or (B, 6) with ``ops`` ARRAYS: (B, 6, 6) and (B, 6, 2)); the matrices
+    are the compiled kernel's (rigctl/control/_observer.pyx), which the observer's tick runs.
 
     The rows α_P, α_M and Δp are the exact zero-order-hold discretisation of (36): the lags
     of eq. (7) decay by e^(-T_s/T_u), and Δp integrates the pump and motor flows f_1 α_P(t),
@@ -65,99 +78,86 @@ def observer_model(
     compensation (31) and the feedback (25), turn it into a 5.6 Hz mode that is unstable at
     α_M = 1, ω_P >= 185 rad/s and high torque (rigctl.analysis.full_loop shows it).
     """
-    alpha_p, alpha_m, _, omega_m = ops.entries(x_e[..., :4])
-    # the lags of eq. (7) over the step: 1 - e^(-T_s/T_u) (expm1: exact for small T_s too),
-    # and ∫ e^(-t/T_u) dt, which weighs the pump and motor flows' SDC into Δp
-    gain_p, gain_m = -ops.expm1(-t_s / p.t_up_s), -ops.expm1(-t_s / p.t_um_s)
-    mean_p, mean_m = p.t_up_s * gain_p, p.t_um_s * gain_m
-    f_1, f_2_ = f_pump(alpha_p, omega_p, p, ops), f_2(alpha_m, omega_m, p, ops)
-    lead = x_e.shape[:-1]
-    a = ops.array(
-        (
-            (1.0 - gain_p, 0.0, 0.0, 0.0, 0.0, 0.0),
-            (0.0, 1.0 - gain_m, 0.0, 0.0, 0.0, 0.0),
-            (f_1 * mean_p, f_2_ * mean_m, 1.0, 0.0, -t_s / p.c_h_m3_per_pa, 0.0),
-            (0.0, 0.0, t_s * f_3(alpha_m, p, ops), 1.0 - t_s * p.d_v_nm_s_per_rad / p.j_v_kg_m2,
-             0.0, -t_s / p.j_v_kg_m2),
-            (0.0, 0.0, 0.0, 0.0, 1.0, 0.0),
-            (0.0, 0.0, 0.0, 0.0, 0.0, 1.0),
-        ),
-        lead,
-    )  # fmt: skip
-    b = ops.array(
-        (
-            (p.k_p_per_v * gain_p, 0.0),
-            (0.0, p.k_m_per_v * gain_m),
-            # the angles' travel to k u within the step, into Δp
-            (f_1 * p.k_p_per_v * (t_s - mean_p), f_2_ * p.k_m_per_v * (t_s - mean_m)),
-            (0.0, 0.0),
-            (0.0, 0.0),
-            (0.0, 0.0),
-        ),
-        lead,
-    )
-    return a, b
-
-
-def leakage_change(dp_change_pa: float, p: RigParams) -> float:
-    """The known input to q̂_U over one step (m³/s): the leakage of eq. (43), λ Δp with the
-    model's λ, follows Δp, so the random walk of (33) carries only what λ misses."""
-    return p.leak_m3_per_s_pa * dp_change_pa
+    return _observer.model(*sdc_coefficients(x_e, omega_p, p, ops), t_s, _observer.pack(p))
 
 
 class Correction(NamedTuple):
-    """One tick's measurement update: the corrected estimate and the step it was made in."""
+    """One tick's measurement update."""
 
     x_hat: np.ndarray  # x̂(k|k) = x̂(k) + M (y_m(k) - C_m x̂(k)), the estimate the laws use
-    innovation: np.ndarray  # y_m(k) - C_m x̂(k)
-    a_ed: np.ndarray  # A_ed at the prediction x̂(k), eq. (38)
-    b_ed: np.ndarray  # B_ed likewise
-    h: np.ndarray  # H = A_ed M of eq. (42)
+    h: np.ndarray  # H = A_ed M of eq. (42), the gain of the step
 
 
 class SdreObserver:
     """Eq. (39) in two calls a tick: ``correct`` takes the measurement and gives the laws
     x̂(k|k) (module docstring); ``predict`` takes the command and advances the prediction,
     x̂(k+1) = A_ed x̂(k) + B_ed u(k) + H (y_m(k) - C_m x̂(k)), and adds the leakage's known
-    change λ (Δp̂(k+1) - Δp̂(k)) to q̂_U.
+    change λ (Δp̂(k+1) - Δp̂(k)) to q̂_U (eq. 43's q_U = λ Δp with the model's λ).
 
     ``x_hat`` is the prediction x̂(k) of the current tick's state from the data up to the
     last tick: the observer's memory. The DARE is solved in coordinates scaled by the
     process and measurement standard deviations (Q_e = I, R_e = I there), which leaves H
-    and M unchanged.
+    and M unchanged. The tick runs compiled (rigctl/control/_observer.pyx: why, there); a
+    batch of observers (rigctl.control.batch) runs the same C per member.
     """
 
     def __init__(
         self, p: RigParams, weights: ControllerParams, t_s_s: float, x_hat0: np.ndarray
     ) -> None:
-        self._p = p
-        self._t_s = t_s_s
-        s = np.sqrt(weights.q_observer(t_s_s))  # x = S x_s, S = diag(σ)
-        t = np.sqrt(weights.r_observer())  # y = T y_s, T = diag(σ_meas)
-        self._similarity = s[None, :] / s[:, None]  # S^-1 A S element-wise
-        self._c_scaled = (C_M * s[None, :] / t[:, None]).T  # (T^-1 C S)'
-        self._h_scale = s[:, None] / t[None, :]  # H = S H_s T^-1, M = S M_s T^-1
+        self._p, self._t_s = p, t_s_s
         self.riccati = DareTracker(
             np.eye(6), np.eye(2), tol=weights.dare_tol, max_iter=weights.dare_max_iter
         )
-        self.x_hat = np.array(x_hat0, dtype=float)
+        self._kernel = observer_kernel(p, weights, t_s_s, self.riccati, np.atleast_2d(x_hat0))
+
+    @property
+    def x_hat(self) -> np.ndarray:
+        return self._kernel.x_hat[0]
+
+    @x_hat.setter
+    def x_hat(self, value: np.ndarray) -> None:
+        self._kernel.x_hat = np.atleast_2d(value)
 
     def gains(self, a_ed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """H of eq. (42) (predictor form, ERRATA 4) and the filter gain
         M = P_e C'(R_e + C P_e C')^-1, H = A_ed M, from the warm-started dual DARE (41)."""
-        sol = self.riccati.solve((a_ed * self._similarity).T, self._c_scaled)
-        return sol.k.T * self._h_scale, sol.m.T * self._h_scale
+        return self._kernel.gains(a_ed)
 
-    def correct(self, y_m: np.ndarray, omega_p: float) -> Correction:
-        """x̂(k|k) from the prediction x̂(k) and this tick's measurement y_m(k)."""
-        a_ed, b_ed = observer_model(self.x_hat, omega_p, self._t_s, self._p)
-        h, m = self.gains(a_ed)
-        innovation = y_m - self.x_hat[DP : OMEGA_M + 1]
-        return Correction(self.x_hat + m.dot(innovation), innovation, a_ed, b_ed, h)
+    def correct(self, y_m: tuple[float, float], omega_p: float) -> Correction:
+        """x̂(k|k) from the prediction x̂(k) and this tick's measurement y_m(k) = (Δp, ω_M)."""
+        x_hat, h = self._kernel.correct_one(*y_m, *sdc_coefficients(self.x_hat, omega_p, self._p))
+        return Correction(x_hat, h)
 
-    def predict(self, c: Correction, u: np.ndarray) -> np.ndarray:
-        """Advance the estimate to x̂(k+1) by eq. (39); returns A_ed - H C_m of this step."""
-        x_next = c.a_ed.dot(self.x_hat) + c.b_ed.dot(u) + c.h.dot(c.innovation)
-        x_next[Q_U] += leakage_change(x_next[DP] - self.x_hat[DP], self._p)
-        self.x_hat = x_next
-        return c.a_ed - c.h.dot(C_M)
+    def riccati_problem(self, omega_p: float) -> tuple[np.ndarray, np.ndarray]:
+        """(A, B) of the scaled dual DARE (41) that ``correct`` at ``omega_p`` solves next,
+        changing nothing (its solution: ``riccati.last`` after it)."""
+        return self._kernel.riccati_problem(*sdc_coefficients(self.x_hat, omega_p, self._p))
+
+    def predict(self, u_p_v: float, u_m_v: float) -> np.ndarray:
+        """Advance the estimate to x̂(k+1) by eq. (39) with this tick's command, after
+        ``correct``; returns A_ed - H C_m of this step."""
+        return self._kernel.predict_one(u_p_v, u_m_v)
+
+
+def observer_kernel(
+    p: RigParams,
+    weights: ControllerParams,
+    t_s_s: float,
+    riccati: DareTracker | BatchDareTracker,
+    x_hat0: np.ndarray,
+) -> _observer.ObserverKernel:
+    """The compiled tick of B observers on ``p`` (fields floats or (B,) arrays) from x̂0
+    (B, 6), solving the dual DARE (41) with ``riccati``'s trackers in the coordinates
+    scaled by the process and measurement deviations: x = S x_s, y = T y_s."""
+    s = np.sqrt(weights.q_observer(t_s_s))  # S = diag(σ)
+    t = np.sqrt(weights.r_observer())  # T = diag(σ_meas)
+    return _observer.ObserverKernel(
+        _observer.pack(p),
+        t_s_s,
+        s[None, :] / s[:, None],  # S^-1 A S element-wise
+        (C_M * s[None, :] / t[:, None]).T,  # (T^-1 C S)'
+        s[:, None] / t[None, :],  # H = S H_s T^-1, M = S M_s T^-1
+        riccati.trackers,
+        riccati.tol,
+        x_hat0,
+    )
