@@ -5,8 +5,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from rigctl.control.dare import DareTracker, residual
-from rigctl.control.observer import SdreObserver
+import rigctl.sim
+from rigctl.analysis.compute_bench import watch_riccati
+from rigctl.control.dare import residual
+from rigctl.control.tick import scenario_controller
 from rigctl.params import load_scenario
 from rigctl.sim import report, report_text, simulate
 
@@ -104,33 +106,26 @@ def test_same_seed_gives_byte_identical_report(paper, paper_run):
 
 def test_every_tick_solves_its_riccati_equations(paper, monkeypatch):
     """The warm-started solves of a real run satisfy eq. (23)/(41) to 1e-9 by the reference
-    formula (not the solver's own, which reports the same residual), and every solve that
-    was given a start (all but the first of each design) kept it: no cold fallback. The
-    observer's, solved in its compiled tick, are checked on the equation its
-    ``riccati_problem`` poses before each tick and the solution its tracker keeps after."""
-    worst, refused = [], []
-    solve, correct = DareTracker.solve, SdreObserver.correct
+    formula, on the equation each tick posed (compute_bench.watch_riccati) and the solution
+    its tracker kept, and every solve that was given a start (all but the first of each
+    design) kept it: no cold fallback."""
+    worst, refused, cold = [], [], {}
 
-    def checked(self, a, b):
-        first = self.predict(a) is None
-        sol = solve(self, a, b)
-        worst.append(residual(a, b, self.q, self.r, sol.p))
-        assert abs(sol.residual - worst[-1]) <= 1e-13
-        refused.append(not first and not sol.warm)
-        return sol
+    def before(kind, tracker, a, b):
+        cold[kind] = tracker.cold_solves
 
-    def checked_correct(self, y_m, omega_p):
-        a, b = self.riccati_problem(omega_p)
-        cold, first = self.riccati.cold_solves, self.riccati.last is None
-        out = correct(self, y_m, omega_p)
-        a_solved, p, _ = self.riccati.last
+    def after(kind, tracker, a, b):
+        a_solved, p, _ = tracker.last
         assert np.array_equal(a_solved, a)
-        worst.append(residual(a, b, self.riccati.q, self.riccati.r, p))
-        refused.append(not first and self.riccati.cold_solves > cold)
-        return out
+        worst.append(residual(a, b, tracker.q, tracker.r, p))
+        refused.append(tracker.cold_solves > cold[kind])
 
-    monkeypatch.setattr(DareTracker, "solve", checked)
-    monkeypatch.setattr(SdreObserver, "correct", checked_correct)
+    def watched(sc, *args):
+        ctrl = scenario_controller(sc, *args)
+        watch_riccati(ctrl, before, after)
+        return ctrl
+
+    monkeypatch.setattr(rigctl.sim, "scenario_controller", watched)
     simulate(dataclasses.replace(paper, duration_s=20.0))
     assert len(worst) == 2 * 400
     assert max(worst) <= 1e-9

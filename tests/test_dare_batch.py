@@ -8,10 +8,10 @@ import warnings
 import numpy as np
 import pytest
 
-import rigctl.control.dare
+import rigctl.sim
+from rigctl.analysis.compute_bench import watch_riccati
 from rigctl.campaign import drawn_scenario, draws, load_uncertainty
-from rigctl.control.dare import BatchDareTracker, DareTracker
-from rigctl.control.observer import SdreObserver
+from rigctl.control.dare import BatchDareTracker, DareTracker, residual
 from rigctl.sim import simulate
 
 MEMBERS = 6
@@ -21,43 +21,39 @@ SECONDS = 80.0  # the whole paper scenario: 1600 equations of each kind
 @pytest.fixture(scope="module")
 def recorded(paper):
     """Per member (a draw of the campaign's box) and per tracker kind, the (A, B) of every
-    tick and the scalar tracker's solution, from a real closed-loop run. The observer's,
-    solved in its compiled tick, are taken from its ``riccati_problem`` and solved again
-    by a DareTracker of their own, whose solutions and cold solves must be the run's to
-    the bit: the kernel's solve is DareTracker.solve's."""
+    tick of a real closed-loop run (compute_bench.watch_riccati) and the scalar tracker's
+    solution: solved again by a DareTracker of its own, whose solutions, residuals and
+    cold solves must be what the run's compiled ticks kept, to the bit."""
     sc = dataclasses.replace(paper, duration_s=SECONDS)
     w = paper.controller
     runs = []
-    solve, correct = DareTracker.solve, SdreObserver.correct
+    real = rigctl.sim.scenario_controller
     for draw in draws(load_uncertainty(), MEMBERS, seed=11):
-        log: dict[int, list] = {}
+        log: dict[int, list] = {3: [], 6: []}
 
-        def logged(self, a, b, log=log):
-            sol = solve(self, a, b)
-            log.setdefault(self.q.shape[0], []).append((a.copy(), b.copy(), sol, self.cold_solves))
-            return sol
+        def after(kind, tracker, a, b, log=log):
+            log[a.shape[0]].append((a, b, tracker.last, tracker.cold_solves))
 
-        def logged_correct(self, y_m, omega_p, log=log):
-            a, b = self.riccati_problem(omega_p)
-            out = correct(self, y_m, omega_p)
-            log.setdefault(6, []).append((a, b, self.riccati.last, self.riccati.cold_solves))
-            return out
+        def watched(sc, *args, after=after):
+            ctrl = real(sc, *args)
+            watch_riccati(ctrl, lambda *_: None, after)
+            return ctrl
 
-        rigctl.control.dare.DareTracker.solve = logged
-        SdreObserver.correct = logged_correct
+        rigctl.sim.scenario_controller = watched
         try:
             simulate(drawn_scenario(sc, draw, "full"))
         finally:
-            rigctl.control.dare.DareTracker.solve = solve
-            SdreObserver.correct = correct
-        again = DareTracker(np.eye(6), np.eye(2), tol=w.dare_tol, max_iter=w.dare_max_iter)
-        solved = []
-        for k, (a, b, (a_run, p_run, k_run), cold) in enumerate(log[6]):
-            sol = again.solve(a, b)
-            assert np.array_equal(a_run, a) and again.cold_solves == cold, k
-            assert np.array_equal(sol.p, p_run) and np.array_equal(sol.k, k_run), k
-            solved.append((a, b, sol, cold))
-        log[6] = solved
+            rigctl.sim.scenario_controller = real
+        for n, m in ((3, 1), (6, 2)):
+            again = DareTracker(np.eye(n), np.eye(m), tol=w.dare_tol, max_iter=w.dare_max_iter)
+            solved = []
+            for k, (a, b, (a_run, p_run, k_run), cold) in enumerate(log[n]):
+                sol = again.solve(a, b)
+                assert np.array_equal(a_run, a) and again.cold_solves == cold, (n, k)
+                assert np.array_equal(sol.p, p_run) and np.array_equal(sol.k, k_run), (n, k)
+                assert abs(sol.residual - residual(a, b, again.q, again.r, sol.p)) <= 1e-13
+                solved.append((a, b, sol, cold))
+            log[n] = solved
         runs.append(log)
     return runs
 

@@ -5,9 +5,8 @@ Both replay a simulated run of the scenario: ``rigctl.sim.simulate`` gives the s
 controller got on every tick, and a fresh controller of the scenario is fed them again
 through :func:`~rigctl.control.tick.control_tick`. The laws are deterministic, so the
 replay is that run tick for tick (checked: its trace rows must equal the run's); the
-matrices of the solves are the controller's own: the design's caught at its
-:class:`~rigctl.control.dare.DareTracker`, the observer's (solved in its compiled tick)
-from its ``riccati_problem``, the same C.
+matrices of the solves are the controller's own, caught by :func:`watch_riccati` from
+the compiled ticks that solve them (the same C).
 
 Timings are ``time.perf_counter_ns`` around each call, so they include the machine's
 noise; the solvers take the cases in turns of a few dozen, so that each runs hot as in a
@@ -67,33 +66,50 @@ class DareCase:
                           max_iter=self.max_iter)  # fmt: skip
 
 
-def _note(t: DareTracker, kind: str, cases: list[DareCase], a: np.ndarray, b: np.ndarray) -> None:
-    """The equation (a, b) that the tracker ``t`` is about to solve, with its start."""
-    cases.append(DareCase(kind, a.copy(), b.copy(), t.q, t.r, t.predict(a), t.definite_near,
-                          t.tol, t.max_iter))  # fmt: skip
+Watcher = Callable[[str, DareTracker, np.ndarray, np.ndarray], None]
 
 
-def _record(owner: Any, kind: str, cases: list[DareCase]) -> None:
-    """Make ``owner`` (the controller's feedback or observer) note each equation its
-    tracker solves: the feedback's at its DareTracker.solve, the observer's, which its
-    compiled tick solves, from its ``riccati_problem`` before each ``correct``."""
-    tracker = owner.riccati
-    if kind == "observer_6":
-        correct = owner.correct
+def watch_riccati(ctrl: Controller, before: Watcher, after: Watcher | None = None) -> None:
+    """Make ``ctrl``'s Riccati solves (those of KINDS it has) call ``before(kind, tracker,
+    a, b)`` with each tick's equation (a, b) before it is solved, and ``after`` likewise
+    once it is (the solution then in ``tracker.last``). Both are solved in compiled ticks,
+    so each is read from its owner's ``riccati_problem`` with the tick's own arguments:
+    the observer's at its ``correct``, the design's at its kernel's ``tick_one``."""
+    for kind, owner in _trackers(ctrl):
+        tracker = owner.riccati
+        if kind == "observer_6":
+            correct = owner.correct
 
-        def noted_correct(y_m, omega_p):
-            _note(tracker, kind, cases, *owner.riccati_problem(omega_p))
-            return correct(y_m, omega_p)
+            def watched(y_m, omega_p, correct=correct, owner=owner, tracker=tracker, kind=kind):
+                a, b = owner.riccati_problem(omega_p)
+                before(kind, tracker, a, b)
+                out = correct(y_m, omega_p)
+                if after is not None:
+                    after(kind, tracker, a, b)
+                return out
 
-        owner.correct = noted_correct
-        return
-    solve = tracker.solve
+            owner.correct = watched
+        elif owner.kernel.trackers is not None:  # a fixed gain solves nothing
+            owner.kernel = _WatchedDesign(owner.kernel, kind, tracker, before, after)
 
-    def noted_solve(a: np.ndarray, b: np.ndarray) -> DareSolution:
-        _note(tracker, kind, cases, a, b)
-        return solve(a, b)
 
-    tracker.solve = noted_solve
+class _WatchedDesign:
+    """Stands in for a feedback's design kernel (rigctl/control/_feedback.pyx) in
+    :func:`watch_riccati`."""
+
+    def __init__(self, kernel: Any, kind: str, tracker: DareTracker, before: Watcher,
+                 after: Watcher | None) -> None:  # fmt: skip
+        self._kernel, self._kind, self._tracker = kernel, kind, tracker
+        self._before, self._after = before, after
+        self.trackers = kernel.trackers
+
+    def tick_one(self, f_1: float, f_c: float, params: np.ndarray, compensated: bool) -> Any:
+        a, b = self._kernel.riccati_problem(f_1, f_c, params)
+        self._before(self._kind, self._tracker, a, b)
+        out = self._kernel.tick_one(f_1, f_c, params, compensated)
+        if self._after is not None:
+            self._after(self._kind, self._tracker, a, b)
+        return out
 
 
 def _trackers(ctrl: Controller) -> Iterator[tuple[str, object]]:
@@ -196,8 +212,11 @@ def dare_cases(scenario: Scenario) -> list[DareCase]:
     cases: list[DareCase] = []
 
     def record(ctrl: Controller) -> None:
-        for kind, owner in _trackers(ctrl):
-            _record(owner, kind, cases)
+        def note(kind: str, t: DareTracker, a: np.ndarray, b: np.ndarray) -> None:
+            cases.append(DareCase(kind, a, b, t.q, t.r, t.predict(a), t.definite_near, t.tol,
+                                  t.max_iter))  # fmt: skip
+
+        watch_riccati(ctrl, note)
 
     _replay(scenario, record)
     return cases

@@ -39,13 +39,10 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
+from rigctl.control import _feedback
 from rigctl.control.controller import initial_estimate
 from rigctl.control.dare import BatchDareTracker
-from rigctl.control.disturbance import (
-    DisturbanceCompensator,
-    compensation_coefficients,
-    lumped_disturbance,
-)
+from rigctl.control.disturbance import DisturbanceCompensator, lumped_disturbance
 from rigctl.control.feedforward import BentAxisFeedforward
 from rigctl.control.gain_scheduled_pi import PiTuning, gain_schedule
 from rigctl.control.lqr_pi import lqr_gain
@@ -59,7 +56,7 @@ from rigctl.control.reference import (
     stencil,
 )
 from rigctl.control.sdc import ARRAYS, f_c, f_pump
-from rigctl.control.sdre_pi import DesignModel, design_model
+from rigctl.control.sdre_pi import design_model, feedback_kernel
 from rigctl.names import ALPHA_M, ALPHA_P, DP, OMEGA_M, Q_U
 
 if TYPE_CHECKING:
@@ -224,17 +221,17 @@ class _HstLaw:
         self._reference_state = weights.reference_state_feedforward
         self.feedforward = BentAxisFeedforward(model, t_s_s, alpha_m_ref0)  # arithmetic only
         self._compensated = names == "full"
-        s = np.array([weights.dev_alpha_p, weights.dev_dp_pa, weights.dev_w_nm_s])
-        self._similarity = s[None, :] / s[:, None]
-        self._b_scale = weights.dev_u_fb_v / s
         fixed = names == "lqr_pi"
-        self._solved_at, self._fixed_at = _where(~fixed), _where(fixed)
-        if self._fixed_at is not None:  # lqr_gain takes one model: per member where they differ
-            members = [_member(model, int(i)) for i in np.arange(batch)[self._fixed_at]]
-            self._fixed = np.stack([lqr_gain(m, weights, t_s_s) for m in members])
+        gains = np.zeros((batch, 3))
+        for i in np.flatnonzero(fixed):  # lqr_gain takes one model: per member where they differ
+            gains[i] = lqr_gain(_member(model, int(i)), weights, t_s_s)
+        solved = np.where(fixed, -1, np.cumsum(~fixed) - 1)  # member i's tracker, if solved
         self.riccati = BatchDareTracker(np.eye(3), np.eye(1), int(np.count_nonzero(~fixed)),
                                         tol=weights.dare_tol,
                                         max_iter=weights.dare_max_iter)  # fmt: skip
+        self._kernel = feedback_kernel(weights, t_s_s, self.riccati if (~fixed).any() else None,
+                                       solved, gains)  # fmt: skip
+        self._design_params = _feedback.pack(model)
         self.w_nm_s = np.zeros(batch)
         self.compensator = DisturbanceCompensator()
         x0 = _initial_estimate(alpha_m_ref0, batch)
@@ -251,17 +248,15 @@ class _HstLaw:
         alpha_p, alpha_m, dp, omega_m, q_u = (x[:, i] for i in (ALPHA_P, ALPHA_M, DP, OMEGA_M, Q_U))
 
         u_m = self.feedforward.step(alpha_m_ref)
-        m = design_model(alpha_p, alpha_m, omega_p, t_s, p, ARRAYS)
-        a_wd, b_wd, torque_per_pa = m.a_wd, m.b_wd, m.c[:, 1]
-        f = f_pump(alpha_p, omega_p, p, ARRAYS)
-        k_w = self._gains(a_wd, b_wd)
+        torque_per_pa, f = f_c(alpha_m, p, ARRAYS), f_pump(alpha_p, omega_p, p, ARRAYS)
+        k_w, k_v1, k_v0, a_cl = self._kernel.tick(f, torque_per_pa, self._design_params,
+                                                  self._compensated)  # fmt: skip
         k0, k1, k2 = k_w[:, 0], k_w[:, 1], k_w[:, 2]
         w = self.w_nm_s
         v = lumped_disturbance(alpha_m, omega_m, q_u, p, ARRAYS)
         tau_ref, (ap_ref, dp_ref, u_ref) = self._reference(torque_ref_nm, torque_per_pa, f, v,
                                                            omega_p)  # fmt: skip
         u_fb = u_ref - (k0 * (alpha_p - ap_ref) + k1 * (dp - dp_ref) + k2 * w)
-        k_v1, k_v0 = self._coefficients(m, k_w[:, :2])
         u_dc = self.compensator.step(v, k_v1, k_v0)
         if self.generator is not None:  # x.T: motor_flow_change indexes x̂ by entry
             u_fb = u_fb + (k_v1 + k_v0) * motor_flow_change(tau_ref, torque_per_pa, x.T, t_s, p)
@@ -276,31 +271,7 @@ class _HstLaw:
         step = t_s * (tau_ref - torque)
         held = (saturation != 0) & (-k2 * step * saturation > 0.0)
         self.w_nm_s = np.where(held, w, w + step)
-        a_cl = a_wd - b_wd[:, :, None] * k_w[:, None, :]
         return LawOutput(u_p, u_m_clipped, u_fb, u_dc, torque, w, a_cl, tau_ref, u_m_wanted)
-
-    def _gains(self, a_wd, b_wd) -> np.ndarray:
-        """k_w (B, 3): of the SDRE design (23)-(24) where it is solved, else the fixed."""
-        if self._solved_at is None:
-            return self._fixed
-        a_s = (a_wd * self._similarity)[self._solved_at]
-        b_s = (b_wd * self._b_scale)[self._solved_at, :, None]
-        solved = self.riccati.solve(a_s, b_s).k[:, 0] * self._b_scale
-        if self._fixed_at is None:
-            return solved
-        k_w = np.empty((self._batch, 3))
-        k_w[self._solved_at], k_w[self._fixed_at] = solved, self._fixed
-        return k_w
-
-    def _coefficients(self, m: DesignModel, k: np.ndarray):
-        """(k_v1, k_v0) of eq. (31) for the ``full`` members, zeros for the others."""
-        if not self._compensated.any():
-            return np.zeros(self._batch), np.zeros(self._batch)
-        if self._compensated.all():
-            return compensation_coefficients(m.a_d, m.b_d, m.e_d, m.c, k, ARRAYS)
-        with np.errstate(all="ignore"):  # the others' coefficients are not used
-            k_v1, k_v0 = compensation_coefficients(m.a_d, m.b_d, m.e_d, m.c, k, ARRAYS)
-        return np.where(self._compensated, k_v1, 0.0), np.where(self._compensated, k_v0, 0.0)
 
     def _reference(self, torque_ref_nm: float, torque_per_pa, f, v, omega_p: float):
         """HstController._reference: τ to track and (α_P,r, Δp_r, u_r) per member."""

@@ -16,11 +16,8 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from rigctl.control.disturbance import (
-    DisturbanceCompensator,
-    compensation_coefficients,
-    lumped_disturbance,
-)
+from rigctl.control import _feedback
+from rigctl.control.disturbance import DisturbanceCompensator, lumped_disturbance
 from rigctl.control.feedforward import BentAxisFeedforward
 from rigctl.control.observer import SdreObserver
 from rigctl.control.reference import (
@@ -31,7 +28,7 @@ from rigctl.control.reference import (
     reference_state,
 )
 from rigctl.control.sdc import f_c, f_pump
-from rigctl.control.sdre_pi import SdrePiFeedback, design_model
+from rigctl.control.sdre_pi import SdrePiFeedback
 from rigctl.names import ALPHA_M, ALPHA_P, DP, OMEGA_M, Q_U, X_HAT_SIZE
 
 if TYPE_CHECKING:
@@ -87,6 +84,7 @@ class HstController:
         self.feedforward = BentAxisFeedforward(model, t_s_s, alpha_m_ref0)
         self.feedback = SdrePiFeedback(weights, t_s_s) if feedback is None else feedback
         self.compensation = compensation
+        self._design_params = _feedback.pack(model)
         self.compensator = DisturbanceCompensator()
         x0 = initial_estimate(alpha_m_ref0) if x_hat0 is None else x_hat0
         self.observer = SdreObserver(model, weights, t_s_s, x0)
@@ -155,16 +153,16 @@ class HstController:
         alpha_p, alpha_m, dp, omega_m, q_u = x[ALPHA_P], x[ALPHA_M], x[DP], x[OMEGA_M], x[Q_U]
 
         u_m = self.feedforward.step(alpha_m_ref)
-        m = design_model(alpha_p, alpha_m, omega_p_rad_per_s, self._t_s, p)
-        k_w = self.feedback.gain(m)
+        torque_per_pa, f = f_c(alpha_m, p), f_pump(alpha_p, omega_p_rad_per_s, p)
+        # the design model (15)-(21), the gain (24), (k_V1, k_V0) of (31) and A_wd - b_wd k_w'
+        k_w, k_v1, k_v0, a_cl = self.feedback.kernel.tick_one(f, torque_per_pa,
+                                                              self._design_params,
+                                                              self.compensation)  # fmt: skip
         k = k_w.tolist()
         w = self.feedback.w_nm_s
-        torque_per_pa = f_c(alpha_m, p)
         v = lumped_disturbance(alpha_m, omega_m, q_u, p)
-        tau_ref, ref = self._reference(torque_ref_nm, torque_per_pa, v, alpha_p, omega_p_rad_per_s)
+        tau_ref, ref = self._reference(torque_ref_nm, torque_per_pa, f, v, omega_p_rad_per_s)
         u_fb = self.feedback.control(k, alpha_p, dp, ref.dp_pa, ref.alpha_p, ref.u_v)
-        k_v1, k_v0 = (compensation_coefficients(m.a_d, m.b_d, m.e_d, m.c, k_w[:2])
-                      if self.compensation else (0.0, 0.0))  # fmt: skip
         u_dc = self.compensator.step(v, k_v1, k_v0)
 
         if self.generator is not None:  # eq. (31) lags v by 1.5 ticks: see motor_flow_change
@@ -189,7 +187,7 @@ class HstController:
             k_w=k_w,
             k_v=(k_v1, k_v0),
             h=corrected.h,
-            a_closed_loop=m.a_wd - m.b_wd[:, None] * k_w,
+            a_closed_loop=a_cl,
             a_observer_error=a_err,
             tau_ref_shaped_nm=tau_ref,
             integrated=integrated,
@@ -197,16 +195,15 @@ class HstController:
         )
 
     def _reference(
-        self, torque_ref_nm: float, torque_per_pa: float, v: float, alpha_p: float, omega_p: float
+        self, torque_ref_nm: float, torque_per_pa: float, f: float, v: float, omega_p: float
     ) -> tuple[float, ReferenceState]:
         """The torque the integral tracks and the reference state of the law (25):
         r and [0, r/f_c] or [0, 0] without the generator, else τ_s and its x_r, u_r;
-        at the estimate's f_c(α̂_M), lumped disturbance v and α̂_P."""
+        at the estimate's f_c(α̂_M), f(α̂_P) of eq. (16) and lumped disturbance v."""
         p = self._p
         if self.generator is None:
             dp_ref = torque_ref_nm / torque_per_pa if self._reference_state else 0.0
             return torque_ref_nm, ReferenceState(0.0, dp_ref, 0.0)
-        f = f_pump(alpha_p, omega_p, p)
         limits = rate_limits(torque_per_pa, f, omega_p, v, p, self._weights)
         shaped = self.generator.step(torque_ref_nm, limits)
         return shaped.tau_nm, reference_state(shaped, torque_per_pa, f, self._t_s, p)

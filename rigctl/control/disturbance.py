@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from rigctl.control import _feedback
 from rigctl.control.sdc import FLOATS, MathOps
 
 if TYPE_CHECKING:
@@ -31,20 +32,12 @@ def lumped_disturbance(
 
 
 def compensation_coefficients(
-    a_d: np.ndarray, b_d: np.ndarray, e_d: np.ndarray, c: np.ndarray, k: np.ndarray,
-    ops: MathOps = FLOATS,
-) -> tuple[float, float]:  # fmt: skip
-    """(k_V1, k_V0) of eq. (30)-(31) for A_c = A_d - b_d k' of eq. (27), in plain floats
-    (2×2 algebra, cheaper than numpy calls; with ``ops`` ARRAYS, arrays (B,) of them)."""
-    (a00, a01), (a10, a11) = ops.entries(a_d)
-    (b0, b1), (e0, e1) = ops.entries(b_d), ops.entries(e_d)
-    (c0, c1), (k0, k1) = ops.entries(c), ops.entries(k)
-    ac00, ac01, ac10, ac11 = a00 - b0 * k0, a01 - b0 * k1, a10 - b1 * k0, a11 - b1 * k1
-    trace = ac00 + ac11
-    # c'(A_c - tr(A_c) I)
-    s0, s1 = c0 * ac00 + c1 * ac10 - trace * c0, c0 * ac01 + c1 * ac11 - trace * c1
-    n_b = s0 * b0 + s1 * b1
-    return -(c0 * e0 + c1 * e1) / n_b, -(s0 * e0 + s1 * e1) / n_b
+    a_d: np.ndarray, b_d: np.ndarray, e_d: np.ndarray, c: np.ndarray, k: np.ndarray
+) -> tuple[float, float]:
+    """(k_V1, k_V0) of eq. (30)-(31) for A_c = A_d - b_d k' of eq. (27), as the module
+    docstring derives them, in plain floats: the compiled kernel's (rigctl/control/
+    _feedback.pyx), which the controller's design tick runs."""
+    return _feedback.compensation(a_d, b_d, e_d, c, k)
 
 
 class DisturbanceCompensator:

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from rigctl.control.sdre_pi import DesignModel, SdrePiFeedback, design_model
+from rigctl.control.sdre_pi import SdrePiFeedback, design_model, feedback_kernel
 
 if TYPE_CHECKING:
     from rigctl.params import ControllerParams, RigParams
@@ -35,10 +35,8 @@ class FixedGainFeedback(SdrePiFeedback):
     def __init__(self, model: RigParams, weights: ControllerParams, t_s_s: float) -> None:
         super().__init__(weights, t_s_s)
         self.k_w = lqr_gain(model, weights, t_s_s)
-
-    def gain(self, m: DesignModel) -> np.ndarray:
-        """The fixed k_w, whatever the operating point of ``m``."""
-        return self.k_w
+        # the fixed k_w, whatever the operating point: the design tick's member 0 not solved
+        self.kernel = feedback_kernel(weights, t_s_s, None, [-1], self.k_w[None, :])
 
 
 @cache

@@ -14,7 +14,8 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from rigctl.control.dare import DareTracker
+from rigctl.control import _feedback
+from rigctl.control.dare import BatchDareTracker, DareTracker
 from rigctl.control.sdc import FLOATS, MathOps, f_c, f_pump
 
 if TYPE_CHECKING:
@@ -38,21 +39,33 @@ def design_model(
 ) -> DesignModel:  # fmt: skip
     """Eq. (15)/(16) for A, b, e, c; eq. (19) for the integral extension; eq. (21) Euler
     (for floats, or with ``ops`` ARRAYS for (B,) arrays: each matrix gains a leading B).
-    A_d and b_d are views into A_wd and b_wd."""
-    torque_per_pa = f_c(alpha_m, p, ops)
-    lead = getattr(alpha_p, "shape", ())  # () for a float, (B,) for a batch
-    a_wd = ops.array(
-        (
-            (1.0 - t_s / p.t_up_s, 0.0, 0.0),
-            (t_s * f_pump(alpha_p, omega_p, p, ops), 1.0, 0.0),
-            (0.0, -t_s * torque_per_pa, 1.0),  # -T_s c'
-        ),
-        lead,
-    )
-    b_wd = ops.array((t_s * p.k_p_per_v / p.t_up_s, 0.0, 0.0), lead)
-    e_d = ops.array((0.0, t_s / p.c_h_m3_per_pa), lead)
-    c = ops.array((0.0, torque_per_pa), lead)
+    A_d and b_d are views into A_wd and b_wd. The matrices are the compiled kernel's
+    (rigctl/control/_feedback.pyx), which the controller's tick runs."""
+    a_wd, b_wd, e_d, c = _feedback.design(f_pump(alpha_p, omega_p, p, ops), f_c(alpha_m, p, ops),
+                                          t_s, _feedback.pack(p))  # fmt: skip
     return DesignModel(a_wd[..., :2, :2], b_wd[..., :2], e_d, c, a_wd, b_wd)
+
+
+def feedback_kernel(
+    weights: ControllerParams,
+    t_s_s: float,
+    riccati: DareTracker | BatchDareTracker | None,
+    solved: Sequence[int],
+    fixed: np.ndarray,
+) -> _feedback.FeedbackKernel:
+    """The compiled design tick of B feedbacks: member i's gain solved by member
+    ``solved[i]`` of ``riccati``'s trackers, or where ``solved[i]`` < 0 the row
+    ``fixed[i]``, in the Bryson-scaled coordinates x = S x_s, S = diag(dev)."""
+    s = np.array([weights.dev_alpha_p, weights.dev_dp_pa, weights.dev_w_nm_s])
+    return _feedback.FeedbackKernel(
+        t_s_s,
+        s[None, :] / s[:, None],  # S^-1 A S element-wise
+        weights.dev_u_fb_v / s,  # S^-1 b dev_u; K = dev_u K_s S^-1
+        None if riccati is None else riccati.trackers,
+        weights.dare_tol if riccati is None else riccati.tol,
+        solved,
+        fixed,
+    )
 
 
 def controllability_matrix(a_w: np.ndarray, b_w: np.ndarray) -> np.ndarray:
@@ -67,24 +80,22 @@ class SdrePiFeedback:
     """Eq. (22)-(25) with the integral state w of eq. (17), updated by Euler as in (21).
 
     The DARE is solved in coordinates scaled by the Bryson deviations (Q = I, R = 1 there),
-    which leaves the gain unchanged and keeps the Riccati matrix well conditioned.
+    which leaves the gain unchanged and keeps the Riccati matrix well conditioned. The
+    design's tick (the model, the gain, the compensation coefficients) runs compiled in
+    ``kernel`` (rigctl/control/_feedback.pyx).
     """
 
     def __init__(self, weights: ControllerParams, t_s_s: float) -> None:
         self._t_s = t_s_s
-        s = np.array([weights.dev_alpha_p, weights.dev_dp_pa, weights.dev_w_nm_s])
-        self._similarity = s[None, :] / s[:, None]  # S^-1 A S element-wise, S = diag(s)
-        self._b_scale = weights.dev_u_fb_v / s  # S^-1 b dev_u
         self.riccati = DareTracker(
             np.eye(3), np.eye(1), tol=weights.dare_tol, max_iter=weights.dare_max_iter
         )
+        self.kernel = feedback_kernel(weights, t_s_s, self.riccati, [0], np.zeros((1, 3)))
         self.w_nm_s = 0.0
 
     def gain(self, m: DesignModel) -> np.ndarray:
         """k_w of eq. (24) for the design model at this tick (warm-started DARE (23))."""
-        a_s = m.a_wd * self._similarity
-        b_s = (m.b_wd * self._b_scale)[:, None]
-        return self.riccati.solve(a_s, b_s).k[0] * self._b_scale  # K = dev_u K_s S^-1
+        return self.kernel.gain(m.a_wd, m.b_wd)
 
     def control(
         self,
