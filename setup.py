@@ -1,7 +1,6 @@
 """The compiled parts of rigctl: the Riccati solves (rigctl/control/_riccati.pyx), the
 observer's tick (rigctl/control/_observer.pyx), the PI design's tick
-(rigctl/control/_feedback.pyx), the laws' matrices from their entries
-(rigctl/control/_entries.pyx) and the virtual plant's equations (virtual_rig/_plant.pyx);
+(rigctl/control/_feedback.pyx) and the virtual plant's equations (virtual_rig/_plant.pyx);
 everything else is declared in pyproject.toml.
 ``-ffp-contract=off``: no fused multiply-adds, so the kernels round every product and sum as
 written, on any x86-64."""
@@ -12,7 +11,6 @@ from setuptools import Extension, setup
 
 KERNELS = [
     ("rigctl.control._riccati", "rigctl/control/_riccati.pyx"),
-    ("rigctl.control._entries", "rigctl/control/_entries.pyx"),
     ("rigctl.control._observer", "rigctl/control/_observer.pyx"),
     ("rigctl.control._feedback", "rigctl/control/_feedback.pyx"),
     ("virtual_rig._plant", "virtual_rig/_plant.pyx"),

@@ -70,12 +70,12 @@ def test_a_batch_of_every_controller_equals_each_run_alone(order):
     assert_same_runs(runs)
 
 
-@pytest.mark.parametrize("name", ["sin", "cos", "tan", "exp", "expm1"])
+@pytest.mark.parametrize("name", ["sin", "cos", "tan", "exp"])
 def test_the_ufuncs_the_batch_calls_round_as_the_math_module(name):
     """The batch's premise on this platform: where the laws call math.f, np.f gives the
     same bits (numpy's tanh does not: the plant's batch runs the compiled plant, libm's tanh)."""
     x = np.random.default_rng(1).uniform(-8.0, 8.0, 200_000)
-    x[:1000] *= 1e-6  # near zero, where sinc and expm1 live
+    x[:1000] *= 1e-6  # near zero, where sinc lives
     scalar = np.array([getattr(math, name)(v) for v in x.tolist()])
     assert np.array_equal(getattr(np, name)(x), scalar)
 

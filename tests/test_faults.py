@@ -147,16 +147,32 @@ def test_rig_silence_rule_needs_the_whole_window_silent(paper):
     assert not rig_was_silent([(stop_wall - 0.060, valid)], loop, outcome)
 
 
-def test_numerical_failure_is_a_safe_stop_not_a_crash(paper, monkeypatch):
-    calls = itertools.count()
-    real = rigctl.control.sdre_pi.SdrePiFeedback.gain
+class FailingDesign:
+    """Stands in for a feedback's compiled design tick (rigctl/control/_feedback.pyx):
+    its Riccati solve fails where ``fails()`` says, as one with no stabilising solution
+    would (a function: a deep copy of the controller, as the warm-up step makes, shares
+    it)."""
 
-    def failing(self, m):
-        if next(calls) == 40:
+    def __init__(self, kernel, fails):
+        self.kernel, self.fails = kernel, fails
+        self.trackers = kernel.trackers
+
+    def tick_one(self, *args):
+        if self.fails():
             raise DareError("injected: no stabilising solution")
-        return real(self, m)
+        return self.kernel.tick_one(*args)
 
-    monkeypatch.setattr(rigctl.control.sdre_pi.SdrePiFeedback, "gain", failing)
+
+def failing_design(monkeypatch, fails):
+    """Feedbacks built from here on solve through FailingDesign: ``fails(call)`` with the
+    calls counted over all of them."""
+    real, calls = rigctl.control.sdre_pi.feedback_kernel, itertools.count()
+    monkeypatch.setattr(rigctl.control.sdre_pi, "feedback_kernel",
+                        lambda *args: FailingDesign(real(*args), lambda: fails(next(calls))))  # fmt: skip
+
+
+def test_numerical_failure_is_a_safe_stop_not_a_crash(paper, monkeypatch):
+    failing_design(monkeypatch, lambda call: call == 40)
     loop, _, outcome = run_with_faults(paper, [], duration_s=4.0)
     assert outcome.exit_code == Cause.NUMERICAL
     assert "no stabilising solution" in outcome.message

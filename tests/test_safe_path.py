@@ -11,12 +11,11 @@ import time
 import can
 import pytest
 
-import rigctl.control.sdre_pi
 from drivers.codec import FrameCodec
-from rigctl.control.dare import DareError
 from rigctl.runtime.safety import Cause, SafetyState
 from virtual_rig.nodes import VirtualRig
 
+from .test_faults import failing_design
 from .test_startup import decoded, heartbeats, short
 from .virtual_bus import run_over_virtual_bus
 
@@ -123,10 +122,7 @@ def test_warm_up_failure_is_numerical_with_safe_frames(paper, monkeypatch):
     """A Riccati equation the design cannot solve (here: made to fail) stops before arming,
     as NUMERICAL (exit 5), with the safe values on the bus."""
 
-    def no_solution(*args, **kwargs):
-        raise DareError("injected: no stabilising solution")
-
-    monkeypatch.setattr(rigctl.control.sdre_pi.SdrePiFeedback, "gain", no_solution)
+    failing_design(monkeypatch, lambda call: True)
     _, _, outcome, frames = run_over_virtual_bus(short(paper, 1.0), lockstep=False)
     assert outcome.exit_code == Cause.NUMERICAL
     assert outcome.message.startswith("no start: warm-up step failed: injected")

@@ -3,31 +3,28 @@ the feedforward (13), the SDRE PI (17)-(25) with the reference generator, the co
 (27)-(31) and the SDRE observer (33)-(42), as rigctl/control/ has them.
 
 Each member's numbers are those its own controller (HstController, GainScheduledPi) gives
-on its own measurements, to the last bit: every float operation of the scalar laws is
-made here on arrays of shape (B,), in the same order, with numpy's element-wise ufuncs
-(IEEE-exact like Python's float arithmetic; np.sin, cos, tan, exp and expm1 round as the
-math module's do, which tests/test_batch.py checks). Python's ``min(a, b)`` is
-``np.where(b < a, b, a)`` (and max alike), ``a if c else b`` is np.where. The matrix
-algebra is stacked: one BLAS call per member, as ``dot`` makes for one; the design's
-Riccati solves run the same compiled code per member as for one (rigctl.control.dare's
-BatchDareTracker), and the observer's whole tick too (rigctl/control/_observer.pyx, a
-kernel of B observers). The members share the scenario (its references, T_s and
-controller weights); their design models may differ (``stack``).
+on its own measurements, to the last bit. The observer's tick and the PI design's tick
+(the design model, the gain, the compensation coefficients and A_wd - b_wd k_w') run
+compiled, the same C per member as for one controller (rigctl/control/_observer.pyx,
+rigctl/control/_feedback.pyx: kernels of B members). Every float operation of the
+scalar laws around them is made here on arrays of shape (B,), in the same order, with
+numpy's element-wise ufuncs (IEEE-exact like Python's float arithmetic; np.sin, cos, tan
+and exp round as the math module's do, which tests/test_batch.py checks). Python's
+``min(a, b)`` is ``np.where(b < a, b, a)`` (and max alike), ``a if c else b`` is
+np.where. The members share the scenario (its references, T_s and controller weights);
+their design models may differ (``stack``).
 
-Where the scalar laws have a function of plain arithmetic, math functions and matrix
-entries, the batch calls it, with ``rigctl.control.sdc.ARRAYS`` for the math module and
-a leading batch axis on the matrices: the SDC functions (the observer's too), the design
-model (15)-(21), v of eq. 14, the rate limits and the reference state, the compensation
-coefficients (30)-(31), the feedforward, Δv. One text of each equation serves both.
-Written here again is what branches or keeps state per member: the reference generator
-(np.where), the laws' clips and anti-windup.
+Where the scalar laws have a function of plain arithmetic, math functions and vector
+entries, the batch calls it, with ``rigctl.control.sdc.ARRAYS`` for the math module: the
+SDC functions, v of eq. 14, the rate limits and the reference state, the feedforward, Δv.
+One text of each equation serves both. Written here again is what branches or keeps
+state per member: the reference generator (np.where), the laws' clips and anti-windup.
 
-Why a batch at all: a tick of one controller is numpy calls on 2×2 to 6×6 arrays, plain-
-float algebra and two compiled Riccati solves, ~115 µs back to back (``rigctl bench``),
-most of it call overhead; over a batch the same calls carry B members. The scalar laws
-stay the runtime's (a batch of one would cost the real-time tick its speed);
-tests/test_batch.py holds the two to the same bits on the campaign's draws for every
-controller, so neither can drift from the other.
+Why a batch at all: a tick of one controller is a few compiled calls and plain-float
+algebra, most of its time the interpreter's per-call overhead; over a batch the same
+calls carry B members. The scalar laws stay the runtime's (a batch of one would cost the
+real-time tick its speed); tests/test_batch.py holds the two to the same bits on the
+campaign's draws for every controller, so neither can drift from the other.
 """
 
 from __future__ import annotations

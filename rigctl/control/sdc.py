@@ -14,8 +14,6 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
-from rigctl.control._entries import array as _array_floats
-
 if TYPE_CHECKING:
     from rigctl.params import RigParams
 
@@ -23,7 +21,7 @@ if TYPE_CHECKING:
 class MathOps(NamedTuple):
     """The functions the laws call, for plain floats (the runtime: FLOATS) or for arrays
     of a batch of runs (rigctl.control.batch: ARRAYS), which give the same bits element
-    for element (numpy's sin, cos, tan, exp, expm1 round as the math module's on the platforms
+    for element (numpy's sin, cos, tan, exp round as the math module's on the platforms
     tests/test_batch.py passes on; ``min``/``max`` keep Python's ``min(a, b)``: a unless
     b < a). One text of each equation serves both."""
 
@@ -31,12 +29,10 @@ class MathOps(NamedTuple):
     cos: Callable[[Any], Any]
     tan: Callable[[Any], Any]
     exp: Callable[[Any], Any]
-    expm1: Callable[[Any], Any]
     sinc: Callable[[Any], Any]
     min: Callable[[Any, Any], Any]
     max: Callable[[Any, Any], Any]
     entries: Callable[[np.ndarray], Any]  # a vector's or matrix's entries: floats, or (B,)
-    array: Callable[[Any, tuple[int, ...]], np.ndarray]  # a vector or matrix of entries
 
 
 def sinc(x: float) -> float:
@@ -62,21 +58,9 @@ def _entries_stacked(x: np.ndarray) -> np.ndarray:
     return np.moveaxis(x, 0, -1)
 
 
-def _array_stacked(entries: Any, lead: tuple[int, ...]) -> np.ndarray:
-    """The vector or matrix ``entries`` (nested tuples of floats and (B,) arrays) for each
-    member: shape (*lead, n) or (*lead, n, m)."""
-    rows = entries if isinstance(entries[0], tuple) else (entries,)
-    out = np.empty((*lead, len(rows), len(rows[0])))
-    for i, row in enumerate(rows):
-        for j, value in enumerate(row):
-            out[..., i, j] = value
-    return out if rows is entries else out[..., 0, :]
-
-
-FLOATS = MathOps(math.sin, math.cos, math.tan, math.exp, math.expm1, sinc, min, max,
-                 np.ndarray.tolist, _array_floats)  # fmt: skip
-ARRAYS = MathOps(np.sin, np.cos, np.tan, np.exp, np.expm1, _sinc_array, _min_array, _max_array,
-                 _entries_stacked, _array_stacked)  # fmt: skip
+FLOATS = MathOps(math.sin, math.cos, math.tan, math.exp, sinc, min, max, np.ndarray.tolist)
+ARRAYS = MathOps(np.sin, np.cos, np.tan, np.exp, _sinc_array, _min_array, _max_array,
+                 _entries_stacked)  # fmt: skip
 
 
 def f_pump(alpha_p: float, omega_p: float, p: RigParams, ops: MathOps = FLOATS) -> float:
