@@ -262,9 +262,7 @@ def test_tracker_counts_a_warm_solve_whose_residual_is_above_the_bound(rig, pape
     fb, (a, b) = refused_tracker(paper, rig)
     w = paper.controller
     strict = _riccati.Trackers(np.eye(3), np.eye(1), 1, 1e-300, w.dare_max_iter, 1e-300, 1.0)
-    strict.solve(a[None], b[None], None)  # its first solve: no start, nothing warm
-    cold = solve_dare(a, b, np.eye(3), np.eye(1))
-    strict.restart(0, cold.p, cold.k, cold.residual)
+    strict.track_one(a, b, w.dare_tol, RESIDUAL_BOUND)  # its first solve: no start, cold
     monkeypatch.setattr(fb.riccati, "_warm", strict)
     for _ in range(2):
         sol = fb.riccati.solve(a, b)

@@ -106,16 +106,14 @@ def test_strided_inputs_give_the_bits_of_contiguous_ones():
                               r, np.asfortranarray(k0), 1e-12, 60, RESIDUAL_BOUND, None, 0.0)  # fmt: skip
     for x, y in zip(contiguous, strided, strict=True):
         assert np.array_equal(x, y)
-    # a batch whose B is one (n, m) broadcast over the members, as the observer's C_m
-    trackers = _riccati.Trackers(q, r, 3, 1e-12, 60, RESIDUAL_BOUND, 0.1)
-    trackers.solve(np.stack([a] * 3), np.broadcast_to(b, (3, 6, 2)), None)
-    for i in range(3):
-        trackers.restart(i, p_ref, k0, 1e-12)
-    out = trackers.solve(np.stack([a] * 3), np.broadcast_to(b, (3, 6, 2)),
-                         np.stack([k0] * 3))  # fmt: skip
-    assert out[3].all()
-    for i in range(3):
-        assert np.array_equal(out[0][i], contiguous[0]) and np.array_equal(out[1][i], contiguous[1])
+    # a tracker's solve of the same, its start that K_0 and B broadcast (stride 0)
+    tracker = _riccati.Trackers(q, r, 1, 1e-12, 60, RESIDUAL_BOUND, 0.1)
+    tracker.track_one(a, b, 1e-12, RESIDUAL_BOUND)
+    tracker.restart(0, p_ref, k0, 1e-12)
+    status, p, k, *_ = tracker.track_one(np.asfortranarray(a), np.broadcast_to(b, (6, 2)),
+                                         1e-12, RESIDUAL_BOUND)  # fmt: skip
+    assert status == _riccati.STATUS["warm"]
+    assert np.array_equal(p, contiguous[0]) and np.array_equal(k, contiguous[1])
 
 
 @pytest.mark.parametrize(
@@ -178,34 +176,29 @@ def test_non_finite_data_raise_dare_error_not_a_crash(bad):
         solve_dare(a, b, q, r, k0=np.zeros((1, 3)))  # warm refused, then cold
 
 
-def test_a_batch_of_the_wrong_size_is_refused_before_any_member_moves():
-    """A (B - 1) stack, a float32 one, a None start: ValueError or TypeError naming it,
-    and the trackers' state as before (their next solve equals an untouched copy's)."""
+def test_a_tracker_refuses_what_it_cannot_take_before_it_moves():
+    """A float32 B, a matrix of the wrong shape, None: ValueError or TypeError naming it,
+    and the tracker's state as before (its next solve equals an untouched copy's)."""
     a, b, q, r = random_problem(9, 3, 1)
-    trackers = _riccati.Trackers(q, r, 4, 1e-12, 60, RESIDUAL_BOUND, 0.1)
-    stack_a, stack_b = np.stack([a] * 4), np.stack([b] * 4)
-    trackers.solve(stack_a, stack_b, None)
-    cold = solve_dare(a, b, q, r)
-    for i in range(4):
-        trackers.restart(i, cold.p, cold.k, cold.residual)
-    untouched = copy.deepcopy(trackers)
-    moved = stack_a * 1.001
-    k0 = trackers.predict(moved)
-    with pytest.raises(ValueError, match=r"A has shape \(3, 3, 3\), needs \(4, 3, 3\) for 4"):
-        trackers.solve(moved[:3], stack_b, k0)
-    with pytest.raises(ValueError, match="B must be a 3-d float64 array, not 3-d float32"):
-        trackers.solve(moved, stack_b.astype(np.float32), k0)
-    with pytest.raises(ValueError, match="a warm solve needs its start K_0"):
-        trackers.solve(moved, stack_b, None)
+    tracker = _riccati.Trackers(q, r, 1, 1e-12, 60, RESIDUAL_BOUND, 0.1)
+    tracker.track_one(a, b, 1e-12, RESIDUAL_BOUND)
+    untouched = copy.deepcopy(tracker)
+    moved = a * 1.001
+    with pytest.raises(ValueError, match="B must be a 2-d float64 array, not 2-d float32"):
+        tracker.track_one(moved, b.astype(np.float32), 1e-12, RESIDUAL_BOUND)
+    with pytest.raises(ValueError, match=r"A has shape \(2, 2\), needs \(3, 3\)"):
+        tracker.track_one(moved[:2, :2], b, 1e-12, RESIDUAL_BOUND)
     with pytest.raises(TypeError):
-        trackers.solve(None, stack_b, k0)
+        tracker.track_one(None, b, 1e-12, RESIDUAL_BOUND)
     with pytest.raises(TypeError):
         _riccati.newton(a, b, q, r, None, 1e-12, 60, RESIDUAL_BOUND, None, 0.0)
-    want = untouched.solve(moved, stack_b, k0)
-    got = trackers.solve(moved, stack_b, k0)
+    with pytest.raises(ValueError, match="track_one on 2 members"):
+        _riccati.Trackers(q, r, 2, 1e-12, 60, RESIDUAL_BOUND, 0.1).track_one(a, b, 1e-12, 1e-9)
+    want = untouched.track_one(moved, b, 1e-12, RESIDUAL_BOUND)
+    got = tracker.track_one(moved, b, 1e-12, RESIDUAL_BOUND)
     for x, y in zip(got, want, strict=True):
         assert np.array_equal(x, y)
-    assert np.array_equal(trackers.cold_solves, untouched.cold_solves)
+    assert np.array_equal(tracker.cold_solves, untouched.cold_solves)
 
 
 def test_solve_dare_beyond_the_kernels_sizes_is_a_value_error_naming_them():

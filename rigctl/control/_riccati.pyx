@@ -304,24 +304,11 @@ cdef int _load(cnp.ndarray x, int nd, Py_ssize_t member, double* dst, int rows, 
     return 0
 
 
-cdef int _stack(cnp.ndarray x, Py_ssize_t batch, int rows, int cols, str what) except -1:
-    """A float64 (batch, rows, cols) array, or ValueError naming what it is instead."""
-    cdef double first[N_MAX * N_MAX]
-    _load(x, 3, 0, first, rows, cols, what)
-    if cnp.PyArray_DIMS(x)[0] != batch:
-        raise ValueError(f"Riccati kernel: {what} has shape {(<object>x).shape}, needs "
-                         f"({batch}, {rows}, {cols}) for {batch} members")
-    return 0
-
-
-cdef cnp.ndarray _empty(Py_ssize_t batch, int rows, int cols):
-    """A new C-contiguous float64 array (B, rows, cols), or (rows, cols) for B = 0."""
-    cdef cnp.npy_intp dims[3]
-    if batch == 0:
-        dims[0], dims[1] = rows, cols
-        return cnp.PyArray_EMPTY(2, dims, cnp.NPY_DOUBLE, 0)
-    dims[0], dims[1], dims[2] = batch, rows, cols
-    return cnp.PyArray_EMPTY(3, dims, cnp.NPY_DOUBLE, 0)
+cdef cnp.ndarray _empty(int rows, int cols):
+    """A new C-contiguous float64 array (rows, cols)."""
+    cdef cnp.npy_intp dims[2]
+    dims[0], dims[1] = rows, cols
+    return cnp.PyArray_EMPTY(2, dims, cnp.NPY_DOUBLE, 0)
 
 
 cdef inline double* _data(cnp.ndarray x):
@@ -347,7 +334,7 @@ cdef int _one_problem(Problem* pr, cnp.ndarray a, cnp.ndarray b, cnp.ndarray q,
 
 
 cdef tuple _solution(Iterate* it, int n, int m):
-    p, k, g = _empty(0, n, n), _empty(0, m, n), _empty(0, m, n)
+    p, k, g = _empty(n, n), _empty(m, n), _empty(m, n)
     cdef int i
     for i in range(n * n):
         _data(p)[i] = it.p[i]
@@ -426,7 +413,7 @@ def stein(cnp.ndarray a_c not None, cnp.ndarray c not None):
     _load(c, 2, 0, cc, n, n, "C")
     if _stein(n, ac, cc, x):
         return None
-    out = _empty(0, n, n)
+    out = _empty(n, n)
     for i in range(n * n):
         _data(out)[i] = x[i]
     return out
@@ -443,10 +430,11 @@ def definite(cnp.ndarray p not None):
 
 
 cdef class Trackers:
-    """The warm solves of B DareTrackers of one design (rigctl.control.dare): per member
-    the last A and K, the secant dK/dvec(A) (Broyden), and the last P with the radius ρ
-    within which it shows the next P definite. Cold solves are the caller's (``restart``
-    takes their result)."""
+    """The solves of B DareTrackers of one design (rigctl.control.dare): per member the
+    last A and K, the secant dK/dvec(A) (Broyden), and the last P with the radius ρ within
+    which it shows the next P definite. ``_track`` solves a member, warm or, refused, cold
+    (for ``track_one`` and the kernels of the observer's and the design's ticks, which
+    loop over their members); ``restart`` takes a cold solution found elsewhere."""
 
     # its attributes are declared in _riccati.pxd
 
@@ -478,20 +466,6 @@ cdef class Trackers:
         self.a_last, self.k_last, self.jac = a_last.copy(), k_last.copy(), jac.copy()
         self.near_p, self.near_rho, self.cold_solves = near_p.copy(), near_rho.copy(), cold.copy()
 
-    def predict(self, cnp.ndarray a not None):
-        """K_0 (B, m, n) for ``a`` (B, n, n): K + J vec(A - A_last). Changes nothing."""
-        cdef int n = self.pr.n, m = self.pr.m
-        cdef double a_i[N_MAX * N_MAX]
-        cdef Py_ssize_t i
-        if not self.started:
-            raise ValueError("Riccati kernel: no solve yet to predict from")
-        _stack(a, self.batch, n, n, "A")
-        out = _empty(self.batch, m, n)
-        for i in range(self.batch):
-            _load(a, 3, i, a_i, n, n, "A")
-            self._predict(i, a_i, _data(out) + i * m * n)
-        return out
-
     cdef void _predict(self, Py_ssize_t i, const double* a, double* k0) noexcept:
         cdef int n = self.pr.n, mn = self.pr.m * self.pr.n, row, col
         cdef double* jac = _data(self.jac) + i * mn * n * n
@@ -503,48 +477,6 @@ cdef class Trackers:
             for col in range(n * n):
                 v += jac[row * n * n + col] * (a[col] - a_last[col])
             k0[row] = k_last[row] + v
-
-    def solve(self, cnp.ndarray a not None, cnp.ndarray b not None, cnp.ndarray k0):
-        """Each member's warm solve of (A, B) (B, n, n), (B, n, m) from K_0 (B, m, n)
-        (``predict``'s; None before the first solve, when no member is warm): (P, K, M, warm,
-        residual, steps), stacked. Where warm is False, P, K, M are the refused iterate's:
-        the caller solves that member cold and gives the result to ``restart``. Each
-        member's state moves on: A; where warm, K, P, ρ and the secant learns
-        (J += (K - K_0) ΔA' / (ΔA'ΔA), unless ΔA = 0); where not, the secant is cleared,
-        and the refusal counted (not on the first solve)."""
-        cdef int n = self.pr.n, m = self.pr.m, mn = self.pr.m * self.pr.n
-        cdef Py_ssize_t i, batch = self.batch
-        cdef Problem pr = self.pr
-        cdef double start[M_MAX * N_MAX]
-        cdef int steps
-        if k0 is None and self.started:
-            raise ValueError("Riccati kernel: a warm solve needs its start K_0")
-        # every member's data checked before any member's state moves
-        _stack(a, batch, n, n, "A")
-        _stack(b, batch, n, m, "B")
-        if self.started:
-            _stack(k0, batch, m, n, "K_0")
-        p_out, k_out, g_out = _empty(batch, n, n), _empty(batch, m, n), _empty(batch, m, n)
-        cdef cnp.npy_intp dims[1]
-        dims[0] = batch
-        warm = cnp.PyArray_ZEROS(1, dims, cnp.NPY_BOOL, 0)
-        rel = cnp.PyArray_EMPTY(1, dims, cnp.NPY_DOUBLE, 0)
-        iterations = cnp.PyArray_ZEROS(1, dims, cnp.NPY_INT64, 0)
-        cdef unsigned char* warm_v = <unsigned char*>cnp.PyArray_DATA(warm)
-        cdef long long* steps_v = <long long*>cnp.PyArray_DATA(iterations)
-        for i in range(batch):
-            _load(a, 3, i, pr.a, n, n, "A")
-            _load(b, 3, i, pr.b, n, m, "B")
-            if not self.started:
-                self._first(i, pr.a)
-                _data(rel)[i] = INFINITY
-                continue
-            _load(k0, 3, i, start, m, n, "K_0")
-            steps = self._member(i, &pr, start, _data(p_out) + i * n * n,
-                                 _data(k_out) + i * mn, _data(g_out) + i * mn, _data(rel) + i)
-            steps_v[i], warm_v[i] = steps, steps > 0
-        self.started = True
-        return p_out, k_out, g_out, warm, rel, iterations
 
     def track_one(self, cnp.ndarray a not None, cnp.ndarray b not None, double cold_tol,
                   double cold_bound):
@@ -571,7 +503,7 @@ cdef class Trackers:
         if self.batch != 1 or not self.started:
             raise ValueError("Riccati kernel: predict_one needs one member, solved before")
         _load(a, 2, 0, a_i, n, n, "A")
-        out = _empty(0, m, n)
+        out = _empty(m, n)
         self._predict(0, a_i, _data(out))
         return out
 

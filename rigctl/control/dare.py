@@ -126,15 +126,6 @@ def _warm_trackers(
                              float(np.linalg.eigvalsh(q)[0]))  # fmt: skip
 
 
-class BatchSolution(NamedTuple):
-    p: np.ndarray  # (B, n, n)
-    k: np.ndarray  # (B, m, n)
-    m: np.ndarray  # (B, m, n)
-    warm: np.ndarray  # (B,) bool
-    residual: np.ndarray  # (B,)
-    iterations: np.ndarray  # (B,) the steps: Newton's, or the doubling's where cold
-
-
 class BatchDareTracker:
     """The DARE of one SDRE design for B plants (a campaign's draws; one controller's is
     :class:`DareTracker`), re-solved every tick as their A move with the estimates.
@@ -157,9 +148,10 @@ class BatchDareTracker:
     A is followed. A warm start the solver refuses (its residual above the tolerance, or P
     not positive definite) is solved cold by the doubling and counted in ``cold_solves``
     (per member); the member's secant then starts afresh. The first solve, which has no
-    start, is cold and is not counted. The warm solves and the secant run compiled
-    (rigctl/control/_riccati.pyx), the same C for every member, so a member of a batch has
-    the bits of its own tracker.
+    start, is cold and is not counted. The solves and the secant run compiled
+    (rigctl/control/_riccati.pyx), called per member by the observer's and the design's
+    compiled ticks (``trackers``), the same C as :class:`DareTracker`'s ``solve``, so a
+    member of a batch has the bits of its own tracker.
     """
 
     def __init__(
@@ -175,27 +167,9 @@ class BatchDareTracker:
 
     @property
     def trackers(self) -> _riccati.Trackers:
-        """The compiled warm solves, for a kernel that solves in its own loop
-        (rigctl/control/_observer.pyx), cold at ``tol`` as ``solve`` does."""
+        """The compiled solves, for the kernels that solve their members in their own loop
+        (rigctl/control/_observer.pyx, _feedback.pyx), cold at ``tol``."""
         return self._warm
-
-    def predict(self, a: np.ndarray) -> np.ndarray | None:
-        """The warm starts K_0 (B, m, n) for ``a`` (None before the first solve)."""
-        return self._warm.predict(a) if self._warm.started else None
-
-    def solve(self, a: np.ndarray, b: np.ndarray, k0: np.ndarray | None = None) -> BatchSolution:
-        """The stabilising solutions for (a, b) (B, n, n), (B, n, m), from ``k0``, by
-        default the predicted starts; see the class."""
-        if k0 is None:
-            k0 = self.predict(a)
-        p, k, m, warm, rel, steps = self._warm.solve(a, b, k0)
-        if warm.all():  # nearly every tick: the loop's flatnonzero costs more than the test
-            return BatchSolution(p, k, m, warm, rel, steps)
-        for i in np.flatnonzero(~warm):
-            sol = _doubling(a[i], b[i], self.q, self.r, self.tol, self.max_iter)
-            p[i], k[i], m[i], rel[i], steps[i] = sol.p, sol.k, sol.m, sol.residual, sol.iterations
-            self._warm.restart(i, sol.p, sol.k, sol.residual)
-        return BatchSolution(p, k, m, warm, rel, steps)
 
 
 class DareTracker:
@@ -214,8 +188,8 @@ class DareTracker:
 
     @property
     def trackers(self) -> _riccati.Trackers:
-        """The compiled warm solve, for a kernel that solves in its own loop
-        (rigctl/control/_observer.pyx), cold at ``tol`` as ``solve`` does."""
+        """The compiled solve, for the kernels that solve in their own loop
+        (rigctl/control/_observer.pyx, _feedback.pyx), cold at ``tol`` as ``solve`` does."""
         return self._warm
 
     @property
