@@ -39,12 +39,14 @@ import json
 import math
 import os
 import platform
+import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 from drivers.profile import DEFAULT_PROFILE
 from rigctl import preflight
@@ -182,15 +184,31 @@ def run_pair(
     return json.loads(report.read_text()) | {"exit_code": ctl.returncode, "wall_s": wall_s}
 
 
-def bench_sim() -> dict[str, float]:
+SIM_RUNS = 5  # single runs of the paper scenario, each timed: the machine's speed moves 2x
+
+
+def bench_sim(runs: int = SIM_RUNS) -> dict[str, Any]:
+    """``runs`` single runs of the paper scenario one after the other, each a whole
+    ``simulate`` timed from its call: their median (``x_real_time``), fastest and slowest
+    (this machine's speed moves by up to 2x within seconds, so one run says little)."""
     from rigctl.params import load_scenario
     from rigctl.sim import simulate
 
     sc = load_scenario(PAPER)
-    start = time.perf_counter()
-    simulate(sc)
-    wall_s = time.perf_counter() - start
-    return {"scenario_s": sc.duration_s, "wall_s": wall_s, "x_real_time": sc.duration_s / wall_s}
+    walls = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        simulate(sc)
+        walls.append(time.perf_counter() - start)
+    wall_s = statistics.median(walls)
+    return {
+        "scenario_s": sc.duration_s,
+        "runs": runs,
+        "wall_s": wall_s,
+        "walls_s": walls,
+        "x_real_time": sc.duration_s / wall_s,
+        "x_real_time_range": [sc.duration_s / max(walls), sc.duration_s / min(walls)],
+    }
 
 
 CAMPAIGN_SAMPLES = 200  # draws: 800 runs of the paper scenario's 80 s, 64 000 simulated s
@@ -331,8 +349,10 @@ def table(results: dict) -> str:
                      f"({t['per_period_ticks']} ticks)",
                      "as the real-time loop runs it"))  # fmt: skip
     if "sim" in results:
-        speed = results["sim"]["x_real_time"]
-        rows.append(("rigctl sim, paper scenario", f"{speed:.0f}x real time", ">= 500x"))
+        r = results["sim"]
+        slowest, fastest = r["x_real_time_range"]
+        rows.append(("rigctl sim, paper scenario", f"{r['x_real_time']:.0f}x real time (median of "
+                     f"{r['runs']} runs, {slowest:.0f}-{fastest:.0f}x)", ">= 500x"))  # fmt: skip
     if "campaign" in results:
         r = results["campaign"]
         rows.append(("rigctl campaign on one worker: simulated s per wall s",
