@@ -134,6 +134,23 @@ class RigParams:
     dp_max_pa: float = _bounds(1e6, 4.5e7, "Pa", "envelope", dbc=DP_SIGNAL, symmetric=True)
 
 
+def packed(rig: RigParams, fields: tuple[str, ...], what: str) -> np.ndarray:
+    """The ``fields`` of ``rig`` as a compiled kernel's parameter sets, float64 (sets,
+    len(fields)): one set where they are floats, one per member where a batch's stacked
+    RigParams holds 1-D arrays of one length; ValueError naming the ``what`` parameters
+    where they are not."""
+    values = [np.asarray(getattr(rig, f), dtype=np.float64) for f in fields]
+    try:
+        columns = np.broadcast_arrays(*values)
+    except ValueError as e:
+        shapes = {f: v.shape for f, v in zip(fields, values, strict=True) if v.ndim}
+        raise ValueError(f"{what} parameters of different lengths: {shapes}") from e
+    if columns[0].ndim > 1:
+        raise ValueError(f"{what} parameters must be floats or 1-D arrays, not of shape "
+                         f"{columns[0].shape}")  # fmt: skip
+    return np.ascontiguousarray(np.stack(columns, axis=-1).reshape(-1, len(fields)))
+
+
 # The observer's process noise (configs/controller.toml [observer]) is given per step of
 # this length, the paper's T_s; another T_s scales its variance (q_observer).
 OBSERVER_NOISE_STEP_S = 0.05

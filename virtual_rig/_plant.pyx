@@ -19,6 +19,8 @@ from libc.math cimport ceil, isfinite, sin, tan, tanh
 
 import numpy as np
 
+from rigctl.params import packed
+
 cnp.import_array()
 
 # The parameters the plant reads, in the order of their slots in a packed set.
@@ -128,16 +130,7 @@ cdef class PlantParams:
     cdef double[:, ::1] slots  # (sets, N_FIELDS)
 
     def __init__(self, rig):
-        values = [np.asarray(getattr(rig, f), dtype=np.float64) for f in FIELDS]
-        try:
-            columns = np.broadcast_arrays(*values)
-        except ValueError as e:
-            shapes = {f: v.shape for f, v in zip(FIELDS, values) if v.ndim}
-            raise ValueError(f"plant parameters of different lengths: {shapes}") from e
-        if columns[0].ndim > 1:
-            raise ValueError(f"plant parameters must be floats or 1-D arrays, not of shape "
-                             f"{columns[0].shape}")
-        self.slots = np.ascontiguousarray(np.stack(columns, axis=-1).reshape(-1, N_FIELDS))
+        self.slots = packed(rig, FIELDS, "plant")
 
     @property
     def size(self):

@@ -16,11 +16,13 @@ rigctl.control.sdc, the one text of them).
 
 cimport numpy as cnp
 
+from rigctl.control._arrays cimport coefficients, columns, data, matrix, new
 from rigctl.control._riccati cimport DOUBLED, WARM, Iterate, Problem, Trackers
 
 import numpy as np
 
 from rigctl.control.dare import RESIDUAL_BOUND, doubling_failure
+from rigctl.params import packed
 
 cnp.import_array()
 
@@ -39,16 +41,7 @@ cdef enum:
 def pack(rig):
     """The fields of ``rig`` (floats or 1-D arrays of one length) as the kernel's
     parameter sets: float64 (sets, len(FIELDS))."""
-    values = [np.asarray(getattr(rig, f), dtype=np.float64) for f in FIELDS]
-    try:
-        columns = np.broadcast_arrays(*values)
-    except ValueError as e:
-        shapes = {f: v.shape for f, v in zip(FIELDS, values) if v.ndim}
-        raise ValueError(f"design parameters of different lengths: {shapes}") from e
-    if columns[0].ndim > 1:
-        raise ValueError(f"design parameters must be floats or 1-D arrays, not of shape "
-                         f"{columns[0].shape}")
-    return np.ascontiguousarray(np.stack(columns, axis=-1).reshape(-1, N_FIELDS))
+    return packed(rig, FIELDS, "design")
 
 
 cdef void _design(double f_1, double f_c, double t_s, const double* p, double* a_wd,
@@ -81,23 +74,8 @@ cdef void _compensation(double a00, double a01, double a10, double a11, double b
     kv[1] = -(s0 * e0 + s1 * e1) / n_b
 
 
-cdef inline double* _data(cnp.ndarray x) noexcept:
-    return <double*>cnp.PyArray_DATA(x)
-
-
-cdef cnp.ndarray _new(int nd, Py_ssize_t d0, Py_ssize_t d1, Py_ssize_t d2):
-    cdef cnp.npy_intp dims[3]
-    dims[0], dims[1], dims[2] = d0, d1, d2
-    return cnp.PyArray_EMPTY(nd, dims, cnp.NPY_DOUBLE, 0)
-
-
-cdef cnp.ndarray _matrix(object x, tuple shape, str what):
-    """``x`` as a C-contiguous float64 array of ``shape``, or ValueError naming it."""
-    cdef cnp.ndarray out = np.ascontiguousarray(x, dtype=np.float64)
-    if (<object>out).shape != shape:
-        raise ValueError(f"design kernel: {what} has shape {(<object>out).shape}, needs "
-                         f"{shape}")
-    return out
+cdef inline cnp.ndarray _matrix(object x, tuple shape, str what):
+    return matrix(x, shape, f"design kernel: {what}")
 
 
 cdef cnp.ndarray _sets(object params):
@@ -114,22 +92,13 @@ def design(f_1, f_c, double t_s, params):
     (broadcast against each other and the sets)."""
     cdef cnp.ndarray sets = _sets(params)
     scalar = np.ndim(f_1) == 0 and np.ndim(f_c) == 0 and len(sets) == 1
-    try:
-        cols = np.broadcast_arrays(np.atleast_1d(np.asarray(f_1, dtype=np.float64)),
-                                   np.atleast_1d(np.asarray(f_c, dtype=np.float64)),
-                                   np.zeros(len(sets)))
-    except ValueError as err:
-        raise ValueError("design kernel: coefficients and parameter sets of different "
-                         "lengths") from err
-    if cols[0].ndim != 1:
-        raise ValueError("design kernel: the coefficients must be floats or 1-D arrays")
-    cdef Py_ssize_t n = len(cols[0]), i, many = len(sets) > 1
-    cdef cnp.ndarray c1 = np.ascontiguousarray(cols[0]), c2 = np.ascontiguousarray(cols[1])
-    cdef cnp.ndarray a = _new(3, n, NW, NW), b = _new(2, n, NW, 0)
-    cdef cnp.ndarray e = _new(2, n, 2, 0), c = _new(2, n, 2, 0)
+    c1, c2 = coefficients((f_1, f_c), len(sets), "design kernel")
+    cdef Py_ssize_t n = len(c1), i, many = len(sets) > 1
+    cdef cnp.ndarray a = new(3, n, NW, NW), b = new(2, n, NW, 0)
+    cdef cnp.ndarray e = new(2, n, 2, 0), c = new(2, n, 2, 0)
     for i in range(n):
-        _design(_data(c1)[i], _data(c2)[i], t_s, _data(sets) + (i if many else 0) * N_FIELDS,
-                _data(a) + i * NW * NW, _data(b) + i * NW, _data(e) + i * 2, _data(c) + i * 2)
+        _design(data(c1)[i], data(c2)[i], t_s, data(sets) + (i if many else 0) * N_FIELDS,
+                data(a) + i * NW * NW, data(b) + i * NW, data(e) + i * 2, data(c) + i * 2)
     return (a[0], b[0], e[0], c[0]) if scalar else (a, b, e, c)
 
 
@@ -140,9 +109,9 @@ def compensation(a_d, b_d, e_d, c, k):
     cdef cnp.ndarray e = _matrix(e_d, (2,), "e_d"), cc = _matrix(c, (2,), "c")
     cdef cnp.ndarray kk = _matrix(k, (2,), "k")
     cdef double kv[2]
-    _compensation(_data(a)[0], _data(a)[1], _data(a)[2], _data(a)[3], _data(b)[0],
-                  _data(b)[1], _data(e)[0], _data(e)[1], _data(cc)[0], _data(cc)[1],
-                  _data(kk)[0], _data(kk)[1], kv)
+    _compensation(data(a)[0], data(a)[1], data(a)[2], data(a)[3], data(b)[0],
+                  data(b)[1], data(e)[0], data(e)[1], data(cc)[0], data(cc)[1],
+                  data(kk)[0], data(kk)[1], kv)
     return kv[0], kv[1]
 
 
@@ -184,9 +153,9 @@ cdef class FeedbackKernel:
         sim = _matrix(similarity, (NW, NW), "similarity")
         bs = _matrix(b_scale, (NW,), "b_scale")
         for i in range(NW * NW):
-            self.sim[i] = _data(sim)[i]
+            self.sim[i] = data(sim)[i]
         for i in range(NW):
-            self.b_scale[i] = _data(bs)[i]
+            self.b_scale[i] = data(bs)[i]
         self._scaling = (sim, bs)
 
     def __reduce__(self):
@@ -231,7 +200,7 @@ cdef class FeedbackKernel:
             self._gain(j, a_wd, b_wd, k_w)
         else:
             for r in range(NW):
-                k_w[r] = _data(self._fixed)[i * NW + r]
+                k_w[r] = data(self._fixed)[i * NW + r]
         if compensated:
             _compensation(a_wd[0], a_wd[1], a_wd[3], a_wd[4], b_wd[0], b_wd[1], e_d[0], e_d[1],
                           c[0], c[1], k_w[0], k_w[1], kv)
@@ -254,9 +223,9 @@ cdef class FeedbackKernel:
         cdef double[:, ::1] p = params
         if p.shape[1] != N_FIELDS:
             raise ValueError(f"design kernel: params has {p.shape[1]} fields, needs {N_FIELDS}")
-        cdef cnp.ndarray k_w = _new(1, NW, 0, 0), a_cl = _new(2, NW, NW, 0)
+        cdef cnp.ndarray k_w = new(1, NW, 0, 0), a_cl = new(2, NW, NW, 0)
         cdef double kv[2]
-        self._tick(0, f_1, f_c, &p[0, 0], compensated, _data(k_w), kv, _data(a_cl))
+        self._tick(0, f_1, f_c, &p[0, 0], compensated, data(k_w), kv, data(a_cl))
         self._started()
         return k_w, kv[0], kv[1], a_cl
 
@@ -268,21 +237,20 @@ cdef class FeedbackKernel:
         cdef cnp.ndarray sets = _sets(params)
         if len(sets) not in (1, n):
             raise ValueError(f"design kernel: {len(sets)} parameter sets for {n} members")
-        cols = [np.ascontiguousarray(np.broadcast_to(np.asarray(v, dtype=np.float64), (n,)))
-                for v in (f_1, f_c)]
+        cols = columns((f_1, f_c), n)
         flags = np.ascontiguousarray(np.broadcast_to(np.asarray(compensated, dtype=np.uint8),
                                                      (n,)))
-        cdef double* c1 = _data(cols[0])
-        cdef double* c2 = _data(cols[1])
+        cdef double* c1 = data(cols[0])
+        cdef double* c2 = data(cols[1])
         cdef unsigned char* comp = <unsigned char*>cnp.PyArray_DATA(flags)
         cdef Py_ssize_t many = len(sets) > 1
-        cdef cnp.ndarray k_w = _new(2, n, NW, 0), a_cl = _new(3, n, NW, NW)
-        cdef cnp.ndarray kv1 = _new(1, n, 0, 0), kv0 = _new(1, n, 0, 0)
+        cdef cnp.ndarray k_w = new(2, n, NW, 0), a_cl = new(3, n, NW, NW)
+        cdef cnp.ndarray kv1 = new(1, n, 0, 0), kv0 = new(1, n, 0, 0)
         cdef double kv[2]
         for i in range(n):
-            self._tick(i, c1[i], c2[i], _data(sets) + (i if many else 0) * N_FIELDS, comp[i],
-                       _data(k_w) + i * NW, kv, _data(a_cl) + i * NW * NW)
-            _data(kv1)[i], _data(kv0)[i] = kv[0], kv[1]
+            self._tick(i, c1[i], c2[i], data(sets) + (i if many else 0) * N_FIELDS, comp[i],
+                       data(k_w) + i * NW, kv, data(a_cl) + i * NW * NW)
+            data(kv1)[i], data(kv0)[i] = kv[0], kv[1]
         self._started()
         return k_w, kv1, kv0, a_cl
 
@@ -298,11 +266,11 @@ cdef class FeedbackKernel:
         cdef int i
         _design(f_1, f_c, self.t_s, &p[0, 0], a_wd, b_wd, e_d, c)
         self._scaled(a_wd, b_wd, &pr)
-        a, b = _new(2, NW, NW, 0), _new(2, NW, 1, 0)
+        a, b = new(2, NW, NW, 0), new(2, NW, 1, 0)
         for i in range(NW * NW):
-            _data(a)[i] = pr.a[i]
+            data(a)[i] = pr.a[i]
         for i in range(NW):
-            _data(b)[i] = pr.b[i]
+            data(b)[i] = pr.b[i]
         return a, b
 
     def gain(self, a_wd, b_wd):
@@ -311,13 +279,13 @@ cdef class FeedbackKernel:
         if self.batch != 1:
             raise ValueError(f"design kernel: gain on {self.batch} members")
         cdef cnp.ndarray a = _matrix(a_wd, (NW, NW), "A_wd"), b = _matrix(b_wd, (NW,), "b_wd")
-        cdef cnp.ndarray k_w = _new(1, NW, 0, 0)
+        cdef cnp.ndarray k_w = new(1, NW, 0, 0)
         cdef Py_ssize_t j = (<Py_ssize_t*>cnp.PyArray_DATA(self._solved))[0]
         cdef int r
         if j >= 0:
-            self._gain(j, _data(a), _data(b), _data(k_w))
+            self._gain(j, data(a), data(b), data(k_w))
             self._started()
         else:
             for r in range(NW):
-                _data(k_w)[r] = _data(self._fixed)[r]
+                data(k_w)[r] = data(self._fixed)[r]
         return k_w

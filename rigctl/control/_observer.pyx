@@ -18,11 +18,13 @@ The layout of x̂ is rigctl.names's: [α_P, α_M, Δp, ω_M, q_U, τ_U]; y_m = [
 cimport numpy as cnp
 from libc.math cimport expm1
 
+from rigctl.control._arrays cimport coefficients, columns, data, matrix, new
 from rigctl.control._riccati cimport DOUBLED, WARM, Iterate, Problem, Trackers
 
 import numpy as np
 
 from rigctl.control.dare import RESIDUAL_BOUND, doubling_failure
+from rigctl.params import packed
 
 cnp.import_array()
 
@@ -46,16 +48,7 @@ cdef enum:
 def pack(rig):
     """The fields of ``rig`` (a RigParams, its fields floats or 1-D arrays of one length)
     as the kernel's parameter sets: float64 (sets, len(FIELDS))."""
-    values = [np.asarray(getattr(rig, f), dtype=np.float64) for f in FIELDS]
-    try:
-        columns = np.broadcast_arrays(*values)
-    except ValueError as e:
-        shapes = {f: v.shape for f, v in zip(FIELDS, values) if v.ndim}
-        raise ValueError(f"observer parameters of different lengths: {shapes}") from e
-    if columns[0].ndim > 1:
-        raise ValueError(f"observer parameters must be floats or 1-D arrays, not of shape "
-                         f"{columns[0].shape}")
-    return np.ascontiguousarray(np.stack(columns, axis=-1).reshape(-1, N_FIELDS))
+    return packed(rig, FIELDS, "observer")
 
 
 cdef void _model(double f_1, double f_2, double f_3, double t_s, const double* p, double* a,
@@ -83,23 +76,8 @@ cdef void _model(double f_1, double f_2, double f_3, double t_s, const double* p
     b[4], b[5] = f_1 * p[K_P] * (t_s - mean_p), f_2 * p[K_M] * (t_s - mean_m)
 
 
-cdef inline double* _data(cnp.ndarray x) noexcept:
-    return <double*>cnp.PyArray_DATA(x)
-
-
-cdef cnp.ndarray _new(int nd, Py_ssize_t d0, Py_ssize_t d1, Py_ssize_t d2):
-    cdef cnp.npy_intp dims[3]
-    dims[0], dims[1], dims[2] = d0, d1, d2
-    return cnp.PyArray_EMPTY(nd, dims, cnp.NPY_DOUBLE, 0)
-
-
-cdef cnp.ndarray _matrix(object x, tuple shape, str what):
-    """``x`` as a C-contiguous float64 array of ``shape``, or ValueError naming it."""
-    cdef cnp.ndarray out = np.ascontiguousarray(x, dtype=np.float64)
-    if (<object>out).shape != shape:
-        raise ValueError(f"observer kernel: {what} has shape {(<object>out).shape}, needs "
-                         f"{shape}")
-    return out
+cdef inline cnp.ndarray _matrix(object x, tuple shape, str what):
+    return matrix(x, shape, f"observer kernel: {what}")
 
 
 def model(f_1, f_2, f_3, double t_s, cnp.ndarray params not None):
@@ -108,22 +86,13 @@ def model(f_1, f_2, f_3, double t_s, cnp.ndarray params not None):
     arrays of B (broadcast against each other and the sets)."""
     cdef cnp.ndarray sets = _matrix(params, (params.shape[0], N_FIELDS), "params")
     scalar = np.ndim(f_1) == 0 and np.ndim(f_2) == 0 and np.ndim(f_3) == 0 and len(sets) == 1
-    try:
-        cols = np.broadcast_arrays(*(np.atleast_1d(np.asarray(f, dtype=np.float64))
-                                     for f in (f_1, f_2, f_3)), np.zeros(len(sets)))
-    except ValueError as e:
-        raise ValueError("observer kernel: coefficients and parameter sets of different "
-                         "lengths") from e
-    if cols[0].ndim != 1:
-        raise ValueError("observer kernel: the coefficients must be floats or 1-D arrays")
-    cdef Py_ssize_t n = len(cols[0]), i, many = len(sets) > 1
-    cdef cnp.ndarray c1 = np.ascontiguousarray(cols[0]), c2 = np.ascontiguousarray(cols[1])
-    cdef cnp.ndarray c3 = np.ascontiguousarray(cols[2])
-    cdef cnp.ndarray a = _new(3, n, NX, NX), b = _new(3, n, NX, NY)
+    c1, c2, c3 = coefficients((f_1, f_2, f_3), len(sets), "observer kernel")
+    cdef Py_ssize_t n = len(c1), i, many = len(sets) > 1
+    cdef cnp.ndarray a = new(3, n, NX, NX), b = new(3, n, NX, NY)
     for i in range(n):
-        _model(_data(c1)[i], _data(c2)[i], _data(c3)[i], t_s,
-               _data(sets) + (i if many else 0) * N_FIELDS, _data(a) + i * NX * NX,
-               _data(b) + i * NX * NY)
+        _model(data(c1)[i], data(c2)[i], data(c3)[i], t_s,
+               data(sets) + (i if many else 0) * N_FIELDS, data(a) + i * NX * NX,
+               data(b) + i * NX * NY)
     return (a[0], b[0]) if scalar else (a, b)
 
 
@@ -163,13 +132,13 @@ cdef class ObserverKernel:
         c = _matrix(c_scaled, (NX, NY), "c_scaled")
         hs = _matrix(h_scale, (NX, NY), "h_scale")
         for i in range(NX * NX):
-            self.sim[i] = _data(sim)[i]
+            self.sim[i] = data(sim)[i]
         for i in range(NX * NY):
-            self.c_s[i], self.h_scale[i] = _data(c)[i], _data(hs)[i]
+            self.c_s[i], self.h_scale[i] = data(c)[i], data(hs)[i]
         self._scaling = (sim, c, hs)
         self._x_hat = x0
-        self._a_ed, self._b_ed = _new(3, self.batch, NX, NX), _new(3, self.batch, NX, NY)
-        self._h, self._innovation = _new(3, self.batch, NX, NY), _new(2, self.batch, NY, 0)
+        self._a_ed, self._b_ed = new(3, self.batch, NX, NX), new(3, self.batch, NX, NY)
+        self._h, self._innovation = new(3, self.batch, NX, NY), new(2, self.batch, NY, 0)
 
     def __reduce__(self):
         """Pickled (a campaign's tasks, copy.deepcopy) with its memory."""
@@ -221,13 +190,13 @@ cdef class ObserverKernel:
                       double f_3, double* x_out) except -1:
         """Member i's x̂(k|k) = x̂(k) + M (y_m(k) - C_m x̂(k)) into ``x_out``, keeping the
         step's A_ed, B_ed, H and innovation for ``predict``."""
-        cdef const double* x = _data(self._x_hat) + i * NX
-        cdef double* a = _data(self._a_ed) + i * NX * NX
-        cdef double* e = _data(self._innovation) + i * NY
+        cdef const double* x = data(self._x_hat) + i * NX
+        cdef double* a = data(self._a_ed) + i * NX * NX
+        cdef double* e = data(self._innovation) + i * NY
         cdef double m[NX * NY]
         cdef int r
-        _model(f_1, f_2, f_3, self.t_s, self._set(i), a, _data(self._b_ed) + i * NX * NY)
-        self._gains(i, a, _data(self._h) + i * NX * NY, m)
+        _model(f_1, f_2, f_3, self.t_s, self._set(i), a, data(self._b_ed) + i * NX * NY)
+        self._gains(i, a, data(self._h) + i * NX * NY, m)
         e[0], e[1] = dp - x[DP], omega_m - x[OMEGA_M]
         for r in range(NX):
             x_out[r] = x[r] + (m[r * NY] * e[0] + m[r * NY + 1] * e[1])
@@ -238,11 +207,11 @@ cdef class ObserverKernel:
         """Member i's x̂(k+1) = A_ed x̂(k) + B_ed u(k) + H (y_m(k) - C_m x̂(k)) by eq. (39),
         with the leakage's known change λ (Δp̂(k+1) - Δp̂(k)) added to q̂_U (the module
         docstring of rigctl.control.observer), and A_ed - H C_m of the step."""
-        cdef const double* x = _data(self._x_hat) + i * NX
-        cdef const double* a = _data(self._a_ed) + i * NX * NX
-        cdef const double* b = _data(self._b_ed) + i * NX * NY
-        cdef const double* h = _data(self._h) + i * NX * NY
-        cdef const double* e = _data(self._innovation) + i * NY
+        cdef const double* x = data(self._x_hat) + i * NX
+        cdef const double* a = data(self._a_ed) + i * NX * NX
+        cdef const double* b = data(self._b_ed) + i * NX * NY
+        cdef const double* h = data(self._h) + i * NX * NY
+        cdef const double* e = data(self._innovation) + i * NY
         cdef int r, c
         cdef double v
         for r in range(NX):
@@ -261,16 +230,15 @@ cdef class ObserverKernel:
         """x̂(k|k) (B, 6) of every member from the measurements Δp, ω_M and the SDC
         coefficients of their predictions (floats or (B,) arrays each)."""
         cdef Py_ssize_t i, n = self.batch
-        cols = [np.ascontiguousarray(np.broadcast_to(np.asarray(v, dtype=np.float64), (n,)))
-                for v in (dp, omega_m, f_1, f_2, f_3)]
-        cdef double* y0 = _data(cols[0])
-        cdef double* y1 = _data(cols[1])
-        cdef double* c1 = _data(cols[2])
-        cdef double* c2 = _data(cols[3])
-        cdef double* c3 = _data(cols[4])
-        cdef cnp.ndarray out = _new(2, n, NX, 0)
+        cols = columns((dp, omega_m, f_1, f_2, f_3), n)
+        cdef double* y0 = data(cols[0])
+        cdef double* y1 = data(cols[1])
+        cdef double* c1 = data(cols[2])
+        cdef double* c2 = data(cols[3])
+        cdef double* c3 = data(cols[4])
+        cdef cnp.ndarray out = new(2, n, NX, 0)
         for i in range(n):
-            self._correct(i, y0[i], y1[i], c1[i], c2[i], c3[i], _data(out) + i * NX)
+            self._correct(i, y0[i], y1[i], c1[i], c2[i], c3[i], data(out) + i * NX)
         self.trackers.started = True
         return out
 
@@ -278,8 +246,8 @@ cdef class ObserverKernel:
         """``correct`` for one observer: (x̂(k|k) (6,), H (6, 2))."""
         if self.batch != 1:
             raise ValueError(f"observer kernel: correct_one on {self.batch} observers")
-        cdef cnp.ndarray out = _new(1, NX, 0, 0)
-        self._correct(0, dp, omega_m, f_1, f_2, f_3, _data(out))
+        cdef cnp.ndarray out = new(1, NX, 0, 0)
+        self._correct(0, dp, omega_m, f_1, f_2, f_3, data(out))
         self.trackers.started = True
         return out, self._h[0].copy()
 
@@ -287,13 +255,12 @@ cdef class ObserverKernel:
         """Every member's x̂(k+1) from its command u_P, u_M (floats or (B,) arrays), after
         ``correct``; returns A_ed - H C_m (B, 6, 6)."""
         cdef Py_ssize_t i, n = self.batch
-        cu = [np.ascontiguousarray(np.broadcast_to(np.asarray(v, dtype=np.float64), (n,)))
-              for v in (u_p, u_m)]
-        cdef double* up = _data(cu[0])
-        cdef double* um = _data(cu[1])
-        cdef cnp.ndarray x_next = _new(2, n, NX, 0), a_err = _new(3, n, NX, NX)
+        cu = columns((u_p, u_m), n)
+        cdef double* up = data(cu[0])
+        cdef double* um = data(cu[1])
+        cdef cnp.ndarray x_next = new(2, n, NX, 0), a_err = new(3, n, NX, NX)
         for i in range(n):
-            self._predict(i, up[i], um[i], _data(x_next) + i * NX, _data(a_err) + i * NX * NX)
+            self._predict(i, up[i], um[i], data(x_next) + i * NX, data(a_err) + i * NX * NX)
         self._x_hat = x_next
         return a_err
 
@@ -301,8 +268,8 @@ cdef class ObserverKernel:
         """``predict`` for one observer: A_ed - H C_m (6, 6)."""
         if self.batch != 1:
             raise ValueError(f"observer kernel: predict_one on {self.batch} observers")
-        cdef cnp.ndarray x_next = _new(2, 1, NX, 0), a_err = _new(2, NX, NX, 0)
-        self._predict(0, u_p, u_m, _data(x_next), _data(a_err))
+        cdef cnp.ndarray x_next = new(2, 1, NX, 0), a_err = new(2, NX, NX, 0)
+        self._predict(0, u_p, u_m, data(x_next), data(a_err))
         self._x_hat = x_next
         return a_err
 
@@ -315,11 +282,11 @@ cdef class ObserverKernel:
         cdef int i
         _model(f_1, f_2, f_3, self.t_s, self._set(0), a_ed, b_ed)
         self._scaled(a_ed, &pr)
-        a, b = _new(2, NX, NX, 0), _new(2, NX, NY, 0)
+        a, b = new(2, NX, NX, 0), new(2, NX, NY, 0)
         for i in range(NX * NX):
-            _data(a)[i] = pr.a[i]
+            data(a)[i] = pr.a[i]
         for i in range(NX * NY):
-            _data(b)[i] = pr.b[i]
+            data(b)[i] = pr.b[i]
         return a, b
 
     def gains(self, a_ed):
@@ -328,8 +295,8 @@ cdef class ObserverKernel:
         if self.batch != 1:
             raise ValueError(f"observer kernel: gains on {self.batch} observers")
         cdef cnp.ndarray a = _matrix(a_ed, (NX, NX), "A_ed")
-        cdef cnp.ndarray h = _new(2, NX, NY, 0), m = _new(2, NX, NY, 0)
-        self._gains(0, _data(a), _data(h), _data(m))
+        cdef cnp.ndarray h = new(2, NX, NY, 0), m = new(2, NX, NY, 0)
+        self._gains(0, data(a), data(h), data(m))
         self.trackers.started = True
         return h, m
 
