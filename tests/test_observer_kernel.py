@@ -146,6 +146,21 @@ def test_a_copy_continues_as_the_original(paper):
         assert other._kernel.trackers is other.riccati.trackers
 
 
+def test_a_tick_is_correct_then_predict(paper):
+    """A prediction without its tick's correction (whose step it needs), or a second
+    correction, is refused by name; the order then goes on."""
+    obs = SdreObserver(paper.model, paper.controller, T_S, np.zeros(6))
+    with pytest.raises(RuntimeError, match="predict without this tick's correct"):
+        obs.predict(0.0, 5.0)
+    obs.correct((0.0, 0.0), 150.0)
+    with pytest.raises(RuntimeError, match="correct twice in a tick"):
+        obs.correct((0.0, 0.0), 150.0)
+    obs.predict(0.0, 5.0)
+    with pytest.raises(RuntimeError, match="predict without this tick's correct"):
+        obs.predict(0.0, 5.0)
+    obs.correct((1e5, 1.0), 150.0)
+
+
 def test_a_failed_riccati_solve_is_raised_by_name(paper):
     """A non-finite estimate: the warm start is refused, the doubling diverges, and the
     tick raises the doubling's DareError; the refusal is counted."""
@@ -156,6 +171,8 @@ def test_a_failed_riccati_solve_is_raised_by_name(paper):
     with pytest.raises(DareError, match="doubling"):
         obs.correct((0.0, 0.0), 150.0)
     assert obs.riccati.cold_solves == 1
+    with pytest.raises(RuntimeError, match="predict without"):  # no step to predict with
+        obs.predict(0.0, 5.0)
 
 
 def test_bad_input_is_refused_by_name(paper):

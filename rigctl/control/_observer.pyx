@@ -111,6 +111,7 @@ cdef class ObserverKernel:
     cdef readonly Trackers trackers
     cdef readonly Py_ssize_t batch
     cdef cnp.ndarray _x_hat, _a_ed, _b_ed, _h, _innovation
+    cdef bint _corrected  # a correction's step is kept for the prediction that ends the tick
     cdef object _scaling  # the constructor's arrays, for pickling
 
     def __init__(self, cnp.ndarray params not None, double t_s, similarity, c_scaled,
@@ -144,10 +145,20 @@ cdef class ObserverKernel:
         """Pickled (a campaign's tasks, copy.deepcopy) with its memory."""
         return (_rebuild, ((np.asarray(self.params), self.t_s, *self._scaling, self.trackers,
                             self.cold_tol, self._x_hat),
-                           (self._a_ed, self._b_ed, self._h, self._innovation)))
+                           (self._a_ed, self._b_ed, self._h, self._innovation, self._corrected)))
 
     def __setstate__(self, state):
-        self._a_ed, self._b_ed, self._h, self._innovation = (x.copy() for x in state)
+        *step, self._corrected = state
+        self._a_ed, self._b_ed, self._h, self._innovation = (x.copy() for x in step)
+
+    cdef int _in_order(self, bint correcting) except -1:
+        """The tick's order: ``correct``, then ``predict`` with its step, then again (a
+        failed correction leaves it to be made again)."""
+        if correcting and self._corrected:
+            raise RuntimeError("observer kernel: correct twice in a tick")
+        if not correcting and not self._corrected:
+            raise RuntimeError("observer kernel: predict without this tick's correct")
+        return 0
 
     @property
     def x_hat(self):
@@ -237,9 +248,10 @@ cdef class ObserverKernel:
         cdef double* c2 = data(cols[3])
         cdef double* c3 = data(cols[4])
         cdef cnp.ndarray out = new(2, n, NX, 0)
+        self._in_order(True)
         for i in range(n):
             self._correct(i, y0[i], y1[i], c1[i], c2[i], c3[i], data(out) + i * NX)
-        self.trackers.started = True
+        self.trackers.started = self._corrected = True
         return out
 
     def correct_one(self, double dp, double omega_m, double f_1, double f_2, double f_3):
@@ -247,8 +259,9 @@ cdef class ObserverKernel:
         if self.batch != 1:
             raise ValueError(f"observer kernel: correct_one on {self.batch} observers")
         cdef cnp.ndarray out = new(1, NX, 0, 0)
+        self._in_order(True)
         self._correct(0, dp, omega_m, f_1, f_2, f_3, data(out))
-        self.trackers.started = True
+        self.trackers.started = self._corrected = True
         return out, self._h[0].copy()
 
     def predict(self, u_p, u_m):
@@ -259,9 +272,10 @@ cdef class ObserverKernel:
         cdef double* up = data(cu[0])
         cdef double* um = data(cu[1])
         cdef cnp.ndarray x_next = new(2, n, NX, 0), a_err = new(3, n, NX, NX)
+        self._in_order(False)
         for i in range(n):
             self._predict(i, up[i], um[i], data(x_next) + i * NX, data(a_err) + i * NX * NX)
-        self._x_hat = x_next
+        self._x_hat, self._corrected = x_next, False
         return a_err
 
     def predict_one(self, double u_p, double u_m):
@@ -269,8 +283,9 @@ cdef class ObserverKernel:
         if self.batch != 1:
             raise ValueError(f"observer kernel: predict_one on {self.batch} observers")
         cdef cnp.ndarray x_next = new(2, 1, NX, 0), a_err = new(2, NX, NX, 0)
+        self._in_order(False)
         self._predict(0, u_p, u_m, data(x_next), data(a_err))
-        self._x_hat = x_next
+        self._x_hat, self._corrected = x_next, False
         return a_err
 
     def riccati_problem(self, double f_1, double f_2, double f_3):
