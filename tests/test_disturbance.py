@@ -3,7 +3,9 @@
 import control
 import numpy as np
 
-from rigctl.control.disturbance import DisturbanceCompensator, compensation_coefficients
+from rigctl.control import _feedback
+from rigctl.control.disturbance import DisturbanceCompensator
+from rigctl.control.sdc import f_c, f_pump
 from rigctl.control.sdre_pi import SdrePiFeedback, design_model
 
 T_S = 0.05
@@ -25,8 +27,9 @@ def test_compensation_cancels_disturbance_path(rig, paper):
         ap, am = rng.uniform(-0.9, 0.9), rng.uniform(rig.eps_m, 1.0)
         wp = rng.uniform(rig.omega_p_min_rad_per_s, rig.omega_p_max_rad_per_s)
         m = design_model(ap, am, wp, T_S, rig)
-        k = fb.gain(m)[:2]
-        k_v1, k_v0 = compensation_coefficients(m.a_d, m.b_d, m.e_d, m.c, k)
+        k_w, k_v1, k_v0, _ = fb.kernel.tick_one(f_pump(ap, wp, rig), f_c(am, rig),
+                                                _feedback.pack(rig), True)  # fmt: skip
+        k = k_w[:2]
         a_c = m.a_d - np.outer(m.b_d, k)  # eq. (27)
         g_b = control.ss2tf(control.ss(a_c, m.b_d[:, None], m.c[None, :], 0, T_S))
         g_e = control.ss2tf(control.ss(a_c, m.e_d[:, None], m.c[None, :], 0, T_S))

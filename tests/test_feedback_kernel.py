@@ -15,7 +15,6 @@ from hypothesis import strategies as st
 from rigctl.control import _feedback
 from rigctl.control.batch import stack
 from rigctl.control.dare import BatchDareTracker, DareError, DareTracker
-from rigctl.control.disturbance import compensation_coefficients
 from rigctl.control.lqr_pi import FixedGainFeedback
 from rigctl.control.sdc import ARRAYS, f_c, f_pump
 from rigctl.control.sdre_pi import SdrePiFeedback, design_model, feedback_kernel
@@ -42,7 +41,7 @@ def points(rig, n):
 @given(data=st.data())
 def test_a_tick_is_the_design_models_gain_compensation_and_closed_loop(paper, data):
     """tick_one gives what the design model (15)-(21), the gain (24) of an equal tracker,
-    the coefficients (30)-(31) and A_wd - b_wd k_w' give, to the bit."""
+    the coefficients (30)-(31) (numpy's, within rounding) and A_wd - b_wd k_w' give."""
     rig, w = paper.model, paper.controller
     fb, ref = SdrePiFeedback(w, T_S), SdrePiFeedback(w, T_S)
     params = _feedback.pack(rig)
@@ -53,8 +52,13 @@ def test_a_tick_is_the_design_models_gain_compensation_and_closed_loop(paper, da
         m = design_model(alpha_p, alpha_m, omega_p, T_S, rig)
         k_ref = ref.gain(m)
         np.testing.assert_array_equal(k_w, k_ref)
-        kv = compensation_coefficients(m.a_d, m.b_d, m.e_d, m.c, k_ref[:2])
-        assert (k_v1, k_v0) == (kv if compensated else (0.0, 0.0))
+        if compensated:  # eq. (30)-(31) as rigctl.control.disturbance derives them, in numpy
+            a_c = m.a_d - np.outer(m.b_d, k_ref[:2])
+            s = m.c @ (a_c - np.trace(a_c) * np.eye(2))
+            want = np.array([-(m.c @ m.e_d), -(s @ m.e_d)]) / (s @ m.b_d)
+            np.testing.assert_allclose([k_v1, k_v0], want, rtol=1e-9)
+        else:
+            assert (k_v1, k_v0) == (0.0, 0.0)
         np.testing.assert_array_equal(a_cl, m.a_wd - m.b_wd[:, None] * k_ref)
         assert fb.riccati.last[2].tolist() == ref.riccati.last[2].tolist()
 
@@ -164,7 +168,5 @@ def test_bad_input_is_refused_by_name(paper):
         two.tick(1e-3, 2e-6, np.tile(params, (3, 1)), True)
     with pytest.raises(ValueError, match=r"params has shape \(1, 2\)"):
         two.tick(1e-3, 2e-6, params[:, :2], True)
-    with pytest.raises(ValueError, match=r"A_d has shape \(3, 3\)"):
-        compensation_coefficients(np.eye(3), np.ones(2), np.ones(2), np.ones(2), np.ones(2))
     with pytest.raises(ValueError, match="different lengths"):
         _feedback.design(np.ones(2), np.ones(3), T_S, params)

@@ -102,19 +102,6 @@ def design(f_1, f_c, double t_s, params):
     return (a[0], b[0], e[0], c[0]) if scalar else (a, b, e, c)
 
 
-def compensation(a_d, b_d, e_d, c, k):
-    """(k_V1, k_V0) of eq. (30)-(31) for one design model's A_d (2, 2), b_d, e_d, c and the
-    gain's first two entries k (2,), as plain floats."""
-    cdef cnp.ndarray a = _matrix(a_d, (2, 2), "A_d"), b = _matrix(b_d, (2,), "b_d")
-    cdef cnp.ndarray e = _matrix(e_d, (2,), "e_d"), cc = _matrix(c, (2,), "c")
-    cdef cnp.ndarray kk = _matrix(k, (2,), "k")
-    cdef double kv[2]
-    _compensation(data(a)[0], data(a)[1], data(a)[2], data(a)[3], data(b)[0],
-                  data(b)[1], data(e)[0], data(e)[1], data(cc)[0], data(cc)[1],
-                  data(kk)[0], data(kk)[1], kv)
-    return kv[0], kv[1]
-
-
 cdef class FeedbackKernel:
     """The design tick of B PI feedbacks of eq. (25): member i's gain solved by member
     ``solved[i]`` of ``trackers`` (a DareTracker's or BatchDareTracker's, cold at

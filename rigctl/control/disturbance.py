@@ -9,15 +9,14 @@ and c'b_d = 0: G_b has relative degree 2, G_e relative degree 1 (ERRATA 6), so
     k_V1 = -c'e_d / n_b,   k_V0 = -c'(A_c - tr(A_c) I) e_d / n_b,   n_b = c'(A_c - tr(A_c) I) b_d.
 
 Delayed one step to be causal this is eq. (31): u_DC(k) = k_V1 v(k) + k_V0 v(k-1).
+The coefficients are computed in the design's compiled tick (rigctl/control/_feedback.pyx,
+``_compensation``), with the gain they depend on.
 """
 
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-import numpy as np
-
-from rigctl.control import _feedback
 from rigctl.control.sdc import FLOATS, MathOps
 
 if TYPE_CHECKING:
@@ -29,15 +28,6 @@ def lumped_disturbance(
 ) -> float:
     """v of eq. (14)/(15): -2 V_M ω_M sin(α_Mmax α_M) - q_U, in m³/s."""
     return -2.0 * p.v_m_m3_per_rad * omega_m * ops.sin(p.alpha_m_max_rad * alpha_m) - q_u
-
-
-def compensation_coefficients(
-    a_d: np.ndarray, b_d: np.ndarray, e_d: np.ndarray, c: np.ndarray, k: np.ndarray
-) -> tuple[float, float]:
-    """(k_V1, k_V0) of eq. (30)-(31) for A_c = A_d - b_d k' of eq. (27), as the module
-    docstring derives them, in plain floats: the compiled kernel's (rigctl/control/
-    _feedback.pyx), which the controller's design tick runs."""
-    return _feedback.compensation(a_d, b_d, e_d, c, k)
 
 
 class DisturbanceCompensator:
